@@ -1,0 +1,53 @@
+"""exdof: 6-DoF vision-based control trained from 3-DoF wheeled-robot data by virtual camera
+rotation of dual-fisheye images (Tahara & Hirose, "Ex-DoF", arXiv 2111.12213).
+
+The public geometry API lives at the top level::
+
+    import exdof
+    cam = exdof.DualFisheye(128)
+    rotated = cam.rotate(images, R)
+    T_a = exdof.expand_action(T_ad, R, T_c)
+"""
+
+from exdof.errors import ExdofError, ImageFileError, LensModelError, RotationError, ShapeError
+from exdof.geometry import (
+    DualFisheye,
+    KannalaBrandt,
+    LensModel,
+    Warp,
+    action_to_pose,
+    expand_action,
+    get_lens,
+    integrate_unicycle,
+    matrix_to_rpy,
+    planar_to_pose,
+    pose_to_action,
+    random_rotation,
+    rotation_angle,
+    rpy_to_matrix,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "DualFisheye",
+    "ExdofError",
+    "ImageFileError",
+    "KannalaBrandt",
+    "LensModel",
+    "LensModelError",
+    "RotationError",
+    "ShapeError",
+    "Warp",
+    "__version__",
+    "action_to_pose",
+    "expand_action",
+    "get_lens",
+    "integrate_unicycle",
+    "matrix_to_rpy",
+    "planar_to_pose",
+    "pose_to_action",
+    "random_rotation",
+    "rotation_angle",
+    "rpy_to_matrix",
+]

@@ -1,0 +1,60 @@
+"""Geometry core: lens models, the dual-fisheye camera and VCR, SE(3) tools, conversions.
+
+Pure, batched torch code with no I/O; it imports nothing of exdof but :mod:`exdof.errors`.
+"""
+
+from exdof.geometry.dualfisheye import R_BODY_FROM_FRONT, DualFisheye, Warp
+from exdof.geometry.lenses import (
+    LENS_MODELS,
+    Equidistant,
+    Equisolid,
+    KannalaBrandt,
+    LensModel,
+    Orthographic,
+    Stereographic,
+    get_lens,
+)
+from exdof.geometry.se3 import (
+    action_to_pose,
+    as_pose,
+    axis_angle_to_matrix,
+    check_rotation,
+    expand_action,
+    integrate_unicycle,
+    invert_pose,
+    make_pose,
+    matrix_to_rpy,
+    planar_to_pose,
+    pose_to_action,
+    random_rotation,
+    rotation_angle,
+    rpy_to_matrix,
+)
+
+__all__ = [
+    "LENS_MODELS",
+    "R_BODY_FROM_FRONT",
+    "DualFisheye",
+    "Equidistant",
+    "Equisolid",
+    "KannalaBrandt",
+    "LensModel",
+    "Orthographic",
+    "Stereographic",
+    "Warp",
+    "action_to_pose",
+    "as_pose",
+    "axis_angle_to_matrix",
+    "check_rotation",
+    "expand_action",
+    "get_lens",
+    "integrate_unicycle",
+    "invert_pose",
+    "make_pose",
+    "matrix_to_rpy",
+    "planar_to_pose",
+    "pose_to_action",
+    "random_rotation",
+    "rotation_angle",
+    "rpy_to_matrix",
+]

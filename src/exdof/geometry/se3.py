@@ -1,0 +1,309 @@
+"""Rotations, rigid poses, actions and the action DoF expansion (paper Sec. III-B).
+
+Conventions (the one place they are defined; see ``docs/conventions.md``):
+
+- An action or pose vector is ``(x, y, z, roll, pitch, yaw)``: metres and radians.
+- ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (intrinsic z-y'-x'', i.e. extrinsic x, then y,
+  then z).
+- A pose ``T_a_from_b`` is a ``(..., 4, 4)`` homogeneous matrix mapping coordinates in frame
+  ``b`` to frame ``a``: the pose of ``b`` expressed in ``a``.
+- A 6-DoF action at step i is the pose of the camera body frame at step i in its frame at
+  step 0, ``T_cam0_from_cami``.
+- A planar base pose is ``(x, y, yaw)`` in metres and radians on the floor plane.
+
+Every function broadcasts over leading dimensions and works in float32 and float64.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from exdof.errors import RotationError, ShapeError
+
+__all__ = [
+    "action_to_pose",
+    "as_pose",
+    "axis_angle_to_matrix",
+    "check_rotation",
+    "expand_action",
+    "integrate_unicycle",
+    "invert_pose",
+    "make_pose",
+    "matrix_to_rpy",
+    "planar_to_pose",
+    "pose_to_action",
+    "random_rotation",
+    "rotation_angle",
+    "rpy_to_matrix",
+]
+
+
+def _check_last(x: Tensor, shape: tuple[int, ...], name: str) -> None:
+    if not isinstance(x, Tensor):
+        raise ShapeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if tuple(x.shape[-len(shape) :]) != shape or x.dim() < len(shape):
+        want = "(..., " + ", ".join(map(str, shape)) + ")"
+        raise ShapeError(f"{name} must have shape {want}, got {tuple(x.shape)}")
+    if not x.is_floating_point():
+        raise ShapeError(f"{name} must be a floating-point tensor, got {x.dtype}")
+
+
+def rpy_to_matrix(rpy: Tensor) -> Tensor:
+    """Roll, pitch, yaw (radians) ``(..., 3)`` -> rotation ``Rz(yaw) Ry(pitch) Rx(roll)`` ``(..., 3, 3)``.
+
+    Example:
+        >>> R = rpy_to_matrix(torch.tensor([0.0, 0.0, math.pi / 2]))
+        >>> torch.allclose(R @ torch.tensor([1.0, 0.0, 0.0]), torch.tensor([0.0, 1.0, 0.0]), atol=1e-6)
+        True
+    """
+    _check_last(rpy, (3,), "rpy")
+    cr, cp, cy = torch.cos(rpy).unbind(-1)
+    sr, sp, sy = torch.sin(rpy).unbind(-1)
+    rows = (
+        (cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr),
+        (sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr),
+        (-sp, cp * sr, cp * cr),
+    )
+    return torch.stack([torch.stack(r, dim=-1) for r in rows], dim=-2)
+
+
+def matrix_to_rpy(R: Tensor) -> Tensor:
+    """Rotation ``(..., 3, 3)`` -> roll, pitch, yaw ``(..., 3)`` with pitch in [-pi/2, pi/2].
+
+    Safe at gimbal lock (|pitch| = pi/2, where only roll -/+ yaw is defined): there roll is set
+    to 0 and yaw carries the whole rotation about the vertical, so ``rpy_to_matrix`` of the
+    result always reproduces ``R``.
+    """
+    _check_last(R, (3, 3), "R")
+    r00, r10, r20 = R[..., 0, 0], R[..., 1, 0], R[..., 2, 0]
+    r21, r22 = R[..., 2, 1], R[..., 2, 2]
+    cos_pitch = torch.sqrt(r00 * r00 + r10 * r10)
+    pitch = torch.atan2(-r20, cos_pitch)
+    eps = 1e-6 if R.dtype == torch.float32 else 1e-12
+    regular = cos_pitch > eps
+    roll = torch.where(regular, torch.atan2(r21, r22), torch.zeros_like(r21))
+    # At pitch = +-pi/2 with roll = 0: R[0, 1] = -sin(yaw), R[1, 1] = cos(yaw).
+    yaw = torch.where(regular, torch.atan2(r10, r00), torch.atan2(-R[..., 0, 1], R[..., 1, 1]))
+    return torch.stack([roll, pitch, yaw], dim=-1)
+
+
+def make_pose(R: Tensor, t: Tensor) -> Tensor:
+    """Rotation ``(..., 3, 3)`` and translation ``(..., 3)`` (metres) -> pose ``(..., 4, 4)``."""
+    _check_last(R, (3, 3), "R")
+    _check_last(t, (3,), "t")
+    batch = torch.broadcast_shapes(R.shape[:-2], t.shape[:-1])
+    T = torch.zeros(*batch, 4, 4, dtype=R.dtype, device=R.device)
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def invert_pose(T: Tensor) -> Tensor:
+    """Inverse of a rigid pose ``(..., 4, 4)``: ``T_b_from_a`` from ``T_a_from_b``."""
+    _check_last(T, (4, 4), "T")
+    R_inv = T[..., :3, :3].transpose(-1, -2)
+    return make_pose(R_inv, -(R_inv @ T[..., :3, 3:]).squeeze(-1))
+
+
+def as_pose(T: Tensor) -> Tensor:
+    """A rotation ``(..., 3, 3)`` as a pose with zero translation, or a ``(..., 4, 4)`` pose as is."""
+    if isinstance(T, Tensor) and T.dim() >= 2 and tuple(T.shape[-2:]) == (3, 3):
+        return make_pose(T, T.new_zeros((*T.shape[:-2], 3)))
+    _check_last(T, (4, 4), "T")
+    return T
+
+
+def action_to_pose(a: Tensor) -> Tensor:
+    """Action ``(..., 6)`` = (x, y, z, roll, pitch, yaw) (metres, radians) -> pose ``(..., 4, 4)``.
+
+    Example:
+        >>> action_to_pose(torch.tensor([1.0, 2.0, 3.0, 0.0, 0.0, 0.0]))[:3, 3]
+        tensor([1., 2., 3.])
+    """
+    _check_last(a, (6,), "action")
+    return make_pose(rpy_to_matrix(a[..., 3:]), a[..., :3])
+
+
+def pose_to_action(T: Tensor) -> Tensor:
+    """Pose ``(..., 4, 4)`` -> action ``(..., 6)`` = (x, y, z, roll, pitch, yaw); inverse of
+    :func:`action_to_pose` (angles returned with pitch in [-pi/2, pi/2], roll and yaw in
+    (-pi, pi]; gimbal-safe, see :func:`matrix_to_rpy`)."""
+    _check_last(T, (4, 4), "T")
+    return torch.cat([T[..., :3, 3], matrix_to_rpy(T[..., :3, :3])], dim=-1)
+
+
+def check_rotation(R: Tensor, atol: float | None = None, name: str = "R") -> None:
+    """Raise :class:`RotationError` unless ``R`` ``(..., 3, 3)`` is orthonormal with det +1."""
+    _check_last(R, (3, 3), name)
+    if atol is None:
+        atol = 1e-4 if R.dtype in (torch.float16, torch.bfloat16, torch.float32) else 1e-8
+    Rd = R.detach().double()
+    eye = torch.eye(3, dtype=torch.float64, device=R.device)
+    ortho_err = (Rd @ Rd.transpose(-1, -2) - eye).abs().amax(dim=(-1, -2))
+    det = torch.linalg.det(Rd)
+    if not torch.isfinite(Rd).all():
+        raise RotationError(f"{name} contains non-finite values")
+    if bool((ortho_err > atol).any()):
+        raise RotationError(
+            f"{name} is not a rotation: |R R^T - I| reaches {float(ortho_err.max()):.3g} (tolerance "
+            f"{atol:g}); pass an orthonormal matrix (e.g. from rpy_to_matrix)"
+        )
+    if bool((det < 0).any()):
+        raise RotationError(f"{name} is a reflection (det = -1), not a rotation")
+
+
+def rotation_angle(R: Tensor) -> Tensor:
+    """Rotation angle (radians, in [0, pi]) of rotations ``(..., 3, 3)``; accurate near 0 and pi."""
+    _check_last(R, (3, 3), "R")
+    # atan2(|axis * sin|, cos) is accurate at every angle, unlike acos of the trace.
+    skew = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], dim=-1)
+    trace = R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2]
+    return torch.atan2(0.5 * torch.linalg.vector_norm(skew, dim=-1), 0.5 * (trace - 1.0))
+
+
+def axis_angle_to_matrix(rotvec: Tensor) -> Tensor:
+    """Rotation vector (axis times angle, radians) ``(..., 3)`` -> rotation ``(..., 3, 3)``
+    by Rodrigues' formula, with a Taylor branch near zero angle."""
+    _check_last(rotvec, (3,), "rotvec")
+    angle2 = (rotvec * rotvec).sum(-1, keepdim=True)[..., None]
+    small = angle2 < 1e-8
+    safe2 = torch.where(small, torch.ones_like(angle2), angle2)
+    angle = torch.sqrt(safe2)
+    a = torch.where(small, 1.0 - angle2 / 6.0, torch.sin(angle) / angle)
+    b = torch.where(small, 0.5 - angle2 / 24.0, (1.0 - torch.cos(angle)) / safe2)
+    x, y, z = rotvec.unbind(-1)
+    zero = torch.zeros_like(x)
+    K = torch.stack(
+        [torch.stack([zero, -z, y], -1), torch.stack([z, zero, -x], -1), torch.stack([-y, x, zero], -1)],
+        dim=-2,
+    )
+    eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device)
+    return eye + a * K + b * (K @ K)
+
+
+def random_rotation(
+    shape: int | Sequence[int] = (),
+    *,
+    generator: torch.Generator | None = None,
+    max_angle: float | None = None,
+    rpy_range: Sequence[tuple[float, float]] | None = None,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str | None = None,
+) -> Tensor:
+    """Random rotations ``(*shape, 3, 3)``.
+
+    Three distributions:
+
+    - default: uniform (Haar) on SO(3), the paper's "random 3D rotation";
+    - ``max_angle`` (radians, in (0, pi]): Haar measure restricted to rotation angles
+      <= max_angle (uniform axis; angle density proportional to 1 - cos(angle));
+    - ``rpy_range``: ``((roll_lo, roll_hi), (pitch_lo, pitch_hi), (yaw_lo, yaw_hi))`` radians,
+      each angle uniform in its range, composed as ``Rz(yaw) Ry(pitch) Rx(roll)``.
+
+    Pass an explicit ``generator`` (on ``device``) for reproducible draws.
+    """
+    shape = (shape,) if isinstance(shape, int) else tuple(shape)
+    if max_angle is not None and rpy_range is not None:
+        raise ValueError("give max_angle or rpy_range, not both")
+    kw = dict(generator=generator, dtype=torch.float64, device=device)
+    if rpy_range is not None:
+        ranges = torch.as_tensor(rpy_range, dtype=torch.float64, device=device)
+        if ranges.shape != (3, 2) or bool((ranges[:, 1] < ranges[:, 0]).any()):
+            raise ValueError(f"rpy_range must be three (low, high) pairs with low <= high, got {rpy_range}")
+        u = torch.rand(*shape, 3, **kw)
+        return rpy_to_matrix(ranges[:, 0] + u * (ranges[:, 1] - ranges[:, 0])).to(dtype)
+    if max_angle is None:
+        # A normalised 4-D Gaussian is a uniform unit quaternion, i.e. a Haar rotation.
+        q = torch.randn(*shape, 4, **kw)
+        q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+        w, x, y, z = q.unbind(-1)
+        R = torch.stack(
+            [
+                torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+                torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+                torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+            ],
+            dim=-2,
+        )
+        return R.to(dtype)
+    if not (0.0 < max_angle <= math.pi):
+        raise ValueError(f"max_angle must be in (0, pi] radians, got {max_angle}")
+    axis = torch.randn(*shape, 3, **kw)
+    axis = axis / torch.linalg.vector_norm(axis, dim=-1, keepdim=True)
+    # Inverse CDF of the Haar angle density restricted to [0, max_angle]:
+    # F(w) = (w - sin w) / (m - sin m); solve by bisection (F is increasing).
+    u = torch.rand(*shape, 1, **kw) * (max_angle - math.sin(max_angle))
+    lo, hi = torch.zeros_like(u), torch.full_like(u, max_angle)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        below = (mid - torch.sin(mid)) < u
+        lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
+    return axis_angle_to_matrix(axis * 0.5 * (lo + hi)).to(dtype)
+
+
+def integrate_unicycle(v: Tensor, omega: Tensor, dt: Tensor | float, pose0: Tensor | None = None) -> Tensor:
+    """Integrate differential-drive commands exactly (constant-curvature arcs) to planar poses.
+
+    Args:
+        v: forward speeds ``(..., T)`` in m/s, one per interval.
+        omega: yaw rates ``(..., T)`` in rad/s, counter-clockwise positive.
+        dt: interval lengths in seconds, a float or ``(..., T)``.
+        pose0: start pose ``(..., 3)`` = (x, y, yaw) in metres/radians; default the origin.
+
+    Returns:
+        Planar poses ``(..., T + 1, 3)``, the first being ``pose0``.
+    """
+    v, omega = torch.broadcast_tensors(v, omega)
+    if not v.is_floating_point() or v.dim() < 1:
+        raise ShapeError(f"v and omega must be float tensors of shape (..., T), got {tuple(v.shape)}")
+    dt = torch.as_tensor(dt, dtype=v.dtype, device=v.device).expand_as(v)
+    if pose0 is None:
+        pose0 = v.new_zeros((*v.shape[:-1], 3))
+    _check_last(pose0, (3,), "pose0")
+    dyaw = omega * dt
+    yaw = pose0[..., 2:3] + torch.cat([torch.zeros_like(dyaw[..., :1]), torch.cumsum(dyaw, -1)], -1)
+    # Chord of the arc: length v dt sinc(dyaw / 2), heading at the arc's mid-angle.
+    half = 0.5 * dyaw
+    small = half.abs() < 1e-4
+    safe = torch.where(small, torch.ones_like(half), half)
+    sinc = torch.where(small, 1.0 - half * half / 6.0, torch.sin(safe) / safe)
+    chord = v * dt * sinc
+    heading = yaw[..., :-1] + half
+    dx, dy = chord * torch.cos(heading), chord * torch.sin(heading)
+    x = pose0[..., 0:1] + torch.cat([torch.zeros_like(dx[..., :1]), torch.cumsum(dx, -1)], -1)
+    y = pose0[..., 1:2] + torch.cat([torch.zeros_like(dy[..., :1]), torch.cumsum(dy, -1)], -1)
+    return torch.stack([x, y, yaw], dim=-1)
+
+
+def planar_to_pose(xy_yaw: Tensor) -> Tensor:
+    """Planar poses ``(..., 3)`` = (x, y, yaw) -> 3-D poses ``(..., 4, 4)`` on the plane z = 0."""
+    _check_last(xy_yaw, (3,), "xy_yaw")
+    zero = torch.zeros_like(xy_yaw[..., :1])
+    return action_to_pose(torch.cat([xy_yaw[..., :2], zero, zero, zero, xy_yaw[..., 2:]], dim=-1))
+
+
+def expand_action(T_ad: Tensor, T: Tensor, T_c: Tensor) -> Tensor:
+    """The action DoF expansion ``T_a = T^-1 T_c^-1 T_ad T_c T`` (paper Sec. III-B).
+
+    Args:
+        T_ad: the recorded relative pose of the robot base, ``T_base0_from_basei``
+            ``(..., 4, 4)`` (for a wheeled robot z, roll and pitch are zero).
+        T: the virtual camera rotation, ``(..., 3, 3)`` or ``(..., 4, 4)``: the orientation of
+            the virtual camera body frame in the original camera body frame, the ``R`` passed
+            to :meth:`DualFisheye.rotate`.
+        T_c: the camera pose in the robot base frame, ``T_base_from_camera`` ``(..., 4, 4)``.
+
+    Returns:
+        ``T_vcam0_from_vcami`` ``(..., 4, 4)``: the relative pose of the virtual camera, a 6-DoF
+        action once passed through :func:`pose_to_action`. All inputs broadcast over leading
+        dimensions.
+    """
+    T = as_pose(T)
+    _check_last(T_ad, (4, 4), "T_ad")
+    _check_last(T_c, (4, 4), "T_c")
+    return invert_pose(T) @ invert_pose(T_c) @ T_ad @ T_c @ T
