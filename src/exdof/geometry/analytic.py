@@ -63,7 +63,7 @@ def _room_colour(p: Tensor, face: Tensor, half: Tensor) -> Tensor:
     wall_rgb = torch.tensor(
         [[0.30, 0.55, 0.75], [0.80, 0.72, 0.45], [0.45, 0.70, 0.45], [0.75, 0.45, 0.50]], dtype=p.dtype
     )
-    stripe = 0.9 + 0.1 * torch.sin(z * 25.0)[:, None]
+    stripe = 0.92 + 0.08 * torch.sin(z * 12.0)[:, None]
     wall = wall_rgb[face.clamp(max=3)] * stripe
     skirting = z < 0.12
     wall = torch.where(skirting[:, None], torch.full_like(wall, 0.95), wall)

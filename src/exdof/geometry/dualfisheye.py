@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from exdof.errors import ShapeError
-from exdof.geometry.lenses import LensModel, get_lens
+from exdof.geometry.lenses import KannalaBrandt, LensModel, get_lens
 from exdof.geometry.se3 import check_rotation, rpy_to_matrix
 
 __all__ = ["R_BODY_FROM_FRONT", "DualFisheye", "Warp"]
@@ -142,7 +142,8 @@ class DualFisheye:
         return T_l
 
     def __repr__(self) -> str:
-        return f"DualFisheye(size={self.size}, fov={math.degrees(self.fov):.2f} deg, lens={self.lens!r})"
+        lens = repr(self.lens) if isinstance(self.lens, KannalaBrandt) else self.lens.name
+        return f"DualFisheye(size={self.size}, fov={math.degrees(self.fov):.1f} deg, lens={lens})"
 
     # ------------------------------------------------------------------ projection
     @property

@@ -191,16 +191,14 @@ class KannalaBrandt(LensModel):
         # real root in [0, theta_max^2]. A double root (dr/dtheta touching 0) counts as a failure
         # too: the inverse is ill-conditioned there.
         k1, k2, k3, k4 = self.coefficients
-        coeffs = np.trim_zeros(np.array([9 * k4, 7 * k3, 5 * k2, 3 * k1, 1.0]), "f")
+        coeffs = np.array([9 * k4, 7 * k3, 5 * k2, 3 * k1, 1.0])
         t_max = theta_max**2
-        bad = [
-            float(root.real)
-            for root in (np.roots(coeffs) if len(coeffs) > 1 else [])
-            if abs(root.imag) <= 1e-9 * max(1.0, abs(root)) and 0.0 <= root.real <= t_max
-        ]
-        # Dense check as well, against round-off in the root finder.
-        t = np.linspace(0.0, t_max, 4097)
-        bad += [float(x) for x in t[np.polyval(coeffs, t) <= 0.0][:1]]
+        # Candidates: a dense grid, and the real parts of the polynomial's roots (which catch a
+        # dip between grid points); a candidate fails only where dr/dtheta really is <= 0 there.
+        lead = np.flatnonzero(np.abs(coeffs) > 1e-300)
+        roots = np.roots(coeffs[lead[0] :]) if lead[0] < 4 else np.array([])
+        t = np.concatenate([np.linspace(0.0, t_max, 4097), roots.real[(roots.real >= 0) & (roots.real <= t_max)]])
+        bad = [float(x) for x in t[np.polyval(coeffs, t) <= 1e-12]]
         return math.sqrt(min(bad)) if bad else None
 
     def radius(self, theta: Tensor) -> Tensor:

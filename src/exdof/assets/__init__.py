@@ -1,0 +1,36 @@
+"""Files shipped with exdof, made by exdof itself (no downloads).
+
+- ``example_dualfisheye.png``: a 256 px-per-lens dual-fisheye image (equidistant, 180 deg,
+  default lens transform) of the analytic box room of :mod:`exdof.geometry.analytic`, seen
+  from the room's centre, level, facing the window. Regenerate with
+  ``python -m exdof.assets``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+__all__ = ["ASSETS", "EXAMPLE_IMAGE", "example_image", "render_example"]
+
+ASSETS = Path(__file__).resolve().parent
+EXAMPLE_IMAGE = ASSETS / "example_dualfisheye.png"
+EXAMPLE_SIZE = 256
+
+
+def render_example(size: int = EXAMPLE_SIZE) -> Tensor:
+    """Render the example image: uint8 ``(3, size, 2 size)``."""
+    from exdof.geometry import DualFisheye
+    from exdof.geometry.analytic import box_room, render_dualfisheye
+
+    img = render_dualfisheye(DualFisheye(size), torch.eye(3, dtype=torch.float64), scene=box_room, supersample=3)
+    return (img[0] * 255.0).round().clamp(0, 255).to(torch.uint8)
+
+
+def example_image() -> Tensor:
+    """The shipped example dual-fisheye image, uint8 ``(3, 256, 512)``."""
+    from exdof.images import read_image
+
+    return read_image(EXAMPLE_IMAGE)

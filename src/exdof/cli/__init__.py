@@ -1,0 +1,1 @@
+"""The ``exdof`` command line: thin argument parsing over the library; no logic lives here."""

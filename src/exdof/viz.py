@@ -1,0 +1,68 @@
+"""Figures a person would rather look at than read: VCR grids and image strips.
+
+Matplotlib with the Agg backend (headless); every function writes a file and returns its path.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import torch
+from torch import Tensor
+
+from exdof.geometry import DualFisheye, rpy_to_matrix
+
+__all__ = ["DEFAULT_GRID_ROTATIONS", "vcr_grid_figure"]
+
+#: (roll, pitch, yaw) in degrees: the paper's Fig. "Visualization of VCR" rotations first.
+DEFAULT_GRID_ROTATIONS: tuple[tuple[float, float, float], ...] = (
+    (0.0, 0.0, 0.0),
+    (68.0, 0.0, 88.0),
+    (0.0, 0.0, 45.0),
+    (0.0, 30.0, 0.0),
+    (90.0, 0.0, 0.0),
+    (0.0, 0.0, 180.0),
+)
+
+
+def _to_hwc(image: Tensor):
+    img = image.detach().cpu()
+    if not img.is_floating_point():
+        img = img.float() / 255.0
+    return img.clamp(0, 1).permute(1, 2, 0).numpy()
+
+
+def vcr_grid_figure(
+    image: Tensor,
+    cam: DualFisheye,
+    path: str | Path,
+    rotations_deg: Sequence[tuple[float, float, float]] = DEFAULT_GRID_ROTATIONS,
+    title: str | None = None,
+) -> Path:
+    """A grid of virtual rotations of one dual-fisheye image ``(3, H, 2H)``, each panel titled
+    with its (roll, pitch, yaw) in degrees, like the paper's Fig. "Visualization of VCR"."""
+    rpy = torch.tensor(rotations_deg, dtype=torch.float64).deg2rad()
+    x = image[None].float() / 255.0 if not image.is_floating_point() else image[None].float()
+    out = cam.rotate(x.expand(len(rpy), -1, -1, -1), rpy_to_matrix(rpy).float())
+    cols = 2 if len(rpy) > 3 else 1
+    rows = math.ceil(len(rpy) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(6.4 * cols, 3.5 * rows), squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, img, (r, p, y) in zip(axes.flat, out, rotations_deg, strict=False):
+        ax.imshow(_to_hwc(img))
+        label = "original" if (r, p, y) == (0.0, 0.0, 0.0) else f"roll {r:g}, pitch {p:g}, yaw {y:g} deg"
+        ax.set_title(label, fontsize=10)
+    fig.suptitle(title or f"Virtual camera rotation (front lens left, back lens right; {cam!r})", fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
