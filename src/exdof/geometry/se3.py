@@ -80,14 +80,17 @@ def matrix_to_rpy(R: Tensor) -> Tensor:
     """
     _check_last(R, (3, 3), "R")
     r00, r10, r20 = R[..., 0, 0], R[..., 1, 0], R[..., 2, 0]
-    r21, r22 = R[..., 2, 1], R[..., 2, 2]
     cos_pitch = torch.sqrt(r00 * r00 + r10 * r10)
     pitch = torch.atan2(-r20, cos_pitch)
-    eps = 1e-6 if R.dtype == torch.float32 else 1e-12
+    # Below this cos(pitch), roll is set to 0 (the error that makes is ~eps, not visible).
+    eps = 1e-6 if R.dtype in (torch.float16, torch.bfloat16, torch.float32) else 1e-14
     regular = cos_pitch > eps
-    roll = torch.where(regular, torch.atan2(r21, r22), torch.zeros_like(r21))
-    # At pitch = +-pi/2 with roll = 0: R[0, 1] = -sin(yaw), R[1, 1] = cos(yaw).
-    yaw = torch.where(regular, torch.atan2(r10, r00), torch.atan2(-R[..., 0, 1], R[..., 1, 1]))
+    roll = torch.where(regular, torch.atan2(R[..., 2, 1], R[..., 2, 2]), torch.zeros_like(r20))
+    # Yaw from the roll just chosen: sr R02 - cr R01 = sin(yaw), cr R11 - sr R12 = cos(yaw) at any
+    # pitch. Near gimbal lock roll is ill-conditioned, but this yaw stays consistent with it, so
+    # rpy_to_matrix reproduces R (two independent atan2s would amplify round-off by 1/cos(pitch)).
+    cr, sr = torch.cos(roll), torch.sin(roll)
+    yaw = torch.atan2(sr * R[..., 0, 2] - cr * R[..., 0, 1], cr * R[..., 1, 1] - sr * R[..., 1, 2])
     return torch.stack([roll, pitch, yaw], dim=-1)
 
 
@@ -186,6 +189,13 @@ def axis_angle_to_matrix(rotvec: Tensor) -> Tensor:
     return eye + a * K + b * (K @ K)
 
 
+def _w_minus_sin(w: Tensor) -> Tensor:
+    """w - sin(w), with a series below 1e-2 rad where the difference cancels."""
+    w2 = w * w
+    series = w * w2 / 6.0 * (1.0 - w2 / 20.0 * (1.0 - w2 / 42.0))
+    return torch.where(w.abs() < 1e-2, series, w - torch.sin(w))
+
+
 def random_rotation(
     shape: int | Sequence[int] = (),
     *,
@@ -213,8 +223,8 @@ def random_rotation(
     kw = dict(generator=generator, dtype=torch.float64, device=device)
     if rpy_range is not None:
         ranges = torch.as_tensor(rpy_range, dtype=torch.float64, device=device)
-        if ranges.shape != (3, 2) or bool((ranges[:, 1] < ranges[:, 0]).any()):
-            raise ValueError(f"rpy_range must be three (low, high) pairs with low <= high, got {rpy_range}")
+        if ranges.shape != (3, 2) or not bool(torch.isfinite(ranges).all() and (ranges[:, 1] >= ranges[:, 0]).all()):
+            raise ValueError(f"rpy_range must be three finite (low, high) pairs with low <= high, got {rpy_range}")
         u = torch.rand(*shape, 3, **kw)
         return rpy_to_matrix(ranges[:, 0] + u * (ranges[:, 1] - ranges[:, 0])).to(dtype)
     if max_angle is None:
@@ -237,11 +247,11 @@ def random_rotation(
     axis = axis / torch.linalg.vector_norm(axis, dim=-1, keepdim=True)
     # Inverse CDF of the Haar angle density restricted to [0, max_angle]:
     # F(w) = (w - sin w) / (m - sin m); solve by bisection (F is increasing).
-    u = torch.rand(*shape, 1, **kw) * (max_angle - math.sin(max_angle))
+    u = torch.rand(*shape, 1, **kw) * _w_minus_sin(torch.tensor(max_angle, dtype=torch.float64))
     lo, hi = torch.zeros_like(u), torch.full_like(u, max_angle)
     for _ in range(60):
         mid = 0.5 * (lo + hi)
-        below = (mid - torch.sin(mid)) < u
+        below = _w_minus_sin(mid) < u
         lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
     return axis_angle_to_matrix(axis * 0.5 * (lo + hi)).to(dtype)
 
@@ -258,10 +268,15 @@ def integrate_unicycle(v: Tensor, omega: Tensor, dt: Tensor | float, pose0: Tens
     Returns:
         Planar poses ``(..., T + 1, 3)``, the first being ``pose0``.
     """
-    v, omega = torch.broadcast_tensors(v, omega)
-    if not v.is_floating_point() or v.dim() < 1:
-        raise ShapeError(f"v and omega must be float tensors of shape (..., T), got {tuple(v.shape)}")
-    dt = torch.as_tensor(dt, dtype=v.dtype, device=v.device).expand_as(v)
+    if not (isinstance(v, Tensor) and isinstance(omega, Tensor) and v.is_floating_point() and v.dim() >= 1):
+        raise ShapeError("v and omega must be float tensors of shape (..., T)")
+    dt = torch.as_tensor(dt, dtype=v.dtype, device=v.device)
+    try:
+        v, omega, dt = torch.broadcast_tensors(v, omega, dt)
+    except RuntimeError as exc:
+        raise ShapeError(
+            f"v {tuple(v.shape)}, omega {tuple(omega.shape)} and dt {tuple(dt.shape)} do not broadcast"
+        ) from exc
     if pose0 is None:
         pose0 = v.new_zeros((*v.shape[:-1], 3))
     _check_last(pose0, (3,), "pose0")
