@@ -247,8 +247,12 @@ def test_ground_truth_would_catch_seams():
     taken = render_dualfisheye(cam, R0).float()
     truth = render_dualfisheye(cam, R0 @ R)
     w = cam.rotation_warp(R.float())
-    # The same positions without exdof's rim handling (and without its clamp to the lens square).
-    naive = F.grid_sample(taken, w.grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    # The same positions in the same padded buffer, but with the black band left outside the
+    # circles instead of exdof's rim fill.
+    buf = cam._source_buffer(taken)
+    band, _ = cam._band(buf.device)
+    buf.view(*buf.shape[:2], -1)[:, :, band] = 0.0
+    naive = F.grid_sample(buf, w.grid, mode="bilinear", padding_mode="zeros", align_corners=False)
     err = (naive.double() - truth).abs().permute(1, 0, 2, 3)[:, w.valid]
     assert float(torch.quantile(err.flatten(), 0.999)) > 0.05
 

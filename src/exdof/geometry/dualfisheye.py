@@ -20,19 +20,19 @@ VCR looks up, for every pixel of the rotated (virtual) camera, the ray it sees i
 original camera's body frame (``R @ d``), projects it into the lens in which it lies
 farthest inside the image circle, and samples there bilinearly. For fov = 180 deg and the
 default ``T_l`` this lens choice is exactly the paper's z-filter (``Q^{mu nu}_T(z) >= 0``,
-Eq. (1)). No seams: before sampling, the 2-pixel band just outside each circle is filled
-with the nearest in-circle pixel, and sample positions are kept inside the source lens'
-square, so a tap never reads the black outside a circle nor the other lens (equivalent to
-weighting taps by the in-circle mask, at a third of the cost).
+Eq. (1)). No seams: images are sampled from a buffer in which each lens has its own padded
+square and the 2-pixel band just outside each circle holds the nearest in-circle pixel, so a
+bilinear tap never reads the black outside a circle nor the other lens (the effect of
+weighting taps by the in-circle mask and renormalising, without its cost).
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -47,11 +47,13 @@ __all__ = ["R_BODY_FROM_FRONT", "DualFisheye", "Warp"]
 #: optical x, y, z axes in body coordinates).
 R_BODY_FROM_FRONT = ((0.0, 0.0, 1.0), (-1.0, 0.0, 0.0), (0.0, -1.0, 0.0))
 
-# Pixels per chunk when sampling a batch without autograd: keeps the working set in cache.
+# Rays per chunk when computing grids without autograd: keeps the working set in cache.
 _CHUNK_PIXELS = 1 << 19
 # Added to x^2 + y^2 under the square root in projection: smooth on the lens axis, and far
 # below float32 resolution for any ray off it.
 _AXIS_EPS = 1e-30
+# Margin in pixels around each lens' square in the sampling buffer (room for the rim band).
+_PAD = 2
 
 
 @dataclass(frozen=True)
@@ -59,9 +61,10 @@ class Warp:
     """A precomputed lookup into dual-fisheye images, reusable for images, masks and labels.
 
     Attributes:
-        grid: ``(B, *out_shape, 2)`` sampling positions in the ``(H, 2H)`` source image, in
-            ``grid_sample``'s normalised coordinates (``align_corners=False``); positions with
-            no source lie far outside.
+        grid: ``(B, *out_shape, 2)`` sampling positions, in ``grid_sample``'s normalised
+            coordinates (``align_corners=False``) of the padded source buffer (each lens in a
+            square with a 2 px margin, see ``DualFisheye._source_buffer``); positions with no
+            source lie far outside.
         valid: ``(B, *out_shape)`` bool, True where the output pixel is inside its image circle
             (or is a requested ray) and has a source inside a source image circle.
         size: lens size H of the source images, in pixels.
@@ -126,6 +129,7 @@ class DualFisheye:
         self._back_is_mirror = bool(torch.allclose(self._Q_back_from_front, mirror, rtol=0.0, atol=1e-12))
         self._r_max = float(self.lens.radius(torch.tensor(fov / 2, dtype=torch.float64)))
         self._cache: dict[tuple, tuple[Tensor, ...]] = {}
+        self._scratch = threading.local()
 
     @staticmethod
     def _parse_T_l(T_l) -> Tensor:
@@ -151,6 +155,20 @@ class DualFisheye:
         """(H, 2H): image height and width in pixels."""
         return (self.size, 2 * self.size)
 
+    def _workspace(self, name: str, shape: tuple[int, ...], dtype: torch.dtype, device) -> Tensor:
+        """A scratch tensor kept between calls (per thread), for intermediates never returned.
+
+        Large tensors freshly allocated on every call cost more than the arithmetic on them on a
+        CPU (the allocator hands the pages back and the kernel faults and zeroes them again):
+        reusing them makes ``rotate`` about 2x faster. Only used when autograd is off.
+        """
+        store = self._scratch.__dict__
+        key = (name, dtype, str(device))
+        t = store.get(key)
+        if t is None or tuple(t.shape) != tuple(shape):
+            t = store[key] = torch.empty(shape, dtype=dtype, device=device)
+        return t
+
     def _front_from_body(self, dtype: torch.dtype, device) -> Tensor:
         """``(3, 3)``: the front lens' optical frame from the body frame."""
         return self.R_body_from_optical[0].T.to(dtype=dtype, device=device)
@@ -159,22 +177,34 @@ class DualFisheye:
         """``(6, 3)``: rows 0-2 front optical from body, rows 3-5 back optical from body."""
         return self.R_body_from_optical.transpose(-1, -2).reshape(6, 3).to(dtype=dtype, device=device)
 
-    def _project_components(self, x: Tensor, y: Tensor, z: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
-        """Optical-frame components -> radial factor ``k`` (u = k x, v = k y), ``rho`` and, for
-        lens models with a limited range, the in-range mask (``None`` when every ray is)."""
+    def _project_components(
+        self, x: Tensor, y: Tensor, z: Tensor, scale: float = 1.0, scratch: tuple[Tensor, Tensor] | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Optical-frame components -> radial factor ``k`` with ``scale * (u, v) = k (x, y)``, and
+        the angle ``theta`` to the lens axis (the ray is inside the circle iff ``theta <= fov/2``).
+
+        ``k = scale r(theta) / (r(fov / 2) s)`` with ``s = |(x, y)|``; on the axis k tends to the
+        paraxial ``scale r'(0) / (r(fov / 2) z)``. No ``acos`` (infinite slope on the axis):
+        ``theta = atan2(s, z)``, and under autograd ``s = sqrt(x^2 + y^2 + tiny)``, so gradients
+        are finite everywhere. Without autograd, ``scratch`` (two tensors shaped like ``x``; the
+        second may be ``z`` itself) receives ``k`` and ``theta``.
+        """
         if torch.is_grad_enabled() and (x.requires_grad or y.requires_grad or z.requires_grad):
-            # sqrt(x^2 + y^2 + tiny) keeps theta and k smooth on the axis: there theta ~ s / z
-            # and k = r(theta) / s -> r'(0) / z, the paraxial limit, with finite gradients.
             s = torch.sqrt(x * x + y * y + _AXIS_EPS)
-        else:  # the same value in two passes
-            s = torch.hypot(x, y).clamp_min_(_AXIS_EPS**0.5)
-        theta = torch.atan2(s, z)  # accurate everywhere, unlike acos(z)
-        in_range = None
-        if self.lens.theta_limit < math.pi:
-            in_range = theta <= self.lens.theta_limit
-            theta = theta.clamp(max=self.lens.theta_limit)
-        rho = self.lens.radius(theta) * (1.0 / self._r_max)
-        return rho / s, rho, in_range
+            theta = torch.atan2(s, z)
+            s = s * (self._r_max / scale)
+        else:  # the same values in fewer passes over memory
+            s_out, theta_out = scratch if scratch is not None else (None, None)
+            s = torch.hypot(x, y, out=s_out)
+            theta = torch.atan2(s, z, out=theta_out)
+            torch.add(s.new_tensor(_AXIS_EPS), s, alpha=self._r_max / scale, out=s)
+        # Beyond the model's range r may be undefined: those rays are outside the circle anyway
+        # (fov / 2 <= theta_limit), so evaluate r at the limit to keep every value finite.
+        limited = theta.clamp(max=self.lens.theta_limit) if self.lens.theta_limit < math.pi else theta
+        r = self.lens.radius(limited)
+        if s.requires_grad or r.requires_grad:
+            return r / s, theta
+        return torch.div(r, s, out=s), theta
 
     def project_optical(self, rays: Tensor) -> tuple[Tensor, Tensor]:
         """Rays in a lens' optical frame ``(..., 3)`` (any non-zero length) -> normalised lens
@@ -182,14 +212,15 @@ class DualFisheye:
 
         ``rho = r(theta) / r(fov / 2)``: the ray is inside the image circle iff ``rho <= 1``.
         Rays beyond the lens model's range get ``rho = inf``. Gradients are finite everywhere,
-        the lens axis included (no ``acos``; see ``_project_components``).
+        the lens axis included (see ``_project_components``).
         """
         if rays.shape[-1:] != (3,):
             raise ShapeError(f"rays must have shape (..., 3), got {tuple(rays.shape)}")
         x, y, z = rays.unbind(-1)
-        k, rho, in_range = self._project_components(x, y, z)
-        if in_range is not None:
-            rho = torch.where(in_range, rho, math.inf)
+        k, theta = self._project_components(x, y, z)
+        rho = self.lens.radius(theta.clamp(max=self.lens.theta_limit)) * (1.0 / self._r_max)
+        if self.lens.theta_limit < math.pi:
+            rho = torch.where(theta <= self.lens.theta_limit, rho, math.inf)
         return torch.stack([k * x, k * y], dim=-1), rho
 
     def backproject_optical(self, uv: Tensor) -> Tensor:
@@ -303,14 +334,29 @@ class DualFisheye:
                 the original camera's body frame (the paper's T). A direction seen as ``d`` by
                 the original camera is seen as ``R^T d`` by the virtual one.
         """
-        R = self._check_R(R, dtype, device)
-        circle = self.pixel_rays(dtype, R.device)[1]
-        H = self.size
+        return self._rotation_warp(self._check_R(R, dtype, device))
+
+    def _rotation_warp(self, R: Tensor, scratch: bool = False, want_valid: bool = True) -> Warp:
+        """:meth:`rotation_warp` of a checked ``R`` ``(B, 3, 3)``; with ``scratch`` the grid lives
+        in per-thread scratch memory (only for a warp used at once and dropped, autograd off),
+        and without ``want_valid`` its validity is the circle mask alone."""
+        dtype, device = R.dtype, R.device
+        H, N, B = self.size, 2 * self.size * self.size, R.shape[0]
+        out = None
+        if scratch:
+            out = (
+                self._workspace("grid", (B, N, 2), dtype, device),
+                self._workspace("valid", (B, N), torch.bool, device) if want_valid else None,
+            )
+        circle = self.circle_mask(device)
         # T^{mu nu} of Eq. (1) folded into one matrix: front optical <- original body <- virtual
         # body (the back lens follows from the front one inside _grid).
-        M = self._front_from_body(dtype, R.device) @ R  # (B, 3, 3)
-        grid, ok = self._grid(M, self._pixel_rays_T(dtype, R.device), circle.reshape(1, -1))
-        return Warp(grid=grid.reshape(-1, H, 2 * H, 2), valid=ok.reshape(-1, H, 2 * H), size=H)
+        M = self._front_from_body(dtype, device) @ R  # (B, 3, 3)
+        grid, ok = self._grid(M, self._pixel_rays_T(dtype, device), circle.reshape(1, -1), out=out)
+        valid = ok.view(B, H, 2 * H) if ok is not None else circle[None]
+        if scratch and ok is not None:
+            valid = valid.clone()
+        return Warp(grid=grid.view(B, H, 2 * H, 2), valid=valid, size=H)
 
     def _pixel_rays_T(self, dtype: torch.dtype, device) -> Tensor:
         """``(1, 3, H * 2H)`` contiguous: the pixel rays, component-major."""
@@ -320,20 +366,60 @@ class DualFisheye:
             self._cache[key] = (rays.reshape(-1, 3).T.contiguous()[None],)
         return self._cache[key][0]
 
-    def _grid(self, M: Tensor, rays: Tensor, out_mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """Sampling grid ``(B, N, 2)`` and validity ``(B, N)`` of rays ``rays`` ``(B or 1, 3, N)``
-        seen through ``M`` ``(B or 1, 3, 3)``, the front lens' optical frame from the rays' frame.
-        ``out_mask`` ``(B or 1, N)`` bool: output positions to fill (others get no source).
-
-        The hot path of VCR, written for few passes over memory (on a CPU, elementwise passes
-        and ``torch.where`` dominate): lens selection and invalidation by arithmetic.
-        """
+    def _grid(
+        self, M: Tensor, rays: Tensor, out_mask: Tensor | None = None, out: tuple[Tensor, Tensor | None] | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Sampling grid ``(B, N, 2)`` (into the padded source buffer, see :meth:`_source_buffer`)
+        and validity ``(B, N)`` of rays ``rays`` ``(B or 1, 3, N)`` seen through ``M``
+        ``(B or 1, 3, 3)``, the front lens' optical frame from the rays' frame. ``out_mask``
+        ``(B or 1, N)`` bool: output positions to fill (others get no source). Without autograd
+        the batch is processed in cache-sized chunks (about 1.5x faster on a CPU than one pass
+        whose intermediates all stream through main memory), into ``out`` if given (whose
+        validity may be ``None``: not wanted)."""
         B, N = max(M.shape[0], rays.shape[0]), rays.shape[-1]
-        if rays.shape[0] == 1:  # one gemm for the whole batch
-            o_front = (M.reshape(-1, 3) @ rays[0]).reshape(M.shape[0], 3, N).expand(B, 3, N)
+        # Per-position limit on theta: fov / 2, or -1 (never met) where no output is wanted.
+        half = 0.5 * self.fov
+        limit = half if out_mask is None else torch.where(out_mask, half, -1.0).to(rays.dtype)
+        if torch.is_grad_enabled() and (M.requires_grad or rays.requires_grad):
+            return self._grid_chunk(M, rays, limit, B)
+        if out is None:
+            out = (rays.new_empty(B, N, 2), torch.empty(B, N, dtype=torch.bool, device=rays.device))
+        chunk = max(1, _CHUNK_PIXELS // N)
+        for b0 in range(0, B, chunk):
+            sl = slice(b0, min(B, b0 + chunk))
+            self._grid_chunk(
+                M[sl] if M.shape[0] > 1 else M,
+                rays[sl] if rays.shape[0] > 1 else rays,
+                limit[sl] if isinstance(limit, Tensor) and limit.shape[0] > 1 else limit,
+                sl.stop - sl.start,
+                (out[0][sl], None if out[1] is None else out[1][sl]),
+            )
+        return out  # type: ignore[return-value]
+
+    def _grid_chunk(
+        self,
+        M: Tensor,
+        rays: Tensor,
+        limit: Tensor | float,
+        B: int,
+        out: tuple[Tensor, Tensor | None] | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """The grid of one chunk of ``B`` (see :meth:`_grid`): the hot path of VCR, written for
+        few passes over memory (on a CPU elementwise passes, allocations and ``torch.where``
+        dominate the arithmetic). With ``out`` (autograd off) every intermediate lives in
+        per-thread scratch memory and the results go straight into ``out``."""
+        N = rays.shape[-1]
+        dtype, device = rays.dtype, rays.device
+        scratch = None
+        if out is not None:
+            chunk = max(1, _CHUNK_PIXELS // N)
+            scratch = [self._workspace(f"g{i}", (chunk, N), dtype, device)[:B] for i in range(3)]
+            o_buf = self._workspace("g_o", (chunk * 3, N), dtype, device)[: 3 * B]
+        if rays.shape[0] == 1:  # one gemm for the whole chunk
+            o_out = o_buf if scratch is not None and M.shape[0] == B else None
+            o_front = torch.mm(M.reshape(-1, 3), rays[0], out=o_out).view(M.shape[0], 3, N).expand(B, 3, N)
         else:
             o_front = M @ rays
-        dtype, device = o_front.dtype, o_front.device
         x, y, z = o_front.unbind(1)
         # The lens where the ray lies farthest inside its circle has the smaller theta (both
         # lenses share one monotonic model), i.e. the larger optical z: for fov = 180 deg and
@@ -341,74 +427,83 @@ class DualFisheye:
         # the front lens and -1/2 for the back one; x is the source lens' x times the sign.
         if self._back_is_mirror:
             # Default T_l: the back optical frame is (-x, y, -z) of the front one.
-            half_sign = torch.copysign(o_front.new_tensor(0.5), z)
-            z = z.abs()
+            half_sign = torch.copysign(o_front.new_tensor(0.5), z, out=None if scratch is None else scratch[0])
+            z = torch.abs(z, out=None if scratch is None else scratch[1])
         else:
             o_back = self._Q_back_from_front.to(dtype=dtype, device=device) @ o_front
             front = (z >= o_back[:, 2]).to(dtype)
             x_b, y, z = torch.addcmul(o_back, o_front - o_back, front[:, None]).unbind(1)
             half_sign = front - 0.5
             x = x_b * (2.0 * half_sign)
-        k, rho, in_range = self._project_components(x, y, z)
-        ok = rho <= 1.0
-        if in_range is not None:
-            ok = ok & in_range
-        if out_mask is not None:
-            ok = ok & out_mask
-        # grid_sample x over the whole (H, 2H) image: gx = u / 2 - 1 / 2 for the front lens and
-        # u / 2 + 1 / 2 for the back one, i.e. gx = half_sign (k x - 1); gy = v. u and v are
-        # clamped to the outermost pixel centres of the lens (a move of < 0.5 px, at the four
-        # points where the circle touches its square only), so every bilinear tap lies in the
-        # source lens' own square. Rays with no source get k x = -7, so gx = -+4: far outside,
-        # where every tap is zero padding.
-        lim = 1.0 - 1.0 / self.size
-        if torch.is_grad_enabled() and k.requires_grad:
-            kx = torch.clamp(k * x, -lim, lim).masked_fill(~ok, -7.0)
-            grid = torch.stack([(kx - 1.0) * half_sign, torch.clamp(k * y, -lim, lim)], dim=-1)
-        else:  # in place, and straight into the interleaved grid: fewer passes over memory
-            grid = torch.empty(B, N, 2, dtype=dtype, device=device)
-            kx = torch.mul(k, x).clamp_(-lim, lim).masked_fill_(~ok, -7.0).sub_(1.0)
-            torch.mul(kx, half_sign, out=grid[..., 0])
-            torch.mul(k, y, out=grid[..., 1]).clamp_(-lim, lim)
-        return grid, ok
+        # In the padded buffer [front | back], each lens a (H + 2p)^2 square with its circle in
+        # the middle: gx = half_sign (a u - 1) and gy = a v with a = H / (H + 2p), where u = k x,
+        # v = k y for the source lens. Rays with no source get a u - 1 = -8, so gx = -+4: far
+        # outside, where every tap is zero padding.
+        scale = self.size / (self.size + 2 * _PAD)
+        if scratch is None:
+            k, theta = self._project_components(x, y, z, scale=scale)
+            bad = theta > limit
+            kx = (k * x).masked_fill(bad, -7.0)
+            return torch.stack([(kx - 1.0) * half_sign, k * y], dim=-1), ~bad
+        k, theta = self._project_components(x, y, z, scale=scale, scratch=(scratch[2], z))
+        grid, valid = out
+        bad = torch.gt(theta, limit, out=self._workspace("g_bad", (chunk, N), torch.bool, device)[:B])
+        if valid is not None:
+            torch.logical_not(bad, out=valid)
+        kx = torch.addcmul(o_front.new_tensor(-1.0), k, x, out=theta).masked_fill_(bad, -8.0)
+        torch.mul(kx, half_sign, out=grid[..., 0])
+        torch.mul(k, y, out=grid[..., 1])
+        return out  # type: ignore[return-value]
 
-    def _rim_band(self, device) -> tuple[Tensor, Tensor]:
-        """Flat pixel indices ``(K,)`` of the band just outside each image circle (centres within
-        2 px of the rim, inside the lens' square) and of the nearest in-circle pixel of each."""
+    def _band(self, device) -> tuple[Tensor, Tensor]:
+        """Flat indices ``(K,)`` into the padded buffer of the band just outside each image
+        circle (pixel centres within 2 px of the rim) and of the nearest in-circle pixel of each."""
         key = ("band", str(device))
         if key not in self._cache:
-            H = self.size
+            H, p = self.size, _PAD
+            side = H + 2 * p
             c = 0.5 * H
-            ys, xs = np.meshgrid(np.arange(H) + 0.5, np.arange(H) + 0.5, indexing="ij")
-            dx, dy = xs - c, ys - c
-            dist = np.hypot(dx, dy)
-            band = (dist > c) & (dist <= c + 2.0)
-            by, bx = np.nonzero(band)
-            # Walk from the band pixel towards the centre until the pixel is inside the circle.
-            src = np.zeros((len(by), 2), dtype=np.int64)
-            for i, (py, px) in enumerate(zip(by, bx, strict=True)):
-                d = dist[py, px]
-                for step in np.arange(d - c, d + 1.0, 0.25):
-                    qx = int(np.floor(c + dx[py, px] * (d - step) / d))
-                    qy = int(np.floor(c + dy[py, px] * (d - step) / d))
-                    if 0 <= qx < H and 0 <= qy < H and dist[qy, qx] <= c:
-                        src[i] = (qy, qx)
-                        break
-            dst_idx = [by * 2 * H + bx + lens * H for lens in (0, 1)]
-            src_idx = [src[:, 0] * 2 * H + src[:, 1] + lens * H for lens in (0, 1)]
+            t = torch.arange(side, dtype=torch.float64) + 0.5 - p - c  # offset from the centre
+            dy, dx = torch.meshgrid(t, t, indexing="ij")
+            dist = torch.hypot(dx, dy)
+            inside = dist <= c
+            by, bx = torch.nonzero((dist > c) & (dist <= c + 2.0), as_tuple=True)
+            # Walk from each band pixel towards the centre until the pixel is inside the circle.
+            src = torch.full_like(by, -1)
+            for step in torch.arange(0.0, 4.01, 0.125, dtype=torch.float64):
+                scale = (c - step) / dist[by, bx]  # the point at radius c - step
+                qy = torch.floor(c + p + dy[by, bx] * scale).long().clamp(0, side - 1)
+                qx = torch.floor(c + p + dx[by, bx] * scale).long().clamp(0, side - 1)
+                hit = (src < 0) & inside[qy, qx]
+                src = torch.where(hit, qy * 2 * side + qx, src)
+            assert bool((src >= 0).all())
+            dst = by * 2 * side + bx
             self._cache[key] = (
-                torch.as_tensor(np.concatenate(dst_idx), device=device),
-                torch.as_tensor(np.concatenate(src_idx), device=device),
+                torch.cat([dst, dst + side]).to(device),
+                torch.cat([src, src + side]).to(device),
             )
         return self._cache[key]  # type: ignore[return-value]
 
-    def _source_buffer(self, images: Tensor) -> Tensor:
-        """``(B, C, H, 2H)`` -> a copy in which the band just outside each image circle holds
-        the nearest in-circle pixel's value: bilinear taps of any source point inside a circle
-        then never read the black (or anything else) outside it, so there are no seams."""
-        dst, src = self._rim_band(images.device)
-        buf = images.clone()
-        flat = buf.view(*buf.shape[:2], -1)
+    def _source_buffer(self, images: Tensor, reuse: bool = False) -> Tensor:
+        """``(B, C, H, 2H)`` -> the padded sampling buffer ``(B, C, H + 2p, 2 (H + 2p))``: each
+        lens in its own square with a margin of p px, and the band just outside each circle
+        holding the nearest in-circle pixel. Every bilinear tap of a source point inside a
+        circle then reads that lens' own data, never the black outside it nor the other lens:
+        no seams (the same as weighting taps by the in-circle mask, without its cost)."""
+        B, C, H, _ = images.shape
+        p = _PAD
+        side = H + 2 * p
+        shape = (B, C, side, 2 * side)
+        buf = self._workspace("buffer", shape, images.dtype, images.device) if reuse else images.new_empty(shape)
+        for lens in (0, 1):
+            x0 = lens * side
+            buf[:, :, p : p + H, x0 + p : x0 + p + H] = images[..., lens * H : (lens + 1) * H]
+            buf[:, :, :p, x0 : x0 + side] = 0.0
+            buf[:, :, p + H :, x0 : x0 + side] = 0.0
+            buf[:, :, p : p + H, x0 : x0 + p] = 0.0
+            buf[:, :, p : p + H, x0 + p + H : x0 + side] = 0.0
+        dst, src = self._band(images.device)
+        flat = buf.view(B, C, -1)
         flat[:, :, dst] = flat[:, :, src]
         return buf
 
@@ -431,44 +526,22 @@ class DualFisheye:
             raise ShapeError(f"images must be float or uint8, got {in_dtype}")
         return images, in_dtype, squeeze
 
-    def _sample(self, images: Tensor, grid: Tensor, mode: str, out: Tensor | None = None) -> Tensor:
-        """Seam-free sampling of ``images`` ``(b, C, H, 2H)`` at ``grid`` ``(b, h, w, 2)`` ->
-        ``(b, C, h, w)`` (written into ``out`` if given). Outputs without a source were sent
-        outside the image by the grid, so they are 0."""
-        buf = self._source_buffer(images)
-        if out is None:
-            return F.grid_sample(buf, grid, mode=mode, padding_mode="zeros", align_corners=False)
-        out.copy_(F.grid_sample(buf, grid, mode=mode, padding_mode="zeros", align_corners=False))
-        return out
-
-    def _sample_batched(self, images: Tensor, warp_of, mode: str, needs_grad: bool) -> tuple[Tensor, Tensor]:
-        """Sample a batch in cache-sized chunks (about 2x faster on a CPU than one pass, whose
-        intermediates all stream through main memory). ``warp_of(slice)`` gives that chunk's
-        ``(grid, valid)``, with a batch of 1 or of the chunk. Returns samples ``(B, C, h, w)``
-        and valid ``(B, *out_shape)``."""
-        B = images.shape[0]
-        chunk = B if needs_grad else max(1, _CHUNK_PIXELS // (images.shape[-1] * images.shape[-2]))
-        out, valid = None, []
-        for b0 in range(0, B, chunk):
-            sl = slice(b0, min(B, b0 + chunk))
-            n = sl.stop - sl.start
-            grid, v = warp_of(sl)
-            grid = grid.to(images.dtype)
-            if grid.shape[0] != n:
-                grid, v = grid.expand(n, *grid.shape[1:]), v.expand(n, *v.shape[1:])
-            grid = grid if grid.dim() == 4 else grid.reshape(n, -1, 1, 2)
-            if n == B:
-                return self._sample(images, grid, mode), v
-            if out is None:
-                out = images.new_empty(B, images.shape[1], *grid.shape[1:3])
-            self._sample(images[sl], grid, mode, out=out[sl])
-            valid.append(v)
-        return out, torch.cat(valid)
+    def _sample(self, images: Tensor, warp: Warp, mode: str, reuse: bool = False) -> tuple[Tensor, Tensor]:
+        """Sample ``images`` ``(B, C, H, 2H)`` through ``warp`` -> samples ``(B, C, *out_shape)``
+        and valid ``(B, *out_shape)``. Outputs without a source were sent outside the buffer by
+        the grid, so they are 0."""
+        B, C = images.shape[:2]
+        grid, valid = warp.grid.to(images.dtype), warp.valid
+        if grid.shape[0] != B:
+            grid, valid = grid.expand(B, *grid.shape[1:]), valid.expand(B, *valid.shape[1:])
+        g4 = grid if grid.dim() == 4 else grid.reshape(B, -1, 1, 2)
+        buf = self._source_buffer(images, reuse=reuse and not (torch.is_grad_enabled() and images.requires_grad))
+        out = F.grid_sample(buf, g4, mode=mode, padding_mode="zeros", align_corners=False)
+        return out.reshape(B, C, *valid.shape[1:]), valid
 
     def _finish(
         self, out: Tensor, valid: Tensor, in_dtype: torch.dtype, squeeze: bool, return_mask: bool
     ) -> Tensor | tuple[Tensor, Tensor]:
-        out = out.reshape(out.shape[0], out.shape[1], *valid.shape[1:])
         if in_dtype == torch.uint8:
             out = out.round().clamp(0, 255).to(torch.uint8)
         if squeeze:
@@ -500,11 +573,7 @@ class DualFisheye:
         if wb not in (1, B):
             raise ShapeError(f"warp batch {wb} does not match image batch {B}")
 
-        def warp_of(sl: slice) -> tuple[Tensor, Tensor]:
-            return (warp.grid, warp.valid) if wb == 1 else (warp.grid[sl], warp.valid[sl])
-
-        needs_grad = torch.is_grad_enabled() and (images.requires_grad or warp.grid.requires_grad)
-        out, valid = self._sample_batched(images, warp_of, mode, needs_grad)
+        out, valid = self._sample(images, warp, mode, reuse=True)
         return self._finish(out, valid, in_dtype, squeeze, return_mask)
 
     def rotate(self, images: Tensor, R: Tensor, *, return_mask: bool = False) -> Tensor | tuple[Tensor, Tensor]:
@@ -527,17 +596,8 @@ class DualFisheye:
         B = images.shape[0]
         if R.shape[0] not in (1, B):
             raise ShapeError(f"R has batch {R.shape[0]}, images have batch {B}")
-        if R.shape[0] == 1:  # one warp for all: compute it once
-            w = self.rotation_warp(R, dtype=images.dtype, device=images.device)
-
-            def warp_of(sl: slice) -> tuple[Tensor, Tensor]:
-                return w.grid, w.valid
-        else:
-
-            def warp_of(sl: slice) -> tuple[Tensor, Tensor]:
-                w = self.rotation_warp(R[sl], dtype=images.dtype, device=images.device)
-                return w.grid, w.valid
-
-        needs_grad = torch.is_grad_enabled() and (images.requires_grad or R.requires_grad)
-        out, valid = self._sample_batched(images, warp_of, "bilinear", needs_grad)
+        # Without autograd the warp is internal here: it goes into scratch memory.
+        scratch = not (torch.is_grad_enabled() and (images.requires_grad or R.requires_grad))
+        w = self._rotation_warp(R, scratch=scratch, want_valid=return_mask)
+        out, valid = self._sample(images, w, "bilinear", reuse=True)
         return self._finish(out, valid, in_dtype, squeeze, return_mask)
