@@ -16,7 +16,7 @@ from torch import Tensor
 
 from exdof.errors import ImageFileError, ShapeError
 
-__all__ = ["read_image", "write_image", "check_dual_fisheye_shape"]
+__all__ = ["check_dual_fisheye_shape", "check_image_suffix", "read_image", "write_image"]
 
 
 def read_image(path: str | Path) -> Tensor:
@@ -51,14 +51,24 @@ def write_image(path: str | Path, image: Tensor) -> Path:
     img = image.detach().cpu()
     if img.is_floating_point():
         img = (img.clamp(0.0, 1.0) * 255.0).round().to(torch.uint8)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    check_image_suffix(path)
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         iio.imwrite(
             path, img.permute(1, 2, 0).numpy().squeeze(-1) if img.shape[0] == 1 else img.permute(1, 2, 0).numpy()
         )
     except Exception as exc:
         raise ImageFileError(f"cannot write {path} ({type(exc).__name__}: {exc})") from exc
     return path
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+
+def check_image_suffix(path: str | Path, suffixes: tuple[str, ...] = IMAGE_SUFFIXES) -> None:
+    """Raise :class:`ImageFileError` unless ``path`` ends in one of ``suffixes``."""
+    if Path(path).suffix.lower() not in suffixes:
+        raise ImageFileError(f"cannot tell the image format of {path}: give it an extension such as .png")
 
 
 def check_dual_fisheye_shape(image: Tensor, source: str = "image") -> int:

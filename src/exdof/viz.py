@@ -16,7 +16,9 @@ import matplotlib.pyplot as plt
 import torch
 from torch import Tensor
 
+from exdof.errors import ImageFileError
 from exdof.geometry import DualFisheye, rpy_to_matrix
+from exdof.images import check_image_suffix
 
 __all__ = ["DEFAULT_GRID_ROTATIONS", "vcr_grid_figure"]
 
@@ -62,7 +64,12 @@ def vcr_grid_figure(
     fig.suptitle(title or f"Virtual camera rotation (front lens left, back lens right; {cam!r})", fontsize=10)
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    check_image_suffix(path, (".png", ".jpg", ".jpeg", ".pdf", ".svg"))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=110)
+    except (OSError, ValueError) as exc:
+        raise ImageFileError(f"cannot write {path} ({type(exc).__name__}: {exc})") from exc
+    finally:
+        plt.close(fig)
     return path

@@ -287,7 +287,7 @@ def test_uint8_in_uint8_out_and_float_agree():
     out = cam.rotate(img, R)
     assert out.dtype == torch.uint8
     ref = cam.rotate(img.float(), R).round()
-    assert (out.float() - ref).abs().max() <= 1.0
+    assert torch.equal(out.float(), ref)
 
 
 def test_one_warp_serves_images_masks_and_labels():

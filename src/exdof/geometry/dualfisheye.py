@@ -135,15 +135,18 @@ class DualFisheye:
     def _parse_T_l(T_l) -> Tensor:
         if T_l is None:  # Rz(pi), exactly
             return torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64))
-        T_l = torch.as_tensor(T_l, dtype=torch.float64)
+        T_l = torch.as_tensor(T_l)
+        T_l = T_l if T_l.is_floating_point() else T_l.double()
         if T_l.shape == (3,):
-            return rpy_to_matrix(T_l)
+            if not bool(torch.isfinite(T_l).all()):
+                raise ValueError(f"T_l angles must be finite, got {T_l.tolist()}")
+            return rpy_to_matrix(T_l.double())
         if T_l.shape == (4, 4):
             T_l = T_l[:3, :3]
         if T_l.shape != (3, 3):
             raise ShapeError(f"T_l must be (3, 3), (4, 4) or (roll, pitch, yaw), got shape {tuple(T_l.shape)}")
         check_rotation(T_l, name="T_l")
-        return T_l
+        return T_l.double()
 
     def __repr__(self) -> str:
         lens = repr(self.lens) if isinstance(self.lens, KannalaBrandt) else self.lens.name
@@ -163,11 +166,20 @@ class DualFisheye:
         reusing them makes ``rotate`` about 2x faster. Only used when autograd is off.
         """
         store = self._scratch.__dict__
-        key = (name, dtype, str(device))
+        key = (name, dtype, str(torch.device(device) if device is not None else torch.device("cpu")))
         t = store.get(key)
-        if t is None or tuple(t.shape) != tuple(shape):
+        if t is None or tuple(t.shape) != tuple(shape) or t.is_inference() != torch.is_inference_mode_enabled():
             t = store[key] = torch.empty(shape, dtype=dtype, device=device)
         return t
+
+    def _cached(self, key: tuple, make) -> tuple[Tensor, ...]:
+        """A per-camera constant (rays, masks, indices), built once outside inference mode so it
+        serves inference, no-grad and autograd calls alike."""
+        key = (*key[:-1], str(torch.device(key[-1]) if key[-1] is not None else torch.device("cpu")))
+        if key not in self._cache:
+            with torch.inference_mode(False):
+                self._cache[key] = make()
+        return self._cache[key]
 
     def _front_from_body(self, dtype: torch.dtype, device) -> Tensor:
         """``(3, 3)``: the front lens' optical frame from the body frame."""
@@ -280,11 +292,10 @@ class DualFisheye:
         return lens, torch.stack([px, py], -1), rho_sel <= 1.0
 
     # ------------------------------------------------------------------ cached grids
-    def pixel_rays(self, dtype: torch.dtype = torch.float32, device=None) -> tuple[Tensor, Tensor]:
-        """Body-frame unit rays of every pixel centre ``(H, 2H, 3)`` and the image-circle mask
-        ``(H, 2H)`` bool. Cached per dtype and device."""
-        key = ("rays", dtype, str(device))
-        if key not in self._cache:
+    def _pixel_rays(self, dtype: torch.dtype, device) -> tuple[Tensor, Tensor]:
+        """Cached :meth:`pixel_rays` (shared: never modify or hand out)."""
+
+        def make() -> tuple[Tensor, Tensor]:
             H = self.size
             ys, xs = torch.meshgrid(
                 torch.arange(H, dtype=torch.float64) + 0.5,
@@ -292,22 +303,34 @@ class DualFisheye:
                 indexing="ij",
             )
             rays, valid = self.backproject(torch.stack([xs, ys], -1))
-            self._cache[key] = (rays.to(dtype=dtype, device=device), valid.to(device=device))
-        return self._cache[key]  # type: ignore[return-value]
+            return rays.to(dtype=dtype, device=device), valid.to(device=device)
+
+        return self._cached(("rays", dtype, device), make)  # type: ignore[return-value]
+
+    def _circle(self, device) -> Tensor:
+        return self._pixel_rays(torch.float32, device)[1]
+
+    def pixel_rays(self, dtype: torch.dtype = torch.float32, device=None) -> tuple[Tensor, Tensor]:
+        """Body-frame unit rays of every pixel centre ``(H, 2H, 3)`` and the image-circle mask
+        ``(H, 2H)`` bool (fresh copies)."""
+        rays, valid = self._pixel_rays(dtype, device)
+        return rays.clone(), valid.clone()
 
     def circle_mask(self, device=None) -> Tensor:
-        """``(H, 2H)`` bool: True for pixels whose centre is inside their image circle."""
-        return self.pixel_rays(torch.float32, device)[1]
+        """``(H, 2H)`` bool: True for pixels whose centre is inside their image circle (a copy)."""
+        return self._circle(device).clone()
 
     # ------------------------------------------------------------------ warps
     def _check_R(self, R: Tensor, dtype, device) -> Tensor:
-        R = torch.as_tensor(R, dtype=dtype, device=device)
+        R = torch.as_tensor(R, device=device)
+        if not R.is_floating_point():
+            R = R.to(dtype)
         if R.dim() == 2:
             R = R[None]
         if R.dim() != 3 or R.shape[-2:] != (3, 3):
             raise ShapeError(f"R must have shape (3, 3) or (B, 3, 3), got {tuple(R.shape)}")
-        check_rotation(R)
-        return R
+        check_rotation(R)  # in R's own precision, then cast
+        return R.to(dtype)
 
     def lookup(self, rays: Tensor, valid: Tensor | None = None) -> Warp:
         """A :class:`Warp` that samples dual-fisheye images along body-frame rays.
@@ -317,12 +340,18 @@ class DualFisheye:
                 non-zero length).
             valid: optional ``(B or 1, *out_shape)`` bool of output positions to fill.
         """
-        if rays.dim() < 2 or rays.shape[-1] != 3:
-            raise ShapeError(f"rays must have shape (B, ..., 3), got {tuple(rays.shape)}")
+        if not isinstance(rays, Tensor) or rays.dim() < 3 or rays.shape[-1] != 3 or not rays.is_floating_point():
+            got = tuple(rays.shape) if isinstance(rays, Tensor) else type(rays).__name__
+            raise ShapeError(f"rays must be a float tensor of shape (B, *out_shape, 3), got {got}")
         M = self._front_from_body(rays.dtype, rays.device)
         out_shape = rays.shape[:-1]
         if valid is not None:
-            valid = valid.expand(out_shape).reshape(out_shape[0], -1)
+            if not isinstance(valid, Tensor) or valid.dtype != torch.bool:
+                raise ShapeError("valid must be a bool tensor")
+            try:
+                valid = valid.expand(out_shape).reshape(out_shape[0], -1)
+            except RuntimeError as exc:
+                raise ShapeError(f"valid {tuple(valid.shape)} does not broadcast to {tuple(out_shape)}") from exc
         grid, ok = self._grid(M[None], torch.movedim(rays, -1, 1).flatten(2), valid)
         return Warp(grid=grid.reshape(*out_shape, 2), valid=ok.reshape(out_shape), size=self.size)
 
@@ -348,7 +377,7 @@ class DualFisheye:
                 self._workspace("grid", (B, N, 2), dtype, device),
                 self._workspace("valid", (B, N), torch.bool, device) if want_valid else None,
             )
-        circle = self.circle_mask(device)
+        circle = self._circle(device)
         # T^{mu nu} of Eq. (1) folded into one matrix: front optical <- original body <- virtual
         # body (the back lens follows from the front one inside _grid).
         M = self._front_from_body(dtype, device) @ R  # (B, 3, 3)
@@ -360,11 +389,8 @@ class DualFisheye:
 
     def _pixel_rays_T(self, dtype: torch.dtype, device) -> Tensor:
         """``(1, 3, H * 2H)`` contiguous: the pixel rays, component-major."""
-        key = ("rays_T", dtype, str(device))
-        if key not in self._cache:
-            rays = self.pixel_rays(dtype, device)[0]
-            self._cache[key] = (rays.reshape(-1, 3).T.contiguous()[None],)
-        return self._cache[key][0]
+        rays = self._pixel_rays(dtype, device)[0]
+        return self._cached(("rays_T", dtype, device), lambda: (rays.reshape(-1, 3).T.contiguous()[None],))[0]
 
     def _grid(
         self, M: Tensor, rays: Tensor, out_mask: Tensor | None = None, out: tuple[Tensor, Tensor | None] | None = None
@@ -458,8 +484,8 @@ class DualFisheye:
     def _band(self, device) -> tuple[Tensor, Tensor]:
         """Flat indices ``(K,)`` into the padded buffer of the band just outside each image
         circle (pixel centres within 2 px of the rim) and of the nearest in-circle pixel of each."""
-        key = ("band", str(device))
-        if key not in self._cache:
+
+        def make() -> tuple[Tensor, Tensor]:
             H, p = self.size, _PAD
             side = H + 2 * p
             c = 0.5 * H
@@ -476,13 +502,12 @@ class DualFisheye:
                 qx = torch.floor(c + p + dx[by, bx] * scale).long().clamp(0, side - 1)
                 hit = (src < 0) & inside[qy, qx]
                 src = torch.where(hit, qy * 2 * side + qx, src)
-            assert bool((src >= 0).all())
+            if not bool((src >= 0).all()):
+                raise RuntimeError("rim band without an in-circle neighbour: please report this camera size")
             dst = by * 2 * side + bx
-            self._cache[key] = (
-                torch.cat([dst, dst + side]).to(device),
-                torch.cat([src, src + side]).to(device),
-            )
-        return self._cache[key]  # type: ignore[return-value]
+            return torch.cat([dst, dst + side]).to(device), torch.cat([src, src + side]).to(device)
+
+        return self._cached(("band", device), make)  # type: ignore[return-value]
 
     def _source_buffer(self, images: Tensor, reuse: bool = False) -> Tensor:
         """``(B, C, H, 2H)`` -> the padded sampling buffer ``(B, C, H + 2p, 2 (H + 2p))``: each
@@ -520,8 +545,8 @@ class DualFisheye:
                 f"(size={H}), got {tuple(images.shape)}"
             )
         in_dtype = images.dtype
-        if in_dtype == torch.uint8:
-            images = images.float()
+        if in_dtype in (torch.uint8, torch.float16, torch.bfloat16):
+            images = images.float()  # computed in float32, returned in the input's dtype
         elif not images.is_floating_point():
             raise ShapeError(f"images must be float or uint8, got {in_dtype}")
         return images, in_dtype, squeeze
@@ -535,7 +560,10 @@ class DualFisheye:
         if grid.shape[0] != B:
             grid, valid = grid.expand(B, *grid.shape[1:]), valid.expand(B, *valid.shape[1:])
         g4 = grid if grid.dim() == 4 else grid.reshape(B, -1, 1, 2)
-        buf = self._source_buffer(images, reuse=reuse and not (torch.is_grad_enabled() and images.requires_grad))
+        # Scratch memory only where nothing keeps the buffer alive: grid_sample saves it for the
+        # gradient with respect to the grid, and CUDA streams may still be reading it.
+        grad = torch.is_grad_enabled() and (images.requires_grad or grid.requires_grad)
+        buf = self._source_buffer(images, reuse=reuse and not grad and images.device.type == "cpu")
         out = F.grid_sample(buf, g4, mode=mode, padding_mode="zeros", align_corners=False)
         return out.reshape(B, C, *valid.shape[1:]), valid
 
@@ -544,6 +572,8 @@ class DualFisheye:
     ) -> Tensor | tuple[Tensor, Tensor]:
         if in_dtype == torch.uint8:
             out = out.round().clamp(0, 255).to(torch.uint8)
+        elif out.dtype != in_dtype:
+            out = out.to(in_dtype)
         if squeeze:
             out, valid = out[0], valid[0]
         return (out, valid) if return_mask else out
@@ -565,6 +595,8 @@ class DualFisheye:
             validity mask (``warp.valid``).
         """
         images, in_dtype, squeeze = self._check_images(images)
+        if not isinstance(warp, Warp):
+            raise TypeError(f"warp must be a Warp (from rotation_warp or lookup), got {type(warp).__name__}")
         if warp.size != self.size:
             raise ShapeError(f"the warp was made for size {warp.size}, the camera has size {self.size}")
         if mode not in ("bilinear", "nearest"):
@@ -597,7 +629,9 @@ class DualFisheye:
         if R.shape[0] not in (1, B):
             raise ShapeError(f"R has batch {R.shape[0]}, images have batch {B}")
         # Without autograd the warp is internal here: it goes into scratch memory.
-        scratch = not (torch.is_grad_enabled() and (images.requires_grad or R.requires_grad))
+        scratch = images.device.type == "cpu" and not (
+            torch.is_grad_enabled() and (images.requires_grad or R.requires_grad)
+        )
         w = self._rotation_warp(R, scratch=scratch, want_valid=return_mask)
         out, valid = self._sample(images, w, "bilinear", reuse=True)
         return self._finish(out, valid, in_dtype, squeeze, return_mask)

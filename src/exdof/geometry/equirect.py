@@ -21,6 +21,7 @@ from torch import Tensor
 
 from exdof.errors import ShapeError
 from exdof.geometry.dualfisheye import DualFisheye
+from exdof.geometry.se3 import check_rotation
 
 __all__ = ["equirect_rays", "rays_to_equirect_grid", "dualfisheye_to_equirect", "equirect_to_dualfisheye"]
 
@@ -69,11 +70,20 @@ def _restore(out: Tensor, dtype: torch.dtype) -> Tensor:
     return out.round().clamp(0, 255).to(torch.uint8) if dtype == torch.uint8 else out
 
 
-def _batched_R(R: Tensor | None, dtype, device) -> Tensor | None:
+def _batched_R(R: Tensor | None, dtype, device, batch: int) -> Tensor | None:
+    """``R_equi_from_body`` checked and broadcast against an image batch of ``batch``."""
     if R is None:
         return None
-    R = torch.as_tensor(R, dtype=dtype, device=device)
-    return R[None] if R.dim() == 2 else R
+    R = torch.as_tensor(R, device=device)
+    R = R if R.is_floating_point() else R.double()
+    if R.dim() == 2:
+        R = R[None]
+    if R.dim() != 3 or R.shape[-2:] != (3, 3):
+        raise ShapeError(f"R_equi_from_body must be (3, 3) or (B, 3, 3), got {tuple(R.shape)}")
+    check_rotation(R, name="R_equi_from_body")
+    if R.shape[0] not in (1, batch) and batch != 1:
+        raise ShapeError(f"R_equi_from_body has batch {R.shape[0]}, the images {batch}")
+    return R.to(dtype)
 
 
 def dualfisheye_to_equirect(
@@ -83,10 +93,13 @@ def dualfisheye_to_equirect(
     ``(B, C, height, 2 height)`` (default height H). Directions no lens saw are 0."""
     x, dtype = _as_float(images, "images")
     height = cam.size if height is None else int(height)
+    if height < 1:
+        raise ValueError(f"height must be a positive number of pixels, got {height}")
     rays = equirect_rays(height, 2 * height, x.dtype, x.device)[None]  # in the equirect frame
-    R = _batched_R(R_equi_from_body, x.dtype, x.device)
+    R = _batched_R(R_equi_from_body, x.dtype, x.device, x.shape[0])
     if R is not None:  # body = R^T equi
         rays = torch.einsum("bji,bhwj->bhwi", R, rays.expand(R.shape[0], -1, -1, -1))
+        x = x.expand(R.shape[0], *x.shape[1:]) if x.shape[0] == 1 else x
     return _restore(cam.warp(x, cam.lookup(rays)), dtype)
 
 
@@ -100,9 +113,10 @@ def equirect_to_dualfisheye(
     He, We = x.shape[-2:]
     rays, circle = cam.pixel_rays(x.dtype, x.device)
     rays = rays[None]
-    R = _batched_R(R_equi_from_body, x.dtype, x.device)
+    R = _batched_R(R_equi_from_body, x.dtype, x.device, x.shape[0])
     if R is not None:  # equi = R body
         rays = torch.einsum("bij,bhwj->bhwi", R, rays.expand(R.shape[0], -1, -1, -1))
+        x = x.expand(R.shape[0], *x.shape[1:]) if x.shape[0] == 1 else x
     grid = rays_to_equirect_grid(rays, He, We)
     if grid.shape[0] != x.shape[0]:
         grid = grid.expand(x.shape[0], -1, -1, -1)

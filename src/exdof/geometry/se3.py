@@ -91,6 +91,9 @@ def matrix_to_rpy(R: Tensor) -> Tensor:
     # rpy_to_matrix reproduces R (two independent atan2s would amplify round-off by 1/cos(pitch)).
     cr, sr = torch.cos(roll), torch.sin(roll)
     yaw = torch.atan2(sr * R[..., 0, 2] - cr * R[..., 0, 1], cr * R[..., 1, 1] - sr * R[..., 1, 2])
+    # atan2 gives -pi for (-0, -1): keep the documented range (-pi, pi].
+    roll = torch.where(roll <= -math.pi, roll + 2 * math.pi, roll)
+    yaw = torch.where(yaw <= -math.pi, yaw + 2 * math.pi, yaw)
     return torch.stack([roll, pitch, yaw], dim=-1)
 
 

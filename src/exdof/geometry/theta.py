@@ -74,6 +74,8 @@ def crop_dual_fisheye(frames: Tensor, size: int, layout: ThetaLayout = THETA_S_1
         ShapeError: if the frame size differs from ``layout.frame_size`` (use
             ``layout.scaled(width, height)`` for a resized stream).
     """
+    if not isinstance(size, int) or isinstance(size, bool) or size < 2:
+        raise ValueError(f"size must be an int >= 2 (pixels per lens), got {size!r}")
     if not isinstance(frames, Tensor) or frames.dim() not in (3, 4):
         raise ShapeError(f"frames must be (B, C, H, W) or (C, H, W), got {getattr(frames, 'shape', type(frames))}")
     squeeze = frames.dim() == 3
