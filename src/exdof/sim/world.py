@@ -1,0 +1,195 @@
+"""A compiled world and its dual-fisheye rendering.
+
+``make_world(name)`` builds the layout and MjSpec of :mod:`exdof.sim.worlds`, compiles it, and
+returns a :class:`World`, whose :meth:`World.render` renders a dual-fisheye image for any free
+camera pose. Headless: ``MUJOCO_GL`` defaults to ``egl`` (set before MuJoCo is imported), or
+to ``osmesa`` on machines without the EGL library; a user's own ``MUJOCO_GL`` wins.
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import os
+
+
+def _default_gl_backend() -> str:
+    """EGL when its library is on the machine, else OSMesa when that is, else EGL (whose
+    failure then gives the clear :class:`RenderError`)."""
+    if ctypes.util.find_library("EGL") is None and ctypes.util.find_library("OSMesa") is not None:
+        return "osmesa"
+    return "egl"
+
+
+os.environ.setdefault("MUJOCO_GL", _default_gl_backend())
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+import torch
+
+from exdof.errors import ExdofError
+from exdof.geometry import DualFisheye
+from exdof.sim.camera import FACES, MARGIN, CubemapLookup
+from exdof.sim.worlds import Layout, build_layout, build_spec
+
+__all__ = ["RenderError", "RenderOptions", "World", "make_world"]
+
+
+class RenderError(ExdofError, RuntimeError):
+    """No headless OpenGL context could be made."""
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """Rendering quality; each costs about 10x on the CPU. Lighting stays the world's."""
+
+    shadows: bool = False
+    antialias: bool = False
+
+
+class FaceRenderer:
+    """Renders the six cube faces of a camera into one ``S x 6S`` offscreen strip: six viewports,
+    one scene update and one pixel read-back per frame (about 2x faster than six renders).
+
+    Args:
+        model: the MuJoCo model; its offscreen buffer must be at least ``6 S`` wide.
+        face_size: S, pixels per face (margins included).
+        shadows: render shadows (about 10x slower on a CPU).
+    """
+
+    def __init__(self, model: mujoco.MjModel, face_size: int, shadows: bool = False) -> None:
+        S = face_size
+        if 6 * S > model.vis.global_.offwidth or S > model.vis.global_.offheight:
+            raise ValueError(f"face size {S} needs an offscreen buffer of at least {6 * S} x {S}")
+        self.model, self.S = model, S
+        try:
+            from mujoco import gl_context
+
+            if gl_context.GLContext is None:
+                raise RuntimeError("no OpenGL backend selected")
+            self._gl = gl_context.GLContext(6 * S, S)
+            self._gl.make_current()
+            self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        except Exception as exc:  # EGL or OSMesa missing, no GPU driver, wrong MUJOCO_GL, ...
+            backend = os.environ.get("MUJOCO_GL", "")
+            raise RenderError(
+                f"MuJoCo could not create a headless OpenGL context with MUJOCO_GL={backend!r} ({exc}). "
+                "Install the EGL libraries (libegl1, libgl1) or OSMesa (apt-get install libosmesa6), and set "
+                "MUJOCO_GL=egl or MUJOCO_GL=osmesa before MuJoCo is first imported (exdof.sim sets egl if it "
+                "is imported before mujoco)."
+            ) from exc
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._ctx)
+        self.scene = mujoco.MjvScene(model, maxgeom=10000)
+        self.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = shadows
+        self.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+        self.scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False
+        self._opt = mujoco.MjvOption()
+        self._pert = mujoco.MjvPerturb()
+        self._cam = mujoco.MjvCamera()
+        self._cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+        self._rgb = np.empty((S, 6 * S, 3), dtype=np.uint8)
+        self._full = mujoco.MjrRect(0, 0, 6 * S, S)
+        self._tiles = [mujoco.MjrRect(i * S, 0, S, S) for i in range(6)]
+
+    def render(self, data: mujoco.MjData, R_world_body: np.ndarray, p_world: np.ndarray) -> np.ndarray:
+        """The strip ``(S, 6 S, 3)`` uint8, face i in columns ``[i S, (i + 1) S)``, rows top-down."""
+        self._gl.make_current()
+        # Several renderers may share the thread: bind this one's offscreen buffer again.
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._ctx)
+        mujoco.mjv_updateScene(
+            self.model, data, self._opt, self._pert, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value, self.scene
+        )
+        S = self.S
+        tan_half = S / (S - 2.0 * MARGIN)
+        near = self.model.vis.map.znear * self.model.stat.extent
+        for i, (fwd, up) in enumerate(FACES):
+            for gl in self.scene.camera:  # both eyes of the (mono) scene
+                gl.pos[:] = p_world
+                gl.forward[:] = R_world_body @ np.asarray(fwd)
+                gl.up[:] = R_world_body @ np.asarray(up)
+                gl.frustum_near, gl.frustum_far = near, 50.0
+                gl.frustum_top, gl.frustum_bottom = near * tan_half, -near * tan_half
+                gl.frustum_center, gl.frustum_width, gl.orthographic = 0.0, 0.0, 0
+            mujoco.mjr_render(self._tiles[i], self.scene, self._ctx)
+        mujoco.mjr_readPixels(self._rgb, None, self._full, self._ctx)
+        return self._rgb[::-1]  # OpenGL rows run bottom-up
+
+    def close(self) -> None:
+        if getattr(self, "_gl", None) is not None:
+            self._gl.free()
+            self._gl = None
+
+
+class World:
+    """A compiled indoor world.
+
+    Attributes:
+        name: the world's name, e.g. ``"arm/0"``.
+        layout: rooms, doorways, obstacles, desk and arm base (see :class:`Layout`).
+        model, data: the MuJoCo model and its state.
+        default_camera_position: ``(3,)`` metres, a free point inside the main room (above the
+            desk in arm and heldout worlds).
+    """
+
+    def __init__(self, name: str, options: RenderOptions | None = None) -> None:
+        self.name = name
+        self.options = options or RenderOptions()
+        self.layout: Layout = build_layout(name)
+        self.spec = build_spec(self.layout, shadows=self.options.shadows, antialias=self.options.antialias)
+        self.model = self.spec.compile()
+        self.data = mujoco.MjData(self.model)
+        mujoco.mj_forward(self.model, self.data)
+        self._renderers: dict[int, FaceRenderer] = {}
+        self._lookups: dict[tuple, CubemapLookup] = {}
+        if self.layout.desk is not None:
+            top, h = self.layout.desk
+            x, y = top.center
+            self.default_camera_position = np.array([x, top.y1 + 0.15, h + 0.35])
+        else:
+            x, y = self.layout.rooms[0].center
+            self.default_camera_position = np.array([x, y, 1.0])
+
+    def __repr__(self) -> str:
+        return f"World({self.name!r}, {len(self.layout.rooms)} rooms, {self.model.ngeom} geoms)"
+
+    def _renderer(self, face_size: int) -> FaceRenderer:
+        if face_size not in self._renderers:
+            self._renderers[face_size] = FaceRenderer(self.model, face_size, shadows=self.options.shadows)
+        return self._renderers[face_size]
+
+    def lookup(self, camera: DualFisheye, face_size: int | None = None) -> CubemapLookup:
+        """The cached cubemap-to-fisheye lookup of ``camera``."""
+        key = (id(camera), face_size)
+        if key not in self._lookups:
+            self._lookups[key] = CubemapLookup(camera, face_size)
+        return self._lookups[key]
+
+    def render_faces(self, T_world_camera: np.ndarray, face_size: int) -> np.ndarray:
+        """The six cube faces as one strip ``(S, 6 S, 3)`` uint8 at the camera centre, aligned
+        with the camera body frame (face order :data:`exdof.sim.camera.FACES`)."""
+        T = np.asarray(T_world_camera, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError(f"T_world_camera must be a finite 4x4 pose, got shape {T.shape}")
+        return self._renderer(face_size).render(self.data, T[:3, :3], T[:3, 3])
+
+    def render(self, T_world_camera: np.ndarray, camera: DualFisheye, face_size: int | None = None) -> np.ndarray:
+        """A dual-fisheye image ``(H, 2H, 3)`` uint8 of the world from camera pose
+        ``T_world_camera`` (4x4: the camera body frame in the world), black outside the circles."""
+        lk = self.lookup(camera, face_size)
+        faces = self.render_faces(T_world_camera, lk.face_size)
+        img = lk.sample(faces)
+        return img.round().clamp(0, 255).to(torch.uint8).permute(1, 2, 0).numpy()
+
+    def free_point(self, x: float, y: float, margin: float = 0.2) -> bool:
+        """Whether floor point (x, y) is inside a room and at least ``margin`` m from obstacles."""
+        if not any(r.contains(x, y) for r in self.layout.rooms):
+            return False
+        return not any(o.grow(margin).contains(x, y) for o in self.layout.obstacles)
+
+
+def make_world(name: str, options: RenderOptions | None = None) -> World:
+    """The world ``name`` (``wheeled/<seed>``, ``arm/0..2``, ``heldout/<seed>``), compiled."""
+    return World(name, options)
+
+
