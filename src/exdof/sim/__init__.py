@@ -6,6 +6,7 @@
 Imports MuJoCo (headless: ``MUJOCO_GL`` defaults to ``egl``); nothing else in exdof needs it.
 """
 
+from exdof.sim import _gl  # noqa: F401  (first: sets MUJOCO_GL before MuJoCo is imported)
 from exdof.sim.world import RenderError, RenderOptions, World, make_world
 
 __all__ = ["RenderError", "RenderOptions", "World", "make_world"]

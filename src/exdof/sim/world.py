@@ -2,26 +2,12 @@
 
 ``make_world(name)`` builds the layout and MjSpec of :mod:`exdof.sim.worlds`, compiles it, and
 returns a :class:`World`, whose :meth:`World.render` renders a dual-fisheye image for any free
-camera pose. Headless: ``MUJOCO_GL`` defaults to ``egl`` (set before MuJoCo is imported), or
-to ``osmesa`` on machines without the EGL library; a user's own ``MUJOCO_GL`` wins.
+camera pose. Headless: see :mod:`exdof.sim._gl` for the choice of ``MUJOCO_GL``.
 """
 
 from __future__ import annotations
 
-import ctypes.util
 import os
-
-
-def _default_gl_backend() -> str:
-    """EGL when its library is on the machine, else OSMesa when that is, else EGL (whose
-    failure then gives the clear :class:`RenderError`)."""
-    if ctypes.util.find_library("EGL") is None and ctypes.util.find_library("OSMesa") is not None:
-        return "osmesa"
-    return "egl"
-
-
-os.environ.setdefault("MUJOCO_GL", _default_gl_backend())
-
 from dataclasses import dataclass
 
 import mujoco
@@ -191,5 +177,3 @@ class World:
 def make_world(name: str, options: RenderOptions | None = None) -> World:
     """The world ``name`` (``wheeled/<seed>``, ``arm/0..2``, ``heldout/<seed>``), compiled."""
     return World(name, options)
-
-
