@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ctypes.util
 import os
+import sys
 
 
 def default_gl_backend() -> str:
@@ -18,5 +19,9 @@ def default_gl_backend() -> str:
         return "osmesa"
     return "egl"
 
+
+#: True when MuJoCo was imported before exdof.sim with no MUJOCO_GL set: it then chose a
+#: windowed backend, and headless rendering cannot work in this process.
+MUJOCO_CHOSE_FIRST = "mujoco" in sys.modules and "MUJOCO_GL" not in os.environ
 
 os.environ.setdefault("MUJOCO_GL", default_gl_backend())

@@ -16,6 +16,7 @@ import torch
 
 from exdof.errors import ExdofError
 from exdof.geometry import DualFisheye
+from exdof.sim import _gl
 from exdof.sim.camera import FACES, MARGIN, CubemapLookup
 from exdof.sim.worlds import Layout, build_layout, build_spec
 
@@ -58,6 +59,12 @@ class FaceRenderer:
             self._gl.make_current()
             self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
         except Exception as exc:  # EGL or OSMesa missing, no GPU driver, wrong MUJOCO_GL, ...
+            if _gl.MUJOCO_CHOSE_FIRST:
+                raise RenderError(
+                    "MuJoCo was imported before exdof.sim with no MUJOCO_GL set, so it chose a windowed "
+                    "OpenGL backend and cannot render headless in this process. Set MUJOCO_GL=egl (or osmesa) "
+                    "in the environment, or import exdof.sim before mujoco."
+                ) from exc
             backend = os.environ.get("MUJOCO_GL", "")
             raise RenderError(
                 f"MuJoCo could not create a headless OpenGL context with MUJOCO_GL={backend!r} ({exc}). "
