@@ -18,6 +18,7 @@ from exdof.errors import ExdofError
 from exdof.geometry import DualFisheye
 from exdof.sim import _gl
 from exdof.sim.camera import FACES, MARGIN, CubemapLookup
+from exdof.sim.ur3e import JOINT_NAMES
 from exdof.sim.worlds import Layout, build_layout, build_spec
 
 __all__ = ["RenderError", "RenderOptions", "World", "make_world"]
@@ -132,13 +133,15 @@ class World:
         self.spec = build_spec(self.layout, shadows=self.options.shadows, antialias=self.options.antialias)
         self.model = self.spec.compile()
         self.data = mujoco.MjData(self.model)
+        self.has_arm = self.layout.arm_base is not None
+        if self.has_arm:
+            mujoco.mj_resetDataKeyframe(self.model, self.data, self.model.key("home").id)
+            self._arm_qpos = np.array([self.model.joint(f"ur3e_{n}").qposadr[0] for n in JOINT_NAMES])
         mujoco.mj_forward(self.model, self.data)
         self._renderers: dict[int, FaceRenderer] = {}
         self._lookups: dict[tuple, CubemapLookup] = {}
-        if self.layout.desk is not None:
-            top, h = self.layout.desk
-            x, y = top.center
-            self.default_camera_position = np.array([x, top.y1 + 0.15, h + 0.35])
+        if self.has_arm:  # the arm's camera at home: above the desk
+            self.default_camera_position = self.arm_camera_pose()[:3, 3].copy()
         else:
             x, y = self.layout.rooms[0].center
             self.default_camera_position = np.array([x, y, 1.0])
@@ -173,6 +176,28 @@ class World:
         faces = self.render_faces(T_world_camera, lk.face_size)
         img = lk.sample(faces)
         return img.round().clamp(0, 255).to(torch.uint8).permute(1, 2, 0).numpy()
+
+    # ------------------------------------------------------------------ the arm
+    def set_arm_joints(self, q: np.ndarray) -> None:
+        """Set the arm's joint angles ``(6,)`` (rad) kinematically (no dynamics) and update poses."""
+        if not self.has_arm:
+            raise ValueError(f"world {self.name!r} has no arm (arm/ and heldout/ worlds do)")
+        self.data.qpos[self._arm_qpos] = np.asarray(q, dtype=np.float64)
+        mujoco.mj_kinematics(self.model, self.data)
+
+    def arm_joints(self) -> np.ndarray:
+        """The arm's joint angles ``(6,)``, rad."""
+        return self.data.qpos[self._arm_qpos].copy()
+
+    def arm_camera_pose(self) -> np.ndarray:
+        """``T_world_camera`` ``(4, 4)``: the end-effector camera's body frame in the world."""
+        if not self.has_arm:
+            raise ValueError(f"world {self.name!r} has no arm (arm/ and heldout/ worlds do)")
+        site = self.data.site("ur3e_camera")
+        T = np.eye(4)
+        T[:3, :3] = site.xmat.reshape(3, 3)
+        T[:3, 3] = site.xpos
+        return T
 
     def free_point(self, x: float, y: float, margin: float = 0.2) -> bool:
         """Whether floor point (x, y) is inside a room and at least ``margin`` m from obstacles."""

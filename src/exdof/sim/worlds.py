@@ -28,6 +28,7 @@ import mujoco
 import numpy as np
 
 from exdof.sim import textures as tex
+from exdof.sim.ur3e import HOME, add_ur3e
 
 __all__ = ["Rect", "Layout", "FAMILIES", "parse_world_name", "build_layout", "build_spec"]
 
@@ -150,8 +151,9 @@ def build_layout(name: str) -> Layout:
         top = Rect(cx - w / 2, office.y0, cx + w / 2, office.y0 + d)
         layout.desk = (top, h)
         layout.furniture.append(("desk", top, h))
-        # The arm near the desk's front edge, facing into the room (+y).
-        layout.arm_base = (cx, office.y0 + 0.25, h, math.pi / 2)
+        # The arm near the desk's back edge; yaw -pi/2 turns the base's -x axis (where UR arms
+        # reach) into the room (+y).
+        layout.arm_base = (cx, office.y0 + 0.2, h, -math.pi / 2)
         keep_clear.append(top.grow(0.5))
     kinds = ["shelf", "cabinet", "chair", "plant", "lamp", "desk"]
     for room in rooms:
@@ -259,6 +261,7 @@ def build_spec(layout: Layout, *, shadows: bool = False, antialias: bool = False
     rng = _rng(layout.name + "/materials")
     spec = mujoco.MjSpec()
     spec.modelname = layout.name.replace("/", "_")
+    spec.compiler.degree = False  # joint ranges in radians, like everything in exdof
     spec.visual.headlight.active = 0
     spec.visual.headlight.ambient = [0.0, 0.0, 0.0]
     spec.visual.headlight.diffuse = [0.0, 0.0, 0.0]
@@ -301,6 +304,12 @@ def build_spec(layout: Layout, *, shadows: bool = False, antialias: bool = False
     sun.castshadow = shadows
     for kind, rect, height in layout.furniture:
         _furniture(b, rng, kind, rect, height)
+    if layout.arm_base is not None:
+        x, y, z, yaw = layout.arm_base
+        add_ur3e(spec, world, (x, y, z), yaw)
+        key = spec.add_key(name="home")
+        key.qpos = [*HOME, 0.0, 0.0]
+        key.ctrl = [*HOME, 0.0, 0.0]
     return spec
 
 
