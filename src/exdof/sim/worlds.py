@@ -167,7 +167,8 @@ def build_layout(name: str) -> Layout:
                     continue
                 layout.furniture.append((kind, rect, height))
                 break
-    layout.obstacles = [f for _, f, _ in layout.furniture]
+    # Footprints grown by 3 cm: handles and side boards stand out of the nominal rectangles.
+    layout.obstacles = [f.grow(0.03) for _, f, _ in layout.furniture]
     return layout
 
 
@@ -423,9 +424,10 @@ def _furniture(b: _Builder, rng: np.random.Generator, kind: str, r: Rect, h: flo
         b.geom(body, cyl, (cx, cy, pot / 2), (min(hx, hy) * 0.7, pot / 2), rgba=np.append(rng.uniform(0.4, 0.7, 3), 1))
         leaf = np.array([0.15, 0.45, 0.15, 1.0]) * rng.uniform(0.7, 1.2)
         leaf[3] = 1.0
-        for _ in range(int(rng.integers(3, 7))):
-            p = (cx + rng.uniform(-hx, hx) * 0.6, cy + rng.uniform(-hy, hy) * 0.6, rng.uniform(pot + 0.15, h - 0.1))
-            b.geom(body, sph, p, (rng.uniform(0.12, 0.25),), rgba=np.clip(leaf, 0, 1))
+        for _ in range(int(rng.integers(3, 7))):  # foliage, kept within the plant's footprint
+            r = min(hx, hy) * rng.uniform(0.6, 1.0)
+            p = (cx + rng.uniform(-1, 1) * (hx - r), cy + rng.uniform(-1, 1) * (hy - r), rng.uniform(pot + r, h - r))
+            b.geom(body, sph, p, (r,), rgba=np.clip(leaf, 0, 1))
     elif kind == "lamp":
         b.geom(body, cyl, (cx, cy, 0.02), (hx, 0.02), rgba=(0.2, 0.2, 0.2, 1))
         b.geom(body, cyl, (cx, cy, h / 2), (0.015, h / 2), rgba=(0.3, 0.3, 0.3, 1))
