@@ -18,8 +18,9 @@ from exdof.errors import ExdofError
 from exdof.geometry import DualFisheye
 from exdof.sim import _gl
 from exdof.sim.camera import FACES, MARGIN, CubemapLookup
+from exdof.sim.objects import OBJECTS, PARK
 from exdof.sim.ur3e import JOINT_NAMES
-from exdof.sim.worlds import Layout, build_layout, build_spec
+from exdof.sim.worlds import WHEELED_BODY, Layout, build_layout, build_spec
 
 __all__ = ["RenderError", "RenderOptions", "World", "make_world"]
 
@@ -86,8 +87,13 @@ class FaceRenderer:
         self._full = mujoco.MjrRect(0, 0, 6 * S, S)
         self._tiles = [mujoco.MjrRect(i * S, 0, S, S) for i in range(6)]
 
-    def render(self, data: mujoco.MjData, R_world_body: np.ndarray, p_world: np.ndarray) -> np.ndarray:
-        """The strip ``(S, 6 S, 3)`` uint8, face i in columns ``[i S, (i + 1) S)``, rows top-down."""
+    def render(
+        self, data: mujoco.MjData, R_world_body: np.ndarray, p_world: np.ndarray, segmentation: bool = False
+    ) -> np.ndarray:
+        """The strip ``(S, 6 S, 3)`` uint8, face i in columns ``[i S, (i + 1) S)``, rows top-down;
+        with ``segmentation``, ``(S, 6 S)`` int32 model geom ids instead (-1: nothing)."""
+        self.scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = segmentation
+        self.scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = segmentation
         self._gl.make_current()
         # Several renderers may share the thread: bind this one's offscreen buffer again.
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._ctx)
@@ -107,7 +113,16 @@ class FaceRenderer:
                 gl.frustum_center, gl.frustum_width, gl.orthographic = 0.0, 0.0, 0
             mujoco.mjr_render(self._tiles[i], self.scene, self._ctx)
         mujoco.mjr_readPixels(self._rgb, None, self._full, self._ctx)
-        return self._rgb[::-1]  # OpenGL rows run bottom-up
+        rgb = self._rgb[::-1]  # OpenGL rows run bottom-up
+        if not segmentation:
+            return rgb
+        # Segment colours encode the index in the scene's geom list, plus one (0: background).
+        seg = rgb[..., 0].astype(np.int32) + (rgb[..., 1].astype(np.int32) << 8) + (rgb[..., 2].astype(np.int32) << 16)
+        objid = np.array([self.scene.geoms[i].objid for i in range(self.scene.ngeom)] + [-1], dtype=np.int32)
+        objtype = np.array([self.scene.geoms[i].objtype for i in range(self.scene.ngeom)] + [-1])
+        objid[objtype != mujoco.mjtObj.mjOBJ_GEOM] = -1
+        index = np.where((seg > 0) & (seg <= self.scene.ngeom), seg - 1, self.scene.ngeom)
+        return objid[index]
 
     def close(self) -> None:
         if getattr(self, "_gl", None) is not None:
@@ -176,6 +191,59 @@ class World:
         faces = self.render_faces(T_world_camera, lk.face_size)
         img = lk.sample(faces)
         return img.round().clamp(0, 255).to(torch.uint8).permute(1, 2, 0).numpy()
+
+    def robot_mask(self, T_world_camera: np.ndarray, camera: DualFisheye, face_size: int | None = None) -> np.ndarray:
+        """``(H, 2H)`` bool: pixels that show the robot itself (the arm with its gripper, or the
+        wheeled robot's base and mast), from segmentation rendering."""
+        lk = self.lookup(camera, face_size)
+        T = np.asarray(T_world_camera, dtype=np.float64)
+        ids = self._renderer(lk.face_size).render(self.data, T[:3, :3], T[:3, 3], segmentation=True)
+        robot = np.zeros(self.model.ngeom + 1, dtype=np.float32)
+        robot[self._robot_geoms] = 1.0
+        strip = robot[np.where(ids >= 0, ids, self.model.ngeom)][..., None]
+        return (lk.sample(strip, mode="nearest")[0] > 0.5).numpy()
+
+    @property
+    def _robot_geoms(self) -> np.ndarray:
+        roots = [self.model.body(WHEELED_BODY).id]
+        if self.has_arm:
+            roots.append(self.model.body("ur3e_base").id)
+        body = np.arange(self.model.nbody)
+        root_of = body.copy()
+        for b in body:  # walk up to the child of the world
+            while self.model.body_parentid[root_of[b]] != 0:
+                root_of[b] = self.model.body_parentid[root_of[b]]
+        return np.flatnonzero(np.isin(root_of[self.model.geom_bodyid], roots))
+
+    # ------------------------------------------------------------------ the wheeled robot, objects
+    def set_wheeled_pose(self, x: float, y: float, yaw: float) -> np.ndarray:
+        """Place the wheeled robot's body at planar pose (x, y, yaw) (m, rad) and return its
+        camera pose ``T_world_camera`` (4x4)."""
+        from exdof.sim.wheeled import default_T_c
+
+        self._set_mocap(WHEELED_BODY, (x, y, 0.0), yaw)
+        c, s = np.cos(yaw), np.sin(yaw)
+        T_base = np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+        return T_base @ default_T_c()
+
+    def place_object(self, name: str, x: float, y: float, yaw: float = 0.0, z: float | None = None) -> None:
+        """Stand object ``name`` (see :data:`exdof.sim.objects.OBJECTS`) at (x, y) with heading
+        ``yaw``, on the desk top by default (z: the surface height, m)."""
+        if name not in OBJECTS:
+            raise ValueError(f"unknown object {name!r}; the objects are {OBJECTS}")
+        if not self.has_arm:
+            raise ValueError(f"world {self.name!r} has no desk or objects (arm/ and heldout/ worlds do)")
+        self._set_mocap(f"obj_{name}", (x, y, self.layout.desk[1] if z is None else z), yaw)
+
+    def park_object(self, name: str) -> None:
+        """Put object ``name`` away (out of every view)."""
+        self._set_mocap(f"obj_{name}", PARK, 0.0)
+
+    def _set_mocap(self, body: str, pos, yaw: float) -> None:
+        mocap = self.model.body(body).mocapid[0]
+        self.data.mocap_pos[mocap] = pos
+        self.data.mocap_quat[mocap] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+        mujoco.mj_kinematics(self.model, self.data)
 
     # ------------------------------------------------------------------ the arm
     def set_arm_joints(self, q: np.ndarray) -> None:

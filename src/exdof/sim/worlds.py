@@ -28,6 +28,7 @@ import mujoco
 import numpy as np
 
 from exdof.sim import textures as tex
+from exdof.sim.objects import add_objects
 from exdof.sim.ur3e import HOME, add_ur3e
 
 __all__ = ["Rect", "Layout", "FAMILIES", "parse_world_name", "build_layout", "build_spec"]
@@ -305,13 +306,39 @@ def build_spec(layout: Layout, *, shadows: bool = False, antialias: bool = False
     sun.castshadow = shadows
     for kind, rect, height in layout.furniture:
         _furniture(b, rng, kind, rect, height)
+    _add_wheeled_robot(spec)
     if layout.arm_base is not None:
+        add_objects(b, rng)
         x, y, z, yaw = layout.arm_base
         add_ur3e(spec, world, (x, y, z), yaw)
         key = spec.add_key(name="home")
         key.qpos = [*HOME, 0.0, 0.0]
         key.ctrl = [*HOME, 0.0, 0.0]
     return spec
+
+
+WHEELED_BODY = "wheeled_base"
+
+
+def _add_wheeled_robot(spec: mujoco.MjSpec) -> None:
+    """The wheeled robot's visible body (a mocap body, parked below the floor until placed): a
+    Turtlebot2-like disc base with two plates and a mast carrying the camera at 0.9 m."""
+    from exdof.sim.wheeled import BASE_RADIUS, CAMERA_HEIGHT, default_T_c
+
+    body = spec.worldbody.add_body(name=WHEELED_BODY, pos=[0.0, 0.0, -20.0], mocap=True)
+    cyl, box = mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_BOX
+    dark, grey = (0.12, 0.12, 0.13, 1.0), (0.6, 0.6, 0.62, 1.0)
+    for g in (
+        body.add_geom(type=cyl, size=[BASE_RADIUS, 0.05], pos=[0, 0, 0.06], rgba=dark),
+        body.add_geom(type=cyl, size=[BASE_RADIUS * 0.95, 0.005], pos=[0, 0, 0.2], rgba=grey),
+        body.add_geom(type=cyl, size=[BASE_RADIUS * 0.95, 0.005], pos=[0, 0, 0.4], rgba=grey),
+    ):
+        g.contype = g.conaffinity = 0
+    cam = default_T_c()[:3, 3]
+    mast = body.add_geom(type=cyl, size=[0.012, (CAMERA_HEIGHT - 0.06) / 2], rgba=grey)
+    mast.pos = [cam[0], cam[1], (CAMERA_HEIGHT - 0.06) / 2]
+    holder = body.add_geom(type=box, size=[0.01, 0.02, 0.01], pos=[cam[0], cam[1], CAMERA_HEIGHT - 0.045], rgba=dark)
+    mast.contype = mast.conaffinity = holder.contype = holder.conaffinity = 0
 
 
 def _room_walls(b: _Builder, layout: Layout, room: Rect, material: str, H: float) -> None:
