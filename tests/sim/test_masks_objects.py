@@ -36,7 +36,7 @@ def test_arm_mask_sees_the_arm_in_the_back_lens(arm0):
     cam = DualFisheye(64)
     mask = arm0.robot_mask(arm0.arm_camera_pose(), cam)
     back, front = mask[:, 64:].mean(), mask[:, :64].mean()
-    assert back > 0.05 and back > front  # the camera looks away from the arm's base
+    assert back > 0.02 and back > front  # the camera looks away from the arm's base
 
 
 def test_objects_can_be_placed_on_the_desk(arm0):

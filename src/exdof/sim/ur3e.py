@@ -43,8 +43,9 @@ JOINT_LIMITS = tuple((-math.pi, math.pi) if i == 2 else (-2 * math.pi, 2 * math.
 #: Maximum joint speeds (rad/s): 180 deg/s for the base, shoulder and elbow, 360 deg/s for the wrists.
 JOINT_VELOCITY_LIMITS = (math.pi, math.pi, math.pi, 2 * math.pi, 2 * math.pi, 2 * math.pi)
 #: A home configuration: the tool axis horizontal along the base's -x axis (UR arms reach out
-#: along -x), the camera 0.19 m out from the base axis and 0.56 m above the mounting surface.
-HOME = (0.0, -2.2, 1.9, -2.84, -math.pi / 2, 0.0)
+#: along -x), the camera 0.25 m out from the base axis and 0.61 m above the mounting surface,
+#: clear of the wall behind the desk.
+HOME = (0.0, -1.9, 1.5, -math.pi + 0.4, -math.pi / 2, 0.0)
 
 #: Link radii (m) of the capsules along the DH segments and of the joint cylinders.
 _RADII = (0.06, 0.054, 0.045, 0.04, 0.04, 0.035)

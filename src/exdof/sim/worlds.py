@@ -154,7 +154,7 @@ def build_layout(name: str) -> Layout:
         layout.furniture.append(("desk", top, h))
         # The arm near the desk's back edge; yaw -pi/2 turns the base's -x axis (where UR arms
         # reach) into the room (+y).
-        layout.arm_base = (cx, office.y0 + 0.2, h, -math.pi / 2)
+        layout.arm_base = (cx, office.y0 + 0.3, h, -math.pi / 2)
         keep_clear.append(top.grow(0.5))
     kinds = ["shelf", "cabinet", "chair", "plant", "lamp", "desk"]
     for room in rooms:
