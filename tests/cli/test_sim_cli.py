@@ -16,5 +16,5 @@ def test_preview_writes_a_figure(tmp_path):
 
 
 def test_preview_rejects_unknown_worlds(tmp_path):
-    with pytest.raises(SystemExit, match="arm/0..arm/2"):
+    with pytest.raises(SystemExit, match=r"arm/0\.\.arm/2"):
         main(["sim", "preview", "--world", "arm/9", "-o", str(tmp_path / "p.png")])
