@@ -20,7 +20,7 @@ from exdof.errors import ImageFileError
 from exdof.geometry import DualFisheye, rpy_to_matrix
 from exdof.images import check_image_suffix
 
-__all__ = ["DEFAULT_GRID_ROTATIONS", "vcr_grid_figure"]
+__all__ = ["DEFAULT_GRID_ROTATIONS", "FIGURE_SUFFIXES", "save_figure", "vcr_grid_figure"]
 
 #: (roll, pitch, yaw) in degrees: the paper's Fig. "Visualization of VCR" rotations first.
 DEFAULT_GRID_ROTATIONS: tuple[tuple[float, float, float], ...] = (
@@ -63,12 +63,23 @@ def vcr_grid_figure(
         ax.set_title(label, fontsize=10)
     fig.suptitle(title or f"Virtual camera rotation (front lens left, back lens right; {cam!r})", fontsize=10)
     fig.tight_layout()
+    return save_figure(fig, path, dpi=110)
+
+
+FIGURE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pdf", ".svg")
+
+
+def save_figure(fig, path: str | Path, dpi: int = 100) -> Path:
+    """Save and close a matplotlib figure, creating folders; :class:`ImageFileError` with the
+    reason when the path has no figure extension or cannot be written."""
     path = Path(path)
-    check_image_suffix(path, (".png", ".jpg", ".jpeg", ".pdf", ".svg"))
     try:
+        check_image_suffix(path, FIGURE_SUFFIXES)
         path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=110)
+        fig.savefig(path, dpi=dpi)
     except (OSError, ValueError) as exc:
+        if isinstance(exc, ImageFileError):
+            raise
         raise ImageFileError(f"cannot write {path} ({type(exc).__name__}: {exc})") from exc
     finally:
         plt.close(fig)

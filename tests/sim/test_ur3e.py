@@ -20,6 +20,7 @@ def arm():
 
 
 def _base(world) -> np.ndarray:
+    """The mount from the layout, independently of World.arm_base_pose."""
     x, y, z, yaw = world.layout.arm_base
     c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, z], [0, 0, 0, 1.0]])
@@ -35,6 +36,7 @@ def test_dh_forward_matches_ur_analytic_ik():
 
 def test_mujoco_flange_and_camera_follow_the_joints(arm):
     base = _base(arm)
+    np.testing.assert_allclose(arm.arm_base_pose(), base)
     for q in np.random.default_rng(1).uniform(-3.0, 3.0, (20, 6)):
         arm.set_arm_joints(q)
         flange = arm.data.body("ur3e_flange")

@@ -39,12 +39,6 @@ class ArmRun:
     targets_reached: int
 
 
-def _base_pose(world) -> np.ndarray:
-    x, y, z, yaw = world.layout.arm_base
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, z], [0, 0, 0, 1.0]])
-
-
 def _sample_target(rng: np.random.Generator, gen: torch.Generator, T_base: np.ndarray) -> np.ndarray:
     """A camera pose in the world: in front of the arm, looking roughly into the room."""
     # In the base frame the arm reaches along -x; the home camera looks along base -x.
@@ -88,7 +82,7 @@ def collect_arm(world, frames: int, seed: int = 0, rate_hz: float = 3.0, speed: 
     mujoco.mj_resetDataKeyframe(m, probe, m.key("home").id)
     idx = np.array([m.joint(f"ur3e_{n}").qposadr[0] for n in JOINT_NAMES])
     site = m.site("ur3e_camera").id
-    T_base = _base_pose(world)
+    T_base = world.arm_base_pose()
     T_flange_cam_inv = np.linalg.inv(T_FLANGE_CAMERA)
     vmax = speed * np.array(JOINT_VELOCITY_LIMITS)
     steps_per_frame = max(1, round(1.0 / (rate_hz * m.opt.timestep)))

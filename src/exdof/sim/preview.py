@@ -12,10 +12,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Rectangle
 
-from exdof.errors import ImageFileError
 from exdof.geometry import DualFisheye
 from exdof.images import check_image_suffix
 from exdof.sim.world import World
+from exdof.viz import FIGURE_SUFFIXES, save_figure
 
 __all__ = ["preview_figure"]
 
@@ -38,8 +38,7 @@ def _views(world: World) -> list[tuple[str, np.ndarray]]:
 
 def preview_figure(world: World, path: str | Path, size: int = 128) -> Path:
     """Write the preview of ``world`` to ``path`` (PNG or PDF) and return the path."""
-    path = Path(path)
-    check_image_suffix(path, (".png", ".jpg", ".jpeg", ".pdf", ".svg"))
+    check_image_suffix(path, FIGURE_SUFFIXES)  # before the rendering, not after
     cam = DualFisheye(size)
     views = _views(world)
     fig = plt.figure(figsize=(13, 3.0 * len(views)))
@@ -70,11 +69,4 @@ def preview_figure(world: World, path: str | Path, size: int = 128) -> Path:
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     fig.tight_layout()
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=100)
-    except (OSError, ValueError) as exc:
-        raise ImageFileError(f"cannot write {path} ({type(exc).__name__}: {exc})") from exc
-    finally:
-        plt.close(fig)
-    return path
+    return save_figure(fig, path)

@@ -253,6 +253,14 @@ class World:
         self.data.qpos[self._arm_qpos] = np.asarray(q, dtype=np.float64)
         mujoco.mj_kinematics(self.model, self.data)
 
+    def arm_base_pose(self) -> np.ndarray:
+        """``T_world_base`` ``(4, 4)``: the arm's DH base frame {0} on the desk."""
+        if not self.has_arm:
+            raise ValueError(f"world {self.name!r} has no arm (arm/ and heldout/ worlds do)")
+        x, y, z, yaw = self.layout.arm_base
+        c, s = np.cos(yaw), np.sin(yaw)
+        return np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, z], [0.0, 0.0, 0.0, 1.0]])
+
     def arm_joints(self) -> np.ndarray:
         """The arm's joint angles ``(6,)``, rad."""
         return self.data.qpos[self._arm_qpos].copy()
