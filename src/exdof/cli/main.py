@@ -7,10 +7,10 @@ import sys
 from collections.abc import Sequence
 
 from exdof import __version__
-from exdof.cli import sim, vcr
+from exdof.cli import data, sim, vcr
 from exdof.errors import ExdofError
 
-COMMANDS = {"vcr": vcr, "sim": sim}
+COMMANDS = {"vcr": vcr, "sim": sim, "data": data}
 
 
 def build_parser() -> argparse.ArgumentParser:

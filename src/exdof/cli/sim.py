@@ -1,4 +1,4 @@
-"""``exdof sim``: the simulator's commands (``preview``; ``collect`` follows with the dataset format)."""
+"""``exdof sim``: the simulator's commands (``preview``, ``collect``)."""
 
 from __future__ import annotations
 
@@ -18,6 +18,33 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     pv.add_argument("--size", type=int, default=128, help="pixels per lens (default 128)")
     pv.add_argument("-o", "--out", type=Path, required=True, help="output figure (.png)")
     pv.set_defaults(func=run_preview)
+    co = ssub.add_parser(
+        "collect",
+        help="collect simulated data into a dataset (one episode per world; resumable)",
+        description="Collect --frames frames per world of the wheeled robot's explorer or the arm's random reaching "
+        "into the dataset DIR. Worlds whose episode is already there are skipped, so a stopped run resumes.",
+    )
+    co.add_argument("--robot", choices=("wheeled", "arm"), required=True)
+    co.add_argument("--worlds", nargs="+", required=True, help="world names, e.g. wheeled/0 wheeled/1")
+    co.add_argument("--frames", type=int, required=True, help="frames per world")
+    co.add_argument("--out", type=Path, required=True, help="dataset folder")
+    co.add_argument("--size", type=int, default=128, help="pixels per lens (default 128)")
+    co.add_argument("--seed", type=int, default=0)
+    co.add_argument("--workers", type=int, default=1, help="worker processes (one world each at a time)")
+    co.set_defaults(func=run_collect)
+
+
+def run_collect(args: argparse.Namespace) -> int:
+    from exdof.sim.collect import collect
+
+    try:
+        results = collect(args.robot, args.worlds, args.frames, args.out, args.size, args.seed, args.workers)
+    except ValueError as exc:
+        raise SystemExit(f"exdof sim collect: error: {exc}") from None
+    for world, what in results.items():
+        print(f"{world}: {what}")
+    print(args.out)
+    return 0
 
 
 def run_preview(args: argparse.Namespace) -> int:

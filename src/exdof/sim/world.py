@@ -192,14 +192,17 @@ class World:
         img = lk.sample(faces)
         return img.round().clamp(0, 255).to(torch.uint8).permute(1, 2, 0).numpy()
 
-    def robot_mask(self, T_world_camera: np.ndarray, camera: DualFisheye, face_size: int | None = None) -> np.ndarray:
+    def robot_mask(
+        self, T_world_camera: np.ndarray, camera: DualFisheye, face_size: int | None = None, end_effector: bool = False
+    ) -> np.ndarray:
         """``(H, 2H)`` bool: pixels that show the robot itself (the arm with its gripper, or the
-        wheeled robot's base and mast), from segmentation rendering."""
+        wheeled robot's base and mast), from segmentation rendering. With ``end_effector``, only
+        the parts rigid with the arm's camera (flange, gripper, camera housing): a static mask."""
         lk = self.lookup(camera, face_size)
         T = np.asarray(T_world_camera, dtype=np.float64)
         ids = self._renderer(lk.face_size).render(self.data, T[:3, :3], T[:3, 3], segmentation=True)
         robot = np.zeros(self.model.ngeom + 1, dtype=np.float32)
-        robot[self._robot_geoms] = 1.0
+        robot[self._end_effector_geoms if end_effector else self._robot_geoms] = 1.0
         strip = robot[np.where(ids >= 0, ids, self.model.ngeom)][..., None]
         return (lk.sample(strip, mode="nearest")[0] > 0.5).numpy()
 
@@ -214,6 +217,19 @@ class World:
             while self.model.body_parentid[root_of[b]] != 0:
                 root_of[b] = self.model.body_parentid[root_of[b]]
         return np.flatnonzero(np.isin(root_of[self.model.geom_bodyid], roots))
+
+    @property
+    def _end_effector_geoms(self) -> np.ndarray:
+        if not self.has_arm:
+            raise ValueError(f"world {self.name!r} has no arm (arm/ and heldout/ worlds do)")
+        flange = self.model.body("ur3e_flange").id
+        bodies = [b for b in range(self.model.nbody) if self._descends(b, flange)]
+        return np.flatnonzero(np.isin(self.model.geom_bodyid, bodies))
+
+    def _descends(self, body: int, ancestor: int) -> bool:
+        while body != ancestor and body != 0:
+            body = self.model.body_parentid[body]
+        return body == ancestor
 
     # ------------------------------------------------------------------ the wheeled robot, objects
     def set_wheeled_pose(self, x: float, y: float, yaw: float) -> np.ndarray:

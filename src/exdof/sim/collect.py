@@ -1,0 +1,114 @@
+"""Simulated data collection into the dataset format: one episode per world, resumable (worlds
+whose episode is committed are skipped), in parallel over worlds with worker processes."""
+
+from __future__ import annotations
+
+import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+
+from tqdm import tqdm
+
+from exdof.data.store import DatasetWriter
+from exdof.geometry import DualFisheye
+from exdof.provenance import provenance
+
+__all__ = ["collect", "collect_world", "episode_name"]
+
+RATE_HZ = 3.0
+
+
+def _meta(robot: str, size: int, command: str) -> dict:
+    from exdof.sim.ur3e import T_FLANGE_CAMERA
+    from exdof.sim.wheeled import default_T_c
+
+    cam = DualFisheye(size)
+    return {
+        "robot": robot,
+        "camera": {"size": size, "fov": cam.fov, "lens": cam.lens.name, "T_l": cam.T_l.tolist()},
+        "T_c": default_T_c().tolist() if robot == "wheeled" else None,
+        "T_flange_camera": T_FLANGE_CAMERA.tolist() if robot == "arm" else None,
+        "rate_hz": RATE_HZ,
+        "provenance": provenance(command=command, source="exdof sim collect"),
+    }
+
+
+def episode_name(robot: str, world: str, seed: int) -> str:
+    return f"{robot}-{world.replace('/', '-')}-seed{seed}"
+
+
+def collect_world(robot: str, world_name: str, frames: int, out: str, size: int, seed: int, position: int = 0) -> str:
+    """Collect one episode of ``frames`` frames of ``robot`` in ``world_name`` into dataset
+    ``out``; returns what happened (``"written"`` or ``"skipped"``)."""
+    from exdof.sim import make_world
+    from exdof.sim.arm_explorer import collect_arm
+    from exdof.sim.wheeled import explore
+
+    writer = DatasetWriter(out, _meta(robot, size, " ".join(sys.argv)))
+    name = episode_name(robot, world_name, seed)
+    if writer.has_episode(name):
+        return "skipped"
+    world = make_world(world_name)
+    cam = DualFisheye(size)
+    bar = tqdm(total=frames, desc=f"{world_name:>12}", position=position, leave=False, unit="frame")
+    if robot == "wheeled":
+        traj = explore(world.layout, frames, seed=seed)
+        ep = writer.episode(name, ("images", "t", "camera_pose", "commands", "base_pose"), world=world_name, seed=seed)
+        for k in range(frames):
+            x, y, yaw = traj.base[k]
+            T = world.set_wheeled_pose(x, y, yaw)
+            if k == 0:
+                mask = world.robot_mask(T, cam)
+            ep.append(
+                images=world.render(T, cam),
+                t=traj.t[k],
+                camera_pose=T,
+                commands=traj.commands[k],
+                base_pose=traj.base[k],
+            )
+            bar.update()
+    elif robot == "arm":
+        run = collect_arm(world, frames, seed=seed, rate_hz=RATE_HZ)
+        ep = writer.episode(name, ("images", "t", "camera_pose", "joints"), world=world_name, seed=seed)
+        for k in range(frames):
+            world.set_arm_joints(run.joints[k])
+            T = world.arm_camera_pose()
+            if k == 0:
+                mask = world.robot_mask(T, cam, end_effector=True)
+            ep.append(images=world.render(T, cam), t=run.t[k], camera_pose=T, joints=run.joints[k])
+            bar.update()
+    else:
+        raise ValueError(f"robot must be 'wheeled' or 'arm', got {robot!r}")
+    bar.close()
+    ep.commit(mask=mask)
+    return "written"
+
+
+def collect(
+    robot: str, worlds: list[str], frames: int, out: str | Path, size: int = 128, seed: int = 0, workers: int = 1
+) -> dict[str, str]:
+    """Collect ``frames`` frames per world (one episode each) into ``out``; resumable."""
+    from exdof.sim.worlds import parse_world_name
+
+    for w in worlds:
+        family, _ = parse_world_name(w)
+        if robot == "arm" and family == "wheeled":
+            raise ValueError(f"{w} has no arm: collect arm data in arm/ or heldout/ worlds")
+    if frames < 1:
+        raise ValueError(f"frames must be positive, got {frames}")
+    DatasetWriter(out, _meta(robot, size, " ".join(sys.argv)))  # create (or check) the dataset first
+    results: dict[str, str] = {}
+    if workers <= 1:
+        for i, w in enumerate(worlds):
+            results[w] = collect_world(robot, w, frames, str(out), size, seed + i)
+        return results
+    # Spawned, not forked: every worker makes its own OpenGL context.
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        futures = {
+            pool.submit(collect_world, robot, w, frames, str(out), size, seed + i, i % workers): w
+            for i, w in enumerate(worlds)
+        }
+        for f in tqdm(as_completed(futures), total=len(futures), desc="worlds", unit="world"):
+            results[futures[f]] = f.result()
+    return results

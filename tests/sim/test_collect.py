@@ -1,0 +1,52 @@
+"""``exdof sim collect``: episodes in the dataset format, consistent with the simulator, resumable."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from exdof.cli.main import main
+from exdof.data import Dataset, check_dataset
+from exdof.sim import make_world
+from exdof.sim.wheeled import explore
+
+
+def test_collect_wheeled_and_resume(tmp_path, capsys):
+    out = tmp_path / "gs"
+    args = ["sim", "collect", "--robot", "wheeled", "--worlds", "wheeled/0", "wheeled/1"]
+    assert main([*args, "--frames", "6", "--size", "16", "--out", str(out)]) == 0
+    ds = Dataset(out)
+    assert len(ds) == 2 and ds.meta["robot"] == "wheeled" and ds.meta["T_c"][2][3] == 0.9
+    ep = ds.episode(0)
+    assert ep["images"].shape == (6, 16, 32, 3) and ep["mask"][...].any()
+    # The recorded base poses are the explorer's (same world, same seed).
+    np.testing.assert_array_equal(ep["base_pose"][...], explore(make_world("wheeled/0").layout, 6, seed=0).base)
+    assert check_dataset(out) == ([], [])
+    capsys.readouterr()
+    assert main([*args, "--frames", "6", "--size", "16", "--out", str(out)]) == 0
+    assert "wheeled/0: skipped" in capsys.readouterr().out
+
+
+def test_collect_arm(tmp_path):
+    out = tmp_path / "arm"
+    assert (
+        main(
+            [
+                "sim",
+                "collect",
+                "--robot",
+                "arm",
+                "--worlds",
+                "arm/0",
+                "--frames",
+                "5",
+                "--size",
+                "16",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    ep = Dataset(out).episode(0)
+    assert ep["joints"].shape == (5, 6) and ep["camera_pose"].shape == (5, 4, 4)
+    assert ep["mask"][...].sum() < ep["mask"].size  # only the end-effector's pixels
