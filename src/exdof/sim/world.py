@@ -24,6 +24,9 @@ from exdof.sim.worlds import WHEELED_BODY, Layout, build_layout, build_spec
 
 __all__ = ["RenderError", "RenderOptions", "World", "make_world"]
 
+#: Geom group of hidden geoms (MuJoCo renders groups 0-2 by default).
+HIDDEN_GROUP = 3
+
 
 class RenderError(ExdofError, RuntimeError):
     """No headless OpenGL context could be made."""
@@ -154,6 +157,15 @@ class World:
             self._arm_qpos = np.array([self.model.joint(f"ur3e_{n}").qposadr[0] for n in JOINT_NAMES])
         mujoco.mj_forward(self.model, self.data)
         self._renderers: dict[int, FaceRenderer] = {}
+        # Parked mocap bodies (objects, the wheeled robot) are hidden (geom group 3, not
+        # rendered): out of view anyway, but every drawn geom costs time on a CPU rasteriser.
+        self._mocap_geoms = {
+            self.model.body(b).name: np.flatnonzero(self.model.geom_bodyid == b)
+            for b in range(self.model.nbody)
+            if self.model.body_mocapid[b] >= 0
+        }
+        for geoms in self._mocap_geoms.values():
+            self.model.geom_group[geoms] = HIDDEN_GROUP
         self._lookups: dict[tuple, CubemapLookup] = {}
         if self.has_arm:  # the arm's camera at home: above the desk
             self.default_camera_position = self.arm_camera_pose()[:3, 3].copy()
@@ -256,6 +268,7 @@ class World:
         self._set_mocap(f"obj_{name}", PARK, 0.0)
 
     def _set_mocap(self, body: str, pos, yaw: float) -> None:
+        self.model.geom_group[self._mocap_geoms[body]] = HIDDEN_GROUP if tuple(pos) == PARK else 0
         mocap = self.model.body(body).mocapid[0]
         self.data.mocap_pos[mocap] = pos
         self.data.mocap_quat[mocap] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))

@@ -271,6 +271,10 @@ def build_spec(layout: Layout, *, shadows: bool = False, antialias: bool = False
     # One quad per box face: the default (4) tessellates the large walls and floors 16x, which
     # costs the CPU rasteriser about 40% of a frame for no visible change under fixed lights.
     spec.visual.quality.numquads = 1
+    # Coarser tessellation of cylinders, capsules and spheres (default 28 x 16): invisible at a
+    # few hundred pixels per lens, and a third of the frame time of a world with the arm.
+    spec.visual.quality.numslices = 12
+    spec.visual.quality.numstacks = 6
     spec.visual.quality.shadowsize = 2048 if shadows else 0
     spec.visual.map.znear = 0.005
     spec.visual.global_.offwidth = 1024
