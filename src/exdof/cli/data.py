@@ -1,4 +1,4 @@
-"""``exdof data``: dataset commands (``check``; importers, ``info`` and ``preview`` follow)."""
+"""``exdof data``: dataset commands (``check``, ``import``; ``info`` and ``preview`` follow)."""
 
 from __future__ import annotations
 
@@ -7,11 +7,12 @@ from pathlib import Path
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("data", help="datasets: check (verify checksums)")
+    p = sub.add_parser("data", help="datasets: check checksums, import other formats")
     dsub = p.add_subparsers(dest="data_command", required=True, metavar="DATA_COMMAND")
     c = dsub.add_parser("check", help="verify every episode's checksums; exit 1 if anything is corrupt or missing")
     c.add_argument("dir", type=Path, help="dataset folder")
     c.set_defaults(func=run_check)
+    add_import_parser(dsub)
 
 
 def run_check(args: argparse.Namespace) -> int:
@@ -25,3 +26,30 @@ def run_check(args: argparse.Namespace) -> int:
     n = len(Dataset(args.dir))
     print(f"{args.dir}: {n} episodes, {len(problems)} problems")
     return 1 if problems else 0
+
+
+def add_import_parser(dsub: argparse._SubParsersAction) -> None:
+    im = dsub.add_parser("import", help="import gnm folders, raw theta video/frames, or equirect images/video")
+    im.add_argument("kind", choices=("gnm", "theta", "equirect"))
+    im.add_argument("src", type=Path, help="source folder or video")
+    im.add_argument("--out", type=Path, required=True, help="dataset folder")
+    im.add_argument("--csv", type=Path, default=None, help="theta/equirect: 'timestamp, v, omega' per frame")
+    im.add_argument("--size", type=int, default=128, help="pixels per lens (default 128)")
+    im.add_argument("--rate", type=float, default=3.0, help="frame rate in Hz when the source has no times")
+    im.add_argument(
+        "--layout", default="dualfisheye", choices=("dualfisheye", "theta", "equirect"), help="gnm: the images' layout"
+    )
+    im.set_defaults(func=run_import)
+
+
+def run_import(args: argparse.Namespace) -> int:
+    from exdof.data.importers import import_equirect, import_gnm, import_theta
+
+    if args.kind == "gnm":
+        names = import_gnm(args.src, args.out, size=args.size, rate_hz=args.rate, layout=args.layout)
+    elif args.kind == "theta":
+        names = import_theta(args.src, args.out, args.csv, size=args.size, rate_hz=args.rate)
+    else:
+        names = import_equirect(args.src, args.out, args.csv, size=args.size, rate_hz=args.rate)
+    print(f"{args.out}: {len(names)} episodes imported" + (f" ({', '.join(names)})" if names else ""))
+    return 0
