@@ -1,0 +1,195 @@
+"""The training-sample pipeline: subsequences from the dataset, random virtual camera rotation
+(VCR) and the action DoF expansion, masks, and goal pairs (paper Sec. III, V-B, V-C).
+
+Two stages, so decoding runs in DataLoader worker processes and the augmentation on the
+training device, batched:
+
+1. :class:`Windows` (a ``torch.utils.data.Dataset``): a subsequence ``(I(0), I(1..N))`` of one
+   episode at a stride, as uint8 images ``(N + 1, H, 2H, 3)`` with the camera poses
+   ``(N + 1, 4, 4)`` (and base poses for wheeled data), read lazily from the zarr chunks.
+2. :func:`augment`: a batch of windows -> float images ``(B, N + 1, 3, H, 2H)`` in [0, 1], one
+   random rotation ``T`` per sample applied with one warp to all its images and masks, and the
+   6-DoF actions ``a(1..N)`` ``(B, N, 6)``:
+
+   - ``gs-``: no VCR; the camera's relative poses from the recorded 3-DoF base motion
+     (``T_c^-1 T_ad T_c``), which have zero z, roll and pitch for a level camera;
+   - ``gs+``: VCR with ``T``, actions ``T^-1 T_c^-1 T_ad T_c T`` (:func:`exdof.expand_action`);
+   - ``arm``: native 6-DoF data: the camera's relative poses ``C_0^-1 C_i``, no VCR.
+
+Masks (True: pixels a loss may use), ``(B, N + 1, H, 2H)``: inside the image circles, minus the
+robot body (the episode's static mask, rotated with the images), and for ObjNet the RoI: a
+rectangle of the front lens (normalised lens coordinates), the back lens masked out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from exdof.data.store import Dataset, DatasetError
+from exdof.geometry import (
+    DualFisheye,
+    Warp,
+    expand_action,
+    invert_pose,
+    planar_to_pose,
+    pose_to_action,
+    random_rotation,
+)
+
+__all__ = ["MODES", "SampleConfig", "Windows", "augment", "goal_pairs", "roi_mask"]
+
+MODES = ("gs-", "gs+", "arm")
+
+
+@dataclass(frozen=True)
+class SampleConfig:
+    """How samples are made.
+
+    Attributes:
+        horizon: N, the future steps per sample (the paper's N = 8).
+        stride: frames between steps.
+        mode: ``gs-``, ``gs+`` or ``arm``.
+        max_angle: bound on the VCR rotation angle (radians); ``None``: uniform on SO(3).
+        roi: ObjNet's RoI in the front lens, ``(u0, v0, u1, v1)`` in normalised lens coordinates
+            ([-1, 1], x right, y down), or ``None``.
+    """
+
+    horizon: int = 8
+    stride: int = 1
+    mode: str = "gs+"
+    max_angle: float | None = None
+    roi: tuple[float, float, float, float] | None = None
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.horizon < 1 or self.stride < 1:
+            raise ValueError(f"horizon and stride must be >= 1, got {self.horizon}, {self.stride}")
+
+
+class Windows(torch.utils.data.Dataset):
+    """Every subsequence of ``horizon`` steps at ``stride`` frames in a dataset.
+
+    Items are dicts of numpy arrays: ``images`` ``(N + 1, H, 2H, 3)`` uint8, ``camera_pose``
+    ``(N + 1, 4, 4)``, ``base_pose`` ``(N + 1, 3)`` (wheeled data), ``mask`` ``(H, 2H)`` bool
+    (the static robot-body mask; all False when the episode has none), ``episode`` (index).
+    """
+
+    def __init__(self, root, horizon: int = 8, stride: int = 1) -> None:
+        self.root, self.horizon, self.stride = root, horizon, stride
+        self.ds = Dataset(root)
+        span = horizon * stride
+        self.index: list[tuple[int, int]] = []
+        self.lengths = []
+        for e in range(len(self.ds)):
+            n = len(self.ds.episode(e))
+            self.lengths.append(n)
+            self.index += [(e, s) for s in range(0, n - span)]
+        if not self.index:
+            raise DatasetError(f"{root}: no episode is longer than {span} frames (horizon x stride)")
+        self._open: dict[int, object] = {}
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _episode(self, e: int):
+        if e not in self._open:  # opened lazily, per worker process
+            self._open[e] = self.ds.episode(e)
+        return self._open[e]
+
+    def __getitem__(self, i: int) -> dict:
+        e, s = self.index[i]
+        ep = self._episode(e)
+        sl = slice(s, s + self.horizon * self.stride + 1, self.stride)
+        item = {
+            "images": ep["images"][sl],
+            "camera_pose": ep["camera_pose"][sl],
+            "episode": e,
+        }
+        keys = ep.keys()
+        if "base_pose" in keys:
+            item["base_pose"] = ep["base_pose"][sl]
+        H = item["images"].shape[1]
+        item["mask"] = ep["mask"][...] if "mask" in keys else np.zeros((H, 2 * H), dtype=bool)
+        return item
+
+
+def roi_mask(cam: DualFisheye, roi: tuple[float, float, float, float], device=None) -> Tensor:
+    """``(H, 2H)`` bool: the rectangle ``(u0, v0, u1, v1)`` (normalised coordinates) of the front
+    lens, inside its circle; the back lens all False."""
+    H = cam.size
+    t = (torch.arange(H, device=device) + 0.5) * (2.0 / H) - 1.0
+    v, u = torch.meshgrid(t, t, indexing="ij")
+    u0, v0, u1, v1 = roi
+    front = (u >= u0) & (u <= u1) & (v >= v0) & (v <= v1)
+    out = torch.zeros(H, 2 * H, dtype=torch.bool, device=device)
+    out[:, :H] = front
+    return out & cam.circle_mask(device)
+
+
+def augment(
+    batch: dict, config: SampleConfig, T_c: Tensor | np.ndarray | None, generator: torch.Generator, device=None
+) -> dict:
+    """VCR, DoF expansion and masks for a collated batch of :class:`Windows` items.
+
+    Returns ``images`` ``(B, N + 1, 3, H, 2H)`` float in [0, 1], ``actions`` ``(B, N, 6)``
+    (x, y, z, roll, pitch, yaw of step i in step 0's camera frame), ``mask`` ``(B, N + 1, H, 2H)``
+    bool, ``rotation`` ``(B, 3, 3)`` (the T of each sample; identity without VCR) and, with an
+    RoI, ``roi`` ``(B, N + 1, H, 2H)``.
+    """
+    images = torch.as_tensor(batch["images"], device=device)  # (B, N+1, H, 2H, 3) uint8
+    B, S, H = images.shape[:3]
+    cam = DualFisheye(H)
+    x = images.permute(0, 1, 4, 2, 3).reshape(B * S, 3, H, 2 * H).float().div_(255.0)
+    body = torch.as_tensor(batch["mask"], device=device)  # (B, H, 2H)
+    cam_pose = torch.as_tensor(batch["camera_pose"], dtype=torch.float64, device=device)
+    if config.mode == "gs+":
+        T = random_rotation(B, generator=generator, max_angle=config.max_angle, dtype=torch.float64).to(device)
+    else:
+        T = torch.eye(3, dtype=torch.float64, device=device).expand(B, 3, 3).clone()
+    # Actions.
+    if config.mode == "arm":
+        rel = invert_pose(cam_pose[:, :1]) @ cam_pose[:, 1:]
+    else:
+        if "base_pose" not in batch or T_c is None:
+            raise DatasetError("gs-/gs+ samples need wheeled data: base poses and the camera mount T_c")
+        base = planar_to_pose(torch.as_tensor(batch["base_pose"], dtype=torch.float64, device=device))
+        T_ad = invert_pose(base[:, :1]) @ base[:, 1:]  # T_base0_from_basei, (B, N, 4, 4)
+        Tc = torch.as_tensor(np.asarray(T_c), dtype=torch.float64, device=device)
+        rel = expand_action(T_ad, T[:, None], Tc)
+    actions = pose_to_action(rel).float()
+    # One warp per sample, for all its images and its masks.
+    inside = cam.circle_mask(device)
+    if config.mode == "gs+":
+        warp = cam.rotation_warp(T.float(), device=device)
+        grid = warp.grid.repeat_interleave(S, 0)
+        w_all = Warp(grid=grid, valid=warp.valid.repeat_interleave(S, 0), size=H)
+        x, valid = cam.warp(x, w_all, return_mask=True)
+        body_rot = cam.warp(body[:, None].float(), warp, mode="nearest")[:, 0] > 0.5
+        keep = valid.reshape(B, S, H, 2 * H) & ~body_rot[:, None]
+    else:
+        keep = (inside & ~body)[:, None].expand(B, S, H, 2 * H)
+    out = {
+        "images": x.reshape(B, S, 3, H, 2 * H),
+        "actions": actions,
+        "mask": keep,
+        "rotation": T.float(),
+    }
+    if config.roi is not None:
+        out["roi"] = keep & roi_mask(cam, config.roi, device)
+    return out
+
+
+def goal_pairs(sample: dict, generator: torch.Generator) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Policy-training pairs from augmented samples: ``(I(0), I_G = I(i))`` with i uniform in
+    1..N per sample; returns ``I0`` ``(B, 3, H, 2H)``, ``IG``, ``i`` ``(B,)`` and the masks of I_G."""
+    images = sample["images"]
+    B, S = images.shape[:2]
+    i = torch.randint(1, S, (B,), generator=generator).to(images.device)
+    ar = torch.arange(B, device=images.device)
+    return images[:, 0], images[ar, i], i, sample["mask"][ar, i]

@@ -1,0 +1,95 @@
+"""The sample pipeline end to end on simulated data: expanded actions equal the ground-truth
+relative poses of the virtually rotated camera; gs+ covers six DoF; masks; goal pairs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from exdof import DualFisheye, action_to_pose
+from exdof.data import Dataset
+from exdof.data.samples import SampleConfig, Windows, augment, goal_pairs
+from exdof.sim.collect import collect
+
+
+@pytest.fixture(scope="module")
+def wheeled(tmp_path_factory):
+    out = tmp_path_factory.mktemp("gs") / "ds"
+    collect("wheeled", ["wheeled/0", "wheeled/1"], 40, out, size=16)
+    return out
+
+
+@pytest.fixture(scope="module")
+def arm(tmp_path_factory):
+    out = tmp_path_factory.mktemp("arm") / "ds"
+    collect("arm", ["arm/0"], 30, out, size=16)
+    return out
+
+
+def _batch(windows: Windows, n: int, seed: int = 0) -> dict:
+    loader = torch.utils.data.DataLoader(
+        windows, batch_size=n, shuffle=True, generator=torch.Generator().manual_seed(seed)
+    )
+    return next(iter(loader))
+
+
+def test_expanded_actions_equal_the_rotated_cameras_relative_poses(wheeled):
+    w = Windows(wheeled, horizon=8, stride=1)
+    T_c = Dataset(wheeled).meta["T_c"]
+    batch = _batch(w, 32)
+    s = augment(batch, SampleConfig(mode="gs+"), T_c, torch.Generator().manual_seed(1))
+    C = batch["camera_pose"].double()  # ground-truth camera poses in the world
+    T = torch.zeros(32, 4, 4, dtype=torch.float64)
+    T[:, :3, :3], T[:, 3, 3] = s["rotation"].double(), 1.0
+    virtual = C @ T[:, None]  # the virtually rotated cameras in the world
+    truth = torch.linalg.inv(virtual[:, :1]) @ virtual[:, 1:]
+    np.testing.assert_allclose(action_to_pose(s["actions"].double()).numpy(), truth.numpy(), atol=1e-5)
+
+
+def test_gs_plus_covers_six_dof_and_gs_minus_three(wheeled):
+    w = Windows(wheeled, horizon=8)
+    T_c = Dataset(wheeled).meta["T_c"]
+    batch = _batch(w, 64)
+    plus = augment(batch, SampleConfig(mode="gs+"), T_c, torch.Generator().manual_seed(2))["actions"]
+    std = plus.reshape(-1, 6).std(0)
+    assert (std[[2, 3, 4]] > 0.3 * std[[0, 1, 5]].mean()).all(), std
+    minus = augment(batch, SampleConfig(mode="gs-"), T_c, torch.Generator().manual_seed(2))["actions"]
+    assert minus[..., 2:5].abs().max() < 1e-6 and minus[..., [0, 5]].abs().max() > 0.05
+
+
+def test_images_and_masks_get_the_same_rotation(wheeled):
+    w = Windows(wheeled, horizon=2)
+    T_c = Dataset(wheeled).meta["T_c"]
+    batch = _batch(w, 4)
+    s = augment(batch, SampleConfig(mode="gs+", roi=(-0.5, 0.0, 0.5, 0.9)), T_c, torch.Generator().manual_seed(3))
+    cam = DualFisheye(16)
+    frame = batch["images"][0, 1].permute(2, 0, 1).float() / 255
+    torch.testing.assert_close(s["images"][0, 1], cam.rotate(frame, s["rotation"][0]), atol=1e-5, rtol=0)
+    body = cam.warp(batch["mask"][:1, None].float(), cam.rotation_warp(s["rotation"][:1]), mode="nearest")[0, 0] > 0.5
+    assert not (s["mask"][0, 0] & body).any()  # the rotated robot body is masked out
+    assert not s["mask"][0, 0][~cam.circle_mask()].any()
+    assert s["roi"].any() and not s["roi"][..., 16:].any()  # the RoI: front lens only
+
+
+def test_arm_mode_uses_native_6dof_actions(arm):
+    w = Windows(arm, horizon=4)
+    batch = _batch(w, 8)
+    s = augment(batch, SampleConfig(mode="arm"), None, torch.Generator().manual_seed(0))
+    C = batch["camera_pose"].double()
+    truth = torch.linalg.inv(C[:, :1]) @ C[:, 1:]
+    np.testing.assert_allclose(action_to_pose(s["actions"].double()).numpy(), truth.numpy(), atol=1e-5)
+    assert torch.equal(s["rotation"], torch.eye(3).expand(8, 3, 3))
+
+
+def test_goal_pairs_and_workers(wheeled):
+    w = Windows(wheeled, horizon=8)
+    T_c = Dataset(wheeled).meta["T_c"]
+    loader = torch.utils.data.DataLoader(w, batch_size=8, num_workers=2, shuffle=False)
+    batch = next(iter(loader))
+    s = augment(batch, SampleConfig(), T_c, torch.Generator().manual_seed(0))
+    I0, IG, i, mG = goal_pairs(s, torch.Generator().manual_seed(0))
+    assert I0.shape == IG.shape == (8, 3, 16, 32) and ((i >= 1) & (i <= 8)).all()
+    assert torch.equal(IG, s["images"][torch.arange(8), i]) and mG.shape == (8, 16, 32)
+    with pytest.raises(ValueError, match="mode"):
+        SampleConfig(mode="gs")
