@@ -117,10 +117,10 @@ def test_corruption_and_missing_chunks_are_reported(tmp_path, capsys):
     _write(tmp_path, "ep0", _frames(5))
     _write(tmp_path, "ep1", _frames(5, seed=1))
     chunks = sorted((tmp_path / "episodes" / "ep1.zarr" / "images").rglob("c/*/*/*/*"))
-    assert chunks, "expected per-frame image chunks"
-    data = bytearray(chunks[2].read_bytes())
+    assert chunks, "expected image chunk files"
+    data = bytearray(chunks[0].read_bytes())
     data[len(data) // 2] ^= 0xFF
-    chunks[2].write_bytes(bytes(data))
+    chunks[0].write_bytes(bytes(data))
     next((tmp_path / "episodes" / "ep0.zarr" / "t").rglob("c/*")).unlink()  # a missing chunk
     problems, _ = check_dataset(tmp_path)
     assert any("ep1.zarr" in p and "images" in p for p in problems), problems

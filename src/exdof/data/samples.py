@@ -23,6 +23,7 @@ rectangle of the front lens (normalised lens coordinates), the back lens masked 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,7 +33,6 @@ from torch import Tensor
 from exdof.data.store import Dataset, DatasetError
 from exdof.geometry import (
     DualFisheye,
-    Warp,
     expand_action,
     invert_pose,
     planar_to_pose,
@@ -97,26 +97,40 @@ class Windows(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.index)
 
-    def _episode(self, e: int):
-        if e not in self._open:  # opened lazily, per worker process
-            self._open[e] = self.ds.episode(e)
+    def _episode(self, e: int) -> dict:
+        """Episode ``e``, opened lazily per worker process: the images stay on disk (read per
+        window), the small per-frame arrays and the static mask are read once."""
+        if e not in self._open:
+            ep = self.ds.episode(e)
+            keys = ep.keys()
+            H = ep["images"].shape[1]
+            self._open[e] = {
+                "images": ep["images"],
+                "camera_pose": ep["camera_pose"][...],
+                "base_pose": ep["base_pose"][...] if "base_pose" in keys else None,
+                "mask": ep["mask"][...] if "mask" in keys else np.zeros((H, 2 * H), dtype=bool),
+                "name": ep.name,
+            }
         return self._open[e]
 
     def __getitem__(self, i: int) -> dict:
         e, s = self.index[i]
         ep = self._episode(e)
         sl = slice(s, s + self.horizon * self.stride + 1, self.stride)
-        item = {
-            "images": ep["images"][sl],
-            "camera_pose": ep["camera_pose"][sl],
-            "episode": e,
-        }
-        keys = ep.keys()
-        if "base_pose" in keys:
+        try:
+            images = ep["images"][sl]
+        except Exception as exc:  # an undecodable chunk
+            raise DatasetError(f"{self.root}: episode {ep['name']}, frames {sl.start}-{sl.stop}: {exc}") from exc
+        item = {"images": images, "camera_pose": ep["camera_pose"][sl], "mask": ep["mask"], "episode": e}
+        if ep["base_pose"] is not None:
             item["base_pose"] = ep["base_pose"][sl]
-        H = item["images"].shape[1]
-        item["mask"] = ep["mask"][...] if "mask" in keys else np.zeros((H, 2 * H), dtype=bool)
         return item
+
+
+@functools.lru_cache(maxsize=8)
+def _camera(size: int) -> DualFisheye:
+    """One camera per size, so its cached rays and rim band are built once."""
+    return DualFisheye(size)
 
 
 def roi_mask(cam: DualFisheye, roi: tuple[float, float, float, float], device=None) -> Tensor:
@@ -144,8 +158,11 @@ def augment(
     """
     images = torch.as_tensor(batch["images"], device=device)  # (B, N+1, H, 2H, 3) uint8
     B, S, H = images.shape[:3]
-    cam = DualFisheye(H)
-    x = images.permute(0, 1, 4, 2, 3).reshape(B * S, 3, H, 2 * H).float().div_(255.0)
+    cam = _camera(H)
+    # All N + 1 images of a sample as the channels of one image: one grid, one sampling pass.
+    x = torch.empty(B, S, 3, H, 2 * H, device=images.device)
+    x.copy_(images.permute(0, 1, 4, 2, 3)).div_(255.0)
+    x = x.view(B, S * 3, H, 2 * H)
     body = torch.as_tensor(batch["mask"], device=device)  # (B, H, 2H)
     cam_pose = torch.as_tensor(batch["camera_pose"], dtype=torch.float64, device=device)
     if config.mode == "gs+":
@@ -167,11 +184,9 @@ def augment(
     inside = cam.circle_mask(device)
     if config.mode == "gs+":
         warp = cam.rotation_warp(T.float(), device=device)
-        grid = warp.grid.repeat_interleave(S, 0)
-        w_all = Warp(grid=grid, valid=warp.valid.repeat_interleave(S, 0), size=H)
-        x, valid = cam.warp(x, w_all, return_mask=True)
+        x, valid = cam.warp(x, warp, return_mask=True)
         body_rot = cam.warp(body[:, None].float(), warp, mode="nearest")[:, 0] > 0.5
-        keep = valid.reshape(B, S, H, 2 * H) & ~body_rot[:, None]
+        keep = (valid & ~body_rot)[:, None].expand(B, S, H, 2 * H)
     else:
         keep = (inside & ~body)[:, None].expand(B, S, H, 2 * H)
     out = {

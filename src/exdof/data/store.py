@@ -3,8 +3,8 @@
 Why zarr v3 (not HDF5): an episode is a directory of independently compressed chunks, so
 appending frames never rewrites earlier ones, a crash cannot corrupt a file that other episodes
 share, chunks read concurrently from many DataLoader workers without locks, and the same layout
-works on object stores when users outgrow a disk. One chunk per frame gives random access to
-any frame.
+works on object stores when users outgrow a disk. Chunks of 8 frames give random access to any
+frame (decoding one chunk) and read a training window in one or two chunks.
 
 Layout::
 
@@ -13,7 +13,7 @@ Layout::
                                    (size, fov, lens, T_l), T_c, rate_hz, provenance
       episodes/
         <name>.zarr/               one committed episode (a zarr v3 group)
-          images      (T, H, 2H, 3) uint8   chunks (1, H, 2H, 3), zstd
+          images      (T, H, 2H, 3) uint8   chunks of 8 frames, zstd
           t           (T,) float64          seconds from the episode start
           camera_pose (T, 4, 4) float64     T_world_camera (camera body frame in the world)
           commands    (T, 2) float32        wheeled: (v, omega) applied after each frame
@@ -55,6 +55,9 @@ FRAME_ARRAYS = {
     "joints": ("float64", lambda H: (6,)),
 }
 REQUIRED = ("images", "t", "camera_pose")
+#: Frames per image chunk: a training window of 9 frames touches one or two chunks (one read
+#: each) while a single frame still decodes in well under a millisecond.
+IMAGE_CHUNK = 8
 
 
 class DatasetError(ExdofError, ValueError):
@@ -90,12 +93,12 @@ class _EpisodeWriter:
         for a in arrays:
             dtype, shape = FRAME_ARRAYS[a]
             s = shape(size)
-            chunks = (1, *s) if a == "images" else (1024, *s)
+            chunks = (IMAGE_CHUNK, *s) if a == "images" else (1024, *s)
             codec = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle" if a == "images" else "shuffle")
             self.arrays[a] = self.group.create_array(a, shape=(0, *s), chunks=chunks, dtype=dtype, compressors=codec)
             self.hashes[a] = hashlib.sha256()
         self.frames = 0
-        self._buffers: dict[str, list[np.ndarray]] = {a: [] for a in arrays if a != "images"}
+        self._buffers: dict[str, list[np.ndarray]] = {a: [] for a in arrays}
 
     def append(self, **frame: np.ndarray) -> None:
         """Append one frame: every array of the episode, as its per-frame shape."""
@@ -114,18 +117,16 @@ class _EpisodeWriter:
                 )
             if a != "images" and not np.isfinite(v).all():
                 raise DatasetError(f"episode {self.final.name}: {a} of frame {self.frames} is not finite")
-            if a == "images":
-                self.arrays[a].append(v[None], axis=0)
-                self.hashes[a].update(np.ascontiguousarray(v).tobytes())
-            else:
-                self._buffers[a].append(v)
+            self._buffers[a].append(v)
         self.frames += 1
+        if self.frames % IMAGE_CHUNK == 0:
+            self._flush("images")
         if self.frames % 1024 == 0:
             self._flush()
 
-    def _flush(self) -> None:
+    def _flush(self, only: str | None = None) -> None:
         for a, buf in self._buffers.items():
-            if buf:
+            if buf and (only is None or a == only):
                 block = np.stack(buf)
                 self.arrays[a].append(block, axis=0)
                 for row in block:
