@@ -1,4 +1,4 @@
-"""``exdof data``: dataset commands (``check``, ``import``; ``info`` and ``preview`` follow)."""
+"""``exdof data``: dataset commands (``check``, ``import``, ``info``, ``preview``)."""
 
 from __future__ import annotations
 
@@ -13,6 +13,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("dir", type=Path, help="dataset folder")
     c.set_defaults(func=run_check)
     add_import_parser(dsub)
+    inf = dsub.add_parser("info", help="counts, durations, and (with -o) a figure of frames and trajectories")
+    inf.add_argument("dir", type=Path)
+    inf.add_argument("-o", "--out", type=Path, default=None, help="figure of sample frames and trajectories")
+    inf.set_defaults(func=run_info)
+    pv = dsub.add_parser("preview", help="one sample before and after VCR, with its 3-DoF and 6-DoF actions")
+    pv.add_argument("dir", type=Path)
+    pv.add_argument("-o", "--out", type=Path, required=True)
+    pv.add_argument("--index", type=int, default=0, help="which window")
+    pv.add_argument("--seed", type=int, default=0, help="seed of the virtual rotation")
+    pv.set_defaults(func=run_preview)
 
 
 def run_check(args: argparse.Namespace) -> int:
@@ -52,4 +62,27 @@ def run_import(args: argparse.Namespace) -> int:
     else:
         names = import_equirect(args.src, args.out, args.csv, size=args.size, rate_hz=args.rate)
     print(f"{args.out}: {len(names)} episodes imported" + (f" ({', '.join(names)})" if names else ""))
+    return 0
+
+
+def run_info(args: argparse.Namespace) -> int:
+    from exdof.data.report import dataset_info, info_figure
+
+    info = dataset_info(args.dir)
+    print(
+        f"{info['root']}: {info['robot']} data, {info['episodes']} episodes, {info['frames']} frames "
+        f"({info['seconds'] / 60:.1f} min at {info['rate_hz']} Hz), camera travelled {info['metres']:.1f} m, "
+        f"2x{info['size']}x{info['size']} px"
+    )
+    for e in info["per_episode"]:
+        print(f"  {e['episode']}: {e['frames']} frames, {e['seconds']:.0f} s, {e['metres']:.1f} m ({e['world']})")
+    if args.out:
+        print(info_figure(args.dir, args.out))
+    return 0
+
+
+def run_preview(args: argparse.Namespace) -> int:
+    from exdof.data.report import preview_figure
+
+    print(preview_figure(args.dir, args.out, index=args.index, seed=args.seed))
     return 0
