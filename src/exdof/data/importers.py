@@ -29,7 +29,7 @@ import torch.nn.functional as F
 
 from exdof.data.store import DatasetError, DatasetWriter
 from exdof.errors import ImageFileError
-from exdof.geometry import DualFisheye, integrate_unicycle
+from exdof.geometry import DualFisheye, integrate_unicycle, planar_to_pose
 from exdof.geometry.equirect import equirect_to_dualfisheye
 from exdof.geometry.theta import THETA_S_1280x720, ThetaLayout, crop_dual_fisheye
 from exdof.images import read_image
@@ -113,12 +113,8 @@ def _to_dualfisheye(img: torch.Tensor, size: int, source: str, layout: ThetaLayo
 
 
 def _planar_camera_pose(base: np.ndarray, T_c: np.ndarray) -> np.ndarray:
-    x, y, yaw = base.T
-    T = np.zeros((len(x), 4, 4))
-    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
-    T[:, 2, 2] = T[:, 3, 3] = 1.0
-    T[:, 0, 3], T[:, 1, 3] = x, y
-    return T @ T_c
+    """Planar base poses ``(T, 3)`` and the camera mount -> ``T_world_camera`` ``(T, 4, 4)``."""
+    return planar_to_pose(torch.from_numpy(np.asarray(base, dtype=np.float64))).numpy() @ T_c
 
 
 def _commands_from_poses(base: np.ndarray, dt: np.ndarray) -> np.ndarray:

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from exdof.geometry import integrate_unicycle
+from exdof.geometry import integrate_unicycle, planar_to_pose
 from exdof.sim.worlds import Layout
 
 __all__ = ["BASE_RADIUS", "CAMERA_HEIGHT", "ExplorerConfig", "FreeSpace", "Trajectory", "explore", "default_T_c"]
@@ -165,12 +165,7 @@ class Trajectory:
 
     def camera_poses(self) -> np.ndarray:
         """``(T, 4, 4)`` ``T_world_camera`` of every frame."""
-        x, y, yaw = self.base.T
-        T = np.zeros((len(x), 4, 4))
-        T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
-        T[:, 2, 2] = T[:, 3, 3] = 1.0
-        T[:, 0, 3], T[:, 1, 3] = x, y
-        return T @ self.T_c
+        return planar_to_pose(torch.from_numpy(self.base)).numpy() @ self.T_c
 
 
 def _wrap(a: float) -> float:
