@@ -27,7 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from exdof.data.store import DatasetError, DatasetWriter
+from exdof.data.store import DatasetError, DatasetWriter, camera_meta
 from exdof.errors import ImageFileError
 from exdof.geometry import DualFisheye, integrate_unicycle, planar_to_pose
 from exdof.geometry.equirect import equirect_to_dualfisheye
@@ -171,10 +171,9 @@ def _frames(src: Path) -> Iterator[torch.Tensor]:
 
 
 def _meta(size: int, rate_hz: float, T_c: np.ndarray, source: str) -> dict:
-    cam = DualFisheye(size)
     return {
         "robot": "wheeled",
-        "camera": {"size": size, "fov": cam.fov, "lens": cam.lens.name, "T_l": cam.T_l.tolist()},
+        "camera": camera_meta(DualFisheye(size)),
         "T_c": T_c.tolist(),
         "T_flange_camera": None,
         "rate_hz": rate_hz,

@@ -24,7 +24,7 @@ rectangle of the front lens (normalised lens coordinates), the back lens masked 
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -63,7 +63,6 @@ class SampleConfig:
     mode: str = "gs+"
     max_angle: float | None = None
     roi: tuple[float, float, float, float] | None = None
-    extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:

@@ -41,7 +41,7 @@ import numpy as np
 
 from exdof.errors import ExdofError
 
-__all__ = ["FORMAT", "VERSION", "DatasetError", "DatasetWriter", "Dataset", "Episode", "check_dataset"]
+__all__ = ["FORMAT", "VERSION", "camera_meta", "DatasetError", "DatasetWriter", "Dataset", "Episode", "check_dataset"]
 
 FORMAT = "exdof-dataset"
 VERSION = 1
@@ -58,6 +58,11 @@ REQUIRED = ("images", "t", "camera_pose")
 #: Frames per image chunk: a training window of 9 frames touches one or two chunks (one read
 #: each) while a single frame still decodes in well under a millisecond.
 IMAGE_CHUNK = 8
+
+
+def camera_meta(cam) -> dict[str, Any]:
+    """The ``camera`` entry of ``dataset.json`` for a :class:`~exdof.geometry.DualFisheye`."""
+    return {"size": cam.size, "fov": cam.fov, "lens": cam.lens.name, "T_l": cam.T_l.tolist()}
 
 
 class DatasetError(ExdofError, ValueError):

@@ -45,7 +45,7 @@ def sphere_field(d: Tensor) -> Tensor:
     return 0.5 + 0.5 * torch.sin(phase).mean(-1)
 
 
-def _room_colour(p: Tensor, face: Tensor, half: Tensor) -> Tensor:
+def _room_colour(p: Tensor, face: Tensor) -> Tensor:
     """Procedural colour of points ``p`` ``(N, 3)`` on box faces ``face`` ``(N,)``."""
     x, y, z = p.unbind(-1)
     # Floor (face 4): warm wooden tiles with a checker of two tones and dark grout.
@@ -118,7 +118,7 @@ def box_room(
     face_of_axis = torch.tensor([[1, 0], [3, 2], [4, 5]], device=d.device)
     face = face_of_axis[axis, positive.long()]
     p_world = p + torch.tensor([0.0, 0.0, half_extent[2]], dtype=d.dtype, device=d.device)
-    return _room_colour(p_world, face, half).reshape(*shape, 3)
+    return _room_colour(p_world, face).reshape(*shape, 3)
 
 
 def render_dualfisheye(

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from exdof.data.store import DatasetWriter
+from exdof.data.store import DatasetWriter, camera_meta
 from exdof.geometry import DualFisheye
 from exdof.provenance import provenance
 
@@ -23,10 +23,9 @@ def _meta(robot: str, size: int, command: str) -> dict:
     from exdof.sim.ur3e import T_FLANGE_CAMERA
     from exdof.sim.wheeled import default_T_c
 
-    cam = DualFisheye(size)
     return {
         "robot": robot,
-        "camera": {"size": size, "fov": cam.fov, "lens": cam.lens.name, "T_l": cam.T_l.tolist()},
+        "camera": camera_meta(DualFisheye(size)),
         "T_c": default_T_c().tolist() if robot == "wheeled" else None,
         "T_flange_camera": T_FLANGE_CAMERA.tolist() if robot == "arm" else None,
         "rate_hz": RATE_HZ,

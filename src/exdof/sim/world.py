@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from exdof.errors import ExdofError
-from exdof.geometry import DualFisheye
+from exdof.geometry import DualFisheye, planar_to_pose
 from exdof.sim import _gl
 from exdof.sim.camera import FACES, MARGIN, CubemapLookup
 from exdof.sim.objects import OBJECTS, PARK
@@ -250,8 +250,7 @@ class World:
         from exdof.sim.wheeled import default_T_c
 
         self._set_mocap(WHEELED_BODY, (x, y, 0.0), yaw)
-        c, s = np.cos(yaw), np.sin(yaw)
-        T_base = np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+        T_base = planar_to_pose(torch.tensor([x, y, yaw], dtype=torch.float64)).numpy()
         return T_base @ default_T_c()
 
     def place_object(self, name: str, x: float, y: float, yaw: float = 0.0, z: float | None = None) -> None:
