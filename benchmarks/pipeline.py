@@ -3,8 +3,8 @@ resident memory of the loader.
 
     python benchmarks/pipeline.py [--size 64] [--frames 5000] [--batch 64] [--workers 2] [--steps 30]
 
-A synthetic wheeled dataset (smooth textured frames, so that compression behaves like real
-images; poses from the explorer's kinematics) is written once to a temporary folder, then read
+A synthetic wheeled dataset (rendered room views, shifted and with pixel noise, so that
+compression behaves like simulator frames; unicycle poses) is written once to a temporary folder, then read
 through ``Windows`` + ``DataLoader`` (worker processes decoding zarr chunks) and augmented with
 ``augment`` (gs+: one random rotation per sample, VCR of all N + 1 images, DoF expansion). One
 sample is ``(I(0..8), a(1..8))``. Beside it, in the same run: the loader alone (decoding only)
@@ -52,9 +52,12 @@ def make_dataset(root: Path, size: int, frames: int, episode_len: int = 1000) ->
         om = torch.from_numpy(rng.uniform(-1, 1, n - 1))
         base = integrate_unicycle(v, om, 1 / 3.0).numpy()
         ep = w.episode(f"synthetic{e:07d}", ("images", "t", "camera_pose", "commands", "base_pose"))
+        noise = rng.integers(-6, 7, (64, *base_img.shape)).astype(np.int16)
         for k in tqdm(range(n), desc=f"writing episode {e // episode_len}", leave=False):
             shift = int(k % (2 * size))
-            img = np.roll(base_img, shift, axis=1)
+            # Shifted views plus sensor-like noise: frames that compress like rendered ones do
+            # (lz4 keeps 70-75% of the raw size), never as repeated copies would.
+            img = np.clip(np.roll(base_img, shift, axis=1) + noise[k % 64], 0, 255).astype(np.uint8)
             c, s = np.cos(base[k, 2]), np.sin(base[k, 2])
             C = np.array([[c, -s, 0, base[k, 0]], [s, c, 0, base[k, 1]], [0, 0, 1, 0], [0, 0, 0, 1.0]]) @ T_c
             ep.append(images=img, t=k / 3.0, camera_pose=C, commands=(0.3, om[min(k, n - 2)].item()), base_pose=base[k])

@@ -138,3 +138,45 @@ def test_broken_metadata_is_named(tmp_path):
     attrs.write_text(json.dumps(meta))
     problems, _ = check_dataset(tmp_path)
     assert problems and "ep0.zarr" in problems[0]
+
+
+@pytest.mark.parametrize("n", [61, 64])  # a partial and a full last chunk
+def test_chunk_reader_equals_zarr_slicing(tmp_path, n):
+    from exdof.data import ChunkReader
+
+    frames = _frames(n, seed=3)
+    _write(tmp_path, "ep0", frames)
+    ep = Dataset(tmp_path).episode(0)
+    reader = ChunkReader(ep, "images")
+    assert reader.fast
+    want = np.stack([f["images"] for f in frames])
+    rng = np.random.default_rng(0)
+    cases = [(0, n, 1), (n - 9, n, 1), (n - 1, n, 1), (5, 6, 1)]
+    draws = rng.integers([0, 0, 1], [30, 9, 4], (40, 3))
+    cases += [(int(a), int(a) + int(k) * int(st) + 1, int(st)) for a, k, st in draws]
+    for a, b, st in cases:
+        b = min(b, n)
+        np.testing.assert_array_equal(reader.read(a, b, st), want[a:b:st], err_msg=f"{a}:{b}:{st}")
+    with pytest.raises(DatasetError, match="outside"):
+        reader.read(0, n + 1)
+
+
+def test_chunk_reader_names_the_episode_and_chunk_of_bad_data(tmp_path):
+    from exdof.data import ChunkReader
+    from exdof.data.samples import Windows
+
+    _write(tmp_path, "ep0", _frames(40))
+    chunk = tmp_path / "episodes" / "ep0.zarr" / "images" / "c" / "2" / "0" / "0" / "0"
+    raw = bytearray(chunk.read_bytes())
+    raw[:16] = bytes(16)  # a broken blosc header
+    chunk.write_bytes(bytes(raw))
+    (tmp_path / "episodes" / "ep0.zarr" / "images" / "c" / "4" / "0" / "0" / "0").unlink()
+    reader = ChunkReader(Dataset(tmp_path).episode(0), "images")
+    with pytest.raises(DatasetError, match=r"episode ep0, images chunk 2 .*cannot be decoded"):
+        reader.read(16, 20)
+    with pytest.raises(DatasetError, match=r"episode ep0, images chunk 4 .*missing"):
+        reader.read(30, 34)
+    windows = Windows(tmp_path, horizon=8)
+    with pytest.raises(DatasetError, match="episode ep0"):
+        windows[12]  # frames 12..20 touch chunk 2 (frames 16..23)
+    assert windows[0]["images"].shape == (9, 8, 16, 3)  # chunks 0 and 1 are sound

@@ -373,3 +373,18 @@ def test_cuda_matches_cpu():
     img = _smooth_image(cam, 3).float()
     R = random_rotation(3, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(cam.rotate(img.cuda(), R.cuda()).cpu(), cam.rotate(img, R), atol=1e-4, rtol=0)
+
+
+def test_warp_frames_equals_warp_of_float_images():
+    cam = DualFisheye(16)
+    g = torch.Generator().manual_seed(0)
+    frames = torch.randint(0, 256, (3, 4, 16, 32, 2), dtype=torch.uint8, generator=g)  # channels last
+    R = random_rotation(3, generator=g)
+    w = cam.rotation_warp(R)
+    got, valid = cam.warp_frames(frames.permute(0, 1, 4, 2, 3), w, scale=1 / 255)
+    want, want_valid = cam.warp(frames.permute(0, 1, 4, 2, 3).reshape(3, 8, 16, 32).float() / 255, w, return_mask=True)
+    assert got.shape == (3, 4, 2, 16, 32) and got.dtype == torch.float32
+    torch.testing.assert_close(got.reshape(3, 8, 16, 32), want, rtol=0, atol=1e-6)
+    assert torch.equal(valid, want_valid)
+    with pytest.raises(ShapeError):
+        cam.warp_frames(frames, w)

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from exdof.data.store import Dataset, DatasetError
+from exdof.data.store import ChunkReader, Dataset, DatasetError
 from exdof.geometry import (
     DualFisheye,
     expand_action,
@@ -104,7 +104,7 @@ class Windows(torch.utils.data.Dataset):
             keys = ep.keys()
             H = ep["images"].shape[1]
             self._open[e] = {
-                "images": ep["images"],
+                "images": ChunkReader(ep, "images"),
                 "camera_pose": ep["camera_pose"][...],
                 "base_pose": ep["base_pose"][...] if "base_pose" in keys else None,
                 "mask": ep["mask"][...] if "mask" in keys else np.zeros((H, 2 * H), dtype=bool),
@@ -116,10 +116,7 @@ class Windows(torch.utils.data.Dataset):
         e, s = self.index[i]
         ep = self._episode(e)
         sl = slice(s, s + self.horizon * self.stride + 1, self.stride)
-        try:
-            images = ep["images"][sl]
-        except Exception as exc:  # an undecodable chunk
-            raise DatasetError(f"{self.root}: episode {ep['name']}, frames {sl.start}-{sl.stop}: {exc}") from exc
+        images = ep["images"].read(sl.start, sl.stop, sl.step)  # DatasetError names episode and chunk
         item = {"images": images, "camera_pose": ep["camera_pose"][sl], "mask": ep["mask"], "episode": e}
         if ep["base_pose"] is not None:
             item["base_pose"] = ep["base_pose"][sl]
@@ -158,10 +155,7 @@ def augment(
     images = torch.as_tensor(batch["images"], device=device)  # (B, N+1, H, 2H, 3) uint8
     B, S, H = images.shape[:3]
     cam = _camera(H)
-    # All N + 1 images of a sample as the channels of one image: one grid, one sampling pass.
-    x = torch.empty(B, S, 3, H, 2 * H, device=images.device)
-    x.copy_(images.permute(0, 1, 4, 2, 3)).div_(255.0)
-    x = x.view(B, S * 3, H, 2 * H)
+    frames = images.permute(0, 1, 4, 2, 3)  # (B, N+1, 3, H, 2H), a strided uint8 view
     body = torch.as_tensor(batch["mask"], device=device)  # (B, H, 2H)
     cam_pose = torch.as_tensor(batch["camera_pose"], dtype=torch.float64, device=device)
     if config.mode == "gs+":
@@ -183,13 +177,14 @@ def augment(
     inside = cam.circle_mask(device)
     if config.mode == "gs+":
         warp = cam.rotation_warp(T.float(), device=device)
-        x, valid = cam.warp(x, warp, return_mask=True)
+        x, valid = cam.warp_frames(frames, warp, scale=1 / 255)  # one sampling pass, all N + 1 images
         body_rot = cam.warp(body[:, None].float(), warp, mode="nearest")[:, 0] > 0.5
         keep = (valid & ~body_rot)[:, None].expand(B, S, H, 2 * H)
     else:
+        x = torch.empty(frames.shape, device=images.device).copy_(frames).div_(255.0)
         keep = (inside & ~body)[:, None].expand(B, S, H, 2 * H)
     out = {
-        "images": x.reshape(B, S, 3, H, 2 * H),
+        "images": x,
         "actions": actions,
         "mask": keep,
         "rotation": T.float(),

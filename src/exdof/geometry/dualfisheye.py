@@ -166,9 +166,12 @@ class DualFisheye:
         reusing them makes ``rotate`` about 2x faster. Only used when autograd is off.
         """
         store = self._scratch.__dict__
-        key = (name, dtype, str(torch.device(device) if device is not None else torch.device("cpu")))
+        dev = str(torch.device(device) if device is not None else torch.device("cpu"))
+        key = (name, dtype, dev, tuple(shape))  # by shape too: callers alternate image and mask warps
         t = store.get(key)
-        if t is None or tuple(t.shape) != tuple(shape) or t.is_inference() != torch.is_inference_mode_enabled():
+        if t is None or t.is_inference() != torch.is_inference_mode_enabled():
+            if len(store) > 32:  # many shapes seen: start again rather than grow
+                store.clear()
             t = store[key] = torch.empty(shape, dtype=dtype, device=device)
         return t
 
@@ -509,27 +512,32 @@ class DualFisheye:
 
         return self._cached(("band", device), make)  # type: ignore[return-value]
 
-    def _source_buffer(self, images: Tensor, reuse: bool = False) -> Tensor:
-        """``(B, C, H, 2H)`` -> the padded sampling buffer ``(B, C, H + 2p, 2 (H + 2p))``: each
+    def _source_buffer(self, images: Tensor, reuse: bool = False, dtype: torch.dtype | None = None) -> Tensor:
+        """``(B, *C, H, 2H)`` -> the padded sampling buffer ``(B, *C, H + 2p, 2 (H + 2p))``: each
         lens in its own square with a margin of p px, and the band just outside each circle
         holding the nearest in-circle pixel. Every bilinear tap of a source point inside a
         circle then reads that lens' own data, never the black outside it nor the other lens:
-        no seams (the same as weighting taps by the in-circle mask, without its cost)."""
-        B, C, H, _ = images.shape
+        no seams (the same as weighting taps by the in-circle mask, without its cost). The
+        buffer has ``dtype`` (default: the images'); the copy into it converts."""
+        H = images.shape[-2]
         p = _PAD
         side = H + 2 * p
-        shape = (B, C, side, 2 * side)
-        buf = self._workspace("buffer", shape, images.dtype, images.device) if reuse else images.new_empty(shape)
+        shape = (*images.shape[:-2], side, 2 * side)
+        dtype = dtype or images.dtype
+        if reuse:
+            buf = self._workspace("buffer", shape, dtype, images.device)
+        else:
+            buf = torch.empty(shape, dtype=dtype, device=images.device)
         for lens in (0, 1):
             x0 = lens * side
-            buf[:, :, p : p + H, x0 + p : x0 + p + H] = images[..., lens * H : (lens + 1) * H]
-            buf[:, :, :p, x0 : x0 + side] = 0.0
-            buf[:, :, p + H :, x0 : x0 + side] = 0.0
-            buf[:, :, p : p + H, x0 : x0 + p] = 0.0
-            buf[:, :, p : p + H, x0 + p + H : x0 + side] = 0.0
+            buf[..., p : p + H, x0 + p : x0 + p + H] = images[..., lens * H : (lens + 1) * H]
+            buf[..., :p, x0 : x0 + side] = 0.0
+            buf[..., p + H :, x0 : x0 + side] = 0.0
+            buf[..., p : p + H, x0 : x0 + p] = 0.0
+            buf[..., p : p + H, x0 + p + H : x0 + side] = 0.0
         dst, src = self._band(images.device)
-        flat = buf.view(B, C, -1)
-        flat[:, :, dst] = flat[:, :, src]
+        flat = buf.view(-1, side * 2 * side)
+        flat[:, dst] = flat[:, src]
         return buf
 
     def _check_images(self, images: Tensor) -> tuple[Tensor, torch.dtype, bool]:
@@ -607,6 +615,30 @@ class DualFisheye:
 
         out, valid = self._sample(images, warp, mode, reuse=True)
         return self._finish(out, valid, in_dtype, squeeze, return_mask)
+
+    def warp_frames(self, frames: Tensor, warp: Warp, *, scale: float = 1.0) -> tuple[Tensor, Tensor]:
+        """Bilinear warp of a stack of frames that share one warp per batch item, straight
+        from their stored dtype: ``frames`` ``(B, S, C, H, 2H)``, any real dtype and strides
+        (e.g. uint8 ``(B, S, H, 2H, C)`` permuted) -> float32 ``(B, S, C, H, 2H)`` times
+        ``scale``, and the ``(B, H, 2H)`` valid mask. The conversion happens in the one copy
+        into the sampling buffer, so a training pipeline never materialises float copies of
+        its uint8 frames. Same seam-free sampling as :meth:`warp`; not differentiable."""
+        if frames.dim() != 5 or tuple(frames.shape[-2:]) != (self.size, 2 * self.size):
+            want = f"(B, S, C, {self.size}, {2 * self.size})"
+            raise ShapeError(f"frames must have shape {want}, got {tuple(frames.shape)}")
+        if not isinstance(warp, Warp) or warp.size != self.size:
+            raise ShapeError("warp must be a Warp made for this camera")
+        B, S, C, H, W = frames.shape
+        if warp.grid.shape[0] not in (1, B):
+            raise ShapeError(f"warp batch {warp.grid.shape[0]} does not match frame batch {B}")
+        with torch.no_grad():
+            buf = self._source_buffer(frames, reuse=frames.device.type == "cpu", dtype=torch.float32)
+            grid = warp.grid.float().expand(B, *warp.grid.shape[1:])
+            g4 = grid if grid.dim() == 4 else grid.reshape(B, -1, 1, 2)
+            out = F.grid_sample(buf.view(B, S * C, *buf.shape[-2:]), g4, padding_mode="zeros", align_corners=False)
+            if scale != 1.0:
+                out.mul_(scale)
+        return out.view(B, S, C, H, W), warp.valid.expand(B, *warp.valid.shape[1:])
 
     def rotate(self, images: Tensor, R: Tensor, *, return_mask: bool = False) -> Tensor | tuple[Tensor, Tensor]:
         """Virtual camera rotation: the image the camera would have taken rotated by ``R``.
