@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from exdof.data.store import ChunkReader, Dataset, DatasetError
+from exdof.data.store import ChunkReader, Dataset, DatasetError, camera_from_meta
 from exdof.geometry import (
     DualFisheye,
     expand_action,
@@ -79,18 +79,32 @@ class Windows(torch.utils.data.Dataset):
     (the static robot-body mask; all False when the episode has none), ``episode`` (index).
     """
 
-    def __init__(self, root, horizon: int = 8, stride: int = 1) -> None:
+    def __init__(
+        self, root, horizon: int = 8, stride: int = 1, split: str | None = None, val_fraction: float = 0.1
+    ) -> None:
+        if split not in (None, "train", "val"):
+            raise ValueError(f"split must be None, 'train' or 'val', got {split!r}")
         self.root, self.horizon, self.stride = root, horizon, stride
         self.ds = Dataset(root)
+        self.camera = camera_from_meta(self.ds.meta["camera"])
+        T_c = self.ds.meta.get("T_c")
+        self.T_c = None if T_c is None else np.asarray(T_c, dtype=np.float64)
         span = horizon * stride
         self.index: list[tuple[int, int]] = []
         self.lengths = []
         for e in range(len(self.ds)):
             n = len(self.ds.episode(e))
             self.lengths.append(n)
-            self.index += [(e, s) for s in range(0, n - span)]
+            starts = range(0, n - span)
+            if split is not None:
+                # Held-out frames: windows starting in the last val_fraction of each episode are
+                # "val"; "train" windows end before that part begins (no frame in both).
+                cut = max(0, min(round(n * (1.0 - val_fraction)), n - span - 1))  # >= 1 val window
+                starts = range(cut, n - span) if split == "val" else range(0, max(0, cut - span))
+            self.index += [(e, s) for s in starts]
         if not self.index:
-            raise DatasetError(f"{root}: no episode is longer than {span} frames (horizon x stride)")
+            what = f" in the {split} split" if split else ""
+            raise DatasetError(f"{root}: no window of {span} frames (horizon x stride){what}")
         self._open: dict[int, object] = {}
 
     def __len__(self) -> int:
@@ -118,6 +132,8 @@ class Windows(torch.utils.data.Dataset):
         sl = slice(s, s + self.horizon * self.stride + 1, self.stride)
         images = ep["images"].read(sl.start, sl.stop, sl.step)  # DatasetError names episode and chunk
         item = {"images": images, "camera_pose": ep["camera_pose"][sl], "mask": ep["mask"], "episode": e}
+        if self.T_c is not None:
+            item["T_c"] = self.T_c
         if ep["base_pose"] is not None:
             item["base_pose"] = ep["base_pose"][sl]
         return item
@@ -143,9 +159,18 @@ def roi_mask(cam: DualFisheye, roi: tuple[float, float, float, float], device=No
 
 
 def augment(
-    batch: dict, config: SampleConfig, T_c: Tensor | np.ndarray | None, generator: torch.Generator, device=None
+    batch: dict,
+    config: SampleConfig,
+    T_c: Tensor | np.ndarray | None,
+    generator: torch.Generator,
+    device=None,
+    camera: DualFisheye | None = None,
 ) -> dict:
     """VCR, DoF expansion and masks for a collated batch of :class:`Windows` items.
+
+    ``T_c`` (the camera mount, ``T_base_from_camera``) is taken per sample from the batch's
+    ``T_c`` when the windows carry it (their dataset's ``T_c``), else from the argument;
+    ``camera`` is the datasets' camera model (default: equidistant 180 deg of the images' size).
 
     Returns ``images`` ``(B, N + 1, 3, H, 2H)`` float in [0, 1], ``actions`` ``(B, N, 6)``
     (x, y, z, roll, pitch, yaw of step i in step 0's camera frame), ``mask`` ``(B, N + 1, H, 2H)``
@@ -154,7 +179,9 @@ def augment(
     """
     images = torch.as_tensor(batch["images"], device=device)  # (B, N+1, H, 2H, 3) uint8
     B, S, H = images.shape[:3]
-    cam = _camera(H)
+    cam = camera if camera is not None else _camera(H)
+    if cam.size != H:
+        raise DatasetError(f"images of {H} px per lens, camera model of {cam.size} px")
     frames = images.permute(0, 1, 4, 2, 3)  # (B, N+1, 3, H, 2H), a strided uint8 view
     body = torch.as_tensor(batch["mask"], device=device)  # (B, H, 2H)
     cam_pose = torch.as_tensor(batch["camera_pose"], dtype=torch.float64, device=device)
@@ -166,11 +193,15 @@ def augment(
     if config.mode == "arm":
         rel = invert_pose(cam_pose[:, :1]) @ cam_pose[:, 1:]
     else:
+        if "T_c" in batch:
+            T_c = batch["T_c"]
         if "base_pose" not in batch or T_c is None:
             raise DatasetError("gs-/gs+ samples need wheeled data: base poses and the camera mount T_c")
         base = planar_to_pose(torch.as_tensor(batch["base_pose"], dtype=torch.float64, device=device))
         T_ad = invert_pose(base[:, :1]) @ base[:, 1:]  # T_base0_from_basei, (B, N, 4, 4)
         Tc = torch.as_tensor(np.asarray(T_c), dtype=torch.float64, device=device)
+        if Tc.dim() == 3:
+            Tc = Tc[:, None]  # per sample
         rel = expand_action(T_ad, T[:, None], Tc)
     actions = pose_to_action(rel).float()
     # One warp per sample, for all its images and its masks.

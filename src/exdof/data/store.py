@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 from dataclasses import dataclass
@@ -50,6 +51,7 @@ __all__ = [
     "FORMAT",
     "VERSION",
     "camera_meta",
+    "camera_from_meta",
     "ChunkReader",
     "DatasetError",
     "DatasetWriter",
@@ -77,7 +79,23 @@ IMAGE_CHUNK = 8
 
 def camera_meta(cam) -> dict[str, Any]:
     """The ``camera`` entry of ``dataset.json`` for a :class:`~exdof.geometry.DualFisheye`."""
-    return {"size": cam.size, "fov": cam.fov, "lens": cam.lens.name, "T_l": cam.T_l.tolist()}
+    out = {"size": cam.size, "fov": cam.fov, "lens": cam.lens.name, "T_l": cam.T_l.tolist()}
+    if cam.lens.name == "kannala_brandt":
+        out["lens_params"] = {k: getattr(cam.lens, k) for k in ("k1", "k2", "k3", "k4", "theta_limit")}
+    return out
+
+
+def camera_from_meta(meta: dict[str, Any]):
+    """The :class:`~exdof.geometry.DualFisheye` of a ``camera`` entry (inverse of :func:`camera_meta`)."""
+    from exdof.geometry import DualFisheye, KannalaBrandt
+
+    try:
+        lens = meta.get("lens", "equidistant")
+        if lens == "kannala_brandt":
+            lens = KannalaBrandt(**meta.get("lens_params", {}))
+        return DualFisheye(int(meta["size"]), fov=float(meta.get("fov", math.pi)), lens=lens, T_l=meta.get("T_l"))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DatasetError(f"camera entry {meta!r} is not a valid camera model ({exc})") from exc
 
 
 class DatasetError(ExdofError, ValueError):

@@ -1,0 +1,138 @@
+"""Training configurations and presets.
+
+``cpu``: 64 px per lens, reduced widths, batch 16: trainable on 2 CPU cores within an hour.
+``paper``: 128 px per lens, the predecessor's full widths (the eight-layer encoder), for GPUs.
+``tiny``: 16 px, a few channels: for tests and wiring checks only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from exdof.data.samples import MODES
+
+__all__ = ["MODELS", "PRESETS", "TrainConfig", "resolve"]
+
+MODELS = ("vunet", "envnet", "objnet", "il")
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "cpu": {
+        "size": 64,
+        "vunet_widths": (32, 64, 128, 128, 128, 128, 128),
+        "policy_widths": (32, 64, 128, 128, 128, 128),
+        "batch": 16,
+        "steps": 3000,
+        "checkpoint_every": 250,
+        "val_every": 250,
+        "workers": 2,
+    },
+    "paper": {
+        "size": 128,
+        "vunet_widths": (64, 128, 256, 512, 512, 512, 512, 512),
+        "policy_widths": (64, 128, 256, 512, 512, 512, 512),
+        "batch": 32,
+        "steps": 100_000,
+        "checkpoint_every": 1000,
+        "val_every": 1000,
+        "workers": 8,
+    },
+    "tiny": {
+        "size": 16,
+        "vunet_widths": (4, 8, 8, 8, 8),
+        "policy_widths": (4, 8, 8, 8),
+        "batch": 4,
+        "steps": 4,
+        "checkpoint_every": 2,
+        "val_every": 2,
+        "workers": 0,
+    },
+}
+
+#: The ObjNet RoI in the front lens (normalised lens coordinates u0, v0, u1, v1; x right, y
+#: down): a rectangle around the gripper's region below the lens centre.
+DEFAULT_ROI = (-0.45, -0.05, 0.45, 0.75)
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run needs; saved resolved as ``RUN/config.json``.
+
+    ``batch`` is the global batch (split over DDP ranks). ``steps`` is the total optimizer steps;
+    raising it and rerunning continues a finished run.
+    """
+
+    model: str
+    data: tuple[str, ...]
+    out: str
+    preset: str = "cpu"
+    val_data: tuple[str, ...] = ()
+    val_fraction: float = 0.1
+    arch: str = "depth"
+    mode: str = "gs+"
+    size: int = 64
+    horizon: int = 8
+    stride: int = 1
+    widths: tuple[int, ...] = ()
+    batch: int = 16
+    steps: int = 3000
+    lr: float = 1e-3
+    seed: int = 0
+    k_r: float = 0.1
+    pool_scales: tuple[int, ...] = (2, 4, 8)
+    max_angle: float | None = None
+    roi: tuple[float, float, float, float] | None = None
+    vunet: str | None = None
+    max_translation: float = 1.0
+    max_rotation: float = 1.0
+    checkpoint_every: int = 250
+    val_every: int = 250
+    val_batches: int = 8
+    log_every: int = 10
+    workers: int = 2
+    keep: int = 3
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def validate(self) -> None:
+        if self.model not in MODELS:
+            raise ValueError(f"model must be one of {MODELS}, got {self.model!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if not self.data:
+            raise ValueError("no training data: pass --data DIR [DIR ...]")
+        if self.model in ("envnet", "objnet") and not self.vunet:
+            raise ValueError(f"{self.model} trains through a frozen VUNet: pass --vunet RUN")
+        if self.steps < 1 or self.batch < 1:
+            raise ValueError("steps and batch must be >= 1")
+        if self.model == "objnet" and self.roi is None:
+            raise ValueError("objnet needs an RoI")
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+
+def resolve(model: str, preset: str = "cpu", **overrides: Any) -> TrainConfig:
+    """A :class:`TrainConfig` from a preset plus overrides (``None`` values are ignored)."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    p = PRESETS[preset]
+    base: dict[str, Any] = {
+        "size": p["size"],
+        "widths": p["vunet_widths"] if model == "vunet" else p["policy_widths"],
+        "batch": p["batch"],
+        "steps": p["steps"],
+        "checkpoint_every": p["checkpoint_every"],
+        "val_every": p["val_every"],
+        "workers": p["workers"],
+    }
+    if model == "objnet":
+        base["roi"] = DEFAULT_ROI
+    base.update({k: v for k, v in overrides.items() if v is not None})
+    for key in ("data", "val_data", "widths", "pool_scales", "roi"):
+        if base.get(key) is not None:
+            base[key] = tuple(base[key])
+    cfg = TrainConfig(model=model, preset=preset, **base)
+    cfg.validate()
+    return cfg

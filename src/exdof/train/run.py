@@ -1,0 +1,516 @@
+"""The training loop for VUNet-6DoF, EnvNet, ObjNet and the IL policy.
+
+``train(config)`` runs (or resumes) one run into ``config.out``::
+
+    RUN/
+      config.json        the resolved TrainConfig, world size, provenance (git revision, versions)
+      latest.json        {"checkpoint": "checkpoints/step_0001000", "step": 1000}
+      checkpoints/step_*/ weights, optimizer and RNG state (exdof.models.io)
+      metrics.csv        step, split, metric, value (train every log_every steps, val at val_every)
+      metrics.json       the last validation metrics (and the baselines, for a VUNet)
+      val/step_*.png     validation figures: predictions against truth, or actions against truth
+      tb/                TensorBoard event files
+
+Reproducible and resumable: the model is initialised from the seed, the windows of step s are a
+deterministic function of (seed, s) and so is every random draw of the augmentation (rotations,
+goal indices). A killed run resumed from its last checkpoint therefore continues exactly as if
+it had not stopped. Multi-GPU / multi-node: launched by ``torchrun``, each rank takes its slice of
+every global batch, gradients are averaged by DDP (``nccl`` on CUDA, ``gloo`` on CPU), and rank 0
+writes everything.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from tqdm import tqdm
+
+from exdof.data.samples import SampleConfig, Windows, augment, goal_pairs
+from exdof.errors import ExdofError
+from exdof.models import Policy, PolicyConfig, VUNetConfig, make_vunet
+from exdof.models.io import checkpoint_dir, load, load_optimizer, load_weights, save_checkpoint
+from exdof.models.losses import action_regulariser, image_loss
+from exdof.train.configs import TrainConfig
+
+__all__ = ["TrainError", "train", "StepBatches", "evaluate_vunet", "vunet_baselines", "policy_correlations"]
+
+DOF = ("x", "y", "z", "roll", "pitch", "yaw")
+
+
+class TrainError(ExdofError, RuntimeError):
+    """A run cannot start or resume (wrong data, a run made with another config, ...)."""
+
+
+# ----------------------------------------------------------------------------- data
+class StepBatches(torch.utils.data.Sampler):
+    """Indices of the global batches of steps ``start, start + 1, ...`` (this rank's slice).
+
+    Epoch ``e`` is a permutation drawn from ``seed + e``; step ``s`` takes the next ``batch``
+    indices (wrapping into the next epoch), so the samples of any step depend only on
+    ``(seed, s)``: the basis of exact resumption.
+    """
+
+    def __init__(self, n: int, batch: int, seed: int, start: int, stop: int, rank: int = 0, world: int = 1) -> None:
+        if batch % world:
+            raise TrainError(f"the global batch {batch} does not split over {world} ranks")
+        self.n, self.batch, self.seed, self.start, self.stop = n, batch, seed, start, stop
+        self.rank, self.world = rank, world
+
+    def _perm(self, epoch: int) -> np.ndarray:
+        return np.random.default_rng([self.seed, epoch]).permutation(self.n)
+
+    def indices(self, step: int) -> list[int]:
+        first = step * self.batch
+        out: list[int] = []
+        while len(out) < self.batch:
+            epoch, off = divmod(first + len(out), self.n)
+            perm = self._perm(epoch)
+            out.extend(perm[off : off + self.batch - len(out)].tolist())
+        per = self.batch // self.world
+        return out[self.rank * per : (self.rank + 1) * per]
+
+    def __iter__(self):
+        for s in range(self.start, self.stop):
+            yield self.indices(s)
+
+    def __len__(self) -> int:
+        return max(0, self.stop - self.start)
+
+
+def _generator(seed: int, step: int, rank: int = 0, salt: int = 0) -> torch.Generator:
+    return torch.Generator().manual_seed(int(np.random.default_rng([seed, step, rank, salt]).integers(2**62)))
+
+
+def _windows(dirs: tuple[str, ...], config: TrainConfig, split: str | None) -> torch.utils.data.Dataset:
+    parts = []
+    for d in dirs:
+        try:
+            w = Windows(d, horizon=config.horizon, stride=config.stride, split=split, val_fraction=config.val_fraction)
+        except ExdofError as exc:
+            raise TrainError(str(exc)) from exc
+        if w.camera.size != config.size:
+            raise TrainError(
+                f"{d} has {w.camera.size} px per lens, this run expects {config.size} "
+                f"(collect or import at {config.size} px, or pass --size {w.camera.size})"
+            )
+        if parts and (w.camera.fov != parts[0].camera.fov or w.camera.lens != parts[0].camera.lens):
+            raise TrainError(f"{d} has another camera model than {dirs[0]}: train on one camera model per run")
+        if config.mode in ("gs-", "gs+") and w.T_c is None:
+            raise TrainError(f"{d} has no camera mount T_c (not wheeled data): use --mode arm")
+        parts.append(w)
+    return parts[0] if len(parts) == 1 else torch.utils.data.ConcatDataset(parts)
+
+
+def _camera_of(ds) -> Any:
+    return (ds.datasets[0] if isinstance(ds, torch.utils.data.ConcatDataset) else ds).camera
+
+
+def _sample_config(config: TrainConfig) -> SampleConfig:
+    return SampleConfig(
+        horizon=config.horizon, stride=config.stride, mode=config.mode, max_angle=config.max_angle, roi=config.roi
+    )
+
+
+# ----------------------------------------------------------------------------- models
+def _camera_entry(camera) -> dict:
+    from exdof.data.store import camera_meta
+
+    return camera_meta(camera)
+
+
+def build_model(config: TrainConfig, camera) -> nn.Module:
+    """The untrained model of ``config`` (seeded by the caller)."""
+    cam = _camera_entry(camera)
+    if config.model == "vunet":
+        return make_vunet(
+            VUNetConfig(arch=config.arch, size=config.size, horizon=config.horizon, widths=config.widths, camera=cam)
+        )
+    return Policy(
+        PolicyConfig(
+            kind=config.model,
+            size=config.size,
+            horizon=config.horizon,
+            widths=config.widths,
+            max_translation=config.max_translation,
+            max_rotation=config.max_rotation,
+            camera=cam,
+        )
+    )
+
+
+def _frozen_vunet(config: TrainConfig, device) -> nn.Module | None:
+    if config.model not in ("envnet", "objnet"):
+        return None
+    vunet = load(config.vunet, expect="vunet", device=device)
+    if vunet.image_size != config.size:
+        raise TrainError(f"the VUNet {config.vunet} works at {vunet.image_size} px, this run at {config.size}")
+    if vunet.config.arch == "flow" and vunet.config.horizon != config.horizon:
+        raise TrainError(f"the flow VUNet {config.vunet} predicts {vunet.config.horizon} steps, not {config.horizon}")
+    for p in vunet.parameters():
+        p.requires_grad_(False)
+    return vunet
+
+
+# ----------------------------------------------------------------------------- losses
+def step_loss(
+    config: TrainConfig, model: nn.Module, vunet: nn.Module | None, sample: dict, gen: torch.Generator
+) -> tuple[Tensor, dict[str, float]]:
+    """The loss of one augmented batch and its logged terms."""
+    scales = tuple(config.pool_scales)
+    if config.model == "vunet":
+        images = sample["images"]
+        pred = model(images[:, 0], sample["actions"])
+        loss, per_step = image_loss(pred, images[:, 1:], sample["mask"][:, 1:], scales)
+        return loss, {"loss": loss.item(), "J_v": float(per_step.mean())}
+    I0, IG, i, mask = goal_pairs(sample, gen)
+    ar = torch.arange(I0.shape[0], device=I0.device)
+    actions = model(I0, IG)
+    if config.model == "il":
+        j = torch.arange(1, config.horizon + 1, device=I0.device)
+        target = sample["actions"][ar[:, None], torch.minimum(j[None], i[:, None]) - 1]  # a(min(j, i))
+        loss = (actions - target).pow(2).mean()
+        return loss, {"loss": loss.item(), "mse": loss.item()}
+    if config.model == "objnet":
+        mask = sample["roi"][ar, i]
+    pred = vunet(I0, actions)
+    J_i, _ = image_loss(pred, IG[:, None], mask[:, None], scales)
+    J_r = action_regulariser(actions)
+    loss = J_i + config.k_r * J_r
+    return loss, {"loss": loss.item(), "J_i": J_i.item(), "J_r": J_r.item()}
+
+
+# ----------------------------------------------------------------------------- validation
+def _val_batches(ds, config: TrainConfig, camera, device, n_batches: int):
+    """Fixed validation batches (the same windows and draws at every evaluation)."""
+    n = len(ds)
+    rng = np.random.default_rng([config.seed, 99])
+    idx = rng.choice(n, size=min(n, n_batches * config.batch), replace=False)
+    scfg = _sample_config(config)
+    for b in range(0, len(idx), config.batch):
+        items = [ds[int(k)] for k in idx[b : b + config.batch]]
+        batch = torch.utils.data.default_collate(items)
+        gen = _generator(config.seed, b, salt=7)
+        yield augment(batch, scfg, None, gen, device=device, camera=camera), gen
+
+
+@torch.no_grad()
+def evaluate_vunet(model: nn.Module, batches) -> np.ndarray:
+    """Mean J_v per step ``(N,)`` of ``model`` over augmented batches."""
+    total, count = None, 0
+    for sample, _ in batches:
+        images = sample["images"]
+        pred = model(images[:, 0], sample["actions"])
+        _, per_step = image_loss(pred, images[:, 1:], sample["mask"][:, 1:])
+        total = per_step if total is None else total + per_step
+        count += 1
+    return (total / max(count, 1)).cpu().numpy()
+
+
+@torch.no_grad()
+def vunet_baselines(camera, batches) -> dict[str, np.ndarray]:
+    """J_v per step of copying I(0) and of the exact rotation-only VCR of I(0) by each step's
+    rotation (geometry without depth)."""
+    from exdof.geometry import action_to_pose
+
+    copy, rot, count = None, None, 0
+    for sample, _ in batches:
+        images, actions, mask = sample["images"], sample["actions"], sample["mask"][:, 1:]
+        B, N = actions.shape[:2]
+        I0 = images[:, 0]
+        _, c = image_loss(I0[:, None].expand(B, N, *I0.shape[1:]), images[:, 1:], mask)
+        R = action_to_pose(actions.double())[..., :3, :3].float().reshape(B * N, 3, 3)
+        r_img = camera.rotate(I0.repeat_interleave(N, 0), R).view(B, N, *I0.shape[1:])
+        _, r = image_loss(r_img, images[:, 1:], mask)
+        copy = c if copy is None else copy + c
+        rot = r if rot is None else rot + r
+        count += 1
+    return {"copy": (copy / count).cpu().numpy(), "rotation_only": (rot / count).cpu().numpy()}
+
+
+@torch.no_grad()
+def policy_correlations(model: nn.Module, batches) -> dict[str, Any]:
+    """Per-DoF Pearson correlation of the first action with the true relative pose of the goal
+    (a(i) of the goal I(i)), and the first actions and truths themselves."""
+    preds, truths = [], []
+    for sample, gen in batches:
+        I0, IG, i, _ = goal_pairs(sample, gen)
+        ar = torch.arange(I0.shape[0])
+        preds.append(model(I0, IG)[:, 0].cpu())
+        truths.append(sample["actions"][ar, i - 1].cpu())
+    p, t = torch.cat(preds).numpy(), torch.cat(truths).numpy()
+    corr = {}
+    for k, name in enumerate(DOF):
+        sp, st = p[:, k].std(), t[:, k].std()
+        corr[name] = float(np.corrcoef(p[:, k], t[:, k])[0, 1]) if sp > 1e-9 and st > 1e-9 else 0.0
+    return {"corr": corr, "pred": p, "truth": t}
+
+
+def _vunet_figure(model, sample, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from exdof.viz import save_figure
+
+    with torch.no_grad():
+        images = sample["images"][:2]
+        pred = model(images[:, 0], sample["actions"][:2])
+    N = pred.shape[1]
+    steps = sorted({1, (N + 1) // 2, N})
+    fig, axes = plt.subplots(
+        2 * images.shape[0], len(steps) + 1, figsize=(3.2 * (len(steps) + 1), 3.4 * images.shape[0])
+    )
+    for b in range(images.shape[0]):
+        axes[2 * b, 0].imshow(images[b, 0].permute(1, 2, 0).clamp(0, 1).cpu().numpy())
+        axes[2 * b, 0].set_title("I(0)")
+        axes[2 * b + 1, 0].axis("off")
+        for c, i in enumerate(steps, start=1):
+            axes[2 * b, c].imshow(images[b, i].permute(1, 2, 0).clamp(0, 1).cpu().numpy())
+            axes[2 * b, c].set_title(f"truth I({i})")
+            axes[2 * b + 1, c].imshow(pred[b, i - 1].permute(1, 2, 0).clamp(0, 1).cpu().numpy())
+            axes[2 * b + 1, c].set_title(f"predicted I({i})")
+    for ax in axes.flat:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    save_figure(fig, path)
+    plt.close(fig)
+
+
+def _policy_figure(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from exdof.viz import save_figure
+
+    fig, axes = plt.subplots(1, 6, figsize=(18, 3.2))
+    for k, name in enumerate(DOF):
+        ax = axes[k]
+        ax.scatter(result["truth"][:, k], result["pred"][:, k], s=4, alpha=0.5)
+        ax.set_title(f"{name}: r = {result['corr'][name]:.2f}")
+        ax.set_xlabel("true relative pose of the goal")
+        if k == 0:
+            ax.set_ylabel("first action")
+    save_figure(fig, path)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------- the run
+def _dist() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    return rank, world
+
+
+class _Metrics:
+    """``metrics.csv`` (long format) and TensorBoard, written by rank 0 only."""
+
+    def __init__(self, run: Path, resume_step: int, enabled: bool) -> None:
+        self.enabled = enabled
+        self.path = run / "metrics.csv"
+        self.tb = None
+        if not enabled:
+            return
+        rows = []
+        if self.path.exists():  # keep what the resumed checkpoint had seen
+            with self.path.open() as f:
+                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= resume_step]
+        with self.path.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=["step", "split", "metric", "value"])
+            w.writeheader()
+            w.writerows(rows)
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(run / "tb"), purge_step=resume_step + 1)
+        except ImportError:  # tensorboard is a dependency; tolerate a trimmed install
+            self.tb = None
+
+    def log(self, step: int, split: str, values: dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        with self.path.open("a", newline="") as f:
+            w = csv.writer(f)
+            for k, v in values.items():
+                w.writerow([step, split, k, f"{v:.6g}"])
+        if self.tb is not None:
+            for k, v in values.items():
+                self.tb.add_scalar(f"{split}/{k}", v, step)
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _check_resumable(run: Path, config: TrainConfig) -> None:
+    """A run folder may only be resumed with the same config (except ``steps`` and logging)."""
+    path = run / "config.json"
+    if not path.exists():
+        return
+    old = json.loads(path.read_text())["config"]
+    new = config.to_dict()
+    free = {"steps", "out", "workers", "val_every", "log_every", "keep", "checkpoint_every", "val_batches"}
+    diff = sorted(k for k in new if k not in free and old.get(k) != new.get(k))
+    if diff:
+        changes = ", ".join(f"{k}: {old.get(k)!r} -> {new[k]!r}" for k in diff)
+        raise TrainError(f"{run} holds a run with another configuration ({changes}); use a new --out folder")
+
+
+def train(config: TrainConfig, device: str | torch.device | None = None, progress: bool = True) -> Path:
+    """Train (or resume) the run ``config.out``; returns the run folder. See the module docstring."""
+    from exdof.provenance import provenance
+
+    config.validate()
+    rank, world = _dist()
+    distributed = world > 1
+    if device is None:
+        device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
+    device = torch.device(device)
+    if distributed and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    run = Path(config.out)
+    lead = rank == 0
+    if lead:
+        run.mkdir(parents=True, exist_ok=True)
+        _check_resumable(run, config)
+    train_ds = _windows(tuple(config.data), config, None if config.val_data else "train")
+    val_ds = (
+        _windows(tuple(config.val_data), config, None)
+        if config.val_data
+        else _windows(tuple(config.data), config, "val")
+    )
+    camera = _camera_of(train_ds)
+
+    torch.manual_seed(config.seed)
+    model = build_model(config, camera).to(device)
+    vunet = _frozen_vunet(config, device)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    start = 0
+    if (run / "latest.json").exists():
+        ckpt = checkpoint_dir(run)
+        load_weights(model, ckpt / "model.safetensors")
+        start = int(load_optimizer(ckpt, opt)["step"])
+    if lead:
+        (run / "config.json").write_text(
+            json.dumps({"config": config.to_dict(), "world_size": world, "provenance": provenance()}, indent=2)
+        )
+    net = model
+    if distributed:
+        net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+
+    metrics = _Metrics(run, start, lead)
+    scfg = _sample_config(config)
+    sampler = StepBatches(len(train_ds), config.batch, config.seed, start, config.steps, rank, world)
+    loader = torch.utils.data.DataLoader(
+        train_ds,
+        batch_sampler=sampler,
+        num_workers=config.workers,
+        persistent_workers=False,
+        prefetch_factor=4 if config.workers else None,
+    )
+    bar = tqdm(total=config.steps, initial=start, desc=f"train {config.model}", disable=not (lead and progress))
+    step = start
+    t_last, n_last = time.perf_counter(), 0
+    last_val: dict[str, Any] = {}
+    model.train()
+    for batch in loader:
+        gen = _generator(config.seed, step, rank)
+        sample = augment(batch, scfg, None, gen, device=device, camera=camera)
+        loss, logged = step_loss(config, net, vunet, sample, gen)
+        if not math.isfinite(logged["loss"]):
+            raise TrainError(f"the loss became {logged['loss']} at step {step}; lower --lr or check the data")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        n_last += config.batch
+        bar.update(1)
+        if step % config.log_every == 0 or step == config.steps:
+            now = time.perf_counter()
+            logged["samples_per_s"] = n_last / max(now - t_last, 1e-9)
+            t_last, n_last = now, 0
+            metrics.log(step, "train", logged)
+            bar.set_postfix({k: f"{v:.4f}" for k, v in logged.items() if k != "samples_per_s"})
+        if lead and (step % config.val_every == 0 or step == config.steps):
+            last_val = validate(config, model, vunet, val_ds, camera, device, run, step)
+            metrics.log(step, "val", {k: v for k, v in last_val.items() if isinstance(v, float)})
+            model.train()
+        if lead and (step % config.checkpoint_every == 0 or step == config.steps):
+            _checkpoint(run, model, opt, step, config.keep, last_val)
+    bar.close()
+    if distributed:
+        _check_in_sync(model, run if lead else None)
+        torch.distributed.barrier()
+    metrics.close()
+    return run
+
+
+def validate(config, model, vunet, val_ds, camera, device, run: Path, step: int) -> dict[str, Any]:
+    """Validation metrics at ``step`` (and a figure under ``RUN/val``)."""
+    model.eval()
+    batches = list(_val_batches(val_ds, config, camera, device, config.val_batches))
+    out: dict[str, Any] = {"step": step}
+    if config.model == "vunet":
+        per_step = evaluate_vunet(model, batches)
+        out["J_v"] = float(per_step.mean())
+        for i, v in enumerate(per_step, start=1):
+            out[f"J_v_{i}"] = float(v)
+        base_path = run / "baselines.json"
+        if not base_path.exists():
+            base = vunet_baselines(camera, batches)
+            base_path.write_text(json.dumps({k: v.tolist() for k, v in base.items()}, indent=2))
+        _vunet_figure(model, batches[0][0], run / "val" / f"step_{step:07d}.png")
+    else:
+        res = policy_correlations(model, batches)
+        for k, v in res["corr"].items():
+            out[f"corr_{k}"] = v
+        if vunet is not None:
+            tot = 0.0
+            with torch.no_grad():
+                for sample, gen in batches:
+                    I0, IG, i, mask = goal_pairs(sample, gen)
+                    if config.model == "objnet":
+                        mask = sample["roi"][torch.arange(I0.shape[0]), i]
+                    tot += float(image_loss(vunet(I0, model(I0, IG)), IG[:, None], mask[:, None])[0])
+            out["J_i"] = tot / len(batches)
+        _policy_figure(res, run / "val" / f"step_{step:07d}.png")
+    (run / "metrics.json").write_text(json.dumps(out, indent=2))
+    return out
+
+
+def _checkpoint(run: Path, model, opt, step: int, keep: int, metrics: dict) -> None:
+    name = f"checkpoints/step_{step:07d}"
+    save_checkpoint(run / name, model, opt, {"step": step, "metrics": metrics})
+    tmp = run / "latest.json.partial"
+    tmp.write_text(json.dumps({"checkpoint": name, "step": step}))
+    os.replace(tmp, run / "latest.json")
+    done = sorted(p for p in (run / "checkpoints").glob("step_*") if not p.name.endswith(".partial"))
+    for old in done[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _check_in_sync(model: nn.Module, run: Path | None) -> None:
+    """After DDP training every rank must hold the same weights: gather a checksum per rank."""
+    with torch.no_grad():
+        s = torch.stack([p.double().sum() for p in model.parameters()]).sum().reshape(1)
+    gathered = [torch.zeros_like(s) for _ in range(torch.distributed.get_world_size())]
+    torch.distributed.all_gather(gathered, s)
+    same = all(float(g) == float(gathered[0]) for g in gathered)
+    if run is not None:
+        (run / "ddp.json").write_text(
+            json.dumps({"world_size": len(gathered), "in_sync": same, "checksums": [float(g) for g in gathered]})
+        )
+    if not same:
+        raise TrainError(f"DDP ranks diverged: parameter checksums {[float(g) for g in gathered]}")
