@@ -1,0 +1,142 @@
+"""``exdof train`` (VUNet-6DoF, EnvNet, ObjNet, IL) and ``exdof predict``."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from exdof.errors import ExdofError
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from exdof.train.configs import MODELS, PRESETS
+
+    p = sub.add_parser(
+        "train",
+        help="train VUNet-6DoF, EnvNet, ObjNet or the IL policy (resumes a stopped run in --out)",
+        description=(
+            "Train a model into RUN. Rerunning the same command resumes from the last checkpoint; "
+            "a larger --steps continues a finished run. Under torchrun the run is data-parallel (DDP)."
+        ),
+    )
+    p.add_argument("model", choices=MODELS)
+    p.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="sizes and widths (default cpu)")
+    p.add_argument("--data", type=Path, nargs="+", required=True, help="dataset folders")
+    p.add_argument("--val-data", type=Path, nargs="+", default=None, help="held-out dataset folders for validation")
+    p.add_argument("--out", type=Path, required=True, help="run folder")
+    p.add_argument("--vunet", type=Path, default=None, help="envnet/objnet: the frozen VUNet run")
+    p.add_argument("--arch", choices=("flow", "depth"), default=None, help="vunet architecture (default depth)")
+    p.add_argument("--mode", choices=("gs-", "gs+", "arm"), default=None, help="data mode (default gs+)")
+    p.add_argument("--steps", type=int, default=None, help="total optimizer steps")
+    p.add_argument("--batch", type=int, default=None, help="global batch")
+    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--size", type=int, default=None, help="pixels per lens (the data's)")
+    p.add_argument("--workers", type=int, default=None, help="data-loader processes")
+    p.add_argument("--checkpoint-every", type=int, default=None)
+    p.add_argument("--val-every", type=int, default=None)
+    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda when present)")
+    p.set_defaults(func=run_train)
+
+    q = sub.add_parser("predict", help="VUNet-6DoF: the images a trained run predicts for given actions")
+    q.add_argument("run", type=Path, help="a VUNet run (or checkpoint) folder")
+    q.add_argument("image", type=Path, help="a dual-fisheye image (any size: resized to the model's)")
+    q.add_argument(
+        "--actions",
+        required=True,
+        help="';'-separated 6-DoF actions 'x,y,z,roll,pitch,yaw' (metres, radians), e.g. '0.1,0,0,0,0,0;0,0,0,0,0,0.3'",
+    )
+    q.add_argument("-o", "--out", type=Path, required=True, help="figure: the image and each predicted step")
+    q.set_defaults(func=run_predict)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from exdof.train import resolve, train
+
+    try:
+        config = resolve(
+            args.model,
+            args.preset,
+            data=tuple(str(d) for d in args.data),
+            val_data=tuple(str(d) for d in args.val_data) if args.val_data else None,
+            out=str(args.out),
+            vunet=str(args.vunet) if args.vunet else None,
+            arch=args.arch,
+            mode=args.mode,
+            steps=args.steps,
+            batch=args.batch,
+            lr=args.lr,
+            seed=args.seed,
+            size=args.size,
+            workers=args.workers,
+            checkpoint_every=args.checkpoint_every,
+            val_every=args.val_every,
+        )
+    except ValueError as exc:
+        raise ExdofError(str(exc)) from exc
+    run = train(config, device=args.device)
+    if int(os.environ.get("RANK", "0")) == 0:
+            print(f"{run}: trained to step {config.steps} (metrics.csv, metrics.json, val/, checkpoints/)")
+    return 0
+
+
+def parse_actions(text: str):
+    """``'x,y,z,r,p,y;...'`` -> ``(N, 6)`` float tensor; :class:`ExdofError` on malformed input."""
+    import torch
+
+    rows = []
+    for k, part in enumerate(t for t in text.split(";") if t.strip()):
+        try:
+            vals = [float(v) for v in part.split(",")]
+        except ValueError:
+            raise ExdofError(f"action {k + 1} ({part!r}) is not six comma-separated numbers") from None
+        if len(vals) != 6:
+            raise ExdofError(f"action {k + 1} has {len(vals)} values, expected 6 (x, y, z, roll, pitch, yaw)")
+        rows.append(vals)
+    if not rows:
+        raise ExdofError("no actions given")
+    out = torch.tensor(rows, dtype=torch.float32)
+    if not torch.isfinite(out).all():
+        raise ExdofError("actions must be finite")
+    return out
+
+
+def run_predict(args: argparse.Namespace) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+    import torch.nn.functional as F
+
+    from exdof.images import check_dual_fisheye_shape, read_image
+    from exdof.models.io import load
+    from exdof.viz import save_figure
+
+    model = load(args.run, expect="vunet")
+    actions = parse_actions(args.actions)
+    N = model.config.horizon
+    if model.config.arch == "flow" and actions.shape[0] != N:
+        raise ExdofError(f"this flow VUNet predicts exactly {N} steps; give {N} actions")
+
+    img = read_image(args.image)  # (3, H, W) uint8
+    check_dual_fisheye_shape(img, str(args.image))
+    x = img[None].float() / 255.0
+    H = model.image_size
+    if x.shape[-2] != H:
+        x = F.interpolate(x, size=(H, 2 * H), mode="area")
+    with torch.no_grad():
+        pred = model.predict(x, actions[None])[0]
+    cols = 1 + pred.shape[0]
+    fig, axes = plt.subplots(1, cols, figsize=(3.6 * cols, 2.2), squeeze=False)
+    axes[0, 0].imshow(x[0].permute(1, 2, 0).numpy())
+    axes[0, 0].set_title("input")
+    for i in range(pred.shape[0]):
+        a = actions[i].tolist()
+        axes[0, i + 1].imshow(pred[i].permute(1, 2, 0).clamp(0, 1).numpy())
+        axes[0, i + 1].set_title(f"a({i + 1}) = [{', '.join(f'{v:.2f}' for v in a)}]", fontsize=7)
+    for ax in axes.flat:
+        ax.axis("off")
+    print(save_figure(fig, args.out))
+    return 0

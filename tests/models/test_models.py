@@ -1,0 +1,154 @@
+"""VUNet-6DoF (both architectures), the policy network, losses and checkpoints."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from exdof import DualFisheye, rpy_to_matrix
+from exdof.errors import ShapeError
+from exdof.geometry.analytic import box_room, render_dualfisheye
+from exdof.models import CheckpointError, Policy, PolicyConfig, VUNetConfig, load, make_vunet
+from exdof.models.io import save_checkpoint
+from exdof.models.losses import action_regulariser, image_loss, masked_l1, pooled_l1
+
+SMALL = (4, 8, 8, 8, 8)  # 16 px
+
+
+def _room_distance(d: torch.Tensor, position, half=(3.0, 2.5, 1.4)) -> torch.Tensor:
+    """Distance (m) along unit world rays ``d`` from ``position`` to the box room's walls (the
+    same room as :func:`box_room`), computed here independently."""
+    o = torch.tensor(position, dtype=d.dtype) - torch.tensor([0.0, 0.0, half[2]], dtype=d.dtype)
+    h = torch.tensor(half, dtype=d.dtype)
+    safe = torch.where(d.abs() < 1e-12, torch.full_like(d, 1e-12), d)
+    return ((torch.sign(safe) * h - o) / safe).min(-1).values
+
+
+def test_depth_render_with_the_true_depth_reproduces_a_translated_view():
+    """With the exact inverse depth of I(0), ``render`` must give the image the camera takes
+    after a 6-DoF motion far better than rotation-only geometry (rho = 0)."""
+    torch.manual_seed(0)
+    cam = DualFisheye(64)
+    p0 = (0.3, -0.2, 1.2)
+    t = torch.tensor([0.35, -0.2, 0.1], dtype=torch.float64)
+    R = rpy_to_matrix(torch.tensor([0.1, -0.15, 0.4], dtype=torch.float64))
+    I0 = render_dualfisheye(cam, torch.eye(3, dtype=torch.float64), lambda d: box_room(d, position=p0), supersample=2)
+    p1 = tuple((torch.tensor(p0, dtype=torch.float64) + t).tolist())
+    I1 = render_dualfisheye(cam, R, lambda d: box_room(d, position=p1), supersample=2)
+    rays, inside = cam.pixel_rays(torch.float64)
+    rho = (1.0 / _room_distance(rays, p0))[None, None] * inside
+    model = make_vunet(VUNetConfig(arch="depth", size=64, widths=(2, 2, 2, 2, 2, 2, 2), horizon=1)).double()
+    action = torch.cat([t, torch.tensor([0.1, -0.15, 0.4], dtype=torch.float64)])[None, None]
+    mask = inside[None, None]
+    err = {}
+    for name, r in (("true depth", rho), ("rotation only", torch.zeros_like(rho))):
+        pred = model.render(I0, r, action)
+        err[name] = float(masked_l1(pred, I1[:, None], mask))
+    model3 = make_vunet(VUNetConfig(arch="depth", size=64, widths=(2,) * 7, horizon=1, refine=3)).double()
+    err["refined"] = float(masked_l1(model3.render(I0, rho, action), I1[:, None], mask))
+    copy = float(masked_l1(I0[:, None], I1[:, None], mask))
+    assert err["rotation only"] < copy
+    assert err["true depth"] < 0.5 * err["rotation only"], err
+    assert err["refined"] <= err["true depth"] * 1.02, err
+
+
+@pytest.mark.parametrize("arch", ["depth", "flow"])
+def test_shapes_range_zero_action_and_finite_gradients(arch):
+    torch.manual_seed(0)
+    model = make_vunet(VUNetConfig(arch=arch, size=16, widths=SMALL, horizon=3))
+    img = torch.rand(2, 3, 16, 32) * model.circle
+    a = torch.zeros(2, 3, 6, requires_grad=True)  # zero actions: rays on the lens axis included
+    pred = model.predict(img, a)
+    assert pred.shape == (2, 3, 3, 16, 32)
+    assert float(pred.detach().min()) >= 0.0 and float(pred.detach().max()) <= 1.0 + 1e-6
+    # At initialisation and zero action both architectures return I(0) (flow: up to the 0.25%
+    # that the initial visibility logits, softmax(6, 0), take from the other lens).
+    atol = 1e-4 if arch == "depth" else 3e-3
+    torch.testing.assert_close(pred.detach(), img[:, None].expand_as(pred), atol=atol, rtol=0)
+    pred.sum().backward()
+    assert torch.isfinite(a.grad).all()
+    with pytest.raises(ShapeError, match=r"\(B, 3, 16, 32\)"):
+        model.predict(torch.rand(2, 3, 16, 16), a)
+    with pytest.raises(ShapeError, match="actions"):
+        model.predict(img, torch.zeros(2, 3, 5))
+
+
+def test_depth_action_gradient_matches_finite_differences():
+    torch.manual_seed(1)
+    cam = DualFisheye(16)
+    img = render_dualfisheye(cam, torch.eye(3, dtype=torch.float64))  # smooth field
+    model = make_vunet(VUNetConfig(arch="depth", size=16, widths=SMALL, horizon=2)).double().eval()
+    rho = torch.rand(1, 1, 16, 32, dtype=torch.float64) * 0.5 + 0.2
+    a = torch.tensor([[[0.1, -0.05, 0.08, 0.1, -0.2, 0.15], [0.2, 0.1, -0.1, -0.1, 0.1, 0.3]]], dtype=torch.float64)
+    w = torch.rand(1, 2, 3, 16, 32, dtype=torch.float64)
+
+    def f(x):
+        return (model.render(img, rho, x) * w).sum()
+
+    x = a.clone().requires_grad_()
+    f(x).backward()
+    v = torch.randn_like(a)
+    h = 1e-5
+    fd = (f(a + h * v) - f(a - h * v)) / (2 * h)
+    assert float((x.grad * v).sum()) == pytest.approx(float(fd), rel=0.02)
+
+
+def test_policy_bounds_and_shapes():
+    cfg = PolicyConfig(size=16, widths=(4, 8, 8, 8), horizon=4, max_translation=0.3, max_rotation=0.7)
+    p = Policy(cfg)
+    with torch.no_grad():
+        for m in p.modules():
+            if isinstance(m, torch.nn.Conv2d):
+                m.weight.mul_(50.0)  # saturate the tanh
+        a = p.act(torch.rand(3, 3, 16, 32), torch.rand(3, 3, 16, 32))
+    assert a.shape == (3, 4, 6)
+    assert float(a[..., :3].abs().max()) <= 0.3 + 1e-6 and float(a[..., 3:].abs().max()) <= 0.7 + 1e-6
+    assert float(a[..., 3:].abs().max()) > 0.3  # rotations use their own, larger scale
+    with pytest.raises(ShapeError, match="goal"):
+        p.act(torch.rand(3, 3, 16, 32), torch.rand(2, 3, 16, 16))
+
+
+def test_losses_against_direct_computation():
+    g = torch.Generator().manual_seed(0)
+    pred, target = torch.rand(2, 3, 3, 8, 16, generator=g), torch.rand(2, 3, 3, 8, 16, generator=g)
+    mask = torch.rand(2, 3, 8, 16, generator=g) > 0.4
+    got = masked_l1(pred, target, mask)
+    for b in range(2):
+        for n in range(3):
+            m = mask[b, n]
+            want = (pred[b, n][:, m] - target[b, n][:, m]).abs().mean()
+            assert float(got[b, n]) == pytest.approx(float(want), rel=1e-5)
+    loss, per_step = image_loss(pred, target, mask, scales=(2, 4))
+    assert per_step.shape == (3,) and float(loss) > float(per_step.mean())
+    assert float(pooled_l1(target, target, mask, (2, 4)).abs().max()) == 0.0
+    a = torch.randn(4, 8, 6)
+    assert float(action_regulariser(a)) == pytest.approx(float((a**2).sum() / (4 * 6 * 8)), rel=1e-6)
+
+
+def test_checkpoint_round_trip_and_clear_errors(tmp_path):
+    torch.manual_seed(0)
+    model = make_vunet(VUNetConfig(arch="depth", size=16, widths=SMALL, horizon=2))
+    with torch.no_grad():
+        for prm in model.parameters():
+            prm.add_(torch.randn_like(prm) * 0.01)
+    save_checkpoint(tmp_path / "v", model, state={"step": 3})
+    loaded = load(tmp_path / "v")
+    assert not loaded.training and loaded.image_size == 16
+    img, a = torch.rand(2, 3, 16, 32), torch.randn(2, 2, 6) * 0.1
+    model.eval()
+    torch.testing.assert_close(loaded.predict(img, a), model.predict(img, a), rtol=0, atol=0)
+    with pytest.raises(CheckpointError, match="vunet run, expected a policy"):
+        load(tmp_path / "v", expect="policy")
+    # The weights of another width under this description: a clear error, not a shape traceback.
+    other = make_vunet(VUNetConfig(arch="depth", size=16, widths=(4, 8, 8, 8, 16), horizon=2))
+    save_checkpoint(tmp_path / "w", other)
+    (tmp_path / "v" / "model.safetensors").write_bytes((tmp_path / "w" / "model.safetensors").read_bytes())
+    with pytest.raises(CheckpointError, match="another width or size"):
+        load(tmp_path / "v")
+    pol = Policy(PolicyConfig(size=16, widths=(4, 8, 8, 8), horizon=2))
+    save_checkpoint(tmp_path / "p", pol)
+    (tmp_path / "v" / "model.safetensors").write_bytes((tmp_path / "p" / "model.safetensors").read_bytes())
+    with pytest.raises(CheckpointError, match="another model"):
+        load(tmp_path / "v")
+    with pytest.raises(CheckpointError, match="neither a run"):
+        load(tmp_path)

@@ -1,0 +1,134 @@
+"""Training runs end to end at the ``tiny`` preset: every model, exact resumption after a real
+kill, DDP with two gloo processes, and clear errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from exdof.cli.main import main
+from exdof.models import load
+from exdof.sim.collect import collect
+from exdof.train import TrainError, resolve, train
+
+
+@pytest.fixture(scope="module")
+def gs(tmp_path_factory):
+    out = tmp_path_factory.mktemp("gs") / "ds"
+    collect("wheeled", ["wheeled/0"], 70, out, size=16)
+    return out
+
+
+@pytest.fixture(scope="module")
+def vunet_run(gs, tmp_path_factory):
+    run = tmp_path_factory.mktemp("runs") / "vunet"
+    train(resolve("vunet", "tiny", data=(str(gs),), out=str(run), steps=4), progress=False)
+    return run
+
+
+def _weights(run: Path) -> dict[str, torch.Tensor]:
+    latest = json.loads((run / "latest.json").read_text())
+    return load_file(str(run / latest["checkpoint"] / "model.safetensors"))
+
+
+def test_vunet_run_writes_everything_and_loads(vunet_run):
+    run = vunet_run
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["config"]["model"] == "vunet" and cfg["config"]["seed"] == 0 and cfg["provenance"]["git"]
+    assert json.loads((run / "latest.json").read_text())["step"] == 4
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["step_0000002", "step_0000004"]
+    rows = (run / "metrics.csv").read_text().splitlines()
+    assert rows[0] == "step,split,metric,value" and any(",train,J_v," in r for r in rows)
+    assert (run / "val" / "step_0000004.png").stat().st_size > 1000
+    assert list((run / "tb").glob("events.out.tfevents*"))
+    base = json.loads((run / "baselines.json").read_text())
+    assert len(base["copy"]) == 8 and len(base["rotation_only"]) == 8
+    model = load(run)
+    pred = model.predict(torch.rand(1, 3, 16, 32), torch.zeros(1, 8, 6))
+    assert pred.shape == (1, 8, 3, 16, 32)
+
+
+@pytest.mark.parametrize("kind", ["envnet", "objnet", "il"])
+def test_policies_train_through_the_frozen_vunet(gs, vunet_run, tmp_path, kind):
+    before = _weights(vunet_run)
+    run = tmp_path / kind
+    vunet = None if kind == "il" else str(vunet_run)
+    train(resolve(kind, "tiny", data=(str(gs),), out=str(run), steps=2, vunet=vunet), progress=False)
+    policy = load(run, expect="policy")
+    a = policy.act(torch.rand(2, 3, 16, 32), torch.rand(2, 3, 16, 32))
+    assert a.shape == (2, 8, 6)
+    m = json.loads((run / "metrics.json").read_text())
+    assert {f"corr_{d}" for d in ("x", "y", "z", "roll", "pitch", "yaw")} <= set(m)
+    after = _weights(vunet_run)
+    assert all(torch.equal(before[k], after[k]) for k in before)  # the VUNet stayed frozen
+
+
+def _cli_train(gs: Path, out: Path, steps: int) -> list[str]:
+    return [
+        sys.executable, "-m", "exdof.cli.main", "train", "vunet", "--preset", "tiny", "--data", str(gs),
+        "--out", str(out), "--steps", str(steps), "--checkpoint-every", "3", "--val-every", "100", "--workers", "1",
+    ]  # fmt: skip
+
+
+def test_a_killed_run_resumes_to_identical_weights(gs, tmp_path):
+    steps = 30
+    straight = tmp_path / "straight"
+    subprocess.run(_cli_train(gs, straight, steps), check=True, capture_output=True, timeout=600)
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(_cli_train(gs, killed, steps), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while not (killed / "latest.json").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    at_kill = json.loads((killed / "latest.json").read_text())["step"]
+    assert 3 <= at_kill < steps, "the run was not killed part-way: the test proves nothing"
+    assert main(_cli_train(gs, killed, steps)[3:]) == 0  # resume in-process from the last checkpoint
+    a, b = _weights(straight), _weights(killed)
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_ddp_with_two_gloo_processes(gs, tmp_path):
+    run = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
+    cmd += _cli_train(gs, run, 4)[1:]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    ddp = json.loads((run / "ddp.json").read_text())
+    assert ddp == {**ddp, "world_size": 2, "in_sync": True}
+    assert json.loads((run / "config.json").read_text())["world_size"] == 2
+    assert load(run).image_size == 16
+
+
+def test_clear_errors(gs, vunet_run, tmp_path, capsys):
+    with pytest.raises(TrainError, match="another configuration"):
+        train(resolve("vunet", "tiny", data=(str(gs),), out=str(vunet_run), steps=4, lr=0.5), progress=False)
+    with pytest.raises(TrainError, match="16 px per lens, this run expects 64"):
+        train(resolve("vunet", "cpu", data=(str(gs),), out=str(tmp_path / "x"), steps=1), progress=False)
+    assert main(["train", "envnet", "--preset", "tiny", "--data", str(gs), "--out", str(tmp_path / "e")]) == 2
+    assert "--vunet" in capsys.readouterr().err
+    assert main(["train", "envnet", "--preset", "tiny", "--data", str(gs), "--out", str(tmp_path / "e"),
+                 "--vunet", str(tmp_path / "nothing")]) == 2  # fmt: skip
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_predict_cli(vunet_run, tmp_path, capsys):
+    from exdof.images import write_image
+
+    img = tmp_path / "in.png"
+    write_image(img, torch.rand(3, 32, 64))  # another size: resized to the model's
+    out = tmp_path / "pred.png"
+    assert main(["predict", str(vunet_run), str(img), "--actions", "0.1,0,0,0,0,0;0,0,0,0,0,0.5", "-o", str(out)]) == 0
+    assert out.stat().st_size > 1000
+    assert main(["predict", str(vunet_run), str(img), "--actions", "0.1,0,0", "-o", str(out)]) == 2
+    assert "expected 6" in capsys.readouterr().err
