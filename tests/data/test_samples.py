@@ -93,3 +93,16 @@ def test_goal_pairs_and_workers(wheeled):
     assert torch.equal(IG, s["images"][torch.arange(8), i]) and mG.shape == (8, 16, 32)
     with pytest.raises(ValueError, match="mode"):
         SampleConfig(mode="gs")
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_augment_on_cuda_equals_cpu(wheeled):
+    windows = Windows(wheeled, horizon=8)
+    batch = _batch(windows, 8)
+    cfg = SampleConfig(mode="gs+")
+    T_c = Dataset(wheeled).meta["T_c"]
+    cpu = augment(batch, cfg, T_c, torch.Generator().manual_seed(3))
+    gpu = augment(batch, cfg, T_c, torch.Generator().manual_seed(3), device="cuda")
+    torch.testing.assert_close(gpu["images"].cpu(), cpu["images"], atol=1e-4, rtol=0)
+    torch.testing.assert_close(gpu["actions"].cpu(), cpu["actions"], atol=1e-5, rtol=0)

@@ -120,6 +120,9 @@ def test_clear_errors(gs, vunet_run, tmp_path, capsys):
     assert main(["train", "envnet", "--preset", "tiny", "--data", str(gs), "--out", str(tmp_path / "e"),
                  "--vunet", str(tmp_path / "nothing")]) == 2  # fmt: skip
     assert "does not exist" in capsys.readouterr().err
+    assert main(["train", "vunet", "--preset", "tiny", "--data", str(gs), "--out", str(tmp_path / "w"),
+                 "--widths", "4", "4"]) == 2  # fmt: skip
+    assert "widths must have 5 entries for 16 px" in capsys.readouterr().err
 
 
 def test_predict_cli(vunet_run, tmp_path, capsys):

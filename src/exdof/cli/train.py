@@ -33,6 +33,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--size", type=int, default=None, help="pixels per lens (the data's)")
+    p.add_argument("--widths", type=int, nargs="+", default=None, help="network widths (first conv, then each block)")
+    p.add_argument("--pool-scales", type=int, nargs="*", default=None, help="pooled L1 terms of the image losses")
     p.add_argument("--workers", type=int, default=None, help="data-loader processes")
     p.add_argument("--checkpoint-every", type=int, default=None)
     p.add_argument("--val-every", type=int, default=None)
@@ -70,6 +72,8 @@ def run_train(args: argparse.Namespace) -> int:
             seed=args.seed,
             size=args.size,
             workers=args.workers,
+            widths=tuple(args.widths) if args.widths else None,
+            pool_scales=tuple(args.pool_scales) if args.pool_scales is not None else None,
             checkpoint_every=args.checkpoint_every,
             val_every=args.val_every,
         )
@@ -77,7 +81,7 @@ def run_train(args: argparse.Namespace) -> int:
         raise ExdofError(str(exc)) from exc
     run = train(config, device=args.device)
     if int(os.environ.get("RANK", "0")) == 0:
-            print(f"{run}: trained to step {config.steps} (metrics.csv, metrics.json, val/, checkpoints/)")
+        print(f"{run}: trained to step {config.steps} (metrics.csv, metrics.json, val/, checkpoints/)")
     return 0
 
 

@@ -108,6 +108,12 @@ class TrainConfig:
             raise ValueError("steps and batch must be >= 1")
         if self.model == "objnet" and self.roi is None:
             raise ValueError("objnet needs an RoI")
+        from exdof.models.nets import check_widths
+
+        check_widths(self.size, tuple(self.widths), extra=0 if self.model == "vunet" else -1)
+        for k in self.pool_scales:
+            if k < 2 or self.size % k:
+                raise ValueError(f"pool scale {k} must be >= 2 and divide the lens size {self.size}")
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -130,6 +136,9 @@ def resolve(model: str, preset: str = "cpu", **overrides: Any) -> TrainConfig:
     if model == "objnet":
         base["roi"] = DEFAULT_ROI
     base.update({k: v for k, v in overrides.items() if v is not None})
+    if model in ("envnet", "objnet") and overrides.get("pool_scales") is None:
+        # Coarser image terms for policies: their gradients reach farther (REFERENCE.md, sec. 6).
+        base["pool_scales"] = tuple(k for k in (2, 4, 8, 16, 32) if k <= base["size"] // 2)
     for key in ("data", "val_data", "widths", "pool_scales", "roi"):
         if base.get(key) is not None:
             base[key] = tuple(base[key])
