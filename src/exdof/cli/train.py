@@ -28,6 +28,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--vunet", type=Path, default=None, help="envnet/objnet: the frozen VUNet run")
     p.add_argument("--arch", choices=("flow", "depth"), default=None, help="vunet architecture (default depth)")
     p.add_argument("--mode", choices=("gs-", "gs+", "arm"), default=None, help="data mode (default gs+)")
+    p.add_argument("--max-angle", type=float, default=None, help="bound on the VCR angle, rad (default: uniform SO(3))")
+    p.add_argument("--goal-curriculum", type=int, default=None, help="policies: steps over which goals grow to N")
     p.add_argument("--steps", type=int, default=None, help="total optimizer steps")
     p.add_argument("--batch", type=int, default=None, help="global batch")
     p.add_argument("--lr", type=float, default=None)
@@ -66,6 +68,8 @@ def run_train(args: argparse.Namespace) -> int:
             vunet=str(args.vunet) if args.vunet else None,
             arch=args.arch,
             mode=args.mode,
+            max_angle=args.max_angle,
+            goal_curriculum=args.goal_curriculum,
             steps=args.steps,
             batch=args.batch,
             lr=args.lr,

@@ -225,11 +225,15 @@ def augment(
     return out
 
 
-def goal_pairs(sample: dict, generator: torch.Generator) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def goal_pairs(
+    sample: dict, generator: torch.Generator, max_index: int | None = None
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Policy-training pairs from augmented samples: ``(I(0), I_G = I(i))`` with i uniform in
-    1..N per sample; returns ``I0`` ``(B, 3, H, 2H)``, ``IG``, ``i`` ``(B,)`` and the masks of I_G."""
+    1..N per sample (1..``max_index`` if given: near goals first in a curriculum); returns
+    ``I0`` ``(B, 3, H, 2H)``, ``IG``, ``i`` ``(B,)`` and the masks of I_G."""
     images = sample["images"]
     B, S = images.shape[:2]
-    i = torch.randint(1, S, (B,), generator=generator).to(images.device)
+    top = S if max_index is None else max(2, min(S, max_index + 1))
+    i = torch.randint(1, top, (B,), generator=generator).to(images.device)
     ar = torch.arange(B, device=images.device)
     return images[:, 0], images[ar, i], i, sample["mask"][ar, i]

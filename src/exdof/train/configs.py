@@ -61,7 +61,9 @@ class TrainConfig:
     """Everything a training run needs; saved resolved as ``RUN/config.json``.
 
     ``batch`` is the global batch (split over DDP ranks). ``steps`` is the total optimizer steps;
-    raising it and rerunning continues a finished run.
+    raising it and rerunning continues a finished run. ``goal_curriculum`` (policies): over that
+    many first steps the farthest goal index grows from 1 to N (0: off). ``max_angle`` bounds
+    the VCR rotation (radians; ``None``: uniform on SO(3)).
     """
 
     model: str
@@ -85,6 +87,7 @@ class TrainConfig:
     max_angle: float | None = None
     roi: tuple[float, float, float, float] | None = None
     vunet: str | None = None
+    goal_curriculum: int = 0
     max_translation: float = 1.0
     max_rotation: float = 1.0
     checkpoint_every: int = 250

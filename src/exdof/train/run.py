@@ -162,8 +162,20 @@ def _frozen_vunet(config: TrainConfig, device) -> nn.Module | None:
 
 
 # ----------------------------------------------------------------------------- losses
+def goal_limit(config: TrainConfig, step: int | None) -> int | None:
+    """The farthest goal index at ``step`` under the curriculum (``None``: all of 1..N)."""
+    if step is None or config.goal_curriculum <= 0 or step >= config.goal_curriculum:
+        return None
+    return 1 + (config.horizon - 1) * step // config.goal_curriculum
+
+
 def step_loss(
-    config: TrainConfig, model: nn.Module, vunet: nn.Module | None, sample: dict, gen: torch.Generator
+    config: TrainConfig,
+    model: nn.Module,
+    vunet: nn.Module | None,
+    sample: dict,
+    gen: torch.Generator,
+    step: int | None = None,
 ) -> tuple[Tensor, dict[str, float]]:
     """The loss of one augmented batch and its logged terms."""
     scales = tuple(config.pool_scales)
@@ -172,7 +184,7 @@ def step_loss(
         pred = model(images[:, 0], sample["actions"])
         loss, per_step = image_loss(pred, images[:, 1:], sample["mask"][:, 1:], scales)
         return loss, {"loss": loss.item(), "J_v": float(per_step.mean())}
-    I0, IG, i, mask = goal_pairs(sample, gen)
+    I0, IG, i, mask = goal_pairs(sample, gen, goal_limit(config, step))
     ar = torch.arange(I0.shape[0], device=I0.device)
     actions = model(I0, IG)
     if config.model == "il":
@@ -428,7 +440,7 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
     for batch in loader:
         gen = _generator(config.seed, step, rank)
         sample = augment(batch, scfg, None, gen, device=device, camera=camera)
-        loss, logged = step_loss(config, net, vunet, sample, gen)
+        loss, logged = step_loss(config, net, vunet, sample, gen, step)
         if not math.isfinite(logged["loss"]):
             raise TrainError(f"the loss became {logged['loss']} at step {step}; lower --lr or check the data")
         opt.zero_grad(set_to_none=True)
