@@ -27,7 +27,7 @@ from exdof.models import load
 from exdof.train.run import DOF, _generator, evaluate_vunet, policy_correlations, vunet_baselines
 
 
-def batches(val: list[str], samples: int, batch: int, seed: int = 0, horizon: int = 8):
+def batches(val: list[str], samples: int, batch: int, seed: int = 0, horizon: int = 8, max_angle: float | None = None):
     ds = torch.utils.data.ConcatDataset([Windows(v, horizon=horizon) for v in val])
     cam = Windows(val[0], horizon=horizon).camera
     rng = np.random.default_rng([seed, 12345])
@@ -37,7 +37,7 @@ def batches(val: list[str], samples: int, batch: int, seed: int = 0, horizon: in
         items = [ds[int(k)] for k in idx[b : b + batch]]
         gen = _generator(seed, b, salt=3)
         batch_ = torch.utils.data.default_collate(items)
-        out.append((augment(batch_, SampleConfig(mode="gs+"), None, gen, camera=cam), gen))
+        out.append((augment(batch_, SampleConfig(mode="gs+", max_angle=max_angle), None, gen, camera=cam), gen))
     return out, cam
 
 
@@ -58,9 +58,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--figures", type=Path, default=Path("docs/figures"))
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--max-angle", type=float, default=None, help="bound on the VCR angle of the windows (rad)")
     args = ap.parse_args(argv)
-    torch.set_num_threads(2)
-    data, cam = batches(args.val, args.samples, args.batch)
+    torch.set_num_threads(args.threads)
+    data, cam = batches(args.val, args.samples, args.batch, max_angle=args.max_angle)
     result: dict = {"samples": sum(s["images"].shape[0] for s, _ in data), "val": args.val}
     if args.vunet:
         base = vunet_baselines(cam, data)
@@ -84,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
         result["vunet"] = {k: v.tolist() for k, v in rows.items()}
         _vunet_figure(models, cam, data[0][0], args.figures / "vunet_predictions.png")
     if args.policy:
-        print(f"\nFirst-action correlation with the true relative pose of the goal ({result['samples']} gs+ pairs)\n")
+        bound = "uniform SO(3)" if args.max_angle is None else f"VCR angle <= {args.max_angle} rad"
+        print(f"\nFirst-action correlation with the true relative pose ({result['samples']} gs+ pairs, {bound})\n")
         print("| policy | " + " | ".join(DOF) + " |")
         print("|---|" + "---|" * 6)
         res = {}
@@ -93,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
             res[label] = r
             print(f"| {label} | " + " | ".join(f"{r['corr'][d]:.2f}" for d in DOF) + " |")
         result["policy"] = {k: v["corr"] for k, v in res.items()}
-        _policy_figure(res, args.figures / "policy_correlations.png")
+        _policy_figure(res, args.figures / f"policy_correlations{'' if args.max_angle is None else '_bounded'}.png")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
     return 0

@@ -295,6 +295,7 @@ def _vunet_figure(model, sample, path: Path) -> None:
     for ax in axes.flat:
         ax.set_xticks([])
         ax.set_yticks([])
+    fig.tight_layout()
     save_figure(fig, path)
     plt.close(fig)
 
@@ -315,6 +316,7 @@ def _policy_figure(result: dict, path: Path) -> None:
         ax.set_xlabel("true relative pose of the goal")
         if k == 0:
             ax.set_ylabel("first action")
+    fig.tight_layout()
     save_figure(fig, path)
     plt.close(fig)
 
