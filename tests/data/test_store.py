@@ -180,3 +180,21 @@ def test_chunk_reader_names_the_episode_and_chunk_of_bad_data(tmp_path):
     with pytest.raises(DatasetError, match="episode ep0"):
         windows[12]  # frames 12..20 touch chunk 2 (frames 16..23)
     assert windows[0]["images"].shape == (9, 8, 16, 3)  # chunks 0 and 1 are sound
+
+
+def test_all_black_chunks_are_written_and_windows_pickle(tmp_path):
+    """A chunk of all-zero frames still gets a file (ChunkReader treats a missing one as damage),
+    and Windows survives pickling (DataLoader workers started by 'spawn')."""
+    import pickle
+
+    from exdof.data import ChunkReader
+    from exdof.data.samples import Windows
+
+    frames = _frames(24)
+    for f in frames[8:16]:
+        f["images"] = np.zeros_like(f["images"])
+    _write(tmp_path, "ep0", frames)
+    reader = ChunkReader(Dataset(tmp_path).episode(0), "images")
+    np.testing.assert_array_equal(reader.read(6, 18), np.stack([f["images"] for f in frames[6:18]]))
+    windows = pickle.loads(pickle.dumps(Windows(tmp_path, horizon=8)))
+    assert windows[3]["images"].shape == (9, 8, 16, 3)

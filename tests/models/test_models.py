@@ -49,7 +49,7 @@ def test_depth_render_with_the_true_depth_reproduces_a_translated_view():
     copy = float(masked_l1(I0[:, None], I1[:, None], mask))
     assert err["rotation only"] < copy
     assert err["true depth"] < 0.5 * err["rotation only"], err
-    assert err["refined"] <= err["true depth"] * 1.02, err
+    assert err["refined"] < 0.93 * err["true depth"], err  # the exact fixed point, not only R d + rho t
 
 
 @pytest.mark.parametrize("arch", ["depth", "flow"])

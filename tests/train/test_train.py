@@ -135,3 +135,13 @@ def test_predict_cli(vunet_run, tmp_path, capsys):
     assert out.stat().st_size > 1000
     assert main(["predict", str(vunet_run), str(img), "--actions", "0.1,0,0", "-o", str(out)]) == 2
     assert "expected 6" in capsys.readouterr().err
+
+
+def test_a_resumed_policy_run_keeps_its_vunet_checkpoint(gs, tmp_path):
+    v, e = tmp_path / "v", tmp_path / "e"
+    train(resolve("vunet", "tiny", data=(str(gs),), out=str(v), steps=2), progress=False)
+    train(resolve("envnet", "tiny", data=(str(gs),), out=str(e), steps=2, vunet=str(v)), progress=False)
+    train(resolve("vunet", "tiny", data=(str(gs),), out=str(v), steps=4), progress=False)  # the VUNet goes on
+    train(resolve("envnet", "tiny", data=(str(gs),), out=str(e), steps=4, vunet=str(v)), progress=False)
+    pinned = json.loads((e / "config.json").read_text())["vunet_checkpoint"]
+    assert pinned.endswith("step_0000002")

@@ -136,7 +136,14 @@ class _EpisodeWriter:
                 codec = BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle", typesize=1)
             else:
                 codec = BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
-            self.arrays[a] = self.group.create_array(a, shape=(0, *s), chunks=chunks, dtype=dtype, compressors=codec)
+            self.arrays[a] = self.group.create_array(
+                a,
+                shape=(0, *s),
+                chunks=chunks,
+                dtype=dtype,
+                compressors=codec,
+                config={"write_empty_chunks": True},  # every chunk has a file: a missing one is damage
+            )
             self.hashes[a] = hashlib.sha256()
         self.frames = 0
         self._buffers: dict[str, list[np.ndarray]] = {a: [] for a in arrays}

@@ -131,6 +131,17 @@ class DualFisheye:
         self._cache: dict[tuple, tuple[Tensor, ...]] = {}
         self._scratch = threading.local()
 
+    def __getstate__(self) -> dict:
+        # Caches and per-thread scratch are rebuilt where the camera lands (a DataLoader worker
+        # started by "spawn", a deep copy of a model): threading.local cannot be pickled.
+        state = dict(self.__dict__)
+        state["_cache"], state["_scratch"] = {}, None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._scratch = threading.local()
+
     @staticmethod
     def _parse_T_l(T_l) -> Tensor:
         if T_l is None:  # Rz(pi), exactly

@@ -15,7 +15,8 @@ the current image I(0) only, and each step's image follows from exact geometry: 
 ``d`` (body frame of the camera at step i) sees the point whose direction in step 0's body
 frame is ``R_i d + rho(R_i d) t_i`` (``R_i``, ``t_i``: the rotation and translation of action
 a(i), the pose of camera i in camera 0), looked up in I(0) through the lens model. ``refine``
-> 1 re-evaluates ``rho`` at the source direction (fixed-point iterations of the same equation).
+> 1 adds exact fixed-point iterations: the scale of ``t_i`` becomes ``1 / lam`` with ``lam`` the
+distance along ``d`` at which the point lies ``1 / rho(u)`` from camera 0 along its direction u.
 Because ``rho`` depends on I(0) only, a controller computes it once per control step and each
 candidate action costs only geometry and one sampling (:meth:`DepthVUNet.render`).
 
@@ -59,7 +60,7 @@ class VUNetConfig:
             flow network (depth uses them exactly).
         depth_downsample: the inverse-depth map's resolution is ``H / depth_downsample``.
         max_inverse_depth: the largest inverse depth, 1/m (the nearest surface, 0.1 m).
-        refine: fixed-point iterations of the depth lookup (1: the formula as written).
+        refine: iterations of the depth lookup (1: the formula as written; more: exact fixed point).
     """
 
     arch: str = "depth"
@@ -85,6 +86,8 @@ class VUNetConfig:
             raise ValueError(f"depth_downsample must be a power of two dividing the size, got {d}")
         if self.refine < 1:
             raise ValueError(f"refine must be >= 1, got {self.refine}")
+        if not self.max_inverse_depth > 0.5:
+            raise ValueError(f"max_inverse_depth must be > 0.5 /m, got {self.max_inverse_depth}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -236,10 +239,18 @@ class DepthVUNet(VUNet):
         Rd = torch.einsum("bnij,hwj->bnhwi", R, rays).reshape(B * N, H, 2 * H, 3)
         tt = t.reshape(B * N, 1, 1, 3)
         rho_n = rho.expand(B, 1, H, 2 * H).repeat_interleave(N, 0) if rho.shape[0] == 1 else rho.repeat_interleave(N, 0)
-        src = Rd
-        for _ in range(self.config.refine):
-            rho_src = cam.warp(rho_n, cam.lookup(src))  # rho at the current source direction
-            src = Rd + rho_src.permute(0, 2, 3, 1) * tt
+        # Iteration 1 is the formula as written: the inverse depth of I(0) at R_i d scales t_i.
+        rho_src = cam.warp(rho_n, cam.lookup(Rd)).permute(0, 2, 3, 1)
+        src = Rd + rho_src * tt
+        for _ in range(self.config.refine - 1):
+            # Exact refinement: the point P = lam R_i d + t_i must lie at distance 1 / rho0(u)
+            # from camera 0 along its own direction u, so lam solves |lam R_i d + t_i| = 1 / rho0(u):
+            # lam = -(R_i d . t) + sqrt((R_i d . t)^2 - |t|^2 + rho0(u)^-2); src = R_i d + t / lam.
+            rho_u = cam.warp(rho_n, cam.lookup(src)).permute(0, 2, 3, 1).clamp_min(1e-3)
+            dt = (Rd * tt).sum(-1, keepdim=True)
+            disc = (dt * dt - (tt * tt).sum(-1, keepdim=True) + rho_u.pow(-2)).clamp_min(1e-8)
+            lam = (disc.sqrt() - dt).clamp_min(1e-2)
+            src = Rd + tt / lam
         img = image.expand(B, *image.shape[1:]) if image.shape[0] == 1 else image
         img = img.repeat_interleave(N, 0)
         pred = cam.warp(img, cam.lookup(src))

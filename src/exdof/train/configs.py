@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -109,6 +110,15 @@ class TrainConfig:
             raise ValueError(f"{self.model} trains through a frozen VUNet: pass --vunet RUN")
         if self.steps < 1 or self.batch < 1:
             raise ValueError("steps and batch must be >= 1")
+        for name in ("checkpoint_every", "val_every", "log_every", "val_batches", "keep", "horizon", "stride"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.workers < 0 or self.seed < 0 or self.goal_curriculum < 0:
+            raise ValueError("workers, seed and goal_curriculum must be >= 0")
+        if not self.lr > 0 or self.k_r < 0:
+            raise ValueError(f"lr must be > 0 and k_r >= 0, got {self.lr}, {self.k_r}")
+        if self.max_angle is not None and not 0 < self.max_angle <= math.pi:
+            raise ValueError(f"max_angle must be in (0, pi] radians, got {self.max_angle}")
         if self.model == "objnet" and self.roi is None:
             raise ValueError("objnet needs an RoI")
         from exdof.models.nets import check_widths

@@ -103,7 +103,7 @@ def _windows(dirs: tuple[str, ...], config: TrainConfig, split: str | None) -> t
                 f"{d} has {w.camera.size} px per lens, this run expects {config.size} "
                 f"(collect or import at {config.size} px, or pass --size {w.camera.size})"
             )
-        if parts and (w.camera.fov != parts[0].camera.fov or w.camera.lens != parts[0].camera.lens):
+        if parts and _camera_entry(w.camera) != _camera_entry(parts[0].camera):
             raise TrainError(f"{d} has another camera model than {dirs[0]}: train on one camera model per run")
         if config.mode in ("gs-", "gs+") and w.T_c is None:
             raise TrainError(f"{d} has no camera mount T_c (not wheeled data): use --mode arm")
@@ -148,10 +148,10 @@ def build_model(config: TrainConfig, camera) -> nn.Module:
     )
 
 
-def _frozen_vunet(config: TrainConfig, device) -> nn.Module | None:
+def _frozen_vunet(config: TrainConfig, device, checkpoint: Path | None) -> nn.Module | None:
     if config.model not in ("envnet", "objnet"):
         return None
-    vunet = load(config.vunet, expect="vunet", device=device)
+    vunet = load(checkpoint or config.vunet, expect="vunet", device=device)
     if vunet.image_size != config.size:
         raise TrainError(f"the VUNet {config.vunet} works at {vunet.image_size} px, this run at {config.size}")
     if vunet.config.arch == "flow" and vunet.config.horizon != config.horizon:
@@ -386,19 +386,28 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
     """Train (or resume) the run ``config.out``; returns the run folder. See the module docstring."""
     from exdof.provenance import provenance
 
-    config.validate()
+    try:
+        config.validate()
+    except ValueError as exc:
+        raise TrainError(str(exc)) from exc
     rank, world = _dist()
     distributed = world > 1
+    if config.model == "vunet" and config.batch // world < 2:
+        raise TrainError(f"BatchNorm needs >= 2 samples per rank: batch {config.batch} over {world} ranks")
     if device is None:
-        device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
+        device = "cuda" if torch.cuda.is_available() else "cpu"
     device = torch.device(device)
+    if device.type == "cuda" and device.index is None:
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))  # one GPU per rank
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
     if distributed and not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
     run = Path(config.out)
     lead = rank == 0
+    _check_resumable(run, config)  # every rank (it only reads), so none waits on a failed one
     if lead:
         run.mkdir(parents=True, exist_ok=True)
-        _check_resumable(run, config)
     train_ds = _windows(tuple(config.data), config, None if config.val_data else "train")
     val_ds = (
         _windows(tuple(config.val_data), config, None)
@@ -409,7 +418,15 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
 
     torch.manual_seed(config.seed)
     model = build_model(config, camera).to(device)
-    vunet = _frozen_vunet(config, device)
+    # The frozen VUNet is pinned to one checkpoint, recorded in config.json, so that a resumed
+    # policy run trains through the same predictor even if the VUNet run went on meanwhile.
+    vunet_ckpt = None
+    if config.model in ("envnet", "objnet"):
+        old = json.loads((run / "config.json").read_text()) if (run / "config.json").exists() else {}
+        vunet_ckpt = Path(old["vunet_checkpoint"]) if "vunet_checkpoint" in old else checkpoint_dir(config.vunet)
+    vunet = _frozen_vunet(config, device, vunet_ckpt)
+    if vunet is not None and _camera_entry(vunet.camera) != _camera_entry(camera):
+        raise TrainError(f"the VUNet {config.vunet} was trained for another camera model than the data's")
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     start = 0
     if (run / "latest.json").exists():
@@ -418,7 +435,15 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
         start = int(load_optimizer(ckpt, opt)["step"])
     if lead:
         (run / "config.json").write_text(
-            json.dumps({"config": config.to_dict(), "world_size": world, "provenance": provenance()}, indent=2)
+            json.dumps(
+                {
+                    "config": config.to_dict(),
+                    "world_size": world,
+                    "provenance": provenance(),
+                    **({"vunet_checkpoint": str(vunet_ckpt.resolve())} if vunet_ckpt is not None else {}),
+                },
+                indent=2,
+            )
         )
     net = model
     if distributed:
@@ -443,7 +468,13 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
         gen = _generator(config.seed, step, rank)
         sample = augment(batch, scfg, None, gen, device=device, camera=camera)
         loss, logged = step_loss(config, net, vunet, sample, gen, step)
-        if not math.isfinite(logged["loss"]):
+        finite = math.isfinite(logged["loss"])
+        if distributed:  # every rank stops together rather than waiting in an all-reduce
+            flag = torch.tensor([1.0 if finite else 0.0], device=device)
+            torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MIN)
+            finite = bool(flag.item() > 0)
+        if not finite:
+            metrics.close()
             raise TrainError(f"the loss became {logged['loss']} at step {step}; lower --lr or check the data")
         opt.zero_grad(set_to_none=True)
         loss.backward()
