@@ -152,3 +152,17 @@ def test_checkpoint_round_trip_and_clear_errors(tmp_path):
         load(tmp_path / "v")
     with pytest.raises(CheckpointError, match="neither a run"):
         load(tmp_path)
+
+
+def test_malformed_checkpoint_files_give_checkpoint_errors(tmp_path):
+    model = make_vunet(VUNetConfig(arch="depth", size=16, widths=SMALL, horizon=2))
+    save_checkpoint(tmp_path / "run" / "c", model, state={"step": 1})
+    (tmp_path / "run" / "latest.json").write_text("{not json")
+    with pytest.raises(CheckpointError, match="not valid JSON"):
+        load(tmp_path / "run")
+    (tmp_path / "run" / "latest.json").write_text('{"step": 1}')
+    with pytest.raises(CheckpointError, match="names no checkpoint"):
+        load(tmp_path / "run")
+    (tmp_path / "run" / "c" / "model.json").write_text('{"format": "exdof-model"}')
+    with pytest.raises(CheckpointError, match="lacks its type"):
+        load(tmp_path / "run" / "c")

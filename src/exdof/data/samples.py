@@ -23,6 +23,7 @@ rectangle of the front lens (normalised lens coordinates), the back lens masked 
 
 from __future__ import annotations
 
+import collections
 import functools
 from dataclasses import dataclass
 
@@ -43,6 +44,8 @@ from exdof.geometry import (
 __all__ = ["MODES", "SampleConfig", "Windows", "augment", "goal_pairs", "roi_mask"]
 
 MODES = ("gs-", "gs+", "arm")
+#: Episodes a worker keeps open (least recently used are closed first).
+OPEN_EPISODES = 64
 
 
 @dataclass(frozen=True)
@@ -105,7 +108,7 @@ class Windows(torch.utils.data.Dataset):
         if not self.index:
             what = f" in the {split} split" if split else ""
             raise DatasetError(f"{root}: no window of {span} frames (horizon x stride){what}")
-        self._open: dict[int, object] = {}
+        self._open: collections.OrderedDict[int, dict] = collections.OrderedDict()
 
     def __len__(self) -> int:
         return len(self.index)
@@ -113,7 +116,11 @@ class Windows(torch.utils.data.Dataset):
     def _episode(self, e: int) -> dict:
         """Episode ``e``, opened lazily per worker process: the images stay on disk (read per
         window), the small per-frame arrays and the static mask are read once."""
-        if e not in self._open:
+        if e in self._open:
+            self._open.move_to_end(e)
+        else:
+            if len(self._open) >= OPEN_EPISODES:  # bounded: one decoded chunk and the poses each
+                self._open.popitem(last=False)
             ep = self.ds.episode(e)
             keys = ep.keys()
             H = ep["images"].shape[1]

@@ -37,6 +37,19 @@ class CheckpointError(ExdofError, ValueError):
     """A checkpoint is missing, incomplete, or of another model than expected."""
 
 
+def _read_json(path: Path) -> dict[str, Any]:
+    """A JSON file of a checkpoint; :class:`CheckpointError` when it is missing or malformed."""
+    try:
+        out = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise CheckpointError(f"{path} is missing: an incomplete checkpoint") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{path} is not valid JSON ({exc})") from exc
+    if not isinstance(out, dict):
+        raise CheckpointError(f"{path} does not hold a JSON object")
+    return out
+
+
 def _describe(model: nn.Module) -> dict[str, Any]:
     from exdof.models.policy import Policy
     from exdof.models.vunet import VUNet
@@ -57,6 +70,8 @@ def build(description: dict[str, Any]) -> nn.Module:
 
     if description.get("format") != FORMAT:
         raise CheckpointError(f"not an exdof model description (format {description.get('format')!r})")
+    if not isinstance(description.get("config"), dict) or "type" not in description:
+        raise CheckpointError("the model description lacks its type or config")
     cfg = dict(description["config"])
     try:
         if description["type"] == "vunet":
@@ -112,7 +127,9 @@ def load_optimizer(path: str | Path, optimizer: torch.optim.Optimizer) -> dict[s
     from safetensors.torch import load_file
 
     path = Path(path)
-    meta = json.loads((path / "state.json").read_text())
+    meta = _read_json(path / "state.json")
+    if "optimizer" not in meta:
+        raise CheckpointError(f"{path} has no optimizer state: it cannot be resumed from")
     tensors = load_file(str(path / "optimizer.safetensors"))
     state: dict[int, dict[str, Any]] = {}
     for key, value in tensors.items():
@@ -138,14 +155,17 @@ def checkpoint_dir(run: str | Path) -> Path:
         if not run.exists():
             raise CheckpointError(f"{run} does not exist")
         raise CheckpointError(f"{run} is neither a run (no latest.json) nor a checkpoint (no model.json)")
-    ckpt = run / json.loads(latest.read_text())["checkpoint"]
+    name = _read_json(latest).get("checkpoint")
+    if not isinstance(name, str):
+        raise CheckpointError(f"{latest} names no checkpoint")
+    ckpt = run / name
     if not (ckpt / "model.json").exists():
         raise CheckpointError(f"{run}: latest.json names {ckpt}, which is missing or incomplete")
     return ckpt
 
 
 def read_model_json(run: str | Path) -> dict[str, Any]:
-    return json.loads((checkpoint_dir(run) / "model.json").read_text())
+    return _read_json(checkpoint_dir(run) / "model.json")
 
 
 def load_weights(model: nn.Module, path: str | Path) -> None:
@@ -189,7 +209,7 @@ def load(run: str | Path, expect: str | None = None, device=None) -> nn.Module:
         preprocessing and masks built in.
     """
     ckpt = checkpoint_dir(run)
-    desc = json.loads((ckpt / "model.json").read_text())
+    desc = _read_json(ckpt / "model.json")
     if expect is not None and desc.get("type") != expect:
         raise CheckpointError(f"{run} is a {desc.get('type')} run, expected a {expect} run")
     model = build(desc)
