@@ -22,23 +22,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from exdof.data.samples import SampleConfig, Windows, augment
+from exdof.data.samples import SampleConfig, Windows
 from exdof.models import load
-from exdof.train.run import DOF, _generator, evaluate_vunet, policy_correlations, vunet_baselines
+from exdof.train.run import DOF, evaluate_vunet, fixed_batches, policy_correlations, policy_figure, vunet_baselines
 
 
 def batches(val: list[str], samples: int, batch: int, seed: int = 0, horizon: int = 8, max_angle: float | None = None):
     ds = torch.utils.data.ConcatDataset([Windows(v, horizon=horizon) for v in val])
-    cam = Windows(val[0], horizon=horizon).camera
-    rng = np.random.default_rng([seed, 12345])
-    idx = rng.choice(len(ds), size=min(samples, len(ds)), replace=False)
-    out = []
-    for b in range(0, len(idx), batch):
-        items = [ds[int(k)] for k in idx[b : b + batch]]
-        gen = _generator(seed, b, salt=3)
-        batch_ = torch.utils.data.default_collate(items)
-        out.append((augment(batch_, SampleConfig(mode="gs+", max_angle=max_angle), None, gen, camera=cam), gen))
-    return out, cam
+    cam = ds.datasets[0].camera
+    cfg = SampleConfig(mode="gs+", max_angle=max_angle)
+    return fixed_batches(ds, cfg, cam, batch, samples, seed, salts=(12345, 3)), cam
 
 
 def _pairs(items: list[str]) -> list[tuple[str, Path]]:
@@ -96,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
             res[label] = r
             print(f"| {label} | " + " | ".join(f"{r['corr'][d]:.2f}" for d in DOF) + " |")
         result["policy"] = {k: v["corr"] for k, v in res.items()}
-        _policy_figure(res, args.figures / f"policy_correlations{'' if args.max_angle is None else '_bounded'}.png")
+        policy_figure(res, args.figures / f"policy_correlations{'' if args.max_angle is None else '_bounded'}.png")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
     return 0
@@ -129,28 +122,6 @@ def _vunet_figure(models: dict, cam, sample: dict, path: Path) -> None:
             axes[r, c].set_title(f"{name}, step {i}", fontsize=8)
             axes[r, c].set_xticks([])
             axes[r, c].set_yticks([])
-    fig.tight_layout()
-    save_figure(fig, path)
-
-
-def _policy_figure(res: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from exdof.viz import save_figure
-
-    fig, axes = plt.subplots(len(res), 6, figsize=(17, 2.8 * len(res)), squeeze=False)
-    for r, (label, out) in enumerate(res.items()):
-        for k, name in enumerate(DOF):
-            ax = axes[r, k]
-            ax.scatter(out["truth"][:, k], out["pred"][:, k], s=3, alpha=0.4)
-            ax.set_title(f"{label}: {name}, r = {out['corr'][name]:.2f}", fontsize=8)
-            if k == 0:
-                ax.set_ylabel("first action")
-            if r == len(res) - 1:
-                ax.set_xlabel("true relative pose")
     fig.tight_layout()
     save_figure(fig, path)
 

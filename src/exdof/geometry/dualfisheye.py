@@ -570,21 +570,24 @@ class DualFisheye:
             raise ShapeError(f"images must be float or uint8, got {in_dtype}")
         return images, in_dtype, squeeze
 
-    def _sample(self, images: Tensor, warp: Warp, mode: str, reuse: bool = False) -> tuple[Tensor, Tensor]:
-        """Sample ``images`` ``(B, C, H, 2H)`` through ``warp`` -> samples ``(B, C, *out_shape)``
-        and valid ``(B, *out_shape)``. Outputs without a source were sent outside the buffer by
-        the grid, so they are 0."""
-        B, C = images.shape[:2]
-        grid, valid = warp.grid.to(images.dtype), warp.valid
+    def _sample(
+        self, images: Tensor, warp: Warp, mode: str, reuse: bool = False, dtype: torch.dtype | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Sample ``images`` ``(B, *C, H, 2H)`` through ``warp`` -> samples ``(B, *C, *out_shape)``
+        (in ``dtype``, default the images') and valid ``(B, *out_shape)``. Outputs without a
+        source were sent outside the buffer by the grid, so they are 0."""
+        B, channels = images.shape[0], images.shape[1:-2]
+        dtype = dtype or images.dtype
+        grid, valid = warp.grid.to(dtype), warp.valid
         if grid.shape[0] != B:
             grid, valid = grid.expand(B, *grid.shape[1:]), valid.expand(B, *valid.shape[1:])
         g4 = grid if grid.dim() == 4 else grid.reshape(B, -1, 1, 2)
         # Scratch memory only where nothing keeps the buffer alive: grid_sample saves it for the
         # gradient with respect to the grid, and CUDA streams may still be reading it.
         grad = torch.is_grad_enabled() and (images.requires_grad or grid.requires_grad)
-        buf = self._source_buffer(images, reuse=reuse and not grad and images.device.type == "cpu")
-        out = F.grid_sample(buf, g4, mode=mode, padding_mode="zeros", align_corners=False)
-        return out.reshape(B, C, *valid.shape[1:]), valid
+        buf = self._source_buffer(images, reuse=reuse and not grad and images.device.type == "cpu", dtype=dtype)
+        out = F.grid_sample(buf.view(B, -1, *buf.shape[-2:]), g4, mode=mode, padding_mode="zeros", align_corners=False)
+        return out.reshape(B, *channels, *valid.shape[1:]), valid
 
     def _finish(
         self, out: Tensor, valid: Tensor, in_dtype: torch.dtype, squeeze: bool, return_mask: bool
@@ -639,17 +642,14 @@ class DualFisheye:
             raise ShapeError(f"frames must have shape {want}, got {tuple(frames.shape)}")
         if not isinstance(warp, Warp) or warp.size != self.size:
             raise ShapeError("warp must be a Warp made for this camera")
-        B, S, C, H, W = frames.shape
+        B = frames.shape[0]
         if warp.grid.shape[0] not in (1, B):
             raise ShapeError(f"warp batch {warp.grid.shape[0]} does not match frame batch {B}")
         with torch.no_grad():
-            buf = self._source_buffer(frames, reuse=frames.device.type == "cpu", dtype=torch.float32)
-            grid = warp.grid.float().expand(B, *warp.grid.shape[1:])
-            g4 = grid if grid.dim() == 4 else grid.reshape(B, -1, 1, 2)
-            out = F.grid_sample(buf.view(B, S * C, *buf.shape[-2:]), g4, padding_mode="zeros", align_corners=False)
+            out, valid = self._sample(frames, warp, "bilinear", reuse=True, dtype=torch.float32)
             if scale != 1.0:
                 out.mul_(scale)
-        return out.view(B, S, C, H, W), warp.valid.expand(B, *warp.valid.shape[1:])
+        return out, valid
 
     def rotate(self, images: Tensor, R: Tensor, *, return_mask: bool = False) -> Tensor | tuple[Tensor, Tensor]:
         """Virtual camera rotation: the image the camera would have taken rotated by ``R``.

@@ -13,7 +13,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-__all__ = ["Encoder", "lenses_to_channels", "channels_to_lenses", "check_widths"]
+__all__ = ["Encoder", "lenses_to_channels", "channels_to_lenses", "check_widths", "model_camera"]
 
 
 def lenses_to_channels(image: Tensor) -> Tensor:
@@ -26,6 +26,15 @@ def channels_to_lenses(x: Tensor) -> Tensor:
     """``(..., 2C, H, H)`` -> ``(..., C, H, 2H)``: inverse of :func:`lenses_to_channels`."""
     C = x.shape[-3] // 2
     return torch.cat([x[..., :C, :, :], x[..., C:, :, :]], dim=-1)
+
+
+def model_camera(entry: dict | None, size: int):
+    """The :class:`~exdof.geometry.DualFisheye` of a model config's ``camera`` entry (a
+    ``dataset.json`` camera) at ``size`` px per lens; ``None``: equidistant, 180 deg."""
+    from exdof.data.store import camera_from_meta
+    from exdof.geometry import DualFisheye
+
+    return DualFisheye(size) if entry is None else camera_from_meta({**entry, "size": size})
 
 
 def check_widths(size: int, widths: tuple[int, ...], extra: int = 0) -> int:

@@ -17,8 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from exdof.errors import ShapeError
-from exdof.geometry import DualFisheye
-from exdof.models.nets import Encoder, check_widths, lenses_to_channels
+from exdof.models.nets import Encoder, check_widths, lenses_to_channels, model_camera
 
 __all__ = ["KINDS", "PolicyConfig", "Policy"]
 
@@ -66,12 +65,7 @@ class Policy(nn.Module):
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
         self.config = config
-        if config.camera is None:
-            cam = DualFisheye(config.size)
-        else:
-            from exdof.data.store import camera_from_meta
-
-            cam = camera_from_meta({**config.camera, "size": config.size})
+        cam = model_camera(config.camera, config.size)
         self.register_buffer("circle", cam.circle_mask(), persistent=False)
         self.encoder = Encoder(12, config.widths)
         self.out = nn.Conv2d(config.widths[-1], 6 * config.horizon, 4, 2, 1)

@@ -36,8 +36,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from exdof.errors import ShapeError
-from exdof.geometry import DualFisheye, action_to_pose
-from exdof.models.nets import Encoder, channels_to_lenses, check_widths, lenses_to_channels, up_block
+from exdof.geometry import action_to_pose
+from exdof.models.nets import Encoder, channels_to_lenses, check_widths, lenses_to_channels, model_camera, up_block
 
 __all__ = ["ARCHS", "VUNetConfig", "VUNet", "FlowVUNet", "DepthVUNet", "make_vunet"]
 
@@ -93,15 +93,6 @@ class VUNetConfig:
         return asdict(self)
 
 
-def _camera(config: VUNetConfig) -> DualFisheye:
-    if config.camera is None:
-        return DualFisheye(config.size)
-    from exdof.data.store import camera_from_meta
-
-    cam = camera_from_meta({**config.camera, "size": config.size})
-    return cam
-
-
 class VUNet(nn.Module):
     """The interface of both architectures: ``forward(image, actions) -> images``.
 
@@ -115,7 +106,7 @@ class VUNet(nn.Module):
     def __init__(self, config: VUNetConfig) -> None:
         super().__init__()
         self.config = config
-        self.camera = _camera(config)
+        self.camera = model_camera(config.camera, config.size)
         self.register_buffer("circle", self.camera.circle_mask(), persistent=False)
 
     @property
@@ -238,7 +229,7 @@ class DepthVUNet(VUNet):
         rays, _ = cam._pixel_rays(actions.dtype, actions.device)  # (H, 2H, 3)
         Rd = torch.einsum("bnij,hwj->bnhwi", R, rays).reshape(B * N, H, 2 * H, 3)
         tt = t.reshape(B * N, 1, 1, 3)
-        rho_n = rho.expand(B, 1, H, 2 * H).repeat_interleave(N, 0) if rho.shape[0] == 1 else rho.repeat_interleave(N, 0)
+        rho_n = rho.expand(B, -1, -1, -1).repeat_interleave(N, 0)  # batch 1 serves any B
         # Iteration 1 is the formula as written: the inverse depth of I(0) at R_i d scales t_i.
         rho_src = cam.warp(rho_n, cam.lookup(Rd)).permute(0, 2, 3, 1)
         src = Rd + rho_src * tt
@@ -251,9 +242,7 @@ class DepthVUNet(VUNet):
             disc = (dt * dt - (tt * tt).sum(-1, keepdim=True) + rho_u.pow(-2)).clamp_min(1e-8)
             lam = (disc.sqrt() - dt).clamp_min(1e-2)
             src = Rd + tt / lam
-        img = image.expand(B, *image.shape[1:]) if image.shape[0] == 1 else image
-        img = img.repeat_interleave(N, 0)
-        pred = cam.warp(img, cam.lookup(src))
+        pred = cam.warp(image.expand(B, -1, -1, -1).repeat_interleave(N, 0), cam.lookup(src))
         return pred.view(B, N, 3, H, 2 * H) * self.circle
 
     def forward(self, image: Tensor, actions: Tensor) -> Tensor:

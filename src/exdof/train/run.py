@@ -36,13 +36,23 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from exdof.data.samples import SampleConfig, Windows, augment, goal_pairs
+from exdof.data.store import camera_meta
 from exdof.errors import ExdofError
 from exdof.models import Policy, PolicyConfig, VUNetConfig, make_vunet
 from exdof.models.io import checkpoint_dir, load, load_optimizer, load_weights, save_checkpoint
 from exdof.models.losses import action_regulariser, image_loss
 from exdof.train.configs import TrainConfig
 
-__all__ = ["TrainError", "train", "StepBatches", "evaluate_vunet", "vunet_baselines", "policy_correlations"]
+__all__ = [
+    "TrainError",
+    "train",
+    "StepBatches",
+    "fixed_batches",
+    "evaluate_vunet",
+    "vunet_baselines",
+    "policy_correlations",
+    "policy_figure",
+]
 
 DOF = ("x", "y", "z", "roll", "pitch", "yaw")
 
@@ -65,9 +75,12 @@ class StepBatches(torch.utils.data.Sampler):
             raise TrainError(f"the global batch {batch} does not split over {world} ranks")
         self.n, self.batch, self.seed, self.start, self.stop = n, batch, seed, start, stop
         self.rank, self.world = rank, world
+        self._last: tuple[int, np.ndarray] | None = None
 
     def _perm(self, epoch: int) -> np.ndarray:
-        return np.random.default_rng([self.seed, epoch]).permutation(self.n)
+        if self._last is None or self._last[0] != epoch:  # one permutation per epoch, not per step
+            self._last = (epoch, np.random.default_rng([self.seed, epoch]).permutation(self.n))
+        return self._last[1]
 
     def indices(self, step: int) -> list[int]:
         first = step * self.batch
@@ -103,7 +116,7 @@ def _windows(dirs: tuple[str, ...], config: TrainConfig, split: str | None) -> t
                 f"{d} has {w.camera.size} px per lens, this run expects {config.size} "
                 f"(collect or import at {config.size} px, or pass --size {w.camera.size})"
             )
-        if parts and _camera_entry(w.camera) != _camera_entry(parts[0].camera):
+        if parts and camera_meta(w.camera) != camera_meta(parts[0].camera):
             raise TrainError(f"{d} has another camera model than {dirs[0]}: train on one camera model per run")
         if config.mode in ("gs-", "gs+") and w.T_c is None:
             raise TrainError(f"{d} has no camera mount T_c (not wheeled data): use --mode arm")
@@ -122,15 +135,9 @@ def _sample_config(config: TrainConfig) -> SampleConfig:
 
 
 # ----------------------------------------------------------------------------- models
-def _camera_entry(camera) -> dict:
-    from exdof.data.store import camera_meta
-
-    return camera_meta(camera)
-
-
 def build_model(config: TrainConfig, camera) -> nn.Module:
     """The untrained model of ``config`` (seeded by the caller)."""
-    cam = _camera_entry(camera)
+    cam = camera_meta(camera)
     if config.model == "vunet":
         return make_vunet(
             VUNetConfig(arch=config.arch, size=config.size, horizon=config.horizon, widths=config.widths, camera=cam)
@@ -148,10 +155,8 @@ def build_model(config: TrainConfig, camera) -> nn.Module:
     )
 
 
-def _frozen_vunet(config: TrainConfig, device, checkpoint: Path | None) -> nn.Module | None:
-    if config.model not in ("envnet", "objnet"):
-        return None
-    vunet = load(checkpoint or config.vunet, expect="vunet", device=device)
+def _frozen_vunet(config: TrainConfig, device, checkpoint: Path) -> nn.Module:
+    vunet = load(checkpoint, expect="vunet", device=device)
     if vunet.image_size != config.size:
         raise TrainError(f"the VUNet {config.vunet} works at {vunet.image_size} px, this run at {config.size}")
     if vunet.config.arch == "flow" and vunet.config.horizon != config.horizon:
@@ -202,17 +207,20 @@ def step_loss(
 
 
 # ----------------------------------------------------------------------------- validation
-def _val_batches(ds, config: TrainConfig, camera, device, n_batches: int):
-    """Fixed validation batches (the same windows and draws at every evaluation)."""
-    n = len(ds)
-    rng = np.random.default_rng([config.seed, 99])
-    idx = rng.choice(n, size=min(n, n_batches * config.batch), replace=False)
-    scfg = _sample_config(config)
-    for b in range(0, len(idx), config.batch):
-        items = [ds[int(k)] for k in idx[b : b + config.batch]]
-        batch = torch.utils.data.default_collate(items)
-        gen = _generator(config.seed, b, salt=7)
-        yield augment(batch, scfg, None, gen, device=device, camera=camera), gen
+def fixed_batches(
+    ds, sample_config: SampleConfig, camera, batch: int, count: int, seed: int, salts=(99, 7), device=None
+) -> list[tuple[dict, torch.Generator]]:
+    """``count`` windows of ``ds`` drawn once from ``seed`` (and ``salts``: the window draw, the
+    augmentation draws), augmented in batches: the same windows and draws at every evaluation.
+    Returns ``(sample, generator)`` pairs; the generator continues the batch's draws (goal pairs)."""
+    rng = np.random.default_rng([seed, salts[0]])
+    idx = rng.choice(len(ds), size=min(len(ds), count), replace=False)
+    out = []
+    for b in range(0, len(idx), batch):
+        items = torch.utils.data.default_collate([ds[int(k)] for k in idx[b : b + batch]])
+        gen = _generator(seed, b, salt=salts[1])
+        out.append((augment(items, sample_config, None, gen, device=device, camera=camera), gen))
+    return out
 
 
 @torch.no_grad()
@@ -300,7 +308,9 @@ def _vunet_figure(model, sample, path: Path) -> None:
     plt.close(fig)
 
 
-def _policy_figure(result: dict, path: Path) -> None:
+def policy_figure(results: dict[str, dict], path: Path) -> None:
+    """First action against the true relative pose of the goal, per DoF: one row per labelled
+    :func:`policy_correlations` result."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -308,17 +318,18 @@ def _policy_figure(result: dict, path: Path) -> None:
 
     from exdof.viz import save_figure
 
-    fig, axes = plt.subplots(1, 6, figsize=(18, 3.2))
-    for k, name in enumerate(DOF):
-        ax = axes[k]
-        ax.scatter(result["truth"][:, k], result["pred"][:, k], s=4, alpha=0.5)
-        ax.set_title(f"{name}: r = {result['corr'][name]:.2f}")
-        ax.set_xlabel("true relative pose of the goal")
-        if k == 0:
-            ax.set_ylabel("first action")
+    fig, axes = plt.subplots(len(results), 6, figsize=(17, 2.8 * len(results)), squeeze=False)
+    for r, (label, out) in enumerate(results.items()):
+        for k, name in enumerate(DOF):
+            ax = axes[r, k]
+            ax.scatter(out["truth"][:, k], out["pred"][:, k], s=3, alpha=0.4)
+            ax.set_title(f"{label}: {name}, r = {out['corr'][name]:.2f}", fontsize=8)
+            if k == 0:
+                ax.set_ylabel("first action")
+            if r == len(results) - 1:
+                ax.set_xlabel("true relative pose")
     fig.tight_layout()
     save_figure(fig, path)
-    plt.close(fig)
 
 
 # ----------------------------------------------------------------------------- the run
@@ -420,12 +431,12 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
     model = build_model(config, camera).to(device)
     # The frozen VUNet is pinned to one checkpoint, recorded in config.json, so that a resumed
     # policy run trains through the same predictor even if the VUNet run went on meanwhile.
-    vunet_ckpt = None
+    vunet_ckpt = vunet = None
     if config.model in ("envnet", "objnet"):
         old = json.loads((run / "config.json").read_text()) if (run / "config.json").exists() else {}
         vunet_ckpt = Path(old["vunet_checkpoint"]) if "vunet_checkpoint" in old else checkpoint_dir(config.vunet)
-    vunet = _frozen_vunet(config, device, vunet_ckpt)
-    if vunet is not None and _camera_entry(vunet.camera) != _camera_entry(camera):
+        vunet = _frozen_vunet(config, device, vunet_ckpt)
+    if vunet is not None and camera_meta(vunet.camera) != camera_meta(camera):
         raise TrainError(f"the VUNet {config.vunet} was trained for another camera model than the data's")
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     start = 0
@@ -505,7 +516,8 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
 def validate(config, model, vunet, val_ds, camera, device, run: Path, step: int) -> dict[str, Any]:
     """Validation metrics at ``step`` (and a figure under ``RUN/val``)."""
     model.eval()
-    batches = list(_val_batches(val_ds, config, camera, device, config.val_batches))
+    n = config.val_batches * config.batch
+    batches = fixed_batches(val_ds, _sample_config(config), camera, config.batch, n, config.seed, device=device)
     out: dict[str, Any] = {"step": step}
     if config.model == "vunet":
         per_step = evaluate_vunet(model, batches)
@@ -530,7 +542,7 @@ def validate(config, model, vunet, val_ds, camera, device, run: Path, step: int)
                         mask = sample["roi"][torch.arange(I0.shape[0]), i]
                     tot += float(image_loss(vunet(I0, model(I0, IG)), IG[:, None], mask[:, None])[0])
             out["J_i"] = tot / len(batches)
-        _policy_figure(res, run / "val" / f"step_{step:07d}.png")
+        policy_figure({config.model: res}, run / "val" / f"step_{step:07d}.png")
     (run / "metrics.json").write_text(json.dumps(out, indent=2))
     return out
 
