@@ -19,6 +19,19 @@ import math
 import mujoco
 import numpy as np
 
+from exdof.kinematics import (  # re-exported: the model is built from them
+    DH_A,
+    DH_ALPHA,
+    DH_D,
+    HOME,
+    JOINT_LIMITS,
+    JOINT_NAMES,
+    JOINT_VELOCITY_LIMITS,
+    T_FLANGE_CAMERA,
+    _dh,
+    dh_forward,
+)
+
 __all__ = [
     "DH_A",
     "DH_ALPHA",
@@ -32,52 +45,8 @@ __all__ = [
     "dh_forward",
 ]
 
-# UR3e standard DH parameters (metres, radians).
-DH_D = (0.15185, 0.0, 0.0, 0.13105, 0.08535, 0.0921)
-DH_A = (0.0, -0.24355, -0.2132, 0.0, 0.0, 0.0)
-DH_ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
-
-JOINT_NAMES = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
-#: Joint limits (rad): +-360 deg, the elbow +-180 deg as on the real arm.
-JOINT_LIMITS = tuple((-math.pi, math.pi) if i == 2 else (-2 * math.pi, 2 * math.pi) for i in range(6))
-#: Maximum joint speeds (rad/s): 180 deg/s for the base, shoulder and elbow, 360 deg/s for the wrists.
-JOINT_VELOCITY_LIMITS = (math.pi, math.pi, math.pi, 2 * math.pi, 2 * math.pi, 2 * math.pi)
-#: A home configuration: the tool axis horizontal along the base's -x axis (UR arms reach out
-#: along -x), the camera 0.25 m out from the base axis and 0.61 m above the mounting surface,
-#: clear of the wall behind the desk.
-HOME = (0.0, -1.9, 1.5, -math.pi + 0.4, -math.pi / 2, 0.0)
-
 #: Link radii (m) of the capsules along the DH segments and of the joint cylinders.
 _RADII = (0.06, 0.054, 0.045, 0.04, 0.04, 0.035)
-
-#: The camera body frame in the flange frame: 4 cm out along the tool axis and 6 cm to the side
-#: (flange -y), camera x = flange z (the tool axis), camera z (up) = flange -y.
-T_FLANGE_CAMERA = np.array(
-    [[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, -0.06], [1.0, 0.0, 0.0, 0.04], [0.0, 0.0, 0.0, 1.0]]
-)
-
-
-def _dh(theta: np.ndarray, d: float, a: float, alpha: float) -> np.ndarray:
-    """Rz(theta) Tz(d) Tx(a) Rx(alpha), batched over theta ``(...)`` -> ``(..., 4, 4)``."""
-    ct, st = np.cos(theta), np.sin(theta)
-    ca, sa = math.cos(alpha), math.sin(alpha)
-    T = np.zeros((*np.shape(theta), 4, 4))
-    T[..., 0, 0], T[..., 0, 1], T[..., 0, 2], T[..., 0, 3] = ct, -st * ca, st * sa, a * ct
-    T[..., 1, 0], T[..., 1, 1], T[..., 1, 2], T[..., 1, 3] = st, ct * ca, -ct * sa, a * st
-    T[..., 2, 1], T[..., 2, 2], T[..., 2, 3] = sa, ca, d
-    T[..., 3, 3] = 1.0
-    return T
-
-
-def dh_forward(q: np.ndarray) -> np.ndarray:
-    """Joint angles ``(..., 6)`` (rad) -> flange pose in the base frame ``(..., 4, 4)`` (m)."""
-    q = np.asarray(q, dtype=np.float64)
-    if q.shape[-1:] != (6,):
-        raise ValueError(f"q must have shape (..., 6), got {q.shape}")
-    T = np.broadcast_to(np.eye(4), (*q.shape[:-1], 4, 4)).copy()
-    for i in range(6):
-        T = T @ _dh(q[..., i], DH_D[i], DH_A[i], DH_ALPHA[i])
-    return T
 
 
 def _mat_to_quat(R: np.ndarray) -> list[float]:

@@ -1,0 +1,106 @@
+"""UR3e kinematics without a simulator: the DH table, joint limits, the camera mount, forward
+kinematics (the standard DH product) and all analytic inverse solutions (``ur_analytic_ik``).
+
+The simulator (:mod:`exdof.sim.ur3e`) builds its model from these numbers, and the control
+system (:mod:`exdof.control`) plans with them, so a real UR3e and the simulated one share one
+definition. Frames: ``base`` is the DH frame {0} (z up, on the mounting surface), ``flange`` is
+frame {6} (z along the tool axis); the camera body frame (x forward along the tool axis, y left,
+z up) sits at :data:`T_FLANGE_CAMERA` in the flange frame.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = [
+    "DH_A",
+    "DH_ALPHA",
+    "DH_D",
+    "HOME",
+    "JOINT_ACCELERATION_LIMITS",
+    "JOINT_LIMITS",
+    "JOINT_NAMES",
+    "JOINT_VELOCITY_LIMITS",
+    "READY",
+    "T_FLANGE_CAMERA",
+    "dh_forward",
+    "dh_frames",
+    "inverse_kinematics",
+]
+
+# UR3e standard DH parameters (metres, radians).
+DH_D = (0.15185, 0.0, 0.0, 0.13105, 0.08535, 0.0921)
+DH_A = (0.0, -0.24355, -0.2132, 0.0, 0.0, 0.0)
+DH_ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
+
+JOINT_NAMES = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
+#: Joint limits (rad): +-360 deg, the elbow +-180 deg as on the real arm.
+JOINT_LIMITS = tuple((-math.pi, math.pi) if i == 2 else (-2 * math.pi, 2 * math.pi) for i in range(6))
+#: Maximum joint speeds (rad/s): 180 deg/s for the base, shoulder and elbow, 360 deg/s for the wrists.
+JOINT_VELOCITY_LIMITS = (math.pi, math.pi, math.pi, 2 * math.pi, 2 * math.pi, 2 * math.pi)
+#: Joint accelerations (rad/s^2) the planner may use: a conservative bound well under the real
+#: arm's (URScript's movej default is 1.4 rad/s^2; the controller allows far more).
+JOINT_ACCELERATION_LIMITS = (2 * math.pi, 2 * math.pi, 2 * math.pi, 4 * math.pi, 4 * math.pi, 4 * math.pi)
+#: A home configuration: the tool axis horizontal along the base's -x axis (UR arms reach out
+#: along -x), the camera 0.25 m out from the base axis and 0.61 m above the mounting surface,
+#: clear of the wall behind the desk.
+HOME = (0.0, -1.9, 1.5, -math.pi + 0.4, -math.pi / 2, 0.0)
+#: A well-conditioned working configuration: the camera 0.35 m out from the base axis and 0.35 m
+#: above the mounting surface, looking horizontally along the base's -x axis; every direction
+#: of a 15-25 cm move is within reach (HOME is near the edge of the workspace). The default goal
+#: of ``exdof control`` and of the demos.
+READY = (0.0, -1.25, 2.25, -math.pi - 1.0, -math.pi / 2, 0.0)
+
+#: The camera body frame in the flange frame: 4 cm out along the tool axis and 6 cm to the side
+#: (flange -y), camera x = flange z (the tool axis), camera z (up) = flange -y.
+T_FLANGE_CAMERA = np.array(
+    [[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, -0.06], [1.0, 0.0, 0.0, 0.04], [0.0, 0.0, 0.0, 1.0]]
+)
+
+
+def _dh(theta: np.ndarray, d: float, a: float, alpha: float) -> np.ndarray:
+    """Rz(theta) Tz(d) Tx(a) Rx(alpha), batched over theta ``(...)`` -> ``(..., 4, 4)``."""
+    ct, st = np.cos(theta), np.sin(theta)
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    T = np.zeros((*np.shape(theta), 4, 4))
+    T[..., 0, 0], T[..., 0, 1], T[..., 0, 2], T[..., 0, 3] = ct, -st * ca, st * sa, a * ct
+    T[..., 1, 0], T[..., 1, 1], T[..., 1, 2], T[..., 1, 3] = st, ct * ca, -ct * sa, a * st
+    T[..., 2, 1], T[..., 2, 2], T[..., 2, 3] = sa, ca, d
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def dh_forward(q: np.ndarray) -> np.ndarray:
+    """Joint angles ``(..., 6)`` (rad) -> flange pose in the base frame ``(..., 4, 4)`` (m)."""
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape[-1:] != (6,):
+        raise ValueError(f"q must have shape (..., 6), got {q.shape}")
+    T = np.broadcast_to(np.eye(4), (*q.shape[:-1], 4, 4)).copy()
+    for i in range(6):
+        T = T @ _dh(q[..., i], DH_D[i], DH_A[i], DH_ALPHA[i])
+    return T
+
+
+def dh_frames(q: np.ndarray) -> np.ndarray:
+    """The frames {0}..{6} of joints ``q`` ``(6,)`` in the base frame: ``(7, 4, 4)`` (for drawing
+    the arm: their origins are the joint centres)."""
+    q = np.asarray(q, dtype=np.float64)
+    out = [np.eye(4)]
+    for i in range(6):
+        out.append(out[-1] @ _dh(q[i], DH_D[i], DH_A[i], DH_ALPHA[i]))
+    return np.stack(out)
+
+
+def inverse_kinematics(T_base_flange: np.ndarray) -> np.ndarray:
+    """All analytic inverse solutions ``(n, 6)`` (rad, each joint in (-pi, pi]; ``n`` <= 8, 0 when
+    the flange pose ``(4, 4)`` in the base frame is out of reach)."""
+    import ur_analytic_ik
+
+    T = np.asarray(T_base_flange, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise ValueError(f"T_base_flange must be a finite 4x4 pose, got shape {T.shape}")
+    sols = [np.asarray(q, dtype=np.float64) for q in ur_analytic_ik.ur3e.inverse_kinematics(T)]
+    sols = [q for q in sols if np.isfinite(q).all()]
+    return np.stack(sols) if sols else np.zeros((0, 6))
