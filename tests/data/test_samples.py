@@ -88,11 +88,41 @@ def test_goal_pairs_and_workers(wheeled):
     loader = torch.utils.data.DataLoader(w, batch_size=8, num_workers=2, shuffle=False)
     batch = next(iter(loader))
     s = augment(batch, SampleConfig(), T_c, torch.Generator().manual_seed(0))
-    I0, IG, i, mG = goal_pairs(s, torch.Generator().manual_seed(0))
+    I0, IG, i, mG, *_ = goal_pairs(s, torch.Generator().manual_seed(0))
     assert I0.shape == IG.shape == (8, 3, 16, 32) and ((i >= 1) & (i <= 8)).all()
     assert torch.equal(IG, s["images"][torch.arange(8), i]) and mG.shape == (8, 16, 32)
     with pytest.raises(ValueError, match="mode"):
         SampleConfig(mode="gs")
+
+
+def test_reversed_goal_pairs_are_the_recording_played_backwards(wheeled):
+    """Reversed pairs: current I(i), goal I(0); the true relative pose is the inverse of a(i),
+    and the imitation targets are the poses of frames i-1, ..., 0 (then 0) in frame i, all checked
+    against the recorded camera poses."""
+    w = Windows(wheeled, horizon=8)
+    batch = _batch(w, 16)
+    s = augment(batch, SampleConfig(mode="gs+"), Dataset(wheeled).meta["T_c"], torch.Generator().manual_seed(1))
+    pairs = goal_pairs(s, torch.Generator().manual_seed(2), reverse=0.5)
+    ar = torch.arange(16)
+    rev, i = pairs.reversed, pairs.index
+    assert 0 < int(rev.sum()) < 16
+    assert torch.equal(pairs.current[rev], s["images"][ar, i][rev]) and torch.equal(
+        pairs.goal[rev], s["images"][rev, 0]
+    )
+    assert torch.equal(pairs.current[~rev], s["images"][~rev, 0])
+    assert torch.equal(pairs.mask, s["mask"][ar, pairs.goal_index])
+    # Camera poses of the window in the (rotated) frame of step 0, from the actions.
+    P = torch.cat([torch.eye(4, dtype=torch.float64).expand(16, 1, 4, 4), action_to_pose(s["actions"].double())], 1)
+    rel = pairs.relative_pose(s["actions"])
+    for b in range(16):
+        cur, goal = (i[b], 0) if rev[b] else (0, i[b])
+        truth = torch.linalg.inv(P[b, cur]) @ P[b, goal]
+        torch.testing.assert_close(rel[b], truth, atol=1e-5, rtol=0)
+        targets = action_to_pose(pairs.sequence_targets(s["actions"])[b].double())
+        for j in range(1, 9):
+            frame = max(int(i[b]) - j, 0) if rev[b] else min(j, int(i[b]))
+            want = torch.linalg.inv(P[b, cur]) @ P[b, frame]
+            torch.testing.assert_close(targets[j - 1], want, atol=1e-4, rtol=0)
 
 
 @pytest.mark.gpu

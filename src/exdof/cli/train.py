@@ -30,6 +30,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", choices=("gs-", "gs+", "arm"), default=None, help="data mode (default gs+)")
     p.add_argument("--max-angle", type=float, default=None, help="bound on the VCR angle, rad (default: uniform SO(3))")
     p.add_argument("--goal-curriculum", type=int, default=None, help="policies: steps over which goals grow to N")
+    p.add_argument(
+        "--reverse-goals", type=float, default=None, help="policies: probability of a goal pair played backwards"
+    )
     p.add_argument("--steps", type=int, default=None, help="total optimizer steps")
     p.add_argument("--batch", type=int, default=None, help="global batch")
     p.add_argument("--lr", type=float, default=None)
@@ -70,6 +73,7 @@ def run_train(args: argparse.Namespace) -> int:
             mode=args.mode,
             max_angle=args.max_angle,
             goal_curriculum=args.goal_curriculum,
+            reverse_goals=args.reverse_goals,
             steps=args.steps,
             batch=args.batch,
             lr=args.lr,

@@ -26,6 +26,7 @@ from __future__ import annotations
 import collections
 import functools
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -34,6 +35,7 @@ from torch import Tensor
 from exdof.data.store import ChunkReader, Dataset, DatasetError, camera_from_meta
 from exdof.geometry import (
     DualFisheye,
+    action_to_pose,
     expand_action,
     invert_pose,
     planar_to_pose,
@@ -41,7 +43,7 @@ from exdof.geometry import (
     random_rotation,
 )
 
-__all__ = ["MODES", "SampleConfig", "Windows", "augment", "goal_pairs", "roi_mask"]
+__all__ = ["MODES", "GoalPairs", "SampleConfig", "Windows", "augment", "goal_pairs", "roi_mask"]
 
 MODES = ("gs-", "gs+", "arm")
 #: Episodes a worker keeps open (least recently used are closed first).
@@ -232,15 +234,68 @@ def augment(
     return out
 
 
+class GoalPairs(NamedTuple):
+    """Policy-training pairs: the ``current`` image ``(B, 3, H, 2H)``, the ``goal`` image, the
+    step ``index`` i ``(B,)`` of the pair, the loss ``mask`` of the goal ``(B, H, 2H)``, which
+    pairs are ``reversed`` ``(B,)`` bool (current I(i), goal I(0)), and ``goal_index`` ``(B,)``
+    (the window position of the goal: i, or 0 when reversed)."""
+
+    current: Tensor
+    goal: Tensor
+    index: Tensor
+    mask: Tensor
+    reversed: Tensor
+    goal_index: Tensor
+
+    def relative_pose(self, actions: Tensor) -> Tensor:
+        """The true pose of the goal camera in the current camera's body frame ``(B, 4, 4)``
+        from the window's actions ``(B, N, 6)``: ``a(i)``, inverted for reversed pairs."""
+        ar = torch.arange(actions.shape[0], device=actions.device)
+        P = action_to_pose(actions[ar, self.index - 1].double())
+        return torch.where(self.reversed[:, None, None], invert_pose(P), P)
+
+    def sequence_targets(self, actions: Tensor) -> Tensor:
+        """Imitation targets ``(B, N, 6)``: the recorded motion toward the goal, ``a(min(j, i))``
+        for forward pairs; for reversed ones the poses of frames ``i - j`` (clamped at 0) in the
+        frame of I(i) (the recording played backwards)."""
+        B, N = actions.shape[:2]
+        ar = torch.arange(B, device=actions.device)
+        j = torch.arange(1, N + 1, device=actions.device)
+        fwd = actions[ar[:, None], torch.minimum(j[None], self.index[:, None]) - 1]
+        if not bool(self.reversed.any()):
+            return fwd
+        P = torch.cat(
+            [
+                torch.eye(4, dtype=torch.float64, device=actions.device).expand(B, 1, 4, 4),
+                action_to_pose(actions.double()),
+            ],
+            1,
+        )  # (B, N + 1, 4, 4): P_0 = I
+        Pi = P[ar, self.index]  # (B, 4, 4)
+        k = (self.index[:, None] - j[None]).clamp_min(0)  # (B, N)
+        back = pose_to_action(invert_pose(Pi)[:, None] @ P[ar[:, None], k]).to(actions.dtype)
+        return torch.where(self.reversed[:, None, None], back, fwd)
+
+
 def goal_pairs(
-    sample: dict, generator: torch.Generator, max_index: int | None = None
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    sample: dict, generator: torch.Generator, max_index: int | None = None, reverse: float = 0.0
+) -> GoalPairs:
     """Policy-training pairs from augmented samples: ``(I(0), I_G = I(i))`` with i uniform in
-    1..N per sample (1..``max_index`` if given: near goals first in a curriculum); returns
-    ``I0`` ``(B, 3, H, 2H)``, ``IG``, ``i`` ``(B,)`` and the masks of I_G."""
+    1..N per sample (1..``max_index`` if given: near goals first in a curriculum).
+
+    With probability ``reverse`` a pair is played backwards: current I(i), goal I(0). Recorded
+    motion is mostly forward (a wheeled robot drives ahead), so without reversed pairs a policy
+    only sees goals in front of it.
+    """
     images = sample["images"]
     B, S = images.shape[:2]
     top = S if max_index is None else max(2, min(S, max_index + 1))
     i = torch.randint(1, top, (B,), generator=generator).to(images.device)
+    if reverse > 0:
+        rev = (torch.rand(B, generator=generator) < reverse).to(images.device)
+    else:
+        rev = torch.zeros(B, dtype=torch.bool, device=images.device)
     ar = torch.arange(B, device=images.device)
-    return images[:, 0], images[ar, i], i, sample["mask"][ar, i]
+    cur = torch.where(rev, i, torch.zeros_like(i))
+    goal = torch.where(rev, torch.zeros_like(i), i)
+    return GoalPairs(images[ar, cur], images[ar, goal], i, sample["mask"][ar, goal], rev, goal)

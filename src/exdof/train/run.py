@@ -22,6 +22,7 @@ writes everything.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -189,16 +190,15 @@ def step_loss(
         pred = model(images[:, 0], sample["actions"])
         loss, per_step = image_loss(pred, images[:, 1:], sample["mask"][:, 1:], scales)
         return loss, {"loss": loss.item(), "J_v": float(per_step.mean())}
-    I0, IG, i, mask = goal_pairs(sample, gen, goal_limit(config, step))
+    pairs = goal_pairs(sample, gen, goal_limit(config, step), reverse=config.reverse_goals)
+    I0, IG, mask = pairs.current, pairs.goal, pairs.mask
     ar = torch.arange(I0.shape[0], device=I0.device)
     actions = model(I0, IG)
     if config.model == "il":
-        j = torch.arange(1, config.horizon + 1, device=I0.device)
-        target = sample["actions"][ar[:, None], torch.minimum(j[None], i[:, None]) - 1]  # a(min(j, i))
-        loss = (actions - target).pow(2).mean()
+        loss = (actions - pairs.sequence_targets(sample["actions"])).pow(2).mean()  # a(min(j, i)) forward
         return loss, {"loss": loss.item(), "mse": loss.item()}
     if config.model == "objnet":
-        mask = sample["roi"][ar, i]
+        mask = sample["roi"][ar, pairs.goal_index]
     pred = vunet(I0, actions)
     J_i, _ = image_loss(pred, IG[:, None], mask[:, None], scales)
     J_r = action_regulariser(actions)
@@ -263,7 +263,7 @@ def policy_correlations(model: nn.Module, batches) -> dict[str, Any]:
     (a(i) of the goal I(i)), and the first actions and truths themselves."""
     preds, truths = [], []
     for sample, gen in batches:
-        I0, IG, i, _ = goal_pairs(sample, gen)
+        I0, IG, i, *_ = goal_pairs(sample, gen)
         ar = torch.arange(I0.shape[0])
         preds.append(model(I0, IG)[:, 0].cpu())
         truths.append(sample["actions"][ar, i - 1].cpu())
@@ -387,7 +387,9 @@ def _check_resumable(run: Path, config: TrainConfig) -> None:
     old = json.loads(path.read_text())["config"]
     new = config.to_dict()
     free = {"steps", "out", "workers", "val_every", "log_every", "keep", "checkpoint_every", "val_batches"}
-    diff = sorted(k for k in new if k not in free and old.get(k) != new.get(k))
+    # A setting added after the run was made reads as its default there.
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
+    diff = sorted(k for k in new if k not in free and old.get(k, defaults.get(k)) != new.get(k))
     if diff:
         changes = ", ".join(f"{k}: {old.get(k)!r} -> {new[k]!r}" for k in diff)
         raise TrainError(f"{run} holds a run with another configuration ({changes}); use a new --out folder")
@@ -537,7 +539,7 @@ def validate(config, model, vunet, val_ds, camera, device, run: Path, step: int)
             tot = 0.0
             with torch.no_grad():
                 for sample, gen in batches:
-                    I0, IG, i, mask = goal_pairs(sample, gen)
+                    I0, IG, i, mask, *_ = goal_pairs(sample, gen)
                     if config.model == "objnet":
                         mask = sample["roi"][torch.arange(I0.shape[0]), i]
                     tot += float(image_loss(vunet(I0, model(I0, IG)), IG[:, None], mask[:, None])[0])
