@@ -166,3 +166,16 @@ def test_malformed_checkpoint_files_give_checkpoint_errors(tmp_path):
     (tmp_path / "run" / "c" / "model.json").write_text('{"format": "exdof-model"}')
     with pytest.raises(CheckpointError, match="lacks its type"):
         load(tmp_path / "run" / "c")
+
+
+def test_depth_render_of_one_image_for_many_candidates_equals_the_batched_render():
+    """The one-image fast path (one tall grid, CEM's case) equals rendering per-candidate copies."""
+    torch.manual_seed(0)
+    v = make_vunet(VUNetConfig(arch="depth", size=16, horizon=3, widths=(4,) * 5, refine=2)).eval()
+    img = torch.rand(1, 3, 16, 32)
+    a = torch.randn(5, 3, 6) * 0.1
+    with torch.no_grad():
+        rho = v.inverse_depth(img)
+        fast = v.render(img, rho, a)
+        slow = v.render(img.expand(5, -1, -1, -1).clone(), rho.expand(5, -1, -1, -1).clone(), a)
+    torch.testing.assert_close(fast, slow, atol=1e-6, rtol=0)

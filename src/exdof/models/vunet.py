@@ -229,21 +229,38 @@ class DepthVUNet(VUNet):
         rays, _ = cam._pixel_rays(actions.dtype, actions.device)  # (H, 2H, 3)
         Rd = torch.einsum("bnij,hwj->bnhwi", R, rays).reshape(B * N, H, 2 * H, 3)
         tt = t.reshape(B * N, 1, 1, 3)
-        rho_n = rho.expand(B, -1, -1, -1).repeat_interleave(N, 0)  # batch 1 serves any B
+        if image.shape[0] == 1 and rho.shape[0] == 1 and B * N > 1:
+            # One image serves every candidate (a controller's CEM): sample it once through one
+            # tall grid instead of copying it B N times.
+            # Split into one part per thread: the CPU grid sampler parallelises over the batch.
+            parts = next(p for p in range(min(torch.get_num_threads(), B * N), 0, -1) if (B * N) % p == 0)
+
+            def sample(x: Tensor, rays: Tensor) -> Tensor:
+                grid = rays.reshape(parts, B * N * H // parts, 2 * H, 3)
+                out = cam.warp(x.expand(parts, -1, -1, -1), cam.lookup(grid))  # (parts, C, BNH/parts, 2H)
+                C = x.shape[1]
+                return out.view(parts, C, B * N // parts, H, 2 * H).transpose(1, 2).reshape(B * N, C, H, 2 * H)
+        else:
+            rho = rho.expand(B, -1, -1, -1).repeat_interleave(N, 0)
+            image = image.expand(B, -1, -1, -1).repeat_interleave(N, 0)
+
+            def sample(x: Tensor, rays: Tensor) -> Tensor:
+                return cam.warp(x, cam.lookup(rays))
+
         # Iteration 1 is the formula as written: the inverse depth of I(0) at R_i d scales t_i.
-        rho_src = cam.warp(rho_n, cam.lookup(Rd)).permute(0, 2, 3, 1)
+        rho_src = sample(rho, Rd).permute(0, 2, 3, 1)
         src = Rd + rho_src * tt
         for _ in range(self.config.refine - 1):
             # Exact refinement: the point P = lam R_i d + t_i must lie at distance 1 / rho0(u)
             # from camera 0 along its own direction u, so lam solves |lam R_i d + t_i| = 1 / rho0(u):
             # lam = -(R_i d . t) + sqrt((R_i d . t)^2 - |t|^2 + rho0(u)^-2); src = R_i d + t / lam.
-            rho_u = cam.warp(rho_n, cam.lookup(src)).permute(0, 2, 3, 1).clamp_min(1e-3)
+            rho_u = sample(rho, src).permute(0, 2, 3, 1).clamp_min(1e-3)
             dt = (Rd * tt).sum(-1, keepdim=True)
             disc = (dt * dt - (tt * tt).sum(-1, keepdim=True) + rho_u.pow(-2)).clamp_min(1e-8)
             lam = (disc.sqrt() - dt).clamp_min(1e-2)
             src = Rd + tt / lam
-        pred = cam.warp(image.expand(B, -1, -1, -1).repeat_interleave(N, 0), cam.lookup(src))
-        return pred.view(B, N, 3, H, 2 * H) * self.circle
+        pred = sample(image, src)
+        return pred.reshape(B, N, 3, H, 2 * H) * self.circle
 
     def forward(self, image: Tensor, actions: Tensor) -> Tensor:
         return self.render(image, self.inverse_depth(image), actions)

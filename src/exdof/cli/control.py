@@ -1,0 +1,120 @@
+"""``exdof control``: one closed-loop episode of a controller on a simulated arm."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from exdof.errors import ExdofError
+
+
+def _joints(text: str | None, name: str) -> np.ndarray | None:
+    if text is None:
+        return None
+    try:
+        q = np.array([float(v) for v in text.replace(" ", "").split(",")], dtype=np.float64)
+    except ValueError as exc:
+        raise ExdofError(f"--{name} must be 6 comma-separated angles in radians, got {text!r}") from exc
+    if q.shape != (6,):
+        raise ExdofError(f"--{name} must be 6 comma-separated angles in radians, got {len(q)}")
+    return q
+
+
+def _runs(items: list[str]) -> dict[str, Path]:
+    runs = {}
+    for item in items:
+        role, sep, path = item.partition("=")
+        if not sep:
+            raise ExdofError(f"--runs takes ROLE=DIR (roles vunet, envnet, objnet, il), got {item!r}")
+        runs[role] = Path(path)
+    return runs
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from exdof.control.controllers import CONTROLLERS
+
+    p = sub.add_parser(
+        "control",
+        help="run one closed-loop episode of a controller on the simulated UR3e",
+        description=(
+            "Drive the arm of a simulated world from a start to the view at a goal at 2 Hz and record the "
+            "episode: episode.json and steps.csv (every step: actions, chosen step, policy, planner result, "
+            "camera pose, errors), episode.mp4 and episode.rrd (open with `rerun EP/episode.rrd`)."
+        ),
+    )
+    p.add_argument("--world", default="arm/0", help="an arm world: arm/0..2 or heldout/<seed> (default arm/0)")
+    p.add_argument("--controller", choices=CONTROLLERS, default="full")
+    p.add_argument(
+        "--runs",
+        nargs="+",
+        required=True,
+        metavar="ROLE=DIR",
+        help="trained runs, e.g. vunet=RUN envnet=RUN objnet=RUN",
+    )
+    p.add_argument(
+        "--goal-joints", default=None, help="6 comma-separated joint angles, rad (default: exdof.kinematics.READY)"
+    )
+    p.add_argument(
+        "--start-joints",
+        default=None,
+        help="6 joint angles, rad (default: a random start 15-25 cm and <= 0.3 rad away)",
+    )
+    p.add_argument("--steps", type=int, default=30, help="control periods (default 30: 15 s at 2 Hz)")
+    p.add_argument("--period", type=float, default=0.5, help="control period, s (default 0.5)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random start and of CEM")
+    p.add_argument("--eta-p", type=float, default=None, help="selector position threshold, m (default 0.22)")
+    p.add_argument("--eta-r", type=float, default=None, help="selector rotation threshold, rad (default 0.17)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--no-video", action="store_true", help="skip episode.mp4")
+    p.add_argument("--no-rerun", action="store_true", help="skip episode.rrd")
+    p.add_argument("--out", type=Path, required=True, help="episode folder")
+    p.set_defaults(func=run_control)
+
+
+def run_control(args: argparse.Namespace) -> int:
+    import torch
+
+    import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
+    from exdof.control import SimArm, make_controller
+    from exdof.control.episode import run_episode, sample_start, write_episode
+    from exdof.kinematics import READY
+    from exdof.provenance import provenance
+    from exdof.sim import make_world
+
+    if args.steps < 1 or args.period <= 0:
+        raise ExdofError("--steps must be >= 1 and --period > 0")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    overrides = {k: v for k, v in (("eta_p", args.eta_p), ("eta_r", args.eta_r)) if v is not None}
+    ctrl = make_controller(args.controller, runs=_runs(args.runs), seed=args.seed, device=args.device, **overrides)
+    world = make_world(args.world)
+    robot = SimArm(world, camera=ctrl.camera)
+    goal = _joints(args.goal_joints, "goal-joints")
+    goal = np.array(READY) if goal is None else goal
+    start = _joints(args.start_joints, "start-joints")
+    start = sample_start(robot, goal, seed=args.seed) if start is None else start
+    for name, q in (("goal", goal), ("start", start)):
+        if not robot.within_limits(q) or robot.in_collision(q):
+            raise ExdofError(f"the {name} joints {np.round(q, 3).tolist()} are outside the limits or in collision")
+    ep = run_episode(robot, ctrl, goal, start, steps=args.steps, period=args.period, predict=True, progress=True)
+    meta = provenance(
+        command="exdof control",
+        world=args.world,
+        controller=args.controller,
+        runs={k: str(v) for k, v in _runs(args.runs).items()},
+        goal_joints=goal.tolist(),
+        start_joints=start.tolist(),
+        seed=args.seed,
+        period=args.period,
+        config=ctrl.config.__dict__,
+    )
+    paths = write_episode(ep, args.out, video=not args.no_video, rerun=not args.no_rerun, meta=meta)
+    s = ep.summary
+    print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in s.items()}))
+    for kind, path in paths.items():
+        print(f"{kind}: {path}")
+    return 0

@@ -1,0 +1,36 @@
+"""The control system (paper Sec. IV-B): the robot interface and the simulated UR3e, the
+motion planner, and the controllers (EnvNet, EnvNet + ObjNet with the selector, IL, and RO by
+the cross-entropy method through VUNet) in one receding-horizon loop."""
+
+from exdof.control.controllers import (
+    CONTROLLERS,
+    Controller,
+    ControllerConfig,
+    ControllerError,
+    Decision,
+    cem,
+    make_controller,
+    receding_horizon,
+    select,
+)
+from exdof.control.planner import REASONS, MotionPlanner, Plan
+from exdof.control.robot import Execution, Robot, SimArm, Trajectory
+
+__all__ = [
+    "CONTROLLERS",
+    "REASONS",
+    "Controller",
+    "ControllerConfig",
+    "ControllerError",
+    "Decision",
+    "Execution",
+    "MotionPlanner",
+    "Plan",
+    "Robot",
+    "SimArm",
+    "Trajectory",
+    "cem",
+    "make_controller",
+    "receding_horizon",
+    "select",
+]

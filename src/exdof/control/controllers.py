@@ -1,0 +1,483 @@
+"""The controllers of the control system (paper Sec. IV-B, Fig. "control system") and its
+baselines, behind one loop.
+
+Every controller turns the current dual-fisheye image and the goal image into a sequence of N
+6-DoF actions (the camera body frame at step i in the current one, metres and radians), then
+the receding horizon picks what to execute: the motion planner tries step 1, then steps 2..N
+in order when planning fails; when every step fails the system is stuck. ``act`` decides and
+never moves the arm: the caller executes ``decision.plan.trajectory``.
+
+- ``envnet``: EnvNet's sequence;
+- ``full``: EnvNet and ObjNet, with the paper's selector: ObjNet's sequence only when every
+  |element| of EnvNet's is under ``eta_p`` (m, positions) and ``eta_r`` (rad, rotations), i.e.
+  when EnvNet says the surroundings already match and the object's fine position is left;
+- ``il``: the imitation-learning policy's sequence;
+- ``ro``: runtime optimisation (Finn & Levine 2017): the cross-entropy method through the frozen
+  VUNet, ``M`` sequences a round from a Gaussian whose mean starts at zero, refitted to the
+  ``K`` lowest costs ``J_i`` for ``iterations`` rounds; the best sequence seen is executed.
+
+Images go through the preprocessing of training, taken from each run's saved model config
+(lens size and camera model): uint8 ``(H, 2H, 3)`` -> float ``(1, 3, H, 2H)`` in [0, 1],
+area-resized when the robot's camera has another pixel count (same lens model required). The
+cost ``J_i`` of RO uses the masks of training: inside the image circles, minus the pixels that
+show the end-effector (``robot.static_mask()``), with the pooled terms of policy training.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from exdof.control.planner import MotionPlanner, Plan
+from exdof.control.robot import Robot
+from exdof.errors import ExdofError
+from exdof.geometry import DualFisheye, action_to_pose
+
+__all__ = [
+    "CONTROLLERS",
+    "Controller",
+    "ControllerConfig",
+    "ControllerError",
+    "Decision",
+    "GoalCost",
+    "cem",
+    "make_controller",
+    "receding_horizon",
+    "select",
+]
+
+CONTROLLERS = ("envnet", "full", "il", "ro")
+#: The runs each controller needs (and may use).
+NEEDS = {"envnet": ("envnet",), "full": ("envnet", "objnet"), "il": ("il",), "ro": ("vunet",)}
+OPTIONAL = {"envnet": ("vunet",), "full": ("vunet",), "il": ("vunet",), "ro": ()}
+
+
+class ControllerError(ExdofError, ValueError):
+    """A controller cannot be built or used as asked (missing runs, mismatched models, images)."""
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Settings of the controllers.
+
+    Attributes:
+        eta_p, eta_r: the selector's thresholds (m, rad): ObjNet only when every EnvNet element
+            is under them.
+        cem_samples, cem_elites, cem_iterations: M, K and the rounds of the cross-entropy method.
+        cem_std: initial standard deviation of each per-step increment ``(m, rad)``.
+        cem_bound: the largest |element| of a sampled sequence ``(m, rad)``.
+        pool_scales: pooled terms of RO's cost (``None``: those of policy training at the
+            VUNet's size, 2..32 up to H/2).
+        seed: CEM's sampling seed (set again by every ``reset``).
+        device: torch device of the networks.
+    """
+
+    eta_p: float = 0.22
+    eta_r: float = 0.17
+    cem_samples: int = 20
+    cem_elites: int = 10
+    cem_iterations: int = 6
+    cem_std: tuple[float, float] = (0.03, 0.05)
+    cem_bound: tuple[float, float] = (0.5, 1.0)
+    pool_scales: tuple[int, ...] | None = None
+    seed: int = 0
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if self.eta_p < 0 or self.eta_r < 0:
+            raise ControllerError("eta_p and eta_r must be >= 0")
+        if not 1 <= self.cem_elites <= self.cem_samples or self.cem_iterations < 1:
+            raise ControllerError(
+                f"CEM needs 1 <= K <= M and >= 1 iteration, got M={self.cem_samples}, K={self.cem_elites}, "
+                f"{self.cem_iterations} iterations"
+            )
+        if min(self.cem_std) <= 0 or min(self.cem_bound) <= 0:
+            raise ControllerError("cem_std and cem_bound must be > 0")
+
+
+@dataclass
+class Decision:
+    """One control step's decision.
+
+    Attributes:
+        actions: ``(N, 6)`` the chosen sequence (x, y, z, roll, pitch, yaw per step).
+        index: the step i (1..N) whose pose the plan reaches; ``None`` when stuck.
+        policy: who proposed the sequence: ``envnet``, ``objnet``, ``il`` or ``ro``.
+        plan: the successful plan (``None`` when stuck).
+        stuck: every step of the sequence failed to plan.
+        attempts: ``(i, reason)`` of every planning attempt, in order.
+        proposals: each policy's sequence ``(N, 6)`` this step (both for ``full``).
+        costs: for ``ro``, the best cost J_i after each CEM round.
+        seconds: wall time of ``policy`` (networks, CEM), ``plan`` (planner) and ``total``.
+    """
+
+    actions: np.ndarray
+    index: int | None
+    policy: str
+    plan: Plan | None
+    stuck: bool
+    attempts: list[tuple[int, str]] = field(default_factory=list)
+    proposals: dict[str, np.ndarray] = field(default_factory=dict)
+    costs: list[float] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------- the parts, testable alone
+def select(envnet: np.ndarray, objnet: np.ndarray, eta_p: float = 0.22, eta_r: float = 0.17) -> str:
+    """The paper's selector: ``"objnet"`` when every |position element| of EnvNet's sequence
+    ``(N, 6)`` is under ``eta_p`` (m) and every |rotation element| under ``eta_r`` (rad), else
+    ``"envnet"``. (``objnet`` is its sequence, unused by the rule; passed for symmetry.)"""
+    env = np.asarray(envnet)
+    if env.ndim != 2 or env.shape[1] != 6 or np.asarray(objnet).shape != env.shape:
+        raise ControllerError(f"select needs two (N, 6) sequences, got {env.shape} and {np.shape(objnet)}")
+    near = (np.abs(env[:, :3]) < eta_p).all() and (np.abs(env[:, 3:]) < eta_r).all()
+    return "objnet" if near else "envnet"
+
+
+def receding_horizon(actions: np.ndarray, planner: MotionPlanner) -> tuple[int | None, Plan | None, list]:
+    """Plan step 1 of ``actions`` ``(N, 6)``, then steps 2..N in order while planning fails.
+
+    Returns ``(index, plan, attempts)``: the 1-based step planned and its plan, or ``(None,
+    None, attempts)`` when every step failed (stuck); ``attempts`` lists ``(i, reason)``.
+    """
+    poses = action_to_pose(torch.as_tensor(np.asarray(actions), dtype=torch.float64)).numpy()
+    attempts = []
+    for i, T_rel in enumerate(poses, start=1):
+        plan = planner.plan(T_rel)
+        attempts.append((i, "ok" if plan.ok else plan.reason))
+        if plan.ok:
+            return i, plan, attempts
+    return None, None, attempts
+
+
+def cem(
+    cost,
+    horizon: int,
+    samples: int = 20,
+    elites: int = 10,
+    iterations: int = 6,
+    std: tuple[float, float] = (0.03, 0.05),
+    bound: tuple[float, float] = (0.5, 1.0),
+    generator: torch.Generator | None = None,
+) -> tuple[Tensor, list[float]]:
+    """The cross-entropy method over N-step action sequences.
+
+    A sequence is the running sum of N per-step increments ``(N, 6)`` drawn from a diagonal
+    Gaussian (mean zero at first, std ``std`` for translation / rotation elements), clamped to
+    ``bound``. Each round scores ``samples`` sequences (the first is the current mean) with
+    ``cost(actions (M, N, 6)) -> (M,)``, refits mean and std to the ``elites`` lowest, and the
+    best sequence of all rounds is returned with the best cost after each round.
+    """
+    scale = torch.tensor([std[0]] * 3 + [std[1]] * 3, dtype=torch.float32)
+    lim = torch.tensor([bound[0]] * 3 + [bound[1]] * 3, dtype=torch.float32)
+    mean = torch.zeros(horizon, 6)
+    sd = scale.expand(horizon, 6).clone()
+    best, best_cost, history = None, float("inf"), []
+    for _ in range(iterations):
+        eps = torch.randn(samples, horizon, 6, generator=generator)
+        inc = mean + sd * eps
+        inc[0] = mean  # the mean itself competes too
+        seq = torch.maximum(torch.minimum(inc.cumsum(1), lim), -lim)
+        with torch.no_grad():
+            c = cost(seq).float().cpu()
+        order = torch.argsort(c)
+        if float(c[order[0]]) < best_cost:
+            best_cost, best = float(c[order[0]]), seq[order[0]].clone()
+        history.append(best_cost)
+        elite = inc[order[:elites]]
+        mean, sd = elite.mean(0), elite.std(0, unbiased=False).clamp_min(1e-4)
+    return best, history
+
+
+class GoalCost:
+    """``J_i`` of many predictions against one goal: the training cost (masked L1 plus the
+    pooled L1 terms of :func:`exdof.models.losses.image_loss`), per sequence.
+
+    The goal's masked pyramid is built once; the predictions' pooled levels come from repeated
+    2x2 averages (equal to pooling at each scale directly, five times cheaper).
+
+    Args:
+        goal: ``(1, 3, H, 2H)`` in [0, 1]; mask: ``(H, 2H)`` bool; scales: powers of two.
+    """
+
+    def __init__(self, goal: Tensor, mask: Tensor, scales: tuple[int, ...]) -> None:
+        if any(k & (k - 1) or k < 2 for k in scales):
+            raise ControllerError(f"pool scales must be powers of two >= 2, got {scales}")
+        self.scales = tuple(sorted(scales))
+        m = mask.to(goal.dtype)[None, None]  # (1, 1, H, 2H)
+        self.levels = []  # per level: the masked goal, the mask of the level, its pixel count
+        g, mm, k = goal * m, m, 1
+        top = max(self.scales, default=1)
+        while True:
+            if k == 1 or k in self.scales:
+                keep = (mm > 0).to(goal.dtype)
+                self.levels.append((k, g, keep, (keep.sum() * goal.shape[1]).clamp_min(1.0)))
+            if k >= top:
+                break
+            g, mm, k = F.avg_pool2d(g, 2), F.avg_pool2d(mm, 2), 2 * k
+        self.m = m
+
+    def __call__(self, pred: Tensor) -> Tensor:
+        """``pred`` ``(M, N, 3, H, 2H)`` -> ``(M,)``: the mean over the N steps."""
+        M, N = pred.shape[:2]
+        p = pred.reshape(M * N, *pred.shape[2:]) * self.m
+        total, k = 0.0, 1
+        for scale, g, keep, den in self.levels:
+            while k < scale:
+                p, k = F.avg_pool2d(p, 2), 2 * k
+            total = total + ((p - g).abs() * keep).sum(dim=(1, 2, 3)) / den
+        return total.view(M, N).mean(1)
+
+
+# ---------------------------------------------------------------------- controllers
+class Controller:
+    """The shared loop: ``reset(goal_image)``, then ``act(image, robot) -> Decision``.
+
+    Built by :func:`make_controller`. ``camera`` is the camera model the networks were trained
+    for (render or capture with it; other pixel counts of the same lens are resized).
+    """
+
+    name = "base"
+
+    def __init__(self, models: dict[str, torch.nn.Module], config: ControllerConfig, planner_options=None) -> None:
+        self.models, self.config = models, config
+        self.device = torch.device(config.device)
+        first = next(iter(models.values()))
+        self.size = first.image_size
+        self.camera: DualFisheye = first.camera if hasattr(first, "camera") else _policy_camera(first)
+        self.horizon = _horizon(models)
+        self._goal: Tensor | None = None
+        self._planners: dict[int, MotionPlanner] = {}
+        self.planner_options = dict(planner_options or {})
+        self.generator = torch.Generator().manual_seed(config.seed)
+
+    # -------------------------------------------------------------- images
+    def preprocess(self, image: np.ndarray | Tensor) -> Tensor:
+        """uint8 ``(H, 2H, 3)`` -> float ``(1, 3, S, 2S)`` in [0, 1] at the models' size S."""
+        x = torch.as_tensor(np.asarray(image))
+        if x.dim() != 3 or x.shape[2] != 3 or x.shape[1] != 2 * x.shape[0] or x.dtype != torch.uint8:
+            raise ControllerError(f"images must be (H, 2H, 3) uint8 dual-fisheye views, got {tuple(x.shape)} {x.dtype}")
+        x = x.permute(2, 0, 1)[None].float().div_(255.0).to(self.device)
+        H = x.shape[2]
+        if H != self.size:
+            x = F.interpolate(x, size=(self.size, 2 * self.size), mode="area" if H % self.size == 0 else "bilinear")
+        return x
+
+    def reset(self, goal_image: np.ndarray) -> None:
+        """Start an episode toward ``goal_image`` ``(H, 2H, 3)`` uint8."""
+        self._goal = self.preprocess(goal_image)
+        self.generator.manual_seed(self.config.seed)
+
+    def planner(self, robot: Robot) -> MotionPlanner:
+        key = id(robot)
+        if key not in self._planners:
+            self._planners[key] = MotionPlanner(robot, **self.planner_options)
+        return self._planners[key]
+
+    # -------------------------------------------------------------- the loop
+    def propose(self, image: Tensor, robot: Robot) -> tuple[str, Tensor, dict[str, np.ndarray], list[float]]:
+        """``(policy, actions (N, 6), proposals, costs)`` for the preprocessed image."""
+        raise NotImplementedError
+
+    def act(self, image: np.ndarray, robot: Robot) -> Decision:
+        """Decide one control step from the current view ``image`` (uint8 ``(H, 2H, 3)``); does
+        not move the arm (execute ``decision.plan.trajectory``)."""
+        if self._goal is None:
+            raise ControllerError("call reset(goal_image) before act")
+        t0 = time.perf_counter()
+        x = self.preprocess(image)
+        with torch.inference_mode():
+            policy, actions, proposals, costs = self.propose(x, robot)
+        seq = actions.detach().double().cpu().numpy()
+        t1 = time.perf_counter()
+        index, plan, attempts = receding_horizon(seq, self.planner(robot))
+        t2 = time.perf_counter()
+        return Decision(
+            actions=seq,
+            index=index,
+            policy=policy,
+            plan=plan,
+            stuck=index is None,
+            attempts=attempts,
+            proposals=proposals,
+            costs=costs,
+            seconds={"policy": t1 - t0, "plan": t2 - t1, "total": t2 - t0},
+        )
+
+    def predict(self, image: np.ndarray, actions: np.ndarray) -> np.ndarray | None:
+        """VUNet's predicted views ``(N, H, 2H, 3)`` uint8 of ``actions`` from ``image``, if a
+        VUNet run was given (for recordings); else ``None``."""
+        vunet = self.models.get("vunet")
+        if vunet is None:
+            return None
+        with torch.inference_mode():
+            a = torch.as_tensor(np.asarray(actions), dtype=torch.float32, device=self.device)[None]
+            pred = vunet(self.preprocess(image), a)[0]
+        return (pred.clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).cpu().numpy()
+
+
+class PolicyController(Controller):
+    """``envnet`` or ``il``: one policy's sequence."""
+
+    def __init__(self, name: str, models, config, planner_options=None) -> None:
+        super().__init__(models, config, planner_options)
+        self.name = name
+
+    def propose(self, image, robot):
+        a = self.models[self.name].act(image, self._goal)[0]
+        return self.name, a, {self.name: a.double().cpu().numpy()}, []
+
+
+class FullController(Controller):
+    """``full``: EnvNet and ObjNet with the selector."""
+
+    name = "full"
+
+    def propose(self, image, robot):
+        env = self.models["envnet"].act(image, self._goal)[0]
+        obj = self.models["objnet"].act(image, self._goal)[0]
+        proposals = {"envnet": env.double().cpu().numpy(), "objnet": obj.double().cpu().numpy()}
+        who = select(proposals["envnet"], proposals["objnet"], self.config.eta_p, self.config.eta_r)
+        return who, (obj if who == "objnet" else env), proposals, []
+
+
+class ROController(Controller):
+    """``ro``: CEM through the frozen VUNet, cost J_i against the goal image."""
+
+    name = "ro"
+
+    def __init__(self, models, config, planner_options=None) -> None:
+        super().__init__(models, config, planner_options)
+        from exdof.models.vunet import DepthVUNet
+
+        self.vunet = models["vunet"]
+        self._depth = isinstance(self.vunet, DepthVUNet)
+        S = self.size
+        self.scales = config.pool_scales or tuple(k for k in (2, 4, 8, 16, 32) if k <= S // 2)
+        self._mask_key = None
+
+    def _mask(self, robot: Robot) -> Tensor:
+        """Inside the circles, minus the end-effector pixels, at the model's size ``(S, 2S)``."""
+        if self._mask_key != id(robot):
+            body = torch.as_tensor(robot.static_mask(), dtype=torch.float32)[None, None]
+            if body.shape[-2] != self.size:
+                body = F.interpolate(body, size=(self.size, 2 * self.size), mode="area")
+            self._m = self.camera.circle_mask(self.device) & ~(body[0, 0] > 0).to(self.device)
+            self._mask_key = id(robot)
+        return self._m
+
+    def cost_fn(self, image: Tensor, robot: Robot):
+        """``actions (M, N, 6) -> J_i (M,)`` for the current image against the goal."""
+        j_i = GoalCost(self._goal, self._mask(robot), self.scales)
+        if self._depth:
+            rho = self.vunet.inverse_depth(image)  # once per control step
+
+            def cost(actions: Tensor) -> Tensor:
+                return j_i(self.vunet.render(image, rho, actions.to(self.device)))
+        else:
+
+            def cost(actions: Tensor) -> Tensor:
+                return j_i(self.vunet(image.expand(actions.shape[0], -1, -1, -1), actions.to(self.device)))
+
+        return cost
+
+    def propose(self, image, robot):
+        c = self.config
+        best, history = cem(
+            self.cost_fn(image, robot),
+            self.horizon,
+            samples=c.cem_samples,
+            elites=c.cem_elites,
+            iterations=c.cem_iterations,
+            std=c.cem_std,
+            bound=c.cem_bound,
+            generator=self.generator,
+        )
+        return "ro", best, {"ro": best.double().numpy()}, history
+
+
+# ---------------------------------------------------------------------- construction
+def _policy_camera(policy) -> DualFisheye:
+    from exdof.models.nets import model_camera
+
+    return model_camera(policy.config.camera, policy.config.size)
+
+
+def _horizon(models: dict) -> int:
+    hs = {k: m.config.horizon for k, m in models.items()}
+    if len(set(hs.values())) != 1:
+        raise ControllerError(f"the runs predict different horizons N: {hs}")
+    return next(iter(hs.values()))
+
+
+def _camera_key(cam: DualFisheye) -> dict:
+    from exdof.data.store import camera_meta
+
+    meta = camera_meta(cam)
+    meta.pop("size", None)
+    return meta
+
+
+def make_controller(
+    name: str,
+    runs: dict[str, str | Path] | None = None,
+    config: ControllerConfig | None = None,
+    models: dict[str, torch.nn.Module] | None = None,
+    planner: dict | None = None,
+    **overrides,
+) -> Controller:
+    """The controller ``name`` (``envnet``, ``full``, ``il``, ``ro``) from trained runs.
+
+    Args:
+        runs: run folders by role: ``vunet``, ``envnet``, ``objnet``, ``il`` (``envnet`` needs
+            ``envnet``, a ``vunet`` is optional (predictions in recordings); ``full`` needs
+            ``envnet`` and ``objnet``; ``il`` needs ``il``; ``ro`` needs ``vunet``).
+        config: :class:`ControllerConfig`; ``overrides`` replace its fields.
+        models: already loaded models by role (instead of, or beside, ``runs``).
+        planner: keyword arguments of :class:`~exdof.control.MotionPlanner`.
+    """
+    if name not in CONTROLLERS:
+        raise ControllerError(f"unknown controller {name!r}; choose one of {CONTROLLERS}")
+    known = {f.name for f in fields(ControllerConfig)}
+    bad = set(overrides) - known
+    if bad:
+        raise ControllerError(f"unknown controller settings {sorted(bad)}; known: {sorted(known)}")
+    config = ControllerConfig(**{**(config.__dict__ if config else {}), **overrides})
+    runs = {k: v for k, v in (runs or {}).items() if v is not None}
+    have = dict(models or {})
+    missing = [r for r in NEEDS[name] if r not in runs and r not in have]
+    if missing:
+        raise ControllerError(f"controller {name!r} needs runs for {missing} (given: {sorted({*runs, *have})})")
+    unused = set(runs) - set(NEEDS[name]) - set(OPTIONAL[name])
+    if unused:
+        raise ControllerError(f"controller {name!r} does not use runs {sorted(unused)}")
+    from exdof.models import load
+
+    for role, run in runs.items():
+        if role in have:
+            continue
+        model = load(run, expect="vunet" if role == "vunet" else "policy", device=config.device)
+        if role != "vunet" and model.config.kind != role:
+            raise ControllerError(f"{run} is a {model.config.kind} run, given as the {role} run")
+        have[role] = model
+    for m in have.values():
+        m.eval().requires_grad_(False)
+    sizes = {k: m.config.size for k, m in have.items()}
+    if len(set(sizes.values())) != 1:
+        raise ControllerError(f"the runs use different image sizes: {sizes}")
+    cams = {k: _camera_key(m.camera if hasattr(m, "camera") else _policy_camera(m)) for k, m in have.items()}
+    if any(c != next(iter(cams.values())) for c in cams.values()):
+        raise ControllerError(f"the runs were trained for different camera models: {cams}")
+    order = [r for r in (*NEEDS[name], *OPTIONAL[name]) if r in have]
+    have = {r: have[r] for r in order}
+    if name in ("envnet", "il"):
+        return PolicyController(name, have, config, planner)
+    if name == "full":
+        return FullController(have, config, planner)
+    return ROController(have, config, planner)

@@ -1,0 +1,301 @@
+"""One closed-loop episode: a controller drives a robot toward a goal view at a fixed rate, and
+what happened is recorded (per-step JSON and CSV, an MP4, a Rerun recording).
+
+The loop (paper Sec. IV-B), at ``period`` s (2 Hz): take the current view, ``decision =
+controller.act(view, robot)``, execute the decision's trajectory, let the rest of the period
+pass; stop after ``steps`` periods or when the system is stuck. Errors to the goal come from the
+robot's measured camera poses: ``e_p`` the distance (m), ``e_r`` the rotation angle (rad) of
+``R^T R_goal``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from exdof.control.controllers import Controller, Decision
+from exdof.control.robot import Robot
+from exdof.geometry import action_to_pose, random_rotation
+
+__all__ = ["Episode", "pose_errors", "run_episode", "sample_start", "write_episode"]
+
+
+def pose_errors(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """``(e_p, e_r)`` between two poses ``(4, 4)``: the distance of the origins (m) and the angle
+    of the relative rotation (rad)."""
+    e_p = float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]))
+    c = (np.trace(T_a[:3, :3].T @ T_b[:3, :3]) - 1.0) / 2.0
+    return e_p, float(math.acos(min(1.0, max(-1.0, c))))
+
+
+@dataclass
+class Episode:
+    """A finished episode: ``records`` (one dict per control step and a final one), the views
+    ``frames`` ``(K, H, 2H, 3)`` uint8 seen at each step, the goal view and pose, the optional
+    VUNet ``predictions`` of each chosen sequence, and a summary."""
+
+    records: list[dict]
+    frames: list[np.ndarray]
+    goal_image: np.ndarray
+    goal_pose: np.ndarray
+    predictions: list[np.ndarray | None] = field(default_factory=list)
+    arm: list[np.ndarray] = field(default_factory=list)
+    summary: dict = field(default_factory=dict)
+
+
+def sample_start(
+    robot: Robot,
+    q_goal: np.ndarray,
+    distance: tuple[float, float] = (0.15, 0.25),
+    max_angle: float = 0.3,
+    seed: int = 0,
+    tries: int = 500,
+) -> np.ndarray:
+    """Joints whose camera pose lies ``distance`` m (uniform in the range, random direction) and
+    at most ``max_angle`` rad from the goal camera pose of ``q_goal``, within the limits and
+    collision-free, on the IK branch nearest ``q_goal``."""
+    from exdof.control.planner import _wrap_near
+
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    G = robot.camera_pose_at(np.asarray(q_goal, dtype=np.float64))
+    for _ in range(tries):
+        u = rng.normal(size=3)
+        d = rng.uniform(*distance) * u / np.linalg.norm(u)
+        R = random_rotation(generator=gen, max_angle=max_angle, dtype=torch.float64).numpy()
+        T = G.copy()
+        T[:3, :3] = G[:3, :3] @ R
+        T[:3, 3] = G[:3, 3] + d
+        flange = np.linalg.inv(robot.T_world_base) @ T @ np.linalg.inv(robot.T_flange_camera)
+        sols = [_wrap_near(q, q_goal) for q in robot.inverse_kinematics(flange)]
+        sols = [q for q in sols if robot.within_limits(q) and not robot.in_collision(q)]
+        if sols:
+            return min(sols, key=lambda q: float(np.abs(q - q_goal).max()))
+    raise ValueError(f"no collision-free start {distance} m from the goal found in {tries} tries")
+
+
+def _record(k: int, robot: Robot, goal_pose: np.ndarray, decision: Decision | None, t_sim: float) -> dict:
+    pose = robot.camera_pose
+    e_p, e_r = pose_errors(pose, goal_pose)
+    rec: dict = {
+        "step": k,
+        "time": t_sim,
+        "joints": robot.joints.tolist(),
+        "camera_pose": pose.tolist(),
+        "e_p": e_p,
+        "e_r": e_r,
+    }
+    if decision is not None:
+        plan = decision.plan
+        rec.update(
+            policy=decision.policy,
+            index=decision.index,
+            stuck=decision.stuck,
+            actions=decision.actions.tolist(),
+            proposals={k: v.tolist() for k, v in decision.proposals.items()},
+            attempts=[list(a) for a in decision.attempts],
+            plan_method=plan.method if plan else None,
+            plan_duration=plan.trajectory.duration if plan else None,
+            costs=decision.costs,
+            seconds=decision.seconds,
+        )
+    return rec
+
+
+def run_episode(
+    robot: Robot,
+    controller: Controller,
+    goal_joints: np.ndarray,
+    start_joints: np.ndarray,
+    steps: int = 30,
+    period: float = 0.5,
+    predict: bool = False,
+    progress: bool = False,
+) -> Episode:
+    """Drive ``robot`` (with a ``reset(q)``, e.g. :class:`~exdof.control.SimArm`) from
+    ``start_joints`` toward the view at ``goal_joints`` for at most ``steps`` control periods.
+
+    ``predict`` also keeps VUNet's predicted views of each chosen sequence (for recordings).
+    The episode's ``summary`` has ``final_e_p``, ``final_e_r``, the best step by ``e_p + 0.1 e_r``
+    (``best_e_p``, ``best_e_r``), ``steps`` taken, ``stuck`` and wall times.
+    """
+    from exdof.kinematics import dh_frames
+
+    robot.reset(np.asarray(goal_joints, dtype=np.float64))
+    goal_image, goal_pose = robot.image(), robot.camera_pose
+    robot.reset(np.asarray(start_joints, dtype=np.float64))
+    controller.reset(goal_image)
+    ep = Episode(records=[], frames=[], goal_image=goal_image, goal_pose=goal_pose)
+
+    def arm_points() -> np.ndarray:
+        F = robot.T_world_base @ dh_frames(robot.joints)
+        return np.concatenate([F[:, :3, 3], (robot.camera_pose[:3, 3])[None]])
+
+    t_sim, stuck, t0 = 0.0, False, time.perf_counter()
+    bar = range(steps)
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(bar, desc=f"episode ({controller.name})", unit="step")
+    for k in bar:
+        view = robot.image()
+        decision = controller.act(view, robot)
+        ep.records.append(_record(k, robot, goal_pose, decision, t_sim))
+        ep.frames.append(view)
+        ep.arm.append(arm_points())
+        ep.predictions.append(controller.predict(view, decision.actions) if predict else None)
+        if decision.stuck:
+            stuck = True
+            break
+        ex = robot.execute(decision.plan.trajectory)
+        if period > ex.duration and hasattr(robot, "advance"):
+            robot.advance(period - ex.duration)
+        t_sim += max(period, ex.duration)
+        ep.records[-1].update(executed=ex.duration, tracking_error=ex.tracking_error, contact=ex.contact)
+    final = _record(len(ep.records), robot, goal_pose, None, t_sim)
+    final["final"] = True
+    ep.records.append(final)
+    ep.frames.append(robot.image())
+    ep.arm.append(arm_points())
+    ep.predictions.append(None)
+    composed = [r["e_p"] + 0.1 * r["e_r"] for r in ep.records]
+    best = ep.records[int(np.argmin(composed))]
+    ep.summary = {
+        "controller": controller.name,
+        "steps": len(ep.records) - 1,
+        "stuck": stuck,
+        "start_e_p": ep.records[0]["e_p"],
+        "start_e_r": ep.records[0]["e_r"],
+        "final_e_p": final["e_p"],
+        "final_e_r": final["e_r"],
+        "best_e_p": best["e_p"],
+        "best_e_r": best["e_r"],
+        "sim_seconds": t_sim,
+        "wall_seconds": time.perf_counter() - t0,
+        "act_ms_median": float(np.median([r["seconds"]["total"] for r in ep.records if "seconds" in r] or [0.0])) * 1e3,
+    }
+    return ep
+
+
+# ---------------------------------------------------------------------- writing
+_CSV_FIELDS = ("step", "time", "policy", "index", "stuck", "plan_method", "e_p", "e_r", "act_ms", "plan_ms")
+
+
+def write_episode(
+    ep: Episode, out: str | Path, video: bool = True, rerun: bool = True, meta: dict | None = None
+) -> dict[str, Path]:
+    """Write ``episode.json`` (summary, meta, every record), ``steps.csv``, ``episode.mp4`` and
+    ``episode.rrd`` under ``out``; returns the paths written."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"json": out / "episode.json", "csv": out / "steps.csv"}
+    doc = {"summary": ep.summary, "meta": meta or {}, "goal_pose": ep.goal_pose.tolist(), "records": ep.records}
+    tmp = paths["json"].with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(doc, indent=1))
+    tmp.replace(paths["json"])
+    with open(paths["csv"], "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow([*_CSV_FIELDS, "a1_x", "a1_y", "a1_z", "a1_roll", "a1_pitch", "a1_yaw"])
+        for r in ep.records:
+            s = r.get("seconds", {})
+            a1 = r["actions"][0] if "actions" in r else [""] * 6
+            row = [r.get(k, "") for k in _CSV_FIELDS[:6]] + [r["e_p"], r["e_r"]]
+            row += [s.get("total", 0.0) * 1e3 if s else "", s.get("plan", 0.0) * 1e3 if s else ""]
+            w.writerow(row + list(a1))
+    if video:
+        paths["mp4"] = write_video(ep, out / "episode.mp4")
+    if rerun:
+        paths["rrd"] = write_rerun(ep, out / "episode.rrd")
+    return paths
+
+
+def _upscale(img: np.ndarray, k: int) -> np.ndarray:
+    return np.repeat(np.repeat(img, k, axis=0), k, axis=1)
+
+
+def episode_frame(ep: Episode, k: int, scale: int | None = None) -> np.ndarray:
+    """One video frame ``(h, w, 3)`` uint8: the view at record ``k`` beside the goal (and VUNet's
+    prediction of the chosen step when kept), with the policy and errors written on it."""
+    from PIL import Image, ImageDraw
+
+    H = ep.goal_image.shape[0]
+    scale = scale or max(1, 256 // H)
+    rec = ep.records[k]
+    tiles = [ep.frames[k], ep.goal_image]
+    pred = ep.predictions[k] if k < len(ep.predictions) else None
+    if pred is not None and rec.get("index"):
+        tiles.append(pred[rec["index"] - 1])
+    row = np.concatenate([_upscale(t, scale) for t in tiles], axis=1)
+    band = np.full((28, row.shape[1], 3), 24, dtype=np.uint8)
+    img = Image.fromarray(np.concatenate([band, row], axis=0))
+    d = ImageDraw.Draw(img)
+    what = "final" if rec.get("final") else f"{rec.get('policy', '')} step {rec.get('index') or '-'}"
+    if rec.get("stuck"):
+        what += " STUCK"
+    d.text((6, 8), f"t={rec['time']:5.1f}s  {what}", fill=(255, 255, 255))
+    d.text((row.shape[1] // 3, 8), f"e_p={100 * rec['e_p']:5.1f} cm  e_r={rec['e_r']:.3f} rad", fill=(255, 230, 120))
+    w = _upscale(ep.goal_image, scale).shape[1]
+    d.text((w + 6, 30), "goal", fill=(120, 255, 120))
+    d.text((6, 30), "view", fill=(120, 200, 255))
+    if len(tiles) == 3:
+        d.text((2 * w + 6, 30), "VUNet: chosen step", fill=(255, 160, 255))
+    return np.asarray(img)
+
+
+def write_video(ep: Episode, path: str | Path, fps: float = 2.0) -> Path:
+    """The episode as an MP4 at the control rate (libx264 from imageio-ffmpeg)."""
+    import imageio.v2 as imageio
+
+    path = Path(path)
+    frames = [episode_frame(ep, k) for k in range(len(ep.records))]
+    h = max(f.shape[0] for f in frames)
+    w = max(f.shape[1] for f in frames)
+    h, w = h + (16 - h % 16) % 16, w + (16 - w % 16) % 16  # macroblock multiples
+    with imageio.get_writer(path, fps=fps, codec="libx264", quality=8, macro_block_size=16) as writer:
+        for f in frames:
+            pad = np.zeros((h, w, 3), dtype=np.uint8)
+            pad[: f.shape[0], : f.shape[1]] = f
+            writer.append_data(pad)
+    return path
+
+
+def write_rerun(ep: Episode, path: str | Path) -> Path:
+    """A Rerun recording (``rerun path`` opens it): the views, the goal, VUNet's predictions,
+    the arm and the camera's path in 3D, and the errors over time."""
+    import rerun as rr
+
+    path = Path(path)
+    rec = rr.RecordingStream("exdof_episode")
+    rec.save(str(path))
+    rec.log("goal/image", rr.Image(ep.goal_image), static=True)
+    G = ep.goal_pose
+    rec.log("world/goal", rr.Transform3D(translation=G[:3, 3], mat3x3=G[:3, :3]), static=True)
+    path_pts = []
+    for k, r in enumerate(ep.records):
+        rec.set_time("step", sequence=k)
+        rec.set_time("sim_time", duration=float(r["time"]))
+        T = np.asarray(r["camera_pose"])
+        path_pts.append(T[:3, 3])
+        rec.log("camera/view", rr.Image(ep.frames[k]))
+        rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+        rec.log("world/camera_path", rr.LineStrips3D([np.stack(path_pts)], radii=0.003))
+        rec.log("world/arm", rr.LineStrips3D([ep.arm[k]], radii=0.02, colors=[[180, 180, 190]]))
+        rec.log("errors/e_p_m", rr.Scalars(r["e_p"]))
+        rec.log("errors/e_r_rad", rr.Scalars(r["e_r"]))
+        pred = ep.predictions[k] if k < len(ep.predictions) else None
+        if pred is not None:
+            for i, p in enumerate(pred, start=1):
+                rec.log(f"prediction/step_{i}", rr.Image(p))
+        if "actions" in r:
+            # The chosen sequence's camera poses, drawn in the world.
+            poses = T @ action_to_pose(torch.tensor(r["actions"], dtype=torch.float64)).numpy()
+            rec.log("world/planned", rr.LineStrips3D([np.concatenate([T[None, :3, 3], poses[:, :3, 3]])], radii=0.002))
+    rec.flush()
+    return path

@@ -1,0 +1,222 @@
+"""Controllers on constructed cases: the selector, the receding-horizon fallback, stuck
+detection, CEM's falling cost, and the checks of make_controller."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from exdof import kinematics
+from exdof.control import (
+    ControllerError,
+    MotionPlanner,
+    cem,
+    make_controller,
+    receding_horizon,
+    select,
+)
+from exdof.control.controllers import GoalCost
+from exdof.geometry import DualFisheye
+from exdof.models import Policy, PolicyConfig, VUNetConfig, make_vunet
+from exdof.models.io import save_checkpoint
+from exdof.models.losses import masked_l1, pooled_l1
+
+READY = np.array(kinematics.READY)
+SIZE = 32
+WIDTHS = (8, 8, 8, 8, 8)  # log2(32) entries: first conv and each block down to 2x2
+
+
+def constant_policy(kind: str, actions: np.ndarray) -> Policy:
+    """A real policy network whose output is ``actions`` ``(N, 6)`` for any input: zero weights
+    into the output conv and its bias at atanh(a / scale)."""
+    N = len(actions)
+    pol = Policy(PolicyConfig(kind=kind, size=SIZE, horizon=N, widths=WIDTHS, max_translation=1.0, max_rotation=1.0))
+    with torch.no_grad():
+        pol.out.weight.zero_()
+        pol.out.bias.copy_(torch.atanh(torch.as_tensor(actions, dtype=torch.float32).reshape(-1)))
+    return pol.eval().requires_grad_(False)
+
+
+def test_constant_policy_is_constant():
+    a = np.random.default_rng(0).uniform(-0.3, 0.3, (8, 6))
+    pol = constant_policy("envnet", a)
+    x = torch.rand(2, 3, SIZE, 2 * SIZE)
+    np.testing.assert_allclose(pol.act(x, x.flip(0)).numpy(), np.stack([a, a]), atol=1e-6)
+
+
+# ---------------------------------------------------------------------- selector
+@pytest.mark.parametrize(
+    ("change", "who"),
+    [
+        (None, "objnet"),  # every element under both thresholds
+        ((3, 0, 0.25), "envnet"),  # one position element over eta_p
+        ((7, 5, -0.2), "envnet"),  # one rotation element over eta_r (negative)
+        ((0, 2, 0.22), "envnet"),  # the thresholds are strict
+        ((0, 3, 0.169), "objnet"),
+    ],
+)
+def test_selector(change, who):
+    env = np.full((8, 6), 0.01)
+    if change is not None:
+        i, j, v = change
+        env[i, j] = v
+    obj = np.full((8, 6), 0.5)
+    assert select(env, obj, eta_p=0.22, eta_r=0.17) == who
+
+
+def test_selector_thresholds_are_configurable():
+    env = np.full((8, 6), 0.1)
+    assert select(env, env, eta_p=0.05, eta_r=0.17) == "envnet"
+    assert select(env, env, eta_p=0.2, eta_r=0.2) == "objnet"
+    with pytest.raises(ControllerError):
+        select(env[:, :5], env)
+
+
+def test_full_controller_uses_objnet_only_when_envnet_is_small(arm, tmp_path):
+    near = np.tile([0.02, 0.0, 0.0, 0.0, 0.0, 0.05], (8, 1))
+    far = np.tile([0.02, 0.0, 0.0, 0.0, 0.0, 0.25], (8, 1))  # yaw over eta_r
+    obj = np.tile([0.0, 0.03, 0.0, 0.0, 0.0, 0.0], (8, 1))
+    arm.reset(READY)
+    view = arm.image()
+    for env, who in ((near, "objnet"), (far, "envnet")):
+        ctrl = make_controller(
+            "full", models={"envnet": constant_policy("envnet", env), "objnet": constant_policy("objnet", obj)}
+        )
+        ctrl.reset(view)
+        d = ctrl.act(view, arm)
+        assert d.policy == who and not d.stuck and d.index == 1
+        np.testing.assert_allclose(d.actions, obj if who == "objnet" else env, atol=1e-6)
+        np.testing.assert_allclose(d.proposals["envnet"], env, atol=1e-6)
+        np.testing.assert_allclose(d.plan.target, arm.camera_pose_at(arm.joints) @ _pose(d.actions[0]), atol=1e-6)
+
+
+def _pose(a) -> np.ndarray:
+    from exdof.geometry import action_to_pose
+
+    return action_to_pose(torch.as_tensor(a, dtype=torch.float64)).numpy()
+
+
+# ---------------------------------------------------------------------- receding horizon, stuck
+def test_receding_horizon_falls_back_in_order(arm):
+    arm.reset(READY)
+    planner = MotionPlanner(arm)
+    seq = np.zeros((8, 6))
+    seq[:, 0] = 2.0  # 2 m forward: out of reach
+    seq[2] = [0.03, 0.0, 0.0, 0.0, 0.0, 0.0]  # step 3 is reachable
+    seq[3] = [0.02, 0.0, 0.0, 0.0, 0.0, 0.0]  # so is step 4, but 3 comes first
+    index, plan, attempts = receding_horizon(seq, planner)
+    assert index == 3 and plan.ok
+    assert attempts == [(1, "unreachable"), (2, "unreachable"), (3, "ok")]
+
+
+def test_stuck_when_every_step_fails(arm):
+    arm.reset(READY)
+    seq = np.zeros((8, 6))
+    seq[:, 0] = np.linspace(1.5, 2.5, 8)  # all beyond reach
+    index, plan, attempts = receding_horizon(seq, MotionPlanner(arm))
+    assert index is None and plan is None and [a[0] for a in attempts] == list(range(1, 9))
+    # Through a controller: a policy that asks only for unreachable poses is stuck, and act
+    # never moved the arm.
+    ctrl = make_controller("envnet", models={"envnet": constant_policy("envnet", seq / 2.5 * 0.99)})
+    far = np.zeros((8, 6))
+    far[:, 2] = -0.99  # 1 m down, through the desk: in collision or unreachable at every step
+    ctrl = make_controller("envnet", models={"envnet": constant_policy("envnet", far)})
+    view = arm.image()
+    ctrl.reset(view)
+    q = arm.joints
+    d = ctrl.act(view, arm)
+    assert d.stuck and d.index is None and d.plan is None and len(d.attempts) == 8
+    assert all(reason != "ok" for _, reason in d.attempts)
+    np.testing.assert_array_equal(arm.joints, q)
+
+
+# ---------------------------------------------------------------------- CEM
+def test_goal_cost_equals_the_training_cost():
+    cam = DualFisheye(SIZE)
+    g = torch.rand(1, 3, SIZE, 2 * SIZE)
+    pred = torch.rand(5, 8, 3, SIZE, 2 * SIZE) * cam.circle_mask()
+    m = cam.circle_mask().clone()
+    m[10:14, 3:9] = False
+    G, M = g[:, None].expand_as(pred), m.expand(5, 8, SIZE, 2 * SIZE)
+    scales = (2, 4, 8, 16)
+    ref = (masked_l1(pred, G, M) + pooled_l1(pred, G, M, scales)).mean(1)
+    torch.testing.assert_close(GoalCost(g, m, scales)(pred), ref, atol=1e-5, rtol=1e-5)
+
+
+def test_cem_minimises_a_known_quadratic():
+    target = torch.tensor([0.1, -0.05, 0.02, 0.0, 0.1, -0.2])
+
+    def cost(a):
+        return (a - target).pow(2).sum(-1).mean(-1)
+
+    best, hist = cem(cost, 8, iterations=12, generator=torch.Generator().manual_seed(0))
+    assert all(b <= a for a, b in itertools.pairwise(hist)) and hist[-1] < 0.3 * hist[0]
+    assert float((best.mean(0) - target).abs().max()) < 0.08
+
+
+def test_cem_cost_falls_on_a_goal_rendered_from_a_known_displacement(arm, tmp_path):
+    """RO through a real (untrained) depth VUNet: the goal is the view after a known 0.2 rad
+    yaw (a pure rotation, which the depth VUNet renders exactly whatever its depth). Over the
+    CEM rounds the best J_i falls, and the best first action turns the right way."""
+    torch.manual_seed(0)
+    vunet = make_vunet(VUNetConfig(arch="depth", size=SIZE, horizon=8, widths=(8,) * 6)).eval()
+    save_checkpoint(tmp_path / "vunet", vunet)
+    ctrl = make_controller("ro", runs={"vunet": tmp_path / "vunet"}, seed=0, cem_std=(0.01, 0.06))
+    arm.reset(READY)
+    view = arm.image()
+    yaw = 0.2
+    Rz = np.array(
+        [[math.cos(yaw), -math.sin(yaw), 0, 0], [math.sin(yaw), math.cos(yaw), 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
+    )
+    goal = arm.world.render(arm.camera_pose @ Rz, arm.camera)
+    ctrl.reset(goal)
+    d = ctrl.act(view, arm)
+    assert d.policy == "ro" and len(d.costs) == 6
+    assert d.costs[-1] < 0.85 * d.costs[0], d.costs
+    assert d.actions[:, 5].mean() > 0.05  # yaw toward the goal
+
+
+# ---------------------------------------------------------------------- construction
+def test_make_controller_checks_its_runs(tmp_path):
+    env = Policy(PolicyConfig(kind="envnet", size=SIZE, horizon=8, widths=WIDTHS))
+    obj = Policy(PolicyConfig(kind="objnet", size=SIZE, horizon=8, widths=WIDTHS))
+    save_checkpoint(tmp_path / "env", env)
+    save_checkpoint(tmp_path / "obj", obj)
+    with pytest.raises(ControllerError, match="needs runs"):
+        make_controller("full", runs={"envnet": tmp_path / "env"})
+    with pytest.raises(ControllerError, match="objnet run, given as the envnet"):
+        make_controller("envnet", runs={"envnet": tmp_path / "obj"})
+    with pytest.raises(ControllerError, match="unknown controller"):
+        make_controller("mpc", runs={})
+    with pytest.raises(ControllerError, match="does not use"):
+        make_controller("il", runs={"il": tmp_path / "env", "objnet": tmp_path / "obj"})
+    with pytest.raises(ControllerError, match="unknown controller settings"):
+        make_controller("envnet", runs={"envnet": tmp_path / "env"}, eta=0.1)
+    with pytest.raises(ControllerError, match="K <= M"):
+        make_controller("envnet", runs={"envnet": tmp_path / "env"}, cem_elites=30)
+    short = Policy(PolicyConfig(kind="objnet", size=SIZE, horizon=4, widths=WIDTHS))
+    save_checkpoint(tmp_path / "short", short)
+    with pytest.raises(ControllerError, match="horizons"):
+        make_controller("full", runs={"envnet": tmp_path / "env", "objnet": tmp_path / "short"})
+    ctrl = make_controller("envnet", runs={"envnet": tmp_path / "env"})
+    assert ctrl.camera.size == SIZE and ctrl.horizon == 8
+    with pytest.raises(ControllerError, match="reset"):
+        ctrl.act(np.zeros((SIZE, 2 * SIZE, 3), np.uint8), None)
+    with pytest.raises(ControllerError, match="uint8"):
+        ctrl.reset(np.zeros((SIZE, SIZE, 3), np.uint8))
+
+
+def test_images_of_another_pixel_count_are_resized(arm):
+    """A 64 px view of the same lens is area-averaged to the model's 32 px, as a 32 px render."""
+    ctrl = make_controller("envnet", models={"envnet": constant_policy("envnet", np.zeros((8, 6)))})
+    arm.reset(READY)
+    big = arm.world.render(arm.camera_pose, DualFisheye(2 * SIZE))
+    x = ctrl.preprocess(big)
+    assert x.shape == (1, 3, SIZE, 2 * SIZE)
+    ref = ctrl.preprocess(arm.image())
+    inside = DualFisheye(SIZE).circle_mask()
+    assert float((x - ref).abs()[..., inside].mean()) < 0.05
