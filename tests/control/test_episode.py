@@ -78,9 +78,9 @@ def test_control_cli_writes_the_episode(tmp_path, capsys):
             "--controller",
             "full",
             "--runs",
-            f"vunet={runs / 'vunet'}",
+            str(runs / "vunet"),  # roles read from the runs
             f"envnet={runs / 'envnet'}",
-            f"objnet={runs / 'objnet'}",
+            str(runs / "objnet"),
             "--steps",
             "3",
             "--seed",
@@ -110,7 +110,7 @@ def test_control_cli_writes_the_episode(tmp_path, capsys):
 
 def test_control_cli_errors(tmp_path, capsys):
     rc = main(["control", "--runs", "envnet", "--out", str(tmp_path / "x")])
-    assert rc == 2 and "ROLE=DIR" in capsys.readouterr().err
+    assert rc == 2 and "does not exist" in capsys.readouterr().err
     save_checkpoint(tmp_path / "e", Policy(PolicyConfig(size=16, horizon=4, widths=(4,) * 4)))
     rc = main(
         [

@@ -125,6 +125,21 @@ def test_reversed_goal_pairs_are_the_recording_played_backwards(wheeled):
             torch.testing.assert_close(targets[j - 1], want, atol=1e-4, rtol=0)
 
 
+def test_the_current_view_as_its_own_goal(wheeled):
+    w = Windows(wheeled, horizon=8)
+    s = augment(_batch(w, 32), SampleConfig(mode="gs+"), Dataset(wheeled).meta["T_c"], torch.Generator().manual_seed(1))
+    pairs = goal_pairs(s, torch.Generator().manual_seed(4), reverse=0.5, min_index=0)
+    still = pairs.index == 0
+    assert 0 < int(still.sum()) < 32
+    assert torch.equal(pairs.current[still], pairs.goal[still])
+    torch.testing.assert_close(
+        pairs.relative_pose(s["actions"])[still], torch.eye(4, dtype=torch.float64).expand(int(still.sum()), 4, 4)
+    )
+    assert pairs.sequence_targets(s["actions"])[still].abs().max() < 1e-6
+    with pytest.raises(ValueError, match="min_index"):
+        goal_pairs(s, torch.Generator(), min_index=2)
+
+
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_augment_on_cuda_equals_cpu(wheeled):

@@ -24,11 +24,17 @@ def _joints(text: str | None, name: str) -> np.ndarray | None:
 
 
 def _runs(items: list[str]) -> dict[str, Path]:
-    runs = {}
+    """``ROLE=DIR`` or plain ``DIR`` (the role read from the run: ``vunet`` or the policy's kind)."""
+    from exdof.models.io import read_model_json
+
+    runs: dict[str, Path] = {}
     for item in items:
         role, sep, path = item.partition("=")
         if not sep:
-            raise ExdofError(f"--runs takes ROLE=DIR (roles vunet, envnet, objnet, il), got {item!r}")
+            desc = read_model_json(item)  # CheckpointError names a missing or foreign folder
+            role, path = (desc["type"] if desc.get("type") == "vunet" else desc["config"]["kind"]), item
+        if role in runs:
+            raise ExdofError(f"two {role} runs given: {runs[role]} and {path}")
         runs[role] = Path(path)
     return runs
 
@@ -100,12 +106,13 @@ def run_control(args: argparse.Namespace) -> int:
     for name, q in (("goal", goal), ("start", start)):
         if not robot.within_limits(q) or robot.in_collision(q):
             raise ExdofError(f"the {name} joints {np.round(q, 3).tolist()} are outside the limits or in collision")
+    runs = _runs(args.runs)
     ep = run_episode(robot, ctrl, goal, start, steps=args.steps, period=args.period, predict=True, progress=True)
     meta = provenance(
         command="exdof control",
         world=args.world,
         controller=args.controller,
-        runs={k: str(v) for k, v in _runs(args.runs).items()},
+        runs={k: str(v) for k, v in runs.items()},
         goal_joints=goal.tolist(),
         start_joints=start.tolist(),
         seed=args.seed,

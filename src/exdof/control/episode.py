@@ -119,7 +119,7 @@ def run_episode(
     predict: bool = False,
     progress: bool = False,
 ) -> Episode:
-    """Drive ``robot`` (with a ``reset(q)``, e.g. :class:`~exdof.control.SimArm`) from
+    """Drive ``robot`` (e.g. :class:`~exdof.control.SimArm`) from
     ``start_joints`` toward the view at ``goal_joints`` for at most ``steps`` control periods.
 
     ``predict`` also keeps VUNet's predicted views of each chosen sequence (for recordings).
@@ -155,8 +155,8 @@ def run_episode(
             stuck = True
             break
         ex = robot.execute(decision.plan.trajectory)
-        if period > ex.duration and hasattr(robot, "advance"):
-            robot.advance(period - ex.duration)
+        if period > ex.duration:
+            robot.wait(period - ex.duration)
         t_sim += max(period, ex.duration)
         ep.records[-1].update(executed=ex.duration, tracking_error=ex.tracking_error, contact=ex.contact)
     final = _record(len(ep.records), robot, goal_pose, None, t_sim)

@@ -37,6 +37,7 @@ from exdof.control.robot import Robot, Trajectory
 __all__ = ["REASONS", "MotionPlanner", "Plan"]
 
 REASONS = ("unreachable", "joint limits", "collision", "planner timeout")
+_OMPL_SEEDED = False
 
 
 @dataclass
@@ -69,7 +70,8 @@ class MotionPlanner:
         resolution: the largest joint step (rad) between collision checks (0.5 deg default).
         speed: fraction of the velocity and acceleration limits used.
         timeout: RRTConnect's time budget, s.
-        seed: OMPL's random seed (planning is deterministic for a seed and inputs).
+        seed: OMPL's random seed. OMPL has one global seed, set by the first planner of a process
+            that needs RRTConnect: a process's sequence of plans is reproducible, not each alone.
     """
 
     def __init__(
@@ -166,7 +168,10 @@ class MotionPlanner:
         from ompl import util as ou
 
         ou.setLogLevel(ou.LOG_WARN)
-        ou.RNG.setSeed(self.seed)
+        global _OMPL_SEEDED
+        if not _OMPL_SEEDED:  # OMPL takes one global seed (> 0), before its first sampler exists
+            ou.RNG.setSeed(self.seed + 1)
+            _OMPL_SEEDED = True
         lo, hi = self.robot.joint_limits[:, 0], self.robot.joint_limits[:, 1]
         space = ob.RealVectorStateSpace(6)
         bounds = ob.RealVectorBounds(6)

@@ -13,6 +13,7 @@ tool axis, y left, z up) on the flange. Joint angles in radians, lengths in metr
 from __future__ import annotations
 
 import abc
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -104,6 +105,15 @@ class Robot(abc.ABC):
     @abc.abstractmethod
     def camera_pose(self) -> np.ndarray:
         """``T_world_camera`` ``(4, 4)``: the camera body frame in the world, as measured."""
+
+    @abc.abstractmethod
+    def reset(self, q: np.ndarray) -> None:
+        """Put the arm at rest at joints ``q`` ``(6,)`` (a simulator places it; a real arm moves
+        there, e.g. by a planned trajectory)."""
+
+    def wait(self, seconds: float) -> None:
+        """Hold the current setpoint for ``seconds`` (the rest of a control period)."""
+        time.sleep(seconds)
 
     @abc.abstractmethod
     def image(self) -> np.ndarray:
@@ -299,7 +309,7 @@ class SimArm(Robot):
         mujoco.mj_comPos(m, d)
         return Execution(duration=steps * dt, tracking_error=err, joints=self.joints, contact=contact)
 
-    def advance(self, seconds: float) -> None:
+    def wait(self, seconds: float) -> None:
         """Let ``seconds`` of simulated time pass holding the current setpoints (a control
         period's remainder)."""
         m, d = self.world.model, self.world.data

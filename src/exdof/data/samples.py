@@ -247,50 +247,51 @@ class GoalPairs(NamedTuple):
     reversed: Tensor
     goal_index: Tensor
 
+    def _poses(self, actions: Tensor) -> Tensor:
+        """``(B, N + 1, 4, 4)``: the window's camera poses in frame 0 (``P_0 = I``)."""
+        B = actions.shape[0]
+        eye = torch.eye(4, dtype=torch.float64, device=actions.device).expand(B, 1, 4, 4)
+        return torch.cat([eye, action_to_pose(actions.double())], 1)
+
     def relative_pose(self, actions: Tensor) -> Tensor:
         """The true pose of the goal camera in the current camera's body frame ``(B, 4, 4)``
         from the window's actions ``(B, N, 6)``: ``a(i)``, inverted for reversed pairs."""
         ar = torch.arange(actions.shape[0], device=actions.device)
-        P = action_to_pose(actions[ar, self.index - 1].double())
+        P = self._poses(actions)[ar, self.index]
         return torch.where(self.reversed[:, None, None], invert_pose(P), P)
 
     def sequence_targets(self, actions: Tensor) -> Tensor:
         """Imitation targets ``(B, N, 6)``: the recorded motion toward the goal, ``a(min(j, i))``
         for forward pairs; for reversed ones the poses of frames ``i - j`` (clamped at 0) in the
-        frame of I(i) (the recording played backwards)."""
+        frame of I(i) (the recording played backwards); zeros when the goal is the current view."""
         B, N = actions.shape[:2]
-        ar = torch.arange(B, device=actions.device)
-        j = torch.arange(1, N + 1, device=actions.device)
-        fwd = actions[ar[:, None], torch.minimum(j[None], self.index[:, None]) - 1]
-        if not bool(self.reversed.any()):
-            return fwd
-        P = torch.cat(
-            [
-                torch.eye(4, dtype=torch.float64, device=actions.device).expand(B, 1, 4, 4),
-                action_to_pose(actions.double()),
-            ],
-            1,
-        )  # (B, N + 1, 4, 4): P_0 = I
-        Pi = P[ar, self.index]  # (B, 4, 4)
-        k = (self.index[:, None] - j[None]).clamp_min(0)  # (B, N)
-        back = pose_to_action(invert_pose(Pi)[:, None] @ P[ar[:, None], k]).to(actions.dtype)
-        return torch.where(self.reversed[:, None, None], back, fwd)
+        ar = torch.arange(B, device=actions.device)[:, None]
+        j = torch.arange(1, N + 1, device=actions.device)[None]
+        P = self._poses(actions)
+        i = self.index[:, None]
+        fwd = P[ar, torch.minimum(j, i)]
+        back = invert_pose(P[ar[:, 0], self.index])[:, None] @ P[ar, (i - j).clamp_min(0)]
+        return pose_to_action(torch.where(self.reversed[:, None, None, None], back, fwd)).to(actions.dtype)
 
 
 def goal_pairs(
-    sample: dict, generator: torch.Generator, max_index: int | None = None, reverse: float = 0.0
+    sample: dict, generator: torch.Generator, max_index: int | None = None, reverse: float = 0.0, min_index: int = 1
 ) -> GoalPairs:
     """Policy-training pairs from augmented samples: ``(I(0), I_G = I(i))`` with i uniform in
-    1..N per sample (1..``max_index`` if given: near goals first in a curriculum).
+    ``min_index``..N per sample (..``max_index`` if given: near goals first in a curriculum).
 
     With probability ``reverse`` a pair is played backwards: current I(i), goal I(0). Recorded
     motion is mostly forward (a wheeled robot drives ahead), so without reversed pairs a policy
-    only sees goals in front of it.
+    only sees goals in front of it. ``min_index = 0`` also draws the current view as its own
+    goal, whose answer is not to move: without it a policy never sees a goal nearer than one
+    recorded step and keeps moving at the goal.
     """
     images = sample["images"]
     B, S = images.shape[:2]
+    if min_index not in (0, 1):
+        raise ValueError(f"min_index must be 0 or 1, got {min_index}")
     top = S if max_index is None else max(2, min(S, max_index + 1))
-    i = torch.randint(1, top, (B,), generator=generator).to(images.device)
+    i = torch.randint(min_index, top, (B,), generator=generator).to(images.device)
     if reverse > 0:
         rev = (torch.rand(B, generator=generator) < reverse).to(images.device)
     else:

@@ -64,7 +64,8 @@ class TrainConfig:
     ``batch`` is the global batch (split over DDP ranks). ``steps`` is the total optimizer steps;
     raising it and rerunning continues a finished run. ``goal_curriculum`` (policies): over that
     many first steps the farthest goal index grows from 1 to N (0: off); ``reverse_goals``
-    (policies): the probability that a goal pair is played backwards (current I(i), goal I(0)). ``max_angle`` bounds
+    (policies): the probability that a goal pair is played backwards (current I(i), goal I(0));
+    ``goal_min_index`` 0 lets the current view be its own goal (learning to stop there). ``max_angle`` bounds
     the VCR rotation (radians; ``None``: uniform on SO(3)).
     """
 
@@ -91,6 +92,7 @@ class TrainConfig:
     vunet: str | None = None
     goal_curriculum: int = 0
     reverse_goals: float = 0.0
+    goal_min_index: int = 1
     max_translation: float = 1.0
     max_rotation: float = 1.0
     checkpoint_every: int = 250
@@ -121,6 +123,10 @@ class TrainConfig:
             raise ValueError(f"lr must be > 0 and k_r >= 0, got {self.lr}, {self.k_r}")
         if self.max_angle is not None and not 0 < self.max_angle <= math.pi:
             raise ValueError(f"max_angle must be in (0, pi] radians, got {self.max_angle}")
+        if self.goal_min_index not in (0, 1):
+            raise ValueError(
+                f"goal_min_index must be 0 (the current view may be the goal) or 1, got {self.goal_min_index}"
+            )
         if not 0.0 <= self.reverse_goals <= 1.0:
             raise ValueError(f"reverse_goals is a probability in [0, 1], got {self.reverse_goals}")
         if self.model == "objnet" and self.roi is None:

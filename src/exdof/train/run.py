@@ -190,7 +190,9 @@ def step_loss(
         pred = model(images[:, 0], sample["actions"])
         loss, per_step = image_loss(pred, images[:, 1:], sample["mask"][:, 1:], scales)
         return loss, {"loss": loss.item(), "J_v": float(per_step.mean())}
-    pairs = goal_pairs(sample, gen, goal_limit(config, step), reverse=config.reverse_goals)
+    pairs = goal_pairs(
+        sample, gen, goal_limit(config, step), reverse=config.reverse_goals, min_index=config.goal_min_index
+    )
     I0, IG, mask = pairs.current, pairs.goal, pairs.mask
     ar = torch.arange(I0.shape[0], device=I0.device)
     actions = model(I0, IG)
