@@ -145,3 +145,22 @@ def test_a_resumed_policy_run_keeps_its_vunet_checkpoint(gs, tmp_path):
     train(resolve("envnet", "tiny", data=(str(gs),), out=str(e), steps=4, vunet=str(v)), progress=False)
     pinned = json.loads((e / "config.json").read_text())["vunet_checkpoint"]
     assert pinned.endswith("step_0000002")
+
+
+def test_goal_limits():
+    from exdof.train import resolve
+    from exdof.train.run import goal_limit
+
+    base = dict(data=("x",), vunet="v", out="o")
+    cfg = resolve("envnet", "tiny", **base)
+    assert goal_limit(cfg, 0) is None and goal_limit(cfg, None) is None
+    cfg = resolve("envnet", "tiny", goal_curriculum=80, **base)
+    assert [goal_limit(cfg, s) for s in (0, 40, 79, 80)] == [1, 4, 7, None]
+    cfg = resolve("envnet", "tiny", goal_curriculum=80, goal_max_index=3, **base)
+    assert [goal_limit(cfg, s) for s in (0, 40, 80, None)] == [1, 3, 3, 3]
+    with pytest.raises(ValueError, match="goal_max_index"):
+        resolve("envnet", "tiny", goal_max_index=9, **base)
+    with pytest.raises(ValueError, match="goal_min_index"):
+        resolve("envnet", "tiny", goal_min_index=2, **base)
+    with pytest.raises(ValueError, match="reverse_goals"):
+        resolve("envnet", "tiny", reverse_goals=1.5, **base)

@@ -175,7 +175,7 @@ class SimArm(Robot):
         world,
         camera: DualFisheye | None = None,
         clearance: float = 0.01,
-        settle_tol: float = 2e-4,
+        settle_tol: float = 5e-4,
         settle_max: float = 1.0,
     ) -> None:
         import mujoco

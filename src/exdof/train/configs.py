@@ -65,7 +65,8 @@ class TrainConfig:
     raising it and rerunning continues a finished run. ``goal_curriculum`` (policies): over that
     many first steps the farthest goal index grows from 1 to N (0: off); ``reverse_goals``
     (policies): the probability that a goal pair is played backwards (current I(i), goal I(0));
-    ``goal_min_index`` 0 lets the current view be its own goal (learning to stop there). ``max_angle`` bounds
+    ``goal_min_index`` 0 lets the current view be its own goal (learning to stop there);
+    ``goal_max_index`` caps the goal's step (near goals only, for fine positioning). ``max_angle`` bounds
     the VCR rotation (radians; ``None``: uniform on SO(3)).
     """
 
@@ -93,6 +94,7 @@ class TrainConfig:
     goal_curriculum: int = 0
     reverse_goals: float = 0.0
     goal_min_index: int = 1
+    goal_max_index: int | None = None
     max_translation: float = 1.0
     max_rotation: float = 1.0
     checkpoint_every: int = 250
@@ -123,6 +125,8 @@ class TrainConfig:
             raise ValueError(f"lr must be > 0 and k_r >= 0, got {self.lr}, {self.k_r}")
         if self.max_angle is not None and not 0 < self.max_angle <= math.pi:
             raise ValueError(f"max_angle must be in (0, pi] radians, got {self.max_angle}")
+        if self.goal_max_index is not None and not 1 <= self.goal_max_index <= self.horizon:
+            raise ValueError(f"goal_max_index must be in 1..{self.horizon}, got {self.goal_max_index}")
         if self.goal_min_index not in (0, 1):
             raise ValueError(
                 f"goal_min_index must be 0 (the current view may be the goal) or 1, got {self.goal_min_index}"

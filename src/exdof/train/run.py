@@ -169,10 +169,13 @@ def _frozen_vunet(config: TrainConfig, device, checkpoint: Path) -> nn.Module:
 
 # ----------------------------------------------------------------------------- losses
 def goal_limit(config: TrainConfig, step: int | None) -> int | None:
-    """The farthest goal index at ``step`` under the curriculum (``None``: all of 1..N)."""
+    """The farthest goal index at ``step``: ``goal_max_index`` and the curriculum's (``None``:
+    all of 1..N)."""
+    top = config.goal_max_index
     if step is None or config.goal_curriculum <= 0 or step >= config.goal_curriculum:
-        return None
-    return 1 + (config.horizon - 1) * step // config.goal_curriculum
+        return top
+    cur = 1 + (config.horizon - 1) * step // config.goal_curriculum
+    return cur if top is None else min(cur, top)
 
 
 def step_loss(

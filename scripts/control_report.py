@@ -1,0 +1,121 @@
+"""Closed-loop episodes of a controller in an arm world, summarised (the numbers and figures
+of docs/control.md).
+
+    python scripts/control_report.py --controller envnet --runs runs/envnet [runs/vunet] \
+        --world arm/0 --episodes 10 --out out/control_report [--video-of 0]
+
+Each episode starts 15-25 cm and up to 0.3 rad from the goal view at ``READY`` (seeds
+0..episodes-1, the same starts for every controller) and runs 30 steps at 2 Hz. Writes
+``summary.json`` (per episode and overall: final and best errors, success at 5 cm), the episode
+folder of ``--video-of`` (JSON, CSV, MP4, Rerun), and ``strip.png``: start view, goal, final view
+and the error curves of every episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
+from exdof import kinematics
+from exdof.cli.control import _runs
+from exdof.control import SimArm, make_controller
+from exdof.control.episode import run_episode, sample_start, write_episode
+from exdof.provenance import provenance
+from exdof.sim import make_world
+
+
+def strip_figure(episodes, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = episodes[0]
+    fig = plt.figure(figsize=(13, 3.2))
+    gs = fig.add_gridspec(1, 4, width_ratios=[1, 1, 1, 1.2])
+    for k, (img, name) in enumerate(
+        ((ep.frames[0], "start"), (ep.goal_image, "goal"), (ep.frames[-1], f"final ({ep.summary['steps']} steps)"))
+    ):
+        ax = fig.add_subplot(gs[k])
+        ax.imshow(img)
+        ax.set_title(name)
+        ax.axis("off")
+    ax = fig.add_subplot(gs[3])
+    for i, e in enumerate(episodes):
+        t = [r["time"] for r in e.records]
+        ax.plot(t, [100 * r["e_p"] for r in e.records], color="C0" if i else "C3", alpha=0.35 if i else 1.0)
+    ax.axhline(5, color="k", ls="--", lw=0.8)
+    ax.set_xlabel("time, s (2 Hz)")
+    ax.set_ylabel("e_p, cm")
+    ax.set_title("position error (red: the episode shown)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--controller", default="envnet")
+    ap.add_argument("--runs", nargs="+", required=True)
+    ap.add_argument("--world", default="arm/0")
+    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--video-of", type=int, default=0, help="which episode to record in full")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    runs = _runs(args.runs)
+    ctrl = make_controller(args.controller, runs=runs)
+    robot = SimArm(make_world(args.world), camera=ctrl.camera)
+    goal = np.array(kinematics.READY)
+    args.out.mkdir(parents=True, exist_ok=True)
+    episodes, rows = [], []
+    for seed in range(args.episodes):
+        start = sample_start(robot, goal, seed=seed)
+        ep = run_episode(robot, ctrl, goal, start, steps=args.steps, predict=seed == args.video_of)
+        episodes.append(ep)
+        s = ep.summary
+        rows.append({"seed": seed, **s, "success": s["final_e_p"] < 0.05})
+        print(
+            f"seed {seed}: {100 * s['start_e_p']:.1f} cm -> final {100 * s['final_e_p']:.1f} cm / "
+            f"{s['final_e_r']:.3f} rad (best {100 * s['best_e_p']:.1f} cm), {s['steps']} steps"
+            + (", stuck" if s["stuck"] else "")
+        )
+        sys.stdout.flush()
+        if seed == args.video_of:
+            write_episode(ep, args.out / f"episode_{seed}", meta={"world": args.world, "seed": seed})
+    final = np.array([r["final_e_p"] for r in rows])
+    overall = {
+        "controller": args.controller,
+        "world": args.world,
+        "episodes": args.episodes,
+        "success_rate_final_5cm": float((final < 0.05).mean()),
+        "success_rate_best_5cm": float(np.mean([r["best_e_p"] < 0.05 for r in rows])),
+        "final_e_p_median": float(np.median(final)),
+        "start_e_p_median": float(np.median([r["start_e_p"] for r in rows])),
+        "stuck": int(sum(r["stuck"] for r in rows)),
+        "act_ms_median": float(np.median([r["act_ms_median"] for r in rows])),
+    }
+    doc = {"overall": overall, "episodes": rows, "runs": {k: str(v) for k, v in runs.items()}, **provenance()}
+    (args.out / "summary.json").write_text(json.dumps(doc, indent=1))
+    order = [args.video_of] + [i for i in range(len(episodes)) if i != args.video_of]
+    strip_figure(
+        [episodes[i] for i in order],
+        args.out / "strip.png",
+        f"{args.controller} in {args.world}: {100 * overall['success_rate_final_5cm']:.0f}% end within 5 cm "
+        f"({args.episodes} episodes)",
+    )
+    print(json.dumps(overall, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
