@@ -69,11 +69,12 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--video-of", type=int, default=0, help="which episode to record in full")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--mask-robot", action="store_true")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     runs = _runs(args.runs)
-    ctrl = make_controller(args.controller, runs=runs)
+    ctrl = make_controller(args.controller, runs=runs, mask_robot=args.mask_robot)
     robot = SimArm(make_world(args.world), camera=ctrl.camera)
     goal = np.array(kinematics.READY)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -95,6 +96,7 @@ def main(argv=None) -> int:
     final = np.array([r["final_e_p"] for r in rows])
     overall = {
         "controller": args.controller,
+        "mask_robot": args.mask_robot,
         "world": args.world,
         "episodes": args.episodes,
         "success_rate_final_5cm": float((final < 0.05).mean()),

@@ -220,3 +220,18 @@ def test_images_of_another_pixel_count_are_resized(arm):
     ref = ctrl.preprocess(arm.image())
     inside = DualFisheye(SIZE).circle_mask()
     assert float((x - ref).abs()[..., inside].mean()) < 0.05
+
+
+def test_mask_robot_gives_the_view_the_goals_pixels_where_the_arm_shows(arm):
+    ctrl = make_controller("envnet", models={"envnet": constant_policy("envnet", np.zeros((8, 6)))}, mask_robot=True)
+    arm.reset(READY)
+    goal, goal_mask = arm.image(), arm.self_mask()
+    arm.reset(READY + np.array([0.2, -0.1, 0.1, 0.0, 0.1, 0.0]))
+    view, view_mask = arm.image(), arm.self_mask()
+    assert goal_mask.any() and view_mask.any()  # the arm's links show in the back lens
+    ctrl.reset(goal, goal_mask)
+    x = ctrl._without_robot(ctrl.preprocess(view), arm)
+    union = torch.as_tensor(goal_mask | view_mask)
+    g, v = ctrl.preprocess(goal), ctrl.preprocess(view)
+    torch.testing.assert_close(x[..., union], g[..., union])
+    torch.testing.assert_close(x[..., ~union], v[..., ~union])

@@ -164,3 +164,20 @@ def test_goal_limits():
         resolve("envnet", "tiny", goal_min_index=2, **base)
     with pytest.raises(ValueError, match="reverse_goals"):
         resolve("envnet", "tiny", reverse_goals=1.5, **base)
+
+
+def test_a_fresh_run_starts_from_another_runs_weights(gs, vunet_run, tmp_path):
+    """init: the new run's first weights are the other run's (with a vanishing learning rate
+    one step leaves them equal); reversed and still goals train too."""
+    a = tmp_path / "a"
+    common = dict(data=(str(gs),), vunet=str(vunet_run), reverse_goals=0.5, goal_min_index=0, goal_max_index=3)
+    train(resolve("envnet", "tiny", out=str(a), steps=2, **common), progress=False)
+    b = tmp_path / "b"
+    train(resolve("envnet", "tiny", out=str(b), steps=1, lr=1e-12, init=str(a), **common), progress=False)
+    wa, wb = _weights(a), _weights(b)
+    params = [k for k in wa if "running" not in k and "num_batches" not in k]  # BatchNorm statistics move
+    assert all(torch.allclose(wa[k].float(), wb[k].float(), atol=1e-6) for k in params)
+    c = tmp_path / "c"
+    train(resolve("envnet", "tiny", out=str(c), steps=1, lr=1e-12, **common), progress=False)
+    wc = _weights(c)
+    assert not all(torch.allclose(wa[k].float(), wc[k].float(), atol=1e-6) for k in params)

@@ -73,6 +73,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the random start and of CEM")
     p.add_argument("--eta-p", type=float, default=None, help="selector position threshold, m (default 0.22)")
     p.add_argument("--eta-r", type=float, default=None, help="selector rotation threshold, rad (default 0.17)")
+    p.add_argument(
+        "--mask-robot", action="store_true", help="hide the arm's own links from the policies (see ControllerConfig)"
+    )
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-video", action="store_true", help="skip episode.mp4")
@@ -96,6 +99,8 @@ def run_control(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     overrides = {k: v for k, v in (("eta_p", args.eta_p), ("eta_r", args.eta_r)) if v is not None}
+    if args.mask_robot:
+        overrides["mask_robot"] = True
     ctrl = make_controller(args.controller, runs=_runs(args.runs), seed=args.seed, device=args.device, **overrides)
     world = make_world(args.world)
     robot = SimArm(world, camera=ctrl.camera)

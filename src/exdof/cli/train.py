@@ -37,6 +37,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--goal-min-index", type=int, choices=(0, 1), default=None, help="policies: 0 lets the current view be the goal"
     )
     p.add_argument("--goal-max-index", type=int, default=None, help="policies: the farthest goal step (default N)")
+    p.add_argument("--init", default=None, help="start a fresh run from this run's weights (fine-tuning)")
     p.add_argument("--steps", type=int, default=None, help="total optimizer steps")
     p.add_argument("--batch", type=int, default=None, help="global batch")
     p.add_argument("--lr", type=float, default=None)
@@ -80,6 +81,7 @@ def run_train(args: argparse.Namespace) -> int:
             reverse_goals=args.reverse_goals,
             goal_min_index=args.goal_min_index,
             goal_max_index=args.goal_max_index,
+            init=None if args.init is None else str(args.init),
             steps=args.steps,
             batch=args.batch,
             lr=args.lr,

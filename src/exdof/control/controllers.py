@@ -74,6 +74,9 @@ class ControllerConfig:
         cem_bound: the largest |element| of a sampled sequence ``(m, rad)``.
         pool_scales: pooled terms of RO's cost (``None``: those of policy training at the
             VUNet's size, 2..32 up to H/2).
+        mask_robot: give the view the goal's pixels wherever the robot shows in either (its
+            links move with the joints; the wheeled robot of the training data never moved in
+            its own view). Needs ``robot.self_mask()`` and the goal's mask at ``reset``.
         seed: CEM's sampling seed (set again by every ``reset``).
         device: torch device of the networks.
     """
@@ -86,6 +89,7 @@ class ControllerConfig:
     cem_std: tuple[float, float] = (0.03, 0.05)
     cem_bound: tuple[float, float] = (0.5, 1.0)
     pool_scales: tuple[int, ...] | None = None
+    mask_robot: bool = False
     seed: int = 0
     device: str = "cpu"
 
@@ -269,10 +273,30 @@ class Controller:
             x = F.interpolate(x, size=(self.size, 2 * self.size), mode="area" if H % self.size == 0 else "bilinear")
         return x
 
-    def reset(self, goal_image: np.ndarray) -> None:
-        """Start an episode toward ``goal_image`` ``(H, 2H, 3)`` uint8."""
+    def reset(self, goal_image: np.ndarray, goal_mask: np.ndarray | None = None) -> None:
+        """Start an episode toward ``goal_image`` ``(H, 2H, 3)`` uint8; ``goal_mask`` ``(H, 2H)``
+        bool marks the pixels that show the robot in it (used with ``mask_robot``)."""
         self._goal = self.preprocess(goal_image)
+        self._goal_raw = self._goal
+        self._goal_mask = None if goal_mask is None else self._mask_tensor(goal_mask)
         self.generator.manual_seed(self.config.seed)
+
+    def _mask_tensor(self, mask: np.ndarray) -> Tensor:
+        m = torch.as_tensor(np.asarray(mask), dtype=torch.float32, device=self.device)[None, None]
+        if m.shape[-2] != self.size:
+            m = F.interpolate(m, size=(self.size, 2 * self.size), mode="area")
+        return m[0, 0] > 0
+
+    def _without_robot(self, x: Tensor, robot: Robot) -> Tensor:
+        """With ``mask_robot``: where the robot shows in the view or in the goal, the view and the
+        goal are given the goal's pixels, so the arm's own links (which move with its joints) carry
+        no difference between the two."""
+        if not self.config.mask_robot:
+            return x
+        union = self._mask_tensor(robot.self_mask())
+        if self._goal_mask is not None:
+            union = union | self._goal_mask
+        return torch.where(union, self._goal_raw, x)
 
     def planner(self, robot: Robot) -> MotionPlanner:
         key = id(robot)
@@ -291,7 +315,7 @@ class Controller:
         if self._goal is None:
             raise ControllerError("call reset(goal_image) before act")
         t0 = time.perf_counter()
-        x = self.preprocess(image)
+        x = self._without_robot(self.preprocess(image), robot)
         with torch.inference_mode():
             policy, actions, proposals, costs = self.propose(x, robot)
         seq = actions.detach().double().cpu().numpy()

@@ -130,8 +130,9 @@ def run_episode(
 
     robot.reset(np.asarray(goal_joints, dtype=np.float64))
     goal_image, goal_pose = robot.image(), robot.camera_pose
+    goal_mask = robot.self_mask() if controller.config.mask_robot else None
     robot.reset(np.asarray(start_joints, dtype=np.float64))
-    controller.reset(goal_image)
+    controller.reset(goal_image, goal_mask)
     ep = Episode(records=[], frames=[], goal_image=goal_image, goal_pose=goal_pose)
 
     def arm_points() -> np.ndarray:

@@ -133,6 +133,11 @@ class Robot(abc.ABC):
         H = self.camera.size
         return np.zeros((H, 2 * H), dtype=bool)
 
+    def self_mask(self) -> np.ndarray:
+        """``(H, 2H)`` bool: pixels of the current view that show the robot itself (any link).
+        Default: the static mask."""
+        return self.static_mask()
+
     # ------------------------------------------------------------------ kinematics
     def forward_kinematics(self, q: np.ndarray) -> np.ndarray:
         """``T_base_flange`` ``(..., 4, 4)`` of joints ``(..., 6)``."""
@@ -262,6 +267,9 @@ class SimArm(Robot):
         if self._mask is None:  # rigid with the camera: the same in every configuration
             self._mask = self.world.robot_mask(self.camera_pose, self.camera, end_effector=True)
         return self._mask
+
+    def self_mask(self) -> np.ndarray:
+        return self.world.robot_mask(self.camera_pose, self.camera)
 
     def in_collision(self, q: np.ndarray) -> bool:
         q = self._check_q(q)

@@ -66,7 +66,8 @@ class TrainConfig:
     many first steps the farthest goal index grows from 1 to N (0: off); ``reverse_goals``
     (policies): the probability that a goal pair is played backwards (current I(i), goal I(0));
     ``goal_min_index`` 0 lets the current view be its own goal (learning to stop there);
-    ``goal_max_index`` caps the goal's step (near goals only, for fine positioning). ``max_angle`` bounds
+    ``goal_max_index`` caps the goal's step (near goals only, for fine positioning). ``init``: a
+    run (or checkpoint) whose weights a fresh run starts from (fine-tuning; same architecture). ``max_angle`` bounds
     the VCR rotation (radians; ``None``: uniform on SO(3)).
     """
 
@@ -95,6 +96,7 @@ class TrainConfig:
     reverse_goals: float = 0.0
     goal_min_index: int = 1
     goal_max_index: int | None = None
+    init: str | None = None
     max_translation: float = 1.0
     max_rotation: float = 1.0
     checkpoint_every: int = 250

@@ -451,6 +451,8 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
         ckpt = checkpoint_dir(run)
         load_weights(model, ckpt / "model.safetensors")
         start = int(load_optimizer(ckpt, opt)["step"])
+    elif config.init:  # a fresh run starting from another run's weights (fine-tuning)
+        load_weights(model, checkpoint_dir(config.init) / "model.safetensors")
     if lead:
         (run / "config.json").write_text(
             json.dumps(
