@@ -50,3 +50,17 @@ def test_collect_arm(tmp_path):
     ep = Dataset(out).episode(0)
     assert ep["joints"].shape == (5, 6) and ep["camera_pose"].shape == (5, 4, 4)
     assert ep["mask"][...].sum() < ep["mask"].size  # only the end-effector's pixels
+
+
+def test_collect_at_another_rate(tmp_path):
+    from exdof.sim.wheeled import ExplorerConfig
+
+    out = tmp_path / "gs9"
+    args = ["sim", "collect", "--robot", "wheeled", "--worlds", "wheeled/0", "--frames", "8", "--size", "16"]
+    assert main([*args, "--rate", "9", "--out", str(out)]) == 0
+    ds = Dataset(out)
+    assert ds.meta["rate_hz"] == 9.0
+    ep = ds.episode(0)
+    np.testing.assert_allclose(np.diff(ep["t"][...]), 1 / 9)
+    want = explore(make_world("wheeled/0").layout, 8, seed=0, config=ExplorerConfig(rate_hz=9.0)).base
+    np.testing.assert_array_equal(ep["base_pose"][...], want)

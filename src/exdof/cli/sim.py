@@ -31,6 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     co.add_argument("--size", type=int, default=128, help="pixels per lens (default 128)")
     co.add_argument("--seed", type=int, default=0)
     co.add_argument("--workers", type=int, default=1, help="worker processes (one world each at a time)")
+    co.add_argument("--rate", type=float, default=3.0, help="recording rate, Hz (default 3, like GS4)")
     co.set_defaults(func=run_collect)
 
 
@@ -38,7 +39,9 @@ def run_collect(args: argparse.Namespace) -> int:
     from exdof.sim.collect import collect
 
     try:
-        results = collect(args.robot, args.worlds, args.frames, args.out, args.size, args.seed, args.workers)
+        results = collect(
+            args.robot, args.worlds, args.frames, args.out, args.size, args.seed, args.workers, rate_hz=args.rate
+        )
     except ValueError as exc:
         raise SystemExit(f"exdof sim collect: error: {exc}") from None
     for world, what in results.items():

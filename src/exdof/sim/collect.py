@@ -19,7 +19,7 @@ __all__ = ["collect", "collect_world", "episode_name"]
 RATE_HZ = 3.0
 
 
-def _meta(robot: str, size: int, command: str) -> dict:
+def _meta(robot: str, size: int, command: str, rate_hz: float = RATE_HZ) -> dict:
     from exdof.sim.ur3e import T_FLANGE_CAMERA
     from exdof.sim.wheeled import default_T_c
 
@@ -28,7 +28,7 @@ def _meta(robot: str, size: int, command: str) -> dict:
         "camera": camera_meta(DualFisheye(size)),
         "T_c": default_T_c().tolist() if robot == "wheeled" else None,
         "T_flange_camera": T_FLANGE_CAMERA.tolist() if robot == "arm" else None,
-        "rate_hz": RATE_HZ,
+        "rate_hz": rate_hz,
         "provenance": provenance(command=command, source="exdof sim collect"),
     }
 
@@ -37,14 +37,23 @@ def episode_name(robot: str, world: str, seed: int) -> str:
     return f"{robot}-{world.replace('/', '-')}-seed{seed}"
 
 
-def collect_world(robot: str, world_name: str, frames: int, out: str, size: int, seed: int, position: int = 0) -> str:
-    """Collect one episode of ``frames`` frames of ``robot`` in ``world_name`` into dataset
-    ``out``; returns what happened (``"written"`` or ``"skipped"``)."""
+def collect_world(
+    robot: str,
+    world_name: str,
+    frames: int,
+    out: str,
+    size: int,
+    seed: int,
+    position: int = 0,
+    rate_hz: float = RATE_HZ,
+) -> str:
+    """Collect one episode of ``frames`` frames of ``robot`` in ``world_name`` at ``rate_hz`` into
+    dataset ``out``; returns what happened (``"written"`` or ``"skipped"``)."""
     from exdof.sim import make_world
     from exdof.sim.arm_explorer import collect_arm
-    from exdof.sim.wheeled import explore
+    from exdof.sim.wheeled import ExplorerConfig, explore
 
-    writer = DatasetWriter(out, _meta(robot, size, " ".join(sys.argv)))
+    writer = DatasetWriter(out, _meta(robot, size, " ".join(sys.argv), rate_hz))
     name = episode_name(robot, world_name, seed)
     if writer.has_episode(name):
         return "skipped"
@@ -52,7 +61,7 @@ def collect_world(robot: str, world_name: str, frames: int, out: str, size: int,
     cam = DualFisheye(size)
     bar = tqdm(total=frames, desc=f"{world_name:>12}", position=position, leave=False, unit="frame")
     if robot == "wheeled":
-        traj = explore(world.layout, frames, seed=seed)
+        traj = explore(world.layout, frames, seed=seed, config=ExplorerConfig(rate_hz=rate_hz))
         ep = writer.episode(name, ("images", "t", "camera_pose", "commands", "base_pose"), world=world_name, seed=seed)
         for k in range(frames):
             x, y, yaw = traj.base[k]
@@ -68,7 +77,7 @@ def collect_world(robot: str, world_name: str, frames: int, out: str, size: int,
             )
             bar.update()
     elif robot == "arm":
-        run = collect_arm(world, frames, seed=seed, rate_hz=RATE_HZ)
+        run = collect_arm(world, frames, seed=seed, rate_hz=rate_hz)
         ep = writer.episode(name, ("images", "t", "camera_pose", "joints"), world=world_name, seed=seed)
         for k in range(frames):
             world.set_arm_joints(run.joints[k])
@@ -85,9 +94,17 @@ def collect_world(robot: str, world_name: str, frames: int, out: str, size: int,
 
 
 def collect(
-    robot: str, worlds: list[str], frames: int, out: str | Path, size: int = 128, seed: int = 0, workers: int = 1
+    robot: str,
+    worlds: list[str],
+    frames: int,
+    out: str | Path,
+    size: int = 128,
+    seed: int = 0,
+    workers: int = 1,
+    rate_hz: float = RATE_HZ,
 ) -> dict[str, str]:
-    """Collect ``frames`` frames per world (one episode each) into ``out``; resumable."""
+    """Collect ``frames`` frames per world (one episode each) at ``rate_hz`` into ``out``;
+    resumable. A higher rate gives smaller steps between frames (finer goals for policies)."""
     from exdof.sim.worlds import parse_world_name
 
     for w in worlds:
@@ -96,16 +113,18 @@ def collect(
             raise ValueError(f"{w} has no arm: collect arm data in arm/ or heldout/ worlds")
     if frames < 1:
         raise ValueError(f"frames must be positive, got {frames}")
-    DatasetWriter(out, _meta(robot, size, " ".join(sys.argv)))  # create (or check) the dataset first
+    if not rate_hz > 0:
+        raise ValueError(f"rate_hz must be positive, got {rate_hz}")
+    DatasetWriter(out, _meta(robot, size, " ".join(sys.argv), rate_hz))  # create (or check) the dataset first
     results: dict[str, str] = {}
     if workers <= 1:
         for i, w in enumerate(worlds):
-            results[w] = collect_world(robot, w, frames, str(out), size, seed + i)
+            results[w] = collect_world(robot, w, frames, str(out), size, seed + i, rate_hz=rate_hz)
         return results
     # Spawned, not forked: every worker makes its own OpenGL context.
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
         futures = {
-            pool.submit(collect_world, robot, w, frames, str(out), size, seed + i, i % workers): w
+            pool.submit(collect_world, robot, w, frames, str(out), size, seed + i, i % workers, rate_hz): w
             for i, w in enumerate(worlds)
         }
         for f in tqdm(as_completed(futures), total=len(futures), desc="worlds", unit="world"):
