@@ -70,11 +70,12 @@ def main(argv=None) -> int:
     ap.add_argument("--video-of", type=int, default=0, help="which episode to record in full")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--mask-robot", action="store_true")
+    ap.add_argument("--gain", type=float, nargs=2, default=(1.0, 1.0), metavar=("T", "R"))
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     runs = _runs(args.runs)
-    ctrl = make_controller(args.controller, runs=runs, mask_robot=args.mask_robot)
+    ctrl = make_controller(args.controller, runs=runs, mask_robot=args.mask_robot, gain=tuple(args.gain))
     robot = SimArm(make_world(args.world), camera=ctrl.camera)
     goal = np.array(kinematics.READY)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -97,6 +98,7 @@ def main(argv=None) -> int:
     overall = {
         "controller": args.controller,
         "mask_robot": args.mask_robot,
+        "gain": list(args.gain),
         "world": args.world,
         "episodes": args.episodes,
         "success_rate_final_5cm": float((final < 0.05).mean()),
@@ -108,7 +110,8 @@ def main(argv=None) -> int:
     }
     doc = {"overall": overall, "episodes": rows, "runs": {k: str(v) for k, v in runs.items()}, **provenance()}
     (args.out / "summary.json").write_text(json.dumps(doc, indent=1))
-    order = [args.video_of] + [i for i in range(len(episodes)) if i != args.video_of]
+    first = args.video_of if 0 <= args.video_of < len(episodes) else 0
+    order = [first] + [i for i in range(len(episodes)) if i != first]
     strip_figure(
         [episodes[i] for i in order],
         args.out / "strip.png",

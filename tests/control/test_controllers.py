@@ -235,3 +235,16 @@ def test_mask_robot_gives_the_view_the_goals_pixels_where_the_arm_shows(arm):
     g, v = ctrl.preprocess(goal), ctrl.preprocess(view)
     torch.testing.assert_close(x[..., union], g[..., union])
     torch.testing.assert_close(x[..., ~union], v[..., ~union])
+
+
+def test_gain_scales_the_chosen_sequence(arm):
+    a = np.tile([0.04, -0.02, 0.02, 0.05, 0.0, -0.1], (8, 1))
+    ctrl = make_controller("envnet", models={"envnet": constant_policy("envnet", a)}, gain=(0.5, 2.0))
+    arm.reset(READY)
+    view = arm.image()
+    ctrl.reset(view)
+    d = ctrl.act(view, arm)
+    np.testing.assert_allclose(d.actions, a * np.array([0.5] * 3 + [2.0] * 3), atol=1e-6)
+    np.testing.assert_allclose(d.proposals["envnet"], a, atol=1e-6)  # proposals stay as proposed
+    with pytest.raises(ControllerError, match="gain"):
+        make_controller("envnet", models={"envnet": constant_policy("envnet", a)}, gain=(0.0, 1.0))

@@ -85,6 +85,10 @@ def test_control_cli_writes_the_episode(tmp_path, capsys):
             "3",
             "--seed",
             "2",
+            "--mask-robot",
+            "--gain",
+            "0.5",
+            "1",
             "--out",
             str(out),
         ]
@@ -94,6 +98,7 @@ def test_control_cli_writes_the_episode(tmp_path, capsys):
         assert (out / name).stat().st_size > 0, name
     doc = json.loads((out / "episode.json").read_text())
     assert doc["meta"]["controller"] == "full" and doc["meta"]["world"] == "arm/1"
+    assert doc["meta"]["config"]["mask_robot"] and list(doc["meta"]["config"]["gain"]) == [0.5, 1.0]
     first = doc["records"][0]
     for key in ("actions", "index", "policy", "attempts", "camera_pose", "e_p", "e_r", "seconds"):
         assert key in first

@@ -76,6 +76,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--mask-robot", action="store_true", help="hide the arm's own links from the policies (see ControllerConfig)"
     )
+    p.add_argument(
+        "--gain",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("T", "R"),
+        help="factors on the proposed translations and rotations (default 1 1; see docs/control.md)",
+    )
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-video", action="store_true", help="skip episode.mp4")
@@ -101,6 +109,8 @@ def run_control(args: argparse.Namespace) -> int:
     overrides = {k: v for k, v in (("eta_p", args.eta_p), ("eta_r", args.eta_r)) if v is not None}
     if args.mask_robot:
         overrides["mask_robot"] = True
+    if args.gain is not None:
+        overrides["gain"] = tuple(args.gain)
     ctrl = make_controller(args.controller, runs=_runs(args.runs), seed=args.seed, device=args.device, **overrides)
     world = make_world(args.world)
     robot = SimArm(world, camera=ctrl.camera)

@@ -77,6 +77,9 @@ class ControllerConfig:
         mask_robot: give the view the goal's pixels wherever the robot shows in either (its
             links move with the joints; the wheeled robot of the training data never moved in
             its own view). Needs ``robot.self_mask()`` and the goal's mask at ``reset``.
+        gain: factors on the translation and rotation elements of the chosen sequence before it
+            is planned (1, 1: as proposed). A policy trained in scenes of another depth scale
+            misjudges translations in proportion (see docs/control.md).
         seed: CEM's sampling seed (set again by every ``reset``).
         device: torch device of the networks.
     """
@@ -90,6 +93,7 @@ class ControllerConfig:
     cem_bound: tuple[float, float] = (0.5, 1.0)
     pool_scales: tuple[int, ...] | None = None
     mask_robot: bool = False
+    gain: tuple[float, float] = (1.0, 1.0)
     seed: int = 0
     device: str = "cpu"
 
@@ -101,6 +105,9 @@ class ControllerConfig:
                 f"CEM needs 1 <= K <= M and >= 1 iteration, got M={self.cem_samples}, K={self.cem_elites}, "
                 f"{self.cem_iterations} iterations"
             )
+        object.__setattr__(self, "gain", tuple(float(g) for g in self.gain))
+        if len(self.gain) != 2 or min(self.gain) <= 0:
+            raise ControllerError(f"gain is (translation, rotation), both > 0, got {self.gain}")
         if min(self.cem_std) <= 0 or min(self.cem_bound) <= 0:
             raise ControllerError("cem_std and cem_bound must be > 0")
 
@@ -319,6 +326,8 @@ class Controller:
         with torch.inference_mode():
             policy, actions, proposals, costs = self.propose(x, robot)
         seq = actions.detach().double().cpu().numpy()
+        if self.config.gain != (1.0, 1.0):
+            seq = seq * np.repeat(np.asarray(self.config.gain, dtype=np.float64), 3)
         t1 = time.perf_counter()
         index, plan, attempts = receding_horizon(seq, self.planner(robot))
         t2 = time.perf_counter()
