@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -111,6 +115,15 @@ def test_control_cli_writes_the_episode(tmp_path, capsys):
     assert frames.shape[0] == len(doc["records"]) and frames.shape[-1] == 3
     printed = capsys.readouterr().out
     assert "final_e_p" in printed and str(out / "episode.mp4") in printed
+    # The Rerun recording loads in Rerun's own tools and holds the views and the arm in 3D.
+    rerun = Path(sys.executable).with_name("rerun")
+    if not rerun.exists():
+        rerun = Path(shutil.which("rerun") or "rerun")
+    ok = subprocess.run([str(rerun), "rrd", "verify", str(out / "episode.rrd")], capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stderr
+    shown = subprocess.run([str(rerun), "rrd", "print", str(out / "episode.rrd")], capture_output=True, text=True)
+    for entity in ("/camera/view", "/goal/image", "/world/arm", "/world/camera_path", "/prediction/step_1"):
+        assert entity in shown.stdout + shown.stderr, entity
 
 
 def test_control_cli_errors(tmp_path, capsys):
