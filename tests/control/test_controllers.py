@@ -121,7 +121,6 @@ def test_stuck_when_every_step_fails(arm):
     assert index is None and plan is None and [a[0] for a in attempts] == list(range(1, 9))
     # Through a controller: a policy that asks only for unreachable poses is stuck, and act
     # never moved the arm.
-    ctrl = make_controller("envnet", models={"envnet": constant_policy("envnet", seq / 2.5 * 0.99)})
     far = np.zeros((8, 6))
     far[:, 2] = -0.99  # 1 m down, through the desk: in collision or unreachable at every step
     ctrl = make_controller("envnet", models={"envnet": constant_policy("envnet", far)})

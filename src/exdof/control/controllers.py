@@ -261,7 +261,7 @@ class Controller:
         self.device = torch.device(config.device)
         first = next(iter(models.values()))
         self.size = first.image_size
-        self.camera: DualFisheye = first.camera if hasattr(first, "camera") else _policy_camera(first)
+        self.camera: DualFisheye = first.camera
         self.horizon = _horizon(models)
         self._goal: Tensor | None = None
         self._planners: dict[int, MotionPlanner] = {}
@@ -284,7 +284,6 @@ class Controller:
         """Start an episode toward ``goal_image`` ``(H, 2H, 3)`` uint8; ``goal_mask`` ``(H, 2H)``
         bool marks the pixels that show the robot in it (used with ``mask_robot``)."""
         self._goal = self.preprocess(goal_image)
-        self._goal_raw = self._goal
         self._goal_mask = None if goal_mask is None else self._mask_tensor(goal_mask)
         self.generator.manual_seed(self.config.seed)
 
@@ -303,7 +302,7 @@ class Controller:
         union = self._mask_tensor(robot.self_mask())
         if self._goal_mask is not None:
             union = union | self._goal_mask
-        return torch.where(union, self._goal_raw, x)
+        return torch.where(union, self._goal, x)
 
     def planner(self, robot: Robot) -> MotionPlanner:
         key = id(robot)
@@ -325,9 +324,7 @@ class Controller:
         x = self._without_robot(self.preprocess(image), robot)
         with torch.inference_mode():
             policy, actions, proposals, costs = self.propose(x, robot)
-        seq = actions.detach().double().cpu().numpy()
-        if self.config.gain != (1.0, 1.0):
-            seq = seq * np.repeat(np.asarray(self.config.gain, dtype=np.float64), 3)
+        seq = actions.detach().double().cpu().numpy() * np.repeat(np.asarray(self.config.gain, dtype=np.float64), 3)
         t1 = time.perf_counter()
         index, plan, attempts = receding_horizon(seq, self.planner(robot))
         t2 = time.perf_counter()
@@ -398,10 +395,7 @@ class ROController(Controller):
     def _mask(self, robot: Robot) -> Tensor:
         """Inside the circles, minus the end-effector pixels, at the model's size ``(S, 2S)``."""
         if self._mask_key != id(robot):
-            body = torch.as_tensor(robot.static_mask(), dtype=torch.float32)[None, None]
-            if body.shape[-2] != self.size:
-                body = F.interpolate(body, size=(self.size, 2 * self.size), mode="area")
-            self._m = self.camera.circle_mask(self.device) & ~(body[0, 0] > 0).to(self.device)
+            self._m = self.camera.circle_mask(self.device) & ~self._mask_tensor(robot.static_mask())
             self._mask_key = id(robot)
         return self._m
 
@@ -436,12 +430,6 @@ class ROController(Controller):
 
 
 # ---------------------------------------------------------------------- construction
-def _policy_camera(policy) -> DualFisheye:
-    from exdof.models.nets import model_camera
-
-    return model_camera(policy.config.camera, policy.config.size)
-
-
 def _horizon(models: dict) -> int:
     hs = {k: m.config.horizon for k, m in models.items()}
     if len(set(hs.values())) != 1:
@@ -504,7 +492,7 @@ def make_controller(
     sizes = {k: m.config.size for k, m in have.items()}
     if len(set(sizes.values())) != 1:
         raise ControllerError(f"the runs use different image sizes: {sizes}")
-    cams = {k: _camera_key(m.camera if hasattr(m, "camera") else _policy_camera(m)) for k, m in have.items()}
+    cams = {k: _camera_key(m.camera) for k, m in have.items()}
     if any(c != next(iter(cams.values())) for c in cams.values()):
         raise ControllerError(f"the runs were trained for different camera models: {cams}")
     order = [r for r in (*NEEDS[name], *OPTIONAL[name]) if r in have]

@@ -61,11 +61,13 @@ def sample_start(
     """Joints whose camera pose lies ``distance`` m (uniform in the range, random direction) and
     at most ``max_angle`` rad from the goal camera pose of ``q_goal``, within the limits and
     collision-free, on the IK branch nearest ``q_goal``."""
-    from exdof.control.planner import _wrap_near
+    from exdof.control.planner import MotionPlanner
 
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
-    G = robot.camera_pose_at(np.asarray(q_goal, dtype=np.float64))
+    q_goal = np.asarray(q_goal, dtype=np.float64)
+    planner = MotionPlanner(robot)
+    G = robot.camera_pose_at(q_goal)
     for _ in range(tries):
         u = rng.normal(size=3)
         d = rng.uniform(*distance) * u / np.linalg.norm(u)
@@ -73,11 +75,9 @@ def sample_start(
         T = G.copy()
         T[:3, :3] = G[:3, :3] @ R
         T[:3, 3] = G[:3, 3] + d
-        flange = np.linalg.inv(robot.T_world_base) @ T @ np.linalg.inv(robot.T_flange_camera)
-        sols = [_wrap_near(q, q_goal) for q in robot.inverse_kinematics(flange)]
-        sols = [q for q in sols if robot.within_limits(q) and not robot.in_collision(q)]
-        if sols:
-            return min(sols, key=lambda q: float(np.abs(q - q_goal).max()))
+        goals, _ = planner.ik_goals(T, q_goal)
+        if goals:
+            return goals[0]
     raise ValueError(f"no collision-free start {distance} m from the goal found in {tries} tries")
 
 

@@ -129,8 +129,10 @@ class MotionPlanner:
         return not any(self.robot.in_collision(qa + (qb - qa) * (k / n)) for k in range(1, n + 1))
 
     # ------------------------------------------------------------------ steps
-    def _goals(self, T_world_camera: np.ndarray, q0: np.ndarray) -> tuple[list[np.ndarray], str | None]:
-        """The valid joint goals, nearest first, or the reason there are none."""
+    def ik_goals(self, T_world_camera: np.ndarray, q0: np.ndarray) -> tuple[list[np.ndarray], str | None]:
+        """The joint configurations that put the camera at ``T_world_camera``, within the limits
+        and collision-free, nearest ``q0`` first (each joint's 2 pi equivalent nearest ``q0``);
+        or ``([], reason)`` when there are none."""
         r = self.robot
         T_base_flange = np.linalg.inv(r.T_world_base) @ T_world_camera @ np.linalg.inv(r.T_flange_camera)
         sols = r.inverse_kinematics(T_base_flange)
@@ -147,7 +149,7 @@ class MotionPlanner:
         return free, None
 
     def _plan(self, T_world_camera: np.ndarray, q0: np.ndarray) -> Plan:
-        goals, reason = self._goals(T_world_camera, q0)
+        goals, reason = self.ik_goals(T_world_camera, q0)
         if reason is not None:
             return Plan(False, reason)
         return self._connect(q0, goals)

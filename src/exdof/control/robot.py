@@ -185,8 +185,6 @@ class SimArm(Robot):
     ) -> None:
         import mujoco
 
-        from exdof.sim.ur3e import JOINT_NAMES
-
         if not world.has_arm:
             raise ValueError(f"world {world.name!r} has no arm (arm/ and heldout/ worlds do)")
         self._mj = mujoco
@@ -195,9 +193,9 @@ class SimArm(Robot):
         self.T_world_base = world.arm_base_pose()
         self.clearance, self.settle_tol, self.settle_max = clearance, settle_tol, settle_max
         m = world.model
-        self._qadr = np.array([m.joint(f"ur3e_{n}").qposadr[0] for n in JOINT_NAMES])
-        self._dadr = np.array([m.joint(f"ur3e_{n}").dofadr[0] for n in JOINT_NAMES])
-        self._act = np.array([m.actuator(f"ur3e_{n}_act").id for n in JOINT_NAMES])
+        self._qadr = np.array([m.joint(f"ur3e_{n}").qposadr[0] for n in ur3e.JOINT_NAMES])
+        self._dadr = np.array([m.joint(f"ur3e_{n}").dofadr[0] for n in ur3e.JOINT_NAMES])
+        self._act = np.array([m.actuator(f"ur3e_{n}_act").id for n in ur3e.JOINT_NAMES])
         self._site = m.site("ur3e_camera").id
         self._arm_geoms = np.flatnonzero(m.geom_contype == 2)
         # Velocity feed-forward for the position servos: force = kp (ctrl - q) - kv qd - b qd, so
@@ -219,7 +217,7 @@ class SimArm(Robot):
                 arm.add(g.parent.name)
         model = spec.compile()
         data = mujoco.MjData(model)
-        qadr = np.array([model.joint(model.jnt_qposadr.tolist().index(a)).qposadr[0] for a in self._qadr])
+        qadr = np.array([model.joint(f"ur3e_{n}").qposadr[0] for n in ur3e.JOINT_NAMES])
         # Pairs of links that touch at home touch everywhere near it by construction (joint
         # housings): exclude them, as an SRDF's "adjacent" pairs are.
         data.qpos[qadr] = ur3e.HOME
@@ -299,15 +297,16 @@ class SimArm(Robot):
         t_ref, v_ref = trajectory.t, trajectory.velocity()
         for k in range(n_track + n_settle):
             s = (k + 1) * dt
+            ref = trajectory.at(s) if k < n_track else goal
             if k < n_track:
                 lead = np.array([np.interp(s, t_ref, v_ref[:, j]) for j in range(6)]) * self._lead
-                d.ctrl[self._act] = trajectory.at(s) + lead
+                d.ctrl[self._act] = ref + lead
             else:
                 d.ctrl[self._act] = goal
             mujoco.mj_step(m, d)
             steps += 1
             q, qd = d.qpos[self._qadr], d.qvel[self._dadr]
-            err = max(err, float(np.abs(q - (trajectory.at(s) if k < n_track else goal)).max()))
+            err = max(err, float(np.abs(q - ref).max()))
             contact = contact or any(
                 d.contact[i].geom1 in self._arm_geoms or d.contact[i].geom2 in self._arm_geoms for i in range(d.ncon)
             )

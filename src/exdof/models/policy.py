@@ -65,8 +65,8 @@ class Policy(nn.Module):
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
         self.config = config
-        cam = model_camera(config.camera, config.size)
-        self.register_buffer("circle", cam.circle_mask(), persistent=False)
+        self.camera = model_camera(config.camera, config.size)
+        self.register_buffer("circle", self.camera.circle_mask(), persistent=False)
         self.encoder = Encoder(12, config.widths)
         self.out = nn.Conv2d(config.widths[-1], 6 * config.horizon, 4, 2, 1)
         scale = torch.tensor([config.max_translation] * 3 + [config.max_rotation] * 3)
