@@ -28,36 +28,7 @@ from exdof.control import SimArm, make_controller
 from exdof.control.episode import run_episode, sample_start, write_episode
 from exdof.provenance import provenance
 from exdof.sim import make_world
-
-
-def strip_figure(episodes, path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    ep = episodes[0]
-    fig = plt.figure(figsize=(13, 3.2))
-    gs = fig.add_gridspec(1, 4, width_ratios=[1, 1, 1, 1.2])
-    for k, (img, name) in enumerate(
-        ((ep.frames[0], "start"), (ep.goal_image, "goal"), (ep.frames[-1], f"final ({ep.summary['steps']} steps)"))
-    ):
-        ax = fig.add_subplot(gs[k])
-        ax.imshow(img)
-        ax.set_title(name)
-        ax.axis("off")
-    ax = fig.add_subplot(gs[3])
-    for i, e in enumerate(episodes):
-        t = [r["time"] for r in e.records]
-        ax.plot(t, [100 * r["e_p"] for r in e.records], color="C0" if i else "C3", alpha=0.35 if i else 1.0)
-    ax.axhline(5, color="k", ls="--", lw=0.8)
-    ax.set_xlabel("time, s (2 Hz)")
-    ax.set_ylabel("e_p, cm")
-    ax.set_title("position error (red: the episode shown)")
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+from exdof.viz import episode_strip
 
 
 def main(argv=None) -> int:
@@ -112,7 +83,7 @@ def main(argv=None) -> int:
     (args.out / "summary.json").write_text(json.dumps(doc, indent=1))
     first = args.video_of if 0 <= args.video_of < len(episodes) else 0
     order = [first] + [i for i in range(len(episodes)) if i != first]
-    strip_figure(
+    episode_strip(
         [episodes[i] for i in order],
         args.out / "strip.png",
         f"{args.controller} in {args.world}: {100 * overall['success_rate_final_5cm']:.0f}% end within 5 cm "

@@ -20,7 +20,7 @@ from exdof.errors import ImageFileError
 from exdof.geometry import DualFisheye, rpy_to_matrix
 from exdof.images import check_image_suffix
 
-__all__ = ["DEFAULT_GRID_ROTATIONS", "FIGURE_SUFFIXES", "save_figure", "vcr_grid_figure"]
+__all__ = ["DEFAULT_GRID_ROTATIONS", "FIGURE_SUFFIXES", "episode_strip", "save_figure", "vcr_grid_figure"]
 
 #: (roll, pitch, yaw) in degrees: the paper's Fig. "Visualization of VCR" rotations first.
 DEFAULT_GRID_ROTATIONS: tuple[tuple[float, float, float], ...] = (
@@ -62,6 +62,34 @@ def vcr_grid_figure(
         label = "original" if (r, p, y) == (0.0, 0.0, 0.0) else f"roll {r:g}, pitch {p:g}, yaw {y:g} deg"
         ax.set_title(label, fontsize=10)
     fig.suptitle(title or f"Virtual camera rotation (front lens left, back lens right; {cam!r})", fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path, dpi=110)
+
+
+def episode_strip(episodes, path: str | Path, title: str = "") -> Path:
+    """A closed-loop episode at a glance: the start view, the goal, the final view of the first
+    of ``episodes`` (:class:`~exdof.control.episode.Episode`), and the position error (cm) over
+    simulated time of every episode given (the first in red), with the 5 cm success line."""
+    episodes = list(episodes) if isinstance(episodes, list | tuple) else [episodes]
+    ep = episodes[0]
+    fig = plt.figure(figsize=(13, 3.2))
+    gs = fig.add_gridspec(1, 4, width_ratios=[1, 1, 1, 1.2])
+    shown = ((ep.frames[0], "start"), (ep.goal_image, "goal"), (ep.frames[-1], f"final ({ep.summary['steps']} steps)"))
+    for k, (img, name) in enumerate(shown):
+        ax = fig.add_subplot(gs[k])
+        ax.imshow(img)
+        ax.set_title(name)
+        ax.axis("off")
+    ax = fig.add_subplot(gs[3])
+    for i, e in enumerate(episodes):
+        t = [r["time"] for r in e.records]
+        ax.plot(t, [100 * r["e_p"] for r in e.records], color="C0" if i else "C3", alpha=0.35 if i else 1.0)
+    ax.axhline(5, color="k", ls="--", lw=0.8)
+    ax.set_xlabel("time, s (2 Hz)")
+    ax.set_ylabel("e_p, cm")
+    ax.set_title("position error" + (" (red: the episode shown)" if len(episodes) > 1 else ""))
+    if title:
+        fig.suptitle(title)
     fig.tight_layout()
     return save_figure(fig, path, dpi=110)
 

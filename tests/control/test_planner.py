@@ -118,10 +118,12 @@ def test_planner_property_over_random_targets(arm):
 
 def test_rrtconnect_when_the_straight_path_collides(arm):
     """Start and goal configurations whose straight joint path collides: RRTConnect finds a path
-    (shortcut), and the timed trajectory is collision-free everywhere."""
+    (shortcut), and the timed trajectory is collision-free everywhere. Each RRT plan is
+    reproducible on its own: replanning the first problem after the second, and in a new
+    planner, gives the same trajectory."""
     rng = np.random.default_rng(3)
     planner = MotionPlanner(arm, seed=2, timeout=2.0)
-    found = 0
+    found, problems = 0, []
     for _ in range(3000):
         q0, q1 = READY + rng.uniform(-1.5, 1.5, 6), READY + rng.uniform(-1.5, 1.5, 6)
         if arm.in_collision(q0) or arm.in_collision(q1) or planner.segment_free(q0, q1):
@@ -133,10 +135,18 @@ def test_rrtconnect_when_the_straight_path_collides(arm):
         assert plan.method == "rrtconnect"
         np.testing.assert_allclose(plan.trajectory.q[-1], q1, atol=1e-9)
         _check_trajectory(arm, plan.trajectory, q0)
+        problems.append((q0, q1, plan.trajectory))
         found += 1
         if found == 2:
             break
     assert found == 2
+    q0, q1, first = problems[0]
+    for again in (planner.plan_to_joints(q1, q0), MotionPlanner(arm, seed=2, timeout=2.0).plan_to_joints(q1, q0)):
+        assert again.method == "rrtconnect"
+        np.testing.assert_array_equal(again.trajectory.q, first.q)
+        np.testing.assert_array_equal(again.trajectory.t, first.t)
+    other = MotionPlanner(arm, seed=3, timeout=2.0).plan_to_joints(q1, q0)
+    assert other.trajectory.q.shape != first.q.shape or not np.array_equal(other.trajectory.q, first.q)
 
 
 def test_relative_targets_are_in_the_camera_frame(arm):

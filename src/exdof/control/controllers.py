@@ -280,12 +280,17 @@ class Controller:
             x = F.interpolate(x, size=(self.size, 2 * self.size), mode="area" if H % self.size == 0 else "bilinear")
         return x
 
-    def reset(self, goal_image: np.ndarray, goal_mask: np.ndarray | None = None) -> None:
+    def reset(self, goal_image: np.ndarray, goal_mask: np.ndarray | None = None, seed: int | None = None) -> None:
         """Start an episode toward ``goal_image`` ``(H, 2H, 3)`` uint8; ``goal_mask`` ``(H, 2H)``
-        bool marks the pixels that show the robot in it (used with ``mask_robot``)."""
+        bool marks the pixels that show the robot in it (used with ``mask_robot``). The random
+        generator (CEM's samples) restarts from ``seed`` (default: the config's)."""
         self._goal = self.preprocess(goal_image)
         self._goal_mask = None if goal_mask is None else self._mask_tensor(goal_mask)
-        self.generator.manual_seed(self.config.seed)
+        self.generator.manual_seed(self.config.seed if seed is None else seed)
+
+    def set_target(self, T_world_camera: np.ndarray) -> None:
+        """The true target camera pose ``(4, 4)`` of the episode. Controllers that see only
+        images ignore it; privileged baselines (the evaluation's ``oracle``) use it."""
 
     def _mask_tensor(self, mask: np.ndarray) -> Tensor:
         m = torch.as_tensor(np.asarray(mask), dtype=torch.float32, device=self.device)[None, None]

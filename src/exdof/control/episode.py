@@ -14,6 +14,7 @@ import csv
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,7 +25,19 @@ from exdof.control.controllers import Controller, Decision
 from exdof.control.robot import Robot
 from exdof.geometry import action_to_pose, random_rotation
 
-__all__ = ["Episode", "pose_errors", "run_episode", "sample_start", "write_episode"]
+__all__ = [
+    "COMPOSED_WEIGHT",
+    "Episode",
+    "best_step",
+    "composed_error",
+    "pose_errors",
+    "run_episode",
+    "sample_start",
+    "write_episode",
+]
+
+#: The weight of the rotation error in the paper's composed error ``e_p + 0.1 e_r`` (m + rad).
+COMPOSED_WEIGHT = 0.1
 
 
 def pose_errors(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
@@ -33,6 +46,20 @@ def pose_errors(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     e_p = float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]))
     c = (np.trace(T_a[:3, :3].T @ T_b[:3, :3]) - 1.0) / 2.0
     return e_p, float(math.acos(min(1.0, max(-1.0, c))))
+
+
+def composed_error(e_p: np.ndarray | float, e_r: np.ndarray | float, weight: float = COMPOSED_WEIGHT):
+    """The paper's composed error ``e_p + weight * e_r`` (``e_p`` m, ``e_r`` rad), elementwise."""
+    return np.asarray(e_p, dtype=np.float64) + weight * np.asarray(e_r, dtype=np.float64)
+
+
+def best_step(e_p: np.ndarray, e_r: np.ndarray, weight: float = COMPOSED_WEIGHT) -> int:
+    """The index ``k`` of the smallest composed error over an episode's steps ``(K,)``; the
+    earliest on ties. A trial's error is taken there (paper Sec. V-D1)."""
+    c = composed_error(e_p, e_r, weight)
+    if c.ndim != 1 or c.size == 0:
+        raise ValueError(f"best_step needs a non-empty sequence of errors, got shape {c.shape}")
+    return int(np.argmin(c))
 
 
 @dataclass
@@ -118,21 +145,37 @@ def run_episode(
     period: float = 0.5,
     predict: bool = False,
     progress: bool = False,
+    target_pose: np.ndarray | None = None,
+    after_goal: Callable[[], None] | None = None,
+    seed: int | None = None,
 ) -> Episode:
     """Drive ``robot`` (e.g. :class:`~exdof.control.SimArm`) from
     ``start_joints`` toward the view at ``goal_joints`` for at most ``steps`` control periods.
 
-    ``predict`` also keeps VUNet's predicted views of each chosen sequence (for recordings).
+    Args:
+        target_pose: the camera pose ``T_world_camera`` ``(4, 4)`` the errors are measured to;
+            default: the pose where the goal image is taken. Object reaching moves the object
+            after the goal image is taken, and the target with it.
+        after_goal: called once the goal image is taken, before the start (e.g. to displace
+            the object).
+        seed: the controller's random seed for this episode (default: its config's).
+        predict: also keep VUNet's predicted views of each chosen sequence (for recordings).
+
     The episode's ``summary`` has ``final_e_p``, ``final_e_r``, the best step by ``e_p + 0.1 e_r``
-    (``best_e_p``, ``best_e_r``), ``steps`` taken, ``stuck`` and wall times.
+    (``best_step``, ``best_e_p``, ``best_e_r``), ``steps`` taken, ``stuck`` and wall times.
     """
     from exdof.kinematics import dh_frames
 
     robot.reset(np.asarray(goal_joints, dtype=np.float64))
     goal_image, goal_pose = robot.image(), robot.camera_pose
     goal_mask = robot.self_mask() if controller.config.mask_robot else None
+    if after_goal is not None:
+        after_goal()
+    if target_pose is not None:
+        goal_pose = np.asarray(target_pose, dtype=np.float64)
     robot.reset(np.asarray(start_joints, dtype=np.float64))
-    controller.reset(goal_image, goal_mask)
+    controller.reset(goal_image, goal_mask, seed=seed)
+    controller.set_target(goal_pose)
     ep = Episode(records=[], frames=[], goal_image=goal_image, goal_pose=goal_pose)
 
     def arm_points() -> np.ndarray:
@@ -166,8 +209,9 @@ def run_episode(
     ep.frames.append(robot.image())
     ep.arm.append(arm_points())
     ep.predictions.append(None)
-    composed = [r["e_p"] + 0.1 * r["e_r"] for r in ep.records]
-    best = ep.records[int(np.argmin(composed))]
+    act_s = [r["seconds"].get("total", 0.0) for r in ep.records if "seconds" in r]
+    k_best = best_step(np.array([r["e_p"] for r in ep.records]), np.array([r["e_r"] for r in ep.records]))
+    best = ep.records[k_best]
     ep.summary = {
         "controller": controller.name,
         "steps": len(ep.records) - 1,
@@ -176,11 +220,12 @@ def run_episode(
         "start_e_r": ep.records[0]["e_r"],
         "final_e_p": final["e_p"],
         "final_e_r": final["e_r"],
+        "best_step": k_best,
         "best_e_p": best["e_p"],
         "best_e_r": best["e_r"],
         "sim_seconds": t_sim,
         "wall_seconds": time.perf_counter() - t0,
-        "act_ms_median": float(np.median([r["seconds"]["total"] for r in ep.records if "seconds" in r] or [0.0])) * 1e3,
+        "act_ms_median": 1e3 * float(np.median(act_s or [0.0])),
     }
     return ep
 

@@ -6,7 +6,8 @@
    ``T_world_camera @ T_rel`` -> the flange pose ``T_base_flange = T_world_base^-1 T_world_camera'
    T_flange_camera^-1``;
 2. inverse kinematics: every analytic solution (``ur_analytic_ik``) and, per joint, its 2 pi
-   equivalent nearest the current angle, kept if within the joint limits and collision-free,
+   equivalent nearest the current angle among those within the joint limits, kept if
+   collision-free,
    ordered by joint distance (max-norm) from the current joints;
 3. for each solution in order, the straight joint-space path, checked densely (at most
    ``resolution`` rad between checks on any joint); if every straight path collides, OMPL's
@@ -26,6 +27,7 @@ no path in time). Nothing here knows MuJoCo: collision comes from ``robot.in_col
 from __future__ import annotations
 
 import itertools
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -37,7 +39,16 @@ from exdof.control.robot import Robot, Trajectory
 __all__ = ["REASONS", "MotionPlanner", "Plan"]
 
 REASONS = ("unreachable", "joint limits", "collision", "planner timeout")
-_OMPL_SEEDED = False
+
+
+def _problem_seed(seed: int, q0: np.ndarray, q_goal: np.ndarray) -> int:
+    """A 31-bit OMPL seed (> 0) from ``seed`` and the problem's start and goal joints."""
+    import hashlib
+
+    h = hashlib.sha256(np.asarray([seed], dtype=np.int64).tobytes())
+    h.update(np.round(np.asarray(q0, dtype=np.float64), 9).tobytes())
+    h.update(np.round(np.asarray(q_goal, dtype=np.float64), 9).tobytes())
+    return 1 + int.from_bytes(h.digest()[:4], "little") % (2**31 - 2)
 
 
 @dataclass
@@ -62,6 +73,17 @@ def _wrap_near(q: np.ndarray, ref: np.ndarray) -> np.ndarray:
     return ref + (q - ref + math.pi) % (2 * math.pi) - math.pi
 
 
+def _wrap_within(q: np.ndarray, ref: np.ndarray, limits: np.ndarray) -> np.ndarray | None:
+    """Per joint, the 2 pi-equivalent of ``q`` nearest ``ref`` among those within ``limits``
+    ``(6, 2)`` (joints with a +-2 pi range have two or three); ``None`` if a joint has none."""
+    cand = _wrap_near(q, ref)[None] + 2 * math.pi * np.arange(-2, 3)[:, None]  # (5, 6)
+    ok = (cand >= limits[:, 0] - 1e-12) & (cand <= limits[:, 1] + 1e-12)
+    if not ok.any(axis=0).all():
+        return None
+    dist = np.where(ok, np.abs(cand - ref), np.inf)
+    return cand[np.argmin(dist, axis=0), np.arange(cand.shape[1])]
+
+
 class MotionPlanner:
     """Plans collision-free, time-parametrised joint motions of ``robot`` to camera poses.
 
@@ -70,8 +92,10 @@ class MotionPlanner:
         resolution: the largest joint step (rad) between collision checks (0.5 deg default).
         speed: fraction of the velocity and acceleration limits used.
         timeout: RRTConnect's time budget, s.
-        seed: OMPL's random seed. OMPL has one global seed, set by the first planner of a process
-            that needs RRTConnect: a process's sequence of plans is reproducible, not each alone.
+        seed: the random seed of RRTConnect. OMPL's generator is global to a process; each RRT
+            call reseeds it from ``seed`` and the planning problem (start and goal joints), so
+            every plan is reproducible on its own, whatever ran before it in the process (the
+            evaluation runner's parallel and serial runs rely on this).
     """
 
     def __init__(
@@ -131,15 +155,16 @@ class MotionPlanner:
     # ------------------------------------------------------------------ steps
     def ik_goals(self, T_world_camera: np.ndarray, q0: np.ndarray) -> tuple[list[np.ndarray], str | None]:
         """The joint configurations that put the camera at ``T_world_camera``, within the limits
-        and collision-free, nearest ``q0`` first (each joint's 2 pi equivalent nearest ``q0``);
+        and collision-free, nearest ``q0`` first (each joint's 2 pi equivalent within the limits
+        nearest ``q0``);
         or ``([], reason)`` when there are none."""
         r = self.robot
         T_base_flange = np.linalg.inv(r.T_world_base) @ T_world_camera @ np.linalg.inv(r.T_flange_camera)
         sols = r.inverse_kinematics(T_base_flange)
         if len(sols) == 0:
             return [], "unreachable"
-        near = [_wrap_near(q, q0) for q in sols]
-        inside = [q for q in near if r.within_limits(q)]
+        near = [_wrap_within(q, q0, r.joint_limits) for q in sols]
+        inside = [q for q in near if q is not None and r.within_limits(q)]
         if not inside:
             return [], "joint limits"
         free = [q for q in inside if not r.in_collision(q)]
@@ -169,11 +194,12 @@ class MotionPlanner:
         from ompl import geometric as og
         from ompl import util as ou
 
+        # OMPL's generator is global; reseeding it (which OMPL reports as an error once its first
+        # generator exists, but does) makes the samplers created below start from the same state
+        # for the same problem, so the plan does not depend on the process's history.
+        ou.setLogLevel(ou.LOG_NONE)
+        ou.RNG.setSeed(_problem_seed(self.seed, q0, q_goal))
         ou.setLogLevel(ou.LOG_WARN)
-        global _OMPL_SEEDED
-        if not _OMPL_SEEDED:  # OMPL takes one global seed (> 0), before its first sampler exists
-            ou.RNG.setSeed(self.seed + 1)
-            _OMPL_SEEDED = True
         lo, hi = self.robot.joint_limits[:, 0], self.robot.joint_limits[:, 1]
         space = ob.RealVectorStateSpace(6)
         bounds = ob.RealVectorBounds(6)
@@ -202,13 +228,33 @@ class MotionPlanner:
         out[0], out[-1] = q0.copy(), q_goal.copy()
         return out
 
+    def _cosine(self, q0: np.ndarray, q_goal: np.ndarray, method: str) -> Plan:
+        """A straight move with the cosine profile ``q0 + dq (1 - cos(pi t / T)) / 2``, ``T`` the
+        shortest within the velocity and acceleration limits (peak ``pi |dq| / 2T`` and
+        ``pi^2 |dq| / 2T^2``), sampled at the resolution and checked."""
+        dq = np.abs(q_goal - q0)
+        v = self.speed * np.asarray(self.robot.velocity_limits, dtype=np.float64)
+        a = self.speed * np.asarray(self.robot.acceleration_limits, dtype=np.float64)
+        T = max(0.01, float(np.max(np.maximum(math.pi * dq / (2 * v), math.pi * np.sqrt(dq / (2 * a))))))
+        n = max(2, math.ceil(T / 0.01) + 1, math.ceil(float(dq.max()) / (0.9 * self.resolution)) + 1)
+        t = np.linspace(0.0, T, n)
+        q = q0 + (q_goal - q0) * ((1.0 - np.cos(math.pi * t / T)) / 2.0)[:, None]
+        q[-1] = q_goal
+        if not all(self.robot.within_limits(x) for x in q):
+            return Plan(False, "joint limits", goal=q_goal, info={"why": "the timed path leaves the limits"})
+        if any(self.robot.in_collision(x) for x in q[1:]):
+            return Plan(False, "collision", goal=q_goal, info={"why": "the timed path collides"})
+        return Plan(True, trajectory=Trajectory(t, q), goal=q_goal, method=method)
+
     def _timed(self, waypoints: list[np.ndarray], q_goal: np.ndarray, method: str) -> Plan:
         """TOPP-RA through the waypoints, sampled finely and checked again."""
         import toppra as ta
         import toppra.algorithm as algo
         import toppra.constraint as constraint
 
-        ta.setup_logging("WARNING")
+        # TOPP-RA's warnings on failed parametrisations end in a Plan reason (and its own
+        # setup_logging adds a handler per call: not used).
+        logging.getLogger("toppra").setLevel(logging.ERROR)
         way = np.stack(waypoints)
         if np.abs(way[-1] - way[0]).max() < 1e-9 and len(way) == 2:
             return Plan(True, trajectory=Trajectory.hold(q_goal), goal=q_goal, method=method)
@@ -231,6 +277,10 @@ class MotionPlanner:
         ]
         gridpoints = np.linspace(0.0, 1.0, max(50, 10 * len(pts)))
         traj = algo.TOPPRA(cons, path, gridpoints=gridpoints, parametrizer="ParametrizeConstAccel").compute_trajectory()
+        if traj is None and len(way) == 2:
+            # TOPP-RA fails on very short paths (its grid cannot resolve them); a straight move
+            # is timed in closed form instead.
+            return self._cosine(way[0], q_goal, method)
         if traj is None:
             return Plan(False, "planner timeout", goal=q_goal, info={"why": "TOPP-RA found no parametrisation"})
         # Samples: no joint moves more than the resolution between two (speed bound * dt).

@@ -204,6 +204,10 @@ class SimArm(Robot):
         self._lead = (-m.actuator_biasprm[self._act, 2] + m.dof_damping[self._dadr]) / kp
         self._build_collision_model()
         self._mask: np.ndarray | None = None
+        # The rest state of everything that is not an arm joint (the gripper's fingers).
+        key = m.key("home").id if m.nkey and "home" in [m.key(i).name for i in range(m.nkey)] else None
+        self._rest_qpos = m.key_qpos[key].copy() if key is not None else m.qpos0.copy()
+        self._rest_ctrl = m.key_ctrl[key].copy() if key is not None else np.zeros(m.nu)
 
     def _build_collision_model(self) -> None:
         """A copy of the world's model in which arm links collide with each other too."""
@@ -248,14 +252,21 @@ class SimArm(Robot):
         return T
 
     def reset(self, q: np.ndarray) -> None:
-        """Put the arm at rest at joints ``q`` ``(6,)`` (rad), setpoints included."""
+        """Put the arm at rest at joints ``q`` ``(6,)`` (rad), setpoints included; what happens
+        next depends on ``q`` only (not on earlier motion)."""
         q = self._check_q(q)
         if not self.within_limits(q):
             raise ValueError(f"joints {np.round(q, 3).tolist()} are outside the limits")
         m, d = self.world.model, self.world.data
+        # Everything else (the fingers) back at rest, and the solver's warm start cleared (it
+        # carries the previous motion into the next steps): a reset state evolves the same
+        # whatever ran before it.
+        d.qpos[:] = self._rest_qpos
+        d.ctrl[:] = self._rest_ctrl
         d.qpos[self._qadr] = q
         d.qvel[:] = 0.0
         d.ctrl[self._act] = q
+        d.qacc_warmstart[:] = 0.0
         self._mj.mj_forward(m, d)
 
     def image(self) -> np.ndarray:

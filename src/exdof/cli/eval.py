@@ -1,0 +1,142 @@
+"""``exdof eval``: the paper's evaluation protocols over many trials, and their report."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from exdof.errors import ExdofError
+
+_EPILOG = """\
+methods: envnet (the paper's MPC / "Ours (EnvNet)"), full (EnvNet + ObjNet), il, ro, each as
+NAME:DATA with a manifest cell (e.g. envnet:gs+ ro:arm), or NAME with --runs; and the built-in
+bounds oracle (the true relative pose through the same planner) and still (never moves).
+
+examples:
+  exdof eval pose-reaching --manifest manifest.json --methods envnet:gs+ envnet:gs- oracle still \\
+      --worlds arm/0 arm/1 arm/2 heldout/0 --trials 250 --out out/pose
+  exdof eval object-reaching --manifest manifest.json --methods envnet:gs+ full:gs+ --trials 500 --out out/obj
+  exdof eval report out/pose -o out/pose/report.md
+Rerunning a command with the same --out resumes: finished trials are skipped.
+"""
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "eval",
+        help="run the evaluation protocols (pose reaching, object reaching) and write their report",
+        description="Evaluate controllers over many seeded trials (paper Sec. V-D) and report Tables I and II.",
+        epilog=_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    esub = p.add_subparsers(dest="eval_command", required=True, metavar="PROTOCOL|report")
+    for name, text in (
+        ("pose-reaching", "random pose reaching (Table I): start and target from recorded arm motion"),
+        ("object-reaching", "object reaching (Table II): the object displaced after the goal image"),
+    ):
+        fmt = argparse.RawDescriptionHelpFormatter
+        q = esub.add_parser(name, help=text, description=text, epilog=_EPILOG, formatter_class=fmt)
+        q.add_argument("--methods", nargs="+", required=True, metavar="METHOD[:DATA]")
+        q.add_argument("--manifest", type=Path, help="JSON: controller -> data -> {role: run folder}")
+        q.add_argument("--runs", nargs="+", default=[], metavar="ROLE=DIR", help="runs for methods given without :DATA")
+        q.add_argument("--worlds", nargs="+", default=["arm/0", "arm/1", "arm/2"], help="default: arm/0..2 (Sim)")
+        q.add_argument("--trials", type=int, default=10, help="trials per world (default 10)")
+        q.add_argument("--seed", type=int, default=0)
+        q.add_argument("--steps", type=int, default=30, help="control steps per trial (default 30: 15 s at 2 Hz)")
+        q.add_argument("--period", type=float, default=0.5, help="control period, s (default 0.5)")
+        q.add_argument("--threads", type=int, default=1, help="torch threads per trial (default 1)")
+        q.add_argument("--workers", type=int, help="local worker processes (default: one per core; 0: this process)")
+        q.add_argument("--ray", metavar="ADDRESS", help="run trials as Ray tasks: 'auto', ray://HOST:PORT or 'local'")
+        q.add_argument("--record", type=int, default=1, help="record N trials per method and world")
+        q.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="e.g. mask_robot=true")
+        if name == "pose-reaching":
+            q.add_argument("--distance", type=float, nargs=2, default=(0.05, 0.40), metavar=("MIN", "MAX"), help="m")
+            q.add_argument("--max-angle", type=float, default=0.8, help="rad (default 0.8)")
+        else:
+            q.add_argument("--range", type=float, nargs=2, default=(0.35, 0.20), metavar=("X", "Y"), help="m")
+        q.add_argument("--out", type=Path, required=True)
+        q.add_argument("--no-progress", action="store_true")
+        q.set_defaults(func=_run, protocol=name)
+    r = esub.add_parser("report", help="write the report (tables, intervals, figures) of an evaluation folder")
+    r.add_argument("dirs", nargs="+", type=Path, help="evaluation folders (their trials.parquet are combined)")
+    r.add_argument("-o", "--out", type=Path, help="the Markdown file (default: DIR/report.md)")
+    r.set_defaults(func=_report)
+
+
+def _settings(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ExdofError(f"--set takes KEY=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def _run(args: argparse.Namespace) -> int:
+    from exdof.cli.control import _runs
+    from exdof.eval.methods import load_manifest, resolve
+    from exdof.eval.runner import EvalConfig, run_evaluation
+
+    try:
+        manifest = load_manifest(args.manifest) if args.manifest else None
+        runs = {k: str(v) for k, v in _runs(args.runs).items()} if args.runs else None
+        methods = resolve(args.methods, manifest, runs)
+        extra = _settings(args.set)
+        if extra:
+            from dataclasses import replace
+
+            methods = [m if not m.runs else replace(m, settings={**m.settings, **extra}) for m in methods]
+        if args.protocol == "pose-reaching":
+            protocol = {"name": args.protocol, "distance": list(args.distance), "max_angle": args.max_angle}
+        else:
+            protocol = {"name": args.protocol, "range_x": args.range[0], "range_y": args.range[1]}
+        config = EvalConfig(
+            protocol=protocol,
+            methods=methods,
+            worlds=args.worlds,
+            trials=args.trials,
+            seed=args.seed,
+            steps=args.steps,
+            period=args.period,
+            threads=args.threads,
+            record=args.record,
+        )
+        result = run_evaluation(config, args.out, workers=args.workers, ray=args.ray, progress=not args.no_progress)
+    except (ValueError, FileNotFoundError) as exc:
+        raise ExdofError(str(exc)) from exc
+    print(
+        f"{result['ran']} trials run, {result['skipped']} already done, in {result['seconds']:.0f} s: "
+        f"{result['parquet']}\nreport: exdof eval report {args.out}"
+    )
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from exdof.eval.report import write_report
+
+    if len(args.dirs) > 1:
+        from exdof.eval.runner import read_rows, write_parquet
+
+        out = args.out.parent if args.out else args.dirs[0].parent / "combined"
+        out.mkdir(parents=True, exist_ok=True)
+        rows = []
+        for d in args.dirs:  # recordings by absolute path: they stay in their folders
+            for r in read_rows(d):
+                rows.append({**r, "recording": str((d / r["recording"]).resolve()) if r["recording"] else ""})
+        if not rows:
+            raise ExdofError(f"no trials in {[str(d) for d in args.dirs]}")
+        write_parquet(rows, out / "trials.parquet")
+        run_dir = out
+    else:
+        run_dir = args.dirs[0]
+    try:
+        path = write_report(run_dir, args.out)
+    except FileNotFoundError as exc:
+        raise ExdofError(str(exc)) from exc
+    print(f"report: {path}")
+    return 0

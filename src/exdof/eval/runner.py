@@ -1,0 +1,494 @@
+"""The trial runner: every (method, trial) pair of an evaluation, in parallel, resumable, one row
+per trial.
+
+``run_evaluation(config, out)`` plans the trials of the protocol in each world
+(:mod:`exdof.eval.protocols`), skips the ones already in ``out``, and runs the rest:
+
+- in this process (``workers=0``), in local worker processes (``workers=N``, the default: one
+  per core, each with one torch thread), or as Ray tasks on a cluster (``ray="auto"`` or an
+  address; ``ray="local"`` starts a local Ray). Every backend runs the same function,
+  :func:`run_job`, and a trial's result depends on the trial alone (its seed drives the
+  controller, the planner reseeds per problem, the arm's reset clears the solver state), so
+  serial, parallel and Ray runs give the same rows (all but the wall ``time``);
+- each finished row is appended to ``out/trials.jsonl`` at once (flushed and fsynced): a killed
+  run loses only the trials in flight, and rerunning the same command skips the finished ones.
+  ``out/trials.parquet`` is rewritten from it every few rows and at the end (atomically);
+- the first ``record`` trials of each (method, world) also write their episode (JSON, CSV, MP4,
+  Rerun) and a strip figure under ``out/recordings/``.
+
+Layout of ``out``::
+
+    config.json      the resolved evaluation config, seed, git revision, start times
+    plan.json        every trial (start and goal joints, target pose, object and displacement)
+    trials.jsonl     one JSON row per finished trial (the source of truth while running)
+    trials.parquet   the same rows as a table (see SCHEMA)
+    recordings/<method>/<world>/<index>/   episode.json, steps.csv, episode.mp4, episode.rrd, strip.png
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
+from exdof.control.episode import pose_errors
+from exdof.eval.methods import MethodSpec
+from exdof.eval.protocols import Trial, make_protocol
+
+__all__ = ["COLUMNS", "EvalConfig", "SUCCESS_E_P", "read_rows", "run_evaluation", "run_job", "write_parquet"]
+
+#: Success: the trial's (min-composed-error) position error under 5 cm (paper Sec. V-D1).
+SUCCESS_E_P = 0.05
+#: Config fields that fix the trials' results; a resumed run must match them.
+_FIXED = ("protocol", "seed", "steps", "period", "threads")
+
+
+def _schema():
+    import pyarrow as pa
+
+    f64, i64, s, b = pa.float64(), pa.int64(), pa.string(), pa.bool_()
+    return pa.schema(
+        [
+            ("key", s),
+            ("protocol", s),
+            ("method", s),
+            ("data", s),
+            ("world", s),
+            ("family", s),
+            ("trial", i64),
+            ("seed", i64),
+            ("start_joints", pa.list_(f64)),
+            ("goal_joints", pa.list_(f64)),
+            ("start_pose", pa.list_(f64)),
+            ("target_pose", pa.list_(f64)),
+            ("init_e_p", f64),
+            ("init_e_r", f64),
+            ("e_p", f64),
+            ("e_r", f64),
+            ("best_step", i64),
+            ("final_e_p", f64),
+            ("final_e_r", f64),
+            ("success", b),
+            ("steps", i64),
+            ("stuck", b),
+            ("time", f64),
+            ("sim_time", f64),
+            ("object", s),
+            ("dx", f64),
+            ("dy", f64),
+            ("recording", s),
+        ]
+    )
+
+
+#: The columns of ``trials.parquet``, in order (units: m, rad, s).
+COLUMNS = (
+    "key protocol method data world family trial seed start_joints goal_joints start_pose target_pose init_e_p "
+    "init_e_r e_p e_r best_step final_e_p final_e_r success steps stuck time sim_time object dx dy recording"
+).split()
+
+
+@dataclass
+class EvalConfig:
+    """An evaluation: a protocol (name and options), methods, worlds and trials per world.
+
+    Attributes:
+        protocol: ``{"name": "pose-reaching" | "object-reaching", **options}``.
+        methods: the methods compared (:class:`~exdof.eval.methods.MethodSpec`).
+        worlds: the worlds; ``arm/*`` form the "sim" family, ``heldout/*`` the "heldout" one.
+        trials: trials per world (indices ``0 .. trials - 1``).
+        seed: the evaluation seed (the trials' seeds derive from it).
+        steps: control steps per trial (30 = 15 s at 2 Hz).
+        period: the control period, s of simulated time.
+        threads: torch threads per trial (the same in every backend: results depend on it).
+        record: the first ``record`` trials of each (method, world) are recorded.
+    """
+
+    protocol: dict = field(default_factory=lambda: {"name": "pose-reaching"})
+    methods: list[MethodSpec] = field(default_factory=list)
+    worlds: list[str] = field(default_factory=lambda: ["arm/0", "arm/1", "arm/2"])
+    trials: int = 10
+    seed: int = 0
+    steps: int = 30
+    period: float = 0.5
+    threads: int = 1
+    record: int = 0
+
+    def __post_init__(self) -> None:
+        from exdof.sim.worlds import parse_world_name
+
+        if not self.methods:
+            raise ValueError("an evaluation needs at least one method")
+        for w in self.worlds:
+            family, _ = parse_world_name(w)
+            if family == "wheeled":
+                raise ValueError(f"{w} has no arm; evaluate in arm/* (Sim) or heldout/* worlds")
+        if self.trials < 1 or self.steps < 1 or self.period <= 0 or self.threads < 1 or self.record < 0:
+            raise ValueError("trials, steps and threads must be >= 1, period > 0, record >= 0")
+        self.make_protocol()  # validates the options
+
+    def make_protocol(self):
+        opts = {k: v for k, v in self.protocol.items() if k != "name"}
+        return make_protocol(self.protocol["name"], **opts)
+
+    def to_dict(self) -> dict:
+        return {
+            "protocol": dict(self.protocol),
+            "methods": [m.to_dict() for m in self.methods],
+            "worlds": list(self.worlds),
+            "trials": self.trials,
+            "seed": self.seed,
+            "steps": self.steps,
+            "period": self.period,
+            "threads": self.threads,
+            "record": self.record,
+        }
+
+
+# ---------------------------------------------------------------------- one job (any process)
+_CACHE: dict = {"worlds": {}, "robots": {}, "controllers": {}}
+
+
+def _world(name: str):
+    from exdof.sim import make_world
+
+    w = _CACHE["worlds"]
+    if name not in w:
+        w[name] = make_world(name)
+    return w[name]
+
+
+def _robot(world: str, camera):
+    from exdof.control import SimArm
+    from exdof.data.store import camera_meta
+
+    key = (world, json.dumps(camera_meta(camera), sort_keys=True))
+    r = _CACHE["robots"]
+    if key not in r:
+        r[key] = SimArm(_world(world), camera=camera)
+    return r[key]
+
+
+def _controller(spec: MethodSpec):
+    c = _CACHE["controllers"]
+    key = json.dumps(spec.to_dict(), sort_keys=True)
+    if key not in c:
+        c[key] = spec.build()
+    return c[key]
+
+
+def _family(world: str) -> str:
+    return "sim" if world.startswith("arm/") else "heldout"
+
+
+def recording_dir(method: str, trial: Trial) -> str:
+    """The recording folder of a trial, relative to the evaluation folder."""
+    safe = method.replace(":", "_").replace("+", "plus").replace("-", "minus")
+    return f"recordings/{safe}/{trial.world}/{trial.index:05d}"
+
+
+def run_job(job: dict) -> dict:
+    """Run one trial of one method and return its row (see :data:`COLUMNS`).
+
+    ``job``: ``{"trial": Trial dict, "method": MethodSpec dict, "protocol": protocol dict,
+    "steps", "period", "threads", "record": folder to write the episode to or None}``. Worlds,
+    arms and controllers are cached per process.
+    """
+    import torch
+
+    from exdof.control.episode import run_episode, write_episode
+    from exdof.geometry import DualFisheye
+
+    t0 = time.perf_counter()
+    torch.set_num_threads(int(job["threads"]))
+    trial = Trial.from_dict(job["trial"])
+    spec = MethodSpec(**job["method"])
+    protocol = make_protocol(job["protocol"]["name"], **{k: v for k, v in job["protocol"].items() if k != "name"})
+    torch.manual_seed(trial.seed % 2**63)
+    ctrl = _controller(spec)
+    camera = getattr(ctrl, "camera", None) or DualFisheye(64)
+    robot = _robot(trial.world, camera)
+    world = robot.world
+    protocol.setup(trial, world)
+    after = (lambda: protocol.displace(trial, world)) if trial.object else None
+    try:
+        ep = run_episode(
+            robot,
+            ctrl,
+            np.asarray(trial.goal_joints),
+            np.asarray(trial.start_joints),
+            steps=int(job["steps"]),
+            period=float(job["period"]),
+            predict=bool(job.get("record")),
+            target_pose=trial.target,
+            after_goal=after,
+            seed=trial.seed % 2**63,
+        )
+    finally:
+        if trial.object:
+            world.park_object(trial.object)
+    s = ep.summary
+    start_pose = np.asarray(ep.records[0]["camera_pose"])
+    init_e_p, init_e_r = pose_errors(start_pose, trial.target)
+    rec = ""
+    if job.get("record"):
+        out = Path(job["record"])
+        write_episode(ep, out, meta={"trial": trial.to_dict(), "method": spec.to_dict()})
+        from exdof.viz import episode_strip
+
+        episode_strip(ep, out / "strip.png", title=f"{spec.label}  {trial.key}")
+        rec = job["record_rel"]
+    return {
+        "key": trial.key,
+        "protocol": trial.protocol,
+        "method": spec.name,
+        "data": spec.data,
+        "world": trial.world,
+        "family": _family(trial.world),
+        "trial": trial.index,
+        "seed": trial.seed,
+        "start_joints": list(trial.start_joints),
+        "goal_joints": list(trial.goal_joints),
+        "start_pose": start_pose.reshape(16).tolist(),
+        "target_pose": list(trial.target_pose),
+        "init_e_p": init_e_p,
+        "init_e_r": init_e_r,
+        "e_p": s["best_e_p"],
+        "e_r": s["best_e_r"],
+        "best_step": s["best_step"],
+        "final_e_p": s["final_e_p"],
+        "final_e_r": s["final_e_r"],
+        "success": bool(s["best_e_p"] < SUCCESS_E_P),
+        "steps": s["steps"],
+        "stuck": bool(s["stuck"]),
+        "time": time.perf_counter() - t0,
+        "sim_time": s["sim_seconds"],
+        "object": trial.object,
+        "dx": trial.displacement[0],
+        "dy": trial.displacement[1],
+        "recording": rec,
+    }
+
+
+def _init_worker(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+# ---------------------------------------------------------------------- storage
+def read_rows(out: str | Path) -> list[dict]:
+    """The finished rows in ``out/trials.jsonl``, one per (method, trial) (the first kept); a
+    line cut off by a kill is dropped."""
+    path = Path(out) / "trials.jsonl"
+    rows: dict = {}
+    if not path.exists():
+        return []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # the last line of a killed run
+        rows.setdefault(_row_id(row), row)
+    return list(rows.values())
+
+
+def write_parquet(rows: Iterable[dict], path: str | Path) -> Path:
+    """Write ``rows`` (sorted by method and key) as ``trials.parquet`` atomically."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    rows = sorted(rows, key=lambda r: (r["protocol"], r["method"], r["data"], r["key"]))
+    table = pa.Table.from_pylist([{c: r.get(c) for c in COLUMNS} for r in rows], schema=_schema())
+    tmp = path.with_suffix(".parquet.tmp")
+    pq.write_table(table, tmp)
+    tmp.replace(path)
+    return path
+
+
+def _row_id(row: dict) -> tuple[str, str]:
+    return (f"{row['method']}:{row['data']}" if row["data"] else row["method"], row["key"])
+
+
+class _Appender:
+    """Appends rows to ``trials.jsonl``, each flushed and fsynced; repairs a cut-off last line."""
+
+    def __init__(self, path: Path) -> None:
+        if path.exists():
+            text = path.read_bytes()
+            if text and not text.endswith(b"\n"):  # a kill mid-write: drop the partial line
+                path.write_bytes(text[: text.rfind(b"\n") + 1])
+        self.f = open(path, "a")  # held open for the run
+
+    def add(self, row: dict) -> None:
+        self.f.write(json.dumps(row) + "\n")
+        self.f.flush()
+        os.fsync(self.f.fileno())
+
+    def close(self) -> None:
+        self.f.close()
+
+
+# ---------------------------------------------------------------------- backends
+def _serial(jobs: list[dict], threads: int) -> Iterator[dict]:
+    for job in jobs:
+        yield run_job(job)
+
+
+def _processes(jobs: list[dict], workers: int, threads: int) -> Iterator[dict]:
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    ctx = mp.get_context("spawn")  # no GL context or torch thread pool crosses a fork
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(threads,)) as pool:
+        pending = {pool.submit(run_job, j) for j in jobs}
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in done:
+                    yield f.result()
+        finally:
+            for f in pending:
+                f.cancel()
+
+
+def _ray(jobs: list[dict], address: str, threads: int) -> Iterator[dict]:
+    try:
+        import ray
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise ImportError("--ray needs Ray: pip install 'exdof[cluster]' (or pip install ray)") from exc
+    if not ray.is_initialized():
+        if address == "local":
+            ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+    task = ray.remote(num_cpus=1)(run_job)
+    pending = [task.remote(j) for j in jobs]
+    try:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                yield ray.get(ref)
+    finally:
+        for ref in pending:
+            ray.cancel(ref)
+
+
+# ---------------------------------------------------------------------- the evaluation
+def _check_config(out: Path, config: EvalConfig) -> None:
+    from exdof.provenance import provenance
+
+    path = out / "config.json"
+    new = config.to_dict()
+    if path.exists():
+        old = json.loads(path.read_text())["config"]
+        diff = [k for k in _FIXED if old.get(k) != new.get(k)]
+        if diff:
+            raise ValueError(
+                f"{out} holds an evaluation with other {diff} ({[old.get(k) for k in diff]} vs "
+                f"{[new.get(k) for k in diff]}); use a new --out folder"
+            )
+        doc = json.loads(path.read_text())
+        doc["config"] = new  # methods, worlds and trials may grow
+        doc.setdefault("resumed", []).append(time.strftime("%Y-%m-%dT%H:%M:%S"))
+    else:
+        doc = {"config": new, "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "provenance": provenance()}
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(doc, indent=1))
+    tmp.replace(path)
+
+
+def plan_trials(config: EvalConfig) -> list[Trial]:
+    """Every trial of the evaluation, world by world."""
+    protocol = config.make_protocol()
+    return [t for w in config.worlds for t in protocol.trials(w, config.trials, seed=config.seed)]
+
+
+def run_evaluation(
+    config: EvalConfig,
+    out: str | Path,
+    workers: int | None = None,
+    ray: str | None = None,
+    progress: bool = True,
+    parquet_every: int = 20,
+) -> dict:
+    """Run (or resume) ``config`` into ``out``; returns ``{"rows", "ran", "skipped", "seconds",
+    "parquet"}``.
+
+    Args:
+        workers: local worker processes; ``0`` runs in this process; default one per core.
+        ray: a Ray address (``"auto"``, ``"ray://host:10001"``) or ``"local"``; overrides
+            ``workers``.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _check_config(out, config)
+    trials = plan_trials(config)
+    (out / "plan.json").write_text(json.dumps([t.to_dict() for t in trials]))
+    done = {_row_id(r) for r in read_rows(out)}
+    jobs = []
+    for t in trials:  # world-major order: workers reuse their world and controllers
+        for m in config.methods:
+            if (m.label, t.key) in done:
+                continue
+            job = {
+                "trial": t.to_dict(),
+                "method": m.to_dict(),
+                "protocol": config.protocol,
+                "steps": config.steps,
+                "period": config.period,
+                "threads": config.threads,
+                "record": None,
+            }
+            if t.index < config.record:
+                rel = recording_dir(m.label, t)
+                job.update(record=str(out / rel), record_rel=rel)
+            jobs.append(job)
+    skipped = len(trials) * len(config.methods) - len(jobs)
+    t0 = time.perf_counter()
+    if workers is None:
+        workers = min(os.cpu_count() or 1, max(1, len(jobs)))
+    if ray:
+        results = _ray(jobs, ray, config.threads)
+    elif workers == 0 or len(jobs) <= 1:
+        results = _serial(jobs, config.threads)
+    else:
+        results = _processes(jobs, workers, config.threads)
+    appender = _Appender(out / "trials.jsonl")
+    bar = None
+    if progress and jobs:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), desc=f"{config.protocol['name']} trials", unit="trial")
+    n = 0
+    try:
+        for row in results:
+            appender.add(row)
+            n += 1
+            if bar is not None:
+                where = row["key"].split("/", 1)[1]
+                bar.set_postfix_str(f"{row['method']} {where} e_p={100 * row['e_p']:.1f} cm", refresh=False)
+                bar.update()
+            if n % parquet_every == 0:
+                write_parquet(read_rows(out), out / "trials.parquet")
+    finally:
+        appender.close()
+        if bar is not None:
+            bar.close()
+        rows = read_rows(out)
+        if rows:
+            write_parquet(rows, out / "trials.parquet")
+    return {
+        "rows": len(rows),
+        "ran": n,
+        "skipped": skipped,
+        "seconds": time.perf_counter() - t0,
+        "parquet": str(out / "trials.parquet"),
+    }

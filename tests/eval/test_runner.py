@@ -1,0 +1,150 @@
+"""The trial runner end to end: the bounds (``still`` scores 0%, ``oracle`` >= 95%), resuming
+after a real kill, identical rows from serial and parallel runs, the CLI and the report."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pyarrow.parquet as pq
+import pytest
+
+from exdof.cli.main import main
+from exdof.eval.methods import MethodSpec, resolve
+from exdof.eval.runner import COLUMNS, EvalConfig, read_rows, run_evaluation
+
+#: Columns that are not results of the trial itself (wall time; where it was recorded).
+_VOLATILE = ("time", "recording")
+
+
+def _table(out) -> list[dict]:
+    """The rows of ``trials.parquet`` without the volatile columns, NaN as None (comparable)."""
+    rows = pq.read_table(out / "trials.parquet").to_pylist()
+    nan = lambda v: None if isinstance(v, float) and math.isnan(v) else v  # noqa: E731
+    return [{k: nan(v) for k, v in r.items() if k not in _VOLATILE} for r in rows]
+
+
+def test_still_scores_zero_and_the_oracle_nearly_all(tmp_path):
+    """Through the real runner: from starts 5-40 cm away, a controller that never moves
+    succeeds in no trial; one that is told the true relative pose (through the same planner
+    and loop) in >= 95%. Object reaching: the same bounds, the target moved with the object."""
+    methods = [MethodSpec("oracle"), MethodSpec("still")]
+    cfg = EvalConfig(protocol={"name": "pose-reaching"}, methods=methods, worlds=["arm/0"], trials=20, steps=6)
+    run_evaluation(cfg, tmp_path / "pose", workers=0, progress=False)
+    rows = pq.read_table(tmp_path / "pose" / "trials.parquet").to_pylist()
+    assert list(rows[0]) == COLUMNS and len(rows) == 40
+    still = [r for r in rows if r["method"] == "still"]
+    oracle = [r for r in rows if r["method"] == "oracle"]
+    assert all(r["init_e_p"] >= 0.05 for r in still)
+    assert sum(r["success"] for r in still) == 0
+    assert all(r["e_p"] == pytest.approx(r["init_e_p"], abs=1e-3) for r in still)
+    assert sum(r["success"] for r in oracle) >= 19
+    cfg = EvalConfig(protocol={"name": "object-reaching"}, methods=methods, worlds=["arm/2"], trials=5, steps=4)
+    run_evaluation(cfg, tmp_path / "obj", workers=0, progress=False)
+    rows = read_rows(tmp_path / "obj")
+    assert {r["object"] for r in rows} == {"box", "can", "cup", "bottle", "toy"}
+    assert sum(r["success"] for r in rows if r["method"] == "still") == 0
+    assert sum(r["success"] for r in rows if r["method"] == "oracle") == 5
+
+
+def _cli(out, runs, trials=3, workers=0, extra=()):
+    return [
+        "eval",
+        "pose-reaching",
+        "--methods",
+        "envnet",
+        "ro",
+        "oracle",
+        "--runs",
+        f"vunet={runs['vunet']}",
+        f"envnet={runs['envnet']}",
+        "--worlds",
+        "arm/1",
+        "--trials",
+        str(trials),
+        "--steps",
+        "3",
+        "--workers",
+        str(workers),
+        "--record",
+        "1",
+        "--set",
+        "cem_samples=6",
+        "cem_elites=3",
+        "cem_iterations=2",
+        "--no-progress",
+        "--out",
+        str(out),
+        *extra,
+    ]
+
+
+def test_resume_after_a_kill_gives_the_table_of_a_straight_run(tmp_path, tiny_runs):
+    straight, killed = tmp_path / "straight", tmp_path / "killed"
+    assert main(_cli(straight, tiny_runs)) == 0
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "exdof.cli.main", *_cli(killed, tiny_runs)],
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    t0 = time.time()
+    while len(read_rows(killed)) < 2 and time.time() - t0 < 300 and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = len(read_rows(killed))
+    assert 2 <= done < 9, "the kill came mid-run"
+    assert main(_cli(killed, tiny_runs)) == 0
+    assert len(read_rows(killed)) == 9
+    assert _table(killed) == _table(straight)
+    config = json.loads((killed / "config.json").read_text())
+    assert config["resumed"] and config["provenance"]["git"]
+    # A finished run skips everything.
+    assert main(_cli(killed, tiny_runs)) == 0 and len(read_rows(killed)) == 9
+    # The report reads it.
+    assert main(["eval", "report", str(killed)]) == 0
+    assert "Table I" in (killed / "report.md").read_text()
+
+
+def test_parallel_and_serial_runs_give_identical_rows(tmp_path, tiny_runs):
+    assert main(_cli(tmp_path / "serial", tiny_runs, trials=2, workers=0)) == 0
+    assert main(_cli(tmp_path / "parallel", tiny_runs, trials=2, workers=2)) == 0
+    a, b = _table(tmp_path / "serial"), _table(tmp_path / "parallel")
+    assert len(a) == 6 and a == b
+    rec = [r for r in read_rows(tmp_path / "parallel") if r["recording"]]
+    assert rec and all((tmp_path / "parallel" / r["recording"] / "strip.png").is_file() for r in rec)
+
+
+def test_a_resumed_run_must_keep_the_seed(tmp_path):
+    cfg = EvalConfig(methods=[MethodSpec("still")], worlds=["arm/0"], trials=1, steps=1)
+    run_evaluation(cfg, tmp_path, workers=0, progress=False)
+    cfg.seed = 1
+    with pytest.raises(ValueError, match="seed"):
+        run_evaluation(cfg, tmp_path, workers=0, progress=False)
+
+
+def test_methods_from_a_manifest(tmp_path, tiny_runs):
+    (tmp_path / "m.json").write_text(
+        json.dumps(
+            {
+                "envnet": {"gs+": {"envnet": tiny_runs["envnet"], "vunet": tiny_runs["vunet"]}},
+                "full": {"gs+": {"envnet": tiny_runs["envnet"], "objnet": tiny_runs["objnet"]}},
+                "settings": {"full": {"eta_p": 0.1}},
+            }
+        )
+    )
+    from exdof.eval.methods import load_manifest
+
+    specs = resolve(["envnet:gs+", "full:gs+", "still"], load_manifest(tmp_path / "m.json"))
+    assert [s.label for s in specs] == ["envnet:gs+", "full:gs+", "still"]
+    assert specs[1].settings == {"eta_p": 0.1} and set(specs[1].runs) == {"envnet", "objnet"}
+    with pytest.raises(Exception, match="no run for 'ro:arm'"):
+        resolve(["ro:arm"], load_manifest(tmp_path / "m.json"))
+    with pytest.raises(Exception, match="unknown method"):
+        resolve(["mpc"], None)
