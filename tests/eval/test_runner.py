@@ -148,3 +148,18 @@ def test_methods_from_a_manifest(tmp_path, tiny_runs):
         resolve(["ro:arm"], load_manifest(tmp_path / "m.json"))
     with pytest.raises(Exception, match="unknown method"):
         resolve(["mpc"], None)
+
+
+@pytest.mark.slow
+def test_ray_runs_give_the_rows_of_a_serial_run(tmp_path, tiny_runs):
+    """The same trials as Ray tasks on a local Ray cluster (started by the runner): the same
+    rows as in this process."""
+    pytest.importorskip("ray", reason="Ray is the optional 'cluster' extra: pip install 'exdof[cluster]'")
+    import ray
+
+    assert main(_cli(tmp_path / "serial", tiny_runs, trials=2, workers=0)) == 0
+    try:
+        assert main(_cli(tmp_path / "ray", tiny_runs, trials=2, extra=("--ray", "local"))) == 0
+    finally:
+        ray.shutdown()
+    assert _table(tmp_path / "ray") == _table(tmp_path / "serial")

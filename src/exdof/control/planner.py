@@ -11,8 +11,9 @@
    ordered by joint distance (max-norm) from the current joints;
 3. for each solution in order, the straight joint-space path, checked densely (at most
    ``resolution`` rad between checks on any joint); if every straight path collides, OMPL's
-   RRTConnect in joint space to the nearest solution within ``timeout`` s, shortcut by OMPL's path
-   simplifier;
+   RRTConnect in joint space to the nearest solution within ``rrt_iterations`` iterations
+   (``timeout`` s of wall time at most), shortcut by OMPL's path simplifier until no shortcut
+   helps;
 4. time parametrisation by TOPP-RA (``toppra``) under the robot's velocity and acceleration
    limits times ``speed``, through a cubic spline of the (densified) path; the timed trajectory
    is sampled so that no joint moves more than ``resolution`` between samples, and every
@@ -21,7 +22,7 @@
 Failure returns a :class:`Plan` with ``ok = False`` and a ``reason``: ``"unreachable"`` (no IK
 solution), ``"joint limits"`` (solutions exist, none within the limits), ``"collision"`` (the
 target configurations collide, or the timed path does), ``"planner timeout"`` (RRTConnect found
-no path in time). Nothing here knows MuJoCo: collision comes from ``robot.in_collision``.
+no path within its budget). Nothing here knows MuJoCo: collision comes from ``robot.in_collision``.
 """
 
 from __future__ import annotations
@@ -91,7 +92,11 @@ class MotionPlanner:
         robot: any :class:`~exdof.control.Robot`.
         resolution: the largest joint step (rad) between collision checks (0.5 deg default).
         speed: fraction of the velocity and acceleration limits used.
-        timeout: RRTConnect's time budget, s.
+        timeout: a safety net on RRTConnect's wall time, s (the search ends after
+            ``rrt_iterations`` iterations, which keeps plans independent of the machine's speed).
+        rrt_iterations: RRTConnect's budget of iterations (calls of its termination check;
+            about 0.3 ms each on the UR3e here, so 1,500 is about 0.5 s; found paths take
+            100-800).
         seed: the random seed of RRTConnect. OMPL's generator is global to a process; each RRT
             call reseeds it from ``seed`` and the planning problem (start and goal joints), so
             every plan is reproducible on its own, whatever ran before it in the process (the
@@ -103,14 +108,16 @@ class MotionPlanner:
         robot: Robot,
         resolution: float = math.radians(0.5),
         speed: float = 0.5,
-        timeout: float = 0.5,
+        timeout: float = 2.0,
         seed: int = 0,
+        rrt_iterations: int = 1500,
     ) -> None:
         if not 0 < speed <= 1:
             raise ValueError(f"speed must be in (0, 1], got {speed}")
         if resolution <= 0 or timeout <= 0:
             raise ValueError("resolution and timeout must be > 0")
         self.robot, self.resolution, self.speed, self.timeout, self.seed = robot, resolution, speed, timeout, seed
+        self.rrt_iterations = rrt_iterations
 
     # ------------------------------------------------------------------ public
     def plan(self, T_rel: np.ndarray, q_start: np.ndarray | None = None) -> Plan:
@@ -189,7 +196,7 @@ class MotionPlanner:
         return self._timed(path, goals[0], "rrtconnect")
 
     def _rrt(self, q0: np.ndarray, q_goal: np.ndarray) -> list[np.ndarray] | None:
-        """RRTConnect in joint space (OMPL), shortcut; ``None`` if no path within the timeout."""
+        """RRTConnect in joint space (OMPL), shortcut; ``None`` if no path within the budget."""
         from ompl import base as ob
         from ompl import geometric as og
         from ompl import util as ou
@@ -216,11 +223,22 @@ class MotionPlanner:
             start[j], goal[j] = float(q0[j]), float(q_goal[j])
         setup.setStartAndGoalStates(start, goal)
         setup.setPlanner(og.RRTConnect(si))
-        solved = setup.solve(self.timeout)
+        # An iteration budget, not a time budget, ends the search: under load a time budget
+        # would make the result depend on the machine's speed. The timeout is only a safety net.
+        count = [0]
+
+        def spent() -> bool:
+            count[0] += 1
+            return count[0] > self.rrt_iterations
+
+        ptc = ob.plannerOrTerminationCondition(
+            ob.PlannerTerminationCondition(spent), ob.timedPlannerTerminationCondition(self.timeout)
+        )
+        solved = setup.solve(ptc)
         if not solved or not setup.haveExactSolutionPath():
             return None
-        setup.simplifySolution(self.timeout)
         path = setup.getSolutionPath()
+        setup.getPathSimplifier().simplifyMax(path)  # shortcuts until none helps (no clock)
         out = [np.array([path.getState(k)[j] for j in range(6)]) for k in range(path.getStateCount())]
         # OMPL checks motions at its own resolution; check each segment at ours as well.
         if not all(self.segment_free(a, b) for a, b in itertools.pairwise(out)):

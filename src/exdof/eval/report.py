@@ -26,6 +26,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from exdof.eval.metrics import SUCCESS_E_P
+
 __all__ = [
     "PAPER_TABLE_I",
     "PAPER_TABLE_II",
@@ -40,8 +42,6 @@ __all__ = [
 
 #: The runner's output file inside a run directory.
 TRIALS_FILE = "trials.parquet"
-#: The paper's success threshold on the position error (m).
-SUCCESS_E_P = 0.05
 
 POSE = "pose-reaching"
 OBJECT = "object-reaching"

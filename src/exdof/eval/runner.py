@@ -39,12 +39,11 @@ import numpy as np
 import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
 from exdof.control.episode import pose_errors
 from exdof.eval.methods import MethodSpec
+from exdof.eval.metrics import SUCCESS_E_P
 from exdof.eval.protocols import Trial, make_protocol
 
 __all__ = ["COLUMNS", "EvalConfig", "SUCCESS_E_P", "read_rows", "run_evaluation", "run_job", "write_parquet"]
 
-#: Success: the trial's (min-composed-error) position error under 5 cm (paper Sec. V-D1).
-SUCCESS_E_P = 0.05
 #: Config fields that fix the trials' results; a resumed run must match them.
 _FIXED = ("protocol", "seed", "steps", "period", "threads")
 

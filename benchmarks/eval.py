@@ -1,0 +1,121 @@
+"""Evaluation throughput: pose-reaching trials per hour for MPC (EnvNet) and RO (CEM through
+VUNet) on this machine, with the runner's backends side by side.
+
+    python benchmarks/eval.py --runs vunet=RUN envnet=RUN [--trials 8] [--workers 2] [--out DIR]
+
+Each method runs the same ``--trials`` pose-reaching trials in ``arm/0`` (30 steps at 2 Hz, no
+recordings) three times in this run:
+
+- ``serial``: the peer, all trials in this process with ``--workers`` torch threads;
+- ``serial``, one thread: what one trial costs a worker process that has one core;
+- ``parallel``: ``--workers`` local worker processes, one torch thread each (the default
+  backend of ``exdof eval``).
+
+Printed per (method, backend): trials, end-to-end wall time (process start-up and model loading
+included), trials per hour, the median wall time of a trial, and the rows' agreement (the
+parallel run must give the rows of the serial run with the same thread count exactly). Ray is
+not timed here (it adds its own start-up; the rows are the same, see tests/eval/test_runner.py).
+Medians and ratios; the machine is noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
+from exdof.eval.methods import MethodSpec
+from exdof.eval.runner import EvalConfig, read_rows, run_evaluation
+
+
+def _runs(items: list[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        role, sep, path = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--runs takes ROLE=DIR, got {item!r}")
+        out[role] = path
+    return out
+
+
+def _rows(out: Path) -> list[dict]:
+    keep = lambda r: {k: v for k, v in r.items() if k not in ("time", "recording", "dx", "dy")}  # noqa: E731
+    return sorted((keep(r) for r in read_rows(out)), key=lambda r: (r["method"], r["key"]))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", nargs="+", required=True, metavar="ROLE=DIR", help="vunet= and envnet= runs")
+    ap.add_argument("--trials", type=int, default=8)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--methods", nargs="+", default=["envnet", "ro"])
+    ap.add_argument("--world", default="arm/0")
+    ap.add_argument("--out", type=Path, help="keep the evaluation folders here (default: a temporary folder)")
+    args = ap.parse_args(argv)
+    runs = _runs(args.runs)
+    root = args.out or Path(tempfile.mkdtemp(prefix="exdof_bench_eval_"))
+    table = []
+    try:
+        for name in args.methods:
+            roles = {"envnet": ("envnet",), "ro": ("vunet",), "il": ("il",), "full": ("envnet", "objnet")}.get(name, ())
+            spec = MethodSpec(name, "", {r: runs[r] for r in roles})
+            results = {}
+            backends = (("serial", 0, args.workers), ("serial-1", 0, 1), ("parallel", args.workers, 1))
+            for backend, workers, threads in backends:
+                cfg = EvalConfig(
+                    protocol={"name": "pose-reaching"},
+                    methods=[spec],
+                    worlds=[args.world],
+                    trials=args.trials,
+                    threads=threads,
+                )
+                out = root / f"{name}_{backend}"
+                shutil.rmtree(out, ignore_errors=True)
+                t0 = time.perf_counter()
+                run_evaluation(cfg, out, workers=workers, progress=False)
+                wall = time.perf_counter() - t0
+                rows = read_rows(out)
+                results[backend] = out
+                row = {
+                    "method": name,
+                    "backend": f"{backend.split('-')[0]} ({workers or 1} proc x {threads} thr)",
+                    "trials": len(rows),
+                    "wall_s": wall,
+                    "per_hour": 3600.0 * len(rows) / wall,
+                    "trial_s": statistics.median(r["time"] for r in rows),
+                    "sr": sum(r["success"] for r in rows) / len(rows),
+                    "peer": backend == "serial",
+                }
+                if backend == "parallel":  # same thread count as serial-1: the same rows exactly
+                    row["agree"] = "identical" if _rows(out) == _rows(results["serial-1"]) else "DIFFERENT"
+                elif backend == "serial-1":  # other thread count: outcomes (float reductions differ)
+                    pairs = zip(_rows(results["serial"]), _rows(out), strict=True)
+                    same = [a["success"] == b["success"] and abs(a["e_p"] - b["e_p"]) < 1e-3 for a, b in pairs]
+                    row["agree"] = f"{sum(same)}/{len(same)} outcomes as serial"
+                table.append(row)
+    finally:
+        if args.out is None:
+            shutil.rmtree(root, ignore_errors=True)
+    print(f"\npose-reaching throughput in {args.world}, {args.trials} trials per method, 30 steps at 2 Hz\n")
+    print("| method | backend | trials | wall s | trials/hour | median s/trial | SR | rows |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in table:
+        agree = "(peer)" if r["peer"] else r["agree"]
+        print(
+            f"| {r['method']} | {r['backend']} | {r['trials']} | {r['wall_s']:.0f} | {r['per_hour']:.0f} | "
+            f"{r['trial_s']:.1f} | {100 * r['sr']:.0f}% | {agree} |"
+        )
+    serial = {r["method"]: r["per_hour"] for r in table if r["peer"]}
+    for r in table:
+        if r["backend"].startswith("parallel"):
+            print(f"\n{r['method']}: parallel / serial throughput = {r['per_hour'] / serial[r['method']]:.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
