@@ -163,3 +163,19 @@ def test_ray_runs_give_the_rows_of_a_serial_run(tmp_path, tiny_runs):
     finally:
         ray.shutdown()
     assert _table(tmp_path / "ray") == _table(tmp_path / "serial")
+
+
+def test_object_reaching_cli_and_report(tmp_path, capsys):
+    out = tmp_path / "obj"
+    args = ["eval", "object-reaching", "--methods", "still", "oracle", "--worlds", "arm/0", "--trials", "2"]
+    args += ["--steps", "2", "--range", "0.1", "0.05", "--workers", "0", "--no-progress", "--out", str(out)]
+    assert main(args) == 0
+    rows = read_rows(out)
+    assert len(rows) == 4 and all(abs(r["dx"]) <= 0.05 + 1e-12 and abs(r["dy"]) <= 0.025 + 1e-12 for r in rows)
+    assert json.loads((out / "config.json").read_text())["config"]["protocol"]["range_x"] == 0.1
+    assert main(["eval", "report", str(out), "-o", str(tmp_path / "r.md")]) == 0
+    text = (tmp_path / "r.md").read_text()
+    assert "Table II" in text and "Table I:" not in text
+    # Bad input: a clear error, no traceback.
+    assert main(["eval", "pose-reaching", "--methods", "envnet:gs+", "--out", str(tmp_path / "x")]) == 2
+    assert "manifest" in capsys.readouterr().err

@@ -187,12 +187,16 @@ class MotionPlanner:
         return self._connect(q0, goals)
 
     def _connect(self, q0: np.ndarray, goals: list[np.ndarray]) -> Plan:
+        failed = None
         for q_goal in goals:
             if self.segment_free(q0, q_goal):
-                return self._timed([q0, q_goal], q_goal, "straight")
+                plan = self._timed([q0, q_goal], q_goal, "straight")
+                if plan.ok:
+                    return plan
+                failed = failed or plan  # a timed sample grazed an obstacle: try the next goal
         path = self._rrt(q0, goals[0])
         if path is None:
-            return Plan(False, "planner timeout", goal=goals[0])
+            return failed or Plan(False, "planner timeout", goal=goals[0])
         return self._timed(path, goals[0], "rrtconnect")
 
     def _rrt(self, q0: np.ndarray, q_goal: np.ndarray) -> list[np.ndarray] | None:
