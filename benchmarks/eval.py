@@ -11,11 +11,12 @@ recordings) three times in this run:
 - ``parallel``: ``--workers`` local worker processes, one torch thread each (the default
   backend of ``exdof eval``).
 
-Printed per (method, backend): trials, end-to-end wall time (process start-up and model loading
-included), trials per hour, the median wall time of a trial, and the rows' agreement (the
-parallel run must give the rows of the serial run with the same thread count exactly). Ray is
-not timed here (it adds its own start-up; the rows are the same, see tests/eval/test_runner.py).
-Medians and ratios; the machine is noisy.
+Printed per (method, backend): trials, end-to-end wall time (process start-up, model loading
+and trial planning included), trials per hour end to end and in the steady state (processes x
+3600 / the mean trial time: what a long evaluation approaches), the median wall time of a
+trial, and the rows' agreement (the parallel run must give the rows of the serial run with the
+same thread count exactly). Ray is not timed here (it adds its own start-up; the rows are the
+same, see tests/eval/test_runner.py). Medians and ratios; the machine is noisy.
 """
 
 from __future__ import annotations
@@ -87,6 +88,8 @@ def main(argv=None) -> int:
                     "trials": len(rows),
                     "wall_s": wall,
                     "per_hour": 3600.0 * len(rows) / wall,
+                    # Steady state: every process busy with trials (start-up and planning left out).
+                    "steady": 3600.0 * max(1, workers) / statistics.mean(r["time"] for r in rows),
                     "trial_s": statistics.median(r["time"] for r in rows),
                     "sr": sum(r["success"] for r in rows) / len(rows),
                     "peer": backend == "serial",
@@ -102,13 +105,14 @@ def main(argv=None) -> int:
         if args.out is None:
             shutil.rmtree(root, ignore_errors=True)
     print(f"\npose-reaching throughput in {args.world}, {args.trials} trials per method, 30 steps at 2 Hz\n")
-    print("| method | backend | trials | wall s | trials/hour | median s/trial | SR | rows |")
-    print("|---|---|---|---|---|---|---|---|")
+    cols = "trials | wall s | trials/hour (end to end) | trials/hour (steady) | median s/trial | SR | rows"
+    print(f"| method | backend | {cols} |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in table:
         agree = "(peer)" if r["peer"] else r["agree"]
         print(
             f"| {r['method']} | {r['backend']} | {r['trials']} | {r['wall_s']:.0f} | {r['per_hour']:.0f} | "
-            f"{r['trial_s']:.1f} | {100 * r['sr']:.0f}% | {agree} |"
+            f"{r['steady']:.0f} | {r['trial_s']:.1f} | {100 * r['sr']:.0f}% | {agree} |"
         )
     serial = {r["method"]: r["per_hour"] for r in table if r["peer"]}
     for r in table:

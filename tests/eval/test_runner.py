@@ -122,8 +122,15 @@ def test_parallel_and_serial_runs_give_identical_rows(tmp_path, tiny_runs):
 
 
 def test_a_resumed_run_must_keep_the_seed(tmp_path):
-    cfg = EvalConfig(methods=[MethodSpec("still")], worlds=["arm/0"], trials=1, steps=1)
+    """Also: trials run in this process leave its torch settings (threads, global RNG) as they
+    were."""
+    import torch
+
+    cfg = EvalConfig(methods=[MethodSpec("still")], worlds=["arm/0"], trials=1, steps=1, threads=1)
+    torch.set_num_threads(2)
+    state = torch.random.get_rng_state()
     run_evaluation(cfg, tmp_path, workers=0, progress=False)
+    assert torch.get_num_threads() == 2 and torch.equal(torch.random.get_rng_state(), state)
     cfg.seed = 1
     with pytest.raises(ValueError, match="seed"):
         run_evaluation(cfg, tmp_path, workers=0, progress=False)

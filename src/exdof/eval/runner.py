@@ -205,31 +205,36 @@ def run_job(job: dict) -> dict:
     from exdof.geometry import DualFisheye
 
     t0 = time.perf_counter()
-    torch.set_num_threads(int(job["threads"]))
     trial = Trial.from_dict(job["trial"])
     spec = MethodSpec(**job["method"])
     protocol = make_protocol(job["protocol"]["name"], **{k: v for k, v in job["protocol"].items() if k != "name"})
-    torch.manual_seed(trial.seed % 2**63)
     ctrl = _controller(spec)
     camera = getattr(ctrl, "camera", None) or DualFisheye(64)
     robot = _robot(trial.world, camera)
     world = robot.world
     protocol.setup(trial, world)
     after = (lambda: protocol.displace(trial, world)) if trial.object else None
+    # The trial's thread count and global seed, restored afterwards: a trial run in the caller's
+    # process (workers=0) leaves its torch settings as they were.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(int(job["threads"]))
     try:
-        ep = run_episode(
-            robot,
-            ctrl,
-            np.asarray(trial.goal_joints),
-            np.asarray(trial.start_joints),
-            steps=int(job["steps"]),
-            period=float(job["period"]),
-            predict=bool(job.get("record")),
-            target_pose=trial.target,
-            after_goal=after,
-            seed=trial.seed % 2**63,
-        )
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(trial.seed % 2**63)
+            ep = run_episode(
+                robot,
+                ctrl,
+                np.asarray(trial.goal_joints),
+                np.asarray(trial.start_joints),
+                steps=int(job["steps"]),
+                period=float(job["period"]),
+                predict=bool(job.get("record")),
+                target_pose=trial.target,
+                after_goal=after,
+                seed=trial.seed % 2**63,
+            )
     finally:
+        torch.set_num_threads(threads)
         if trial.object:
             world.park_object(trial.object)
     s = ep.summary
