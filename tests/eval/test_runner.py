@@ -186,3 +186,17 @@ def test_object_reaching_cli_and_report(tmp_path, capsys):
     # Bad input: a clear error, no traceback.
     assert main(["eval", "pose-reaching", "--methods", "envnet:gs+", "--out", str(tmp_path / "x")]) == 2
     assert "manifest" in capsys.readouterr().err
+
+
+def test_worker_processes_start_from_a_script_on_standard_input(tmp_path):
+    """``python - <<EOF`` scripts have no main file for spawned workers to re-import."""
+    script = (
+        "import exdof.sim\n"
+        "from exdof.eval.methods import MethodSpec\n"
+        "from exdof.eval.runner import EvalConfig, run_evaluation\n"
+        "cfg = EvalConfig(methods=[MethodSpec('still')], worlds=['arm/0'], trials=2, steps=1)\n"
+        f"print(run_evaluation(cfg, {str(tmp_path)!r}, workers=2, progress=False)['ran'])\n"
+    )
+    out = subprocess.run([sys.executable, "-"], input=script, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "2" and len(read_rows(tmp_path)) == 2

@@ -27,8 +27,10 @@ Layout of ``out``::
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import sys
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -346,13 +348,31 @@ def _serial(jobs: list[dict], threads: int) -> Iterator[dict]:
         yield run_job(job)
 
 
+@contextlib.contextmanager
+def _spawnable_main():
+    """Spawned workers re-import the parent's ``__main__`` from its file; a script read from
+    standard input (``python - <<EOF``) has none (``<stdin>``), so it is hidden while workers
+    start (they need only :func:`run_job`, which lives in this module)."""
+    main = sys.modules.get("__main__")
+    path = getattr(main, "__file__", None)
+    hide = path is not None and not os.path.exists(path)
+    if hide:
+        del main.__file__
+    try:
+        yield
+    finally:
+        if hide:
+            main.__file__ = path
+
+
 def _processes(jobs: list[dict], workers: int, threads: int) -> Iterator[dict]:
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     ctx = mp.get_context("spawn")  # no GL context or torch thread pool crosses a fork
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(threads,)) as pool:
-        pending = {pool.submit(run_job, j) for j in jobs}
+        with _spawnable_main():
+            pending = {pool.submit(run_job, j) for j in jobs}
         try:
             while pending:
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
