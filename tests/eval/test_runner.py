@@ -189,7 +189,8 @@ def test_object_reaching_cli_and_report(tmp_path, capsys):
 
 
 def test_worker_processes_start_from_a_script_on_standard_input(tmp_path):
-    """``python - <<EOF`` scripts have no main file for spawned workers to re-import."""
+    """``python - <<EOF`` scripts have no main file for spawned workers to re-import, and a
+    script without an ``if __name__ == "__main__"`` guard would run again in every worker."""
     script = (
         "import exdof.sim\n"
         "from exdof.eval.methods import MethodSpec\n"
@@ -200,3 +201,7 @@ def test_worker_processes_start_from_a_script_on_standard_input(tmp_path):
     out = subprocess.run([sys.executable, "-"], input=script, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "2" and len(read_rows(tmp_path)) == 2
+    (tmp_path / "unguarded.py").write_text(script.replace(repr(str(tmp_path)), repr(str(tmp_path / "b"))))
+    out = subprocess.run([sys.executable, str(tmp_path / "unguarded.py")], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "2" and len(read_rows(tmp_path / "b")) == 2

@@ -350,19 +350,22 @@ def _serial(jobs: list[dict], threads: int) -> Iterator[dict]:
 
 @contextlib.contextmanager
 def _spawnable_main():
-    """Spawned workers re-import the parent's ``__main__`` from its file; a script read from
-    standard input (``python - <<EOF``) has none (``<stdin>``), so it is hidden while workers
-    start (they need only :func:`run_job`, which lives in this module)."""
+    """Spawned workers re-import the parent's ``__main__`` (its file, or its module with ``-m``)
+    before they run anything. They need only :func:`run_job`, which lives in this module, so the
+    main module is hidden while they start: scripts work without an ``if __name__ ==
+    "__main__"`` guard, and so do scripts read from standard input (``python - <<EOF``)."""
     main = sys.modules.get("__main__")
-    path = getattr(main, "__file__", None)
-    hide = path is not None and not os.path.exists(path)
-    if hide:
-        del main.__file__
+    saved = {k: getattr(main, k) for k in ("__file__", "__spec__") if hasattr(main, k)}
+    for k in saved:
+        if k == "__file__":
+            del main.__file__
+        else:
+            main.__spec__ = None
     try:
         yield
     finally:
-        if hide:
-            main.__file__ = path
+        for k, v in saved.items():
+            setattr(main, k, v)
 
 
 def _processes(jobs: list[dict], workers: int, threads: int) -> Iterator[dict]:
