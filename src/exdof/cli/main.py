@@ -7,10 +7,18 @@ import sys
 from collections.abc import Sequence
 
 from exdof import __version__
-from exdof.cli import control, data, eval, sim, train, vcr
+from exdof.cli import control, data, eval, reproduce, sim, train, vcr
 from exdof.errors import ExdofError
 
-COMMANDS = {"vcr": vcr, "sim": sim, "data": data, "train": train, "control": control, "eval": eval}
+COMMANDS = {
+    "vcr": vcr,
+    "sim": sim,
+    "data": data,
+    "train": train,
+    "control": control,
+    "eval": eval,
+    "reproduce": reproduce,
+}
 
 
 def build_parser() -> argparse.ArgumentParser:

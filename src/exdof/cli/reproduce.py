@@ -1,0 +1,42 @@
+"""``exdof reproduce``: the paper's experiments from nothing, stage by stage (resumable)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from exdof.errors import ExdofError
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from exdof.reproduce import PRESETS, STAGES
+
+    p = sub.add_parser(
+        "reproduce",
+        help="collect the data, train every model, run both protocols and write the report",
+        description=(
+            "Reproduce the paper's Tables I and II from nothing: GS and Arm data, VUNet/EnvNet/ObjNet/IL on the gs-, "
+            "gs+ and arm cells, both evaluation protocols with every method, and DIR/report.md. Every stage resumes: "
+            "rerun the same command after a stop. DIR/reproduce.json records what each stage made."
+        ),
+    )
+    p.add_argument("--preset", choices=sorted(PRESETS), default="smoke", help="smoke, cpu or paper")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--stage", nargs="+", choices=STAGES, help="run only these stages (default: all, in order)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", help="training device (default: cuda if available)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from exdof.reproduce import STAGES, reproduce
+
+    try:
+        doc = reproduce(args.preset, args.out, tuple(args.stage or STAGES), seed=args.seed, device=args.device)
+    except (ValueError, FileNotFoundError) as exc:
+        raise ExdofError(str(exc)) from exc
+    for name, st in doc["stages"].items():
+        print(f"{name}: {st['seconds']:.0f} s")
+    if "report" in doc["stages"]:
+        print(f"report: {doc['stages']['report']['made']['report']}")
+    return 0

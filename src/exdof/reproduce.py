@@ -1,0 +1,310 @@
+"""One-command reproduction of the paper's experiments: ``exdof reproduce --preset P --out DIR``.
+
+Stages, each resumable (rerunning skips finished work) and recorded in ``DIR/reproduce.json``
+(what it made, its settings, seconds, the git revision):
+
+1. ``data``: the GS data (the wheeled robot in ``wheeled/`` worlds, never in a test world) with
+   a validation set from other wheeled worlds, and the Arm data (the UR3e in ``arm/0..2``, the
+   Sim test worlds, as in the paper).
+2. ``train``: for each training-data cell ``gs-`` (GS data without VCR), ``gs+`` (GS data with
+   VCR) and ``arm`` (arm data): VUNet-6DoF, EnvNet (through that VUNet) and IL; and ObjNet on
+   ``gs+``. One recipe for every cell, so only the data differs.
+3. ``eval``: random pose reaching with MPC (``envnet``), IL and RO on each cell, plus the
+   ``oracle`` and ``still`` bounds; object reaching with EnvNet and Full on ``gs+``; in the Sim
+   worlds ``arm/0..2`` and held-out worlds. The manifest of runs is ``DIR/manifest.json``.
+4. ``report``: ``DIR/report.md`` (Tables I and II beside the paper's numbers, with figures).
+
+Layout of ``DIR``: ``data/{gs,gs_val,arm}``, ``runs/<model>_<cell>``, ``eval/{pose,pose_ro,
+object}``, ``manifest.json``, ``report.md``, ``reproduce.json``.
+
+Presets: ``smoke`` (minutes on a CPU: wiring, CI), ``cpu`` (2 CPU cores, hours), ``paper``
+(the paper's sizes, for GPUs).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+__all__ = ["CELLS", "PRESETS", "ReproducePreset", "STAGES", "reproduce"]
+
+STAGES = ("data", "train", "eval", "report")
+#: The training-data cells: (label, data set, sample mode).
+CELLS = (("gs-", "gs", "gs-"), ("gs+", "gs", "gs+"), ("arm", "arm", "arm"))
+
+
+@dataclass(frozen=True)
+class ReproducePreset:
+    """The sizes of a reproduction.
+
+    Attributes:
+        size: pixels per lens of the data and the networks.
+        train_preset: the :mod:`exdof.train.configs` preset (widths, batch, checkpoints).
+        gs_worlds, gs_frames: the wheeled worlds of the GS data and frames per world.
+        val_worlds, val_frames: wheeled worlds of the validation set.
+        arm_worlds, arm_frames: the arm data.
+        rate_hz: the recording rate of both.
+        steps: optimizer steps per model.
+        policy: extra training settings of the policies (EnvNet, ObjNet, IL).
+        eval_worlds: the evaluation worlds (``arm/*`` Sim, ``heldout/*`` Held-out).
+        pose_trials, ro_trials, object_trials: trials per world.
+        trial_steps: control steps per trial.
+        workers: evaluation worker processes (``None``: one per core).
+    """
+
+    size: int
+    train_preset: str
+    gs_worlds: tuple[str, ...]
+    gs_frames: int
+    val_worlds: tuple[str, ...]
+    val_frames: int
+    arm_worlds: tuple[str, ...]
+    arm_frames: int
+    rate_hz: float
+    steps: dict = field(default_factory=dict)
+    policy: dict = field(default_factory=dict)
+    eval_worlds: tuple[str, ...] = ("arm/0", "arm/1", "arm/2", "heldout/0", "heldout/1", "heldout/2")
+    pose_trials: int = 50
+    ro_trials: int = 15
+    object_trials: int = 50
+    trial_steps: int = 30
+    workers: int | None = None
+
+
+_POLICY = {"reverse_goals": 0.5, "max_angle": 0.9}
+
+PRESETS: dict[str, ReproducePreset] = {
+    "smoke": ReproducePreset(
+        size=16,
+        train_preset="tiny",
+        gs_worlds=("wheeled/0", "wheeled/1"),
+        gs_frames=40,
+        val_worlds=("wheeled/100",),
+        val_frames=30,
+        arm_worlds=("arm/0",),
+        arm_frames=40,
+        rate_hz=3.0,
+        steps={"vunet": 4, "envnet": 4, "objnet": 4, "il": 4},
+        policy=_POLICY,
+        eval_worlds=("arm/0", "heldout/0"),
+        pose_trials=1,
+        ro_trials=1,
+        object_trials=1,
+        trial_steps=2,
+        workers=0,
+    ),
+    "cpu": ReproducePreset(
+        size=64,
+        train_preset="cpu",
+        gs_worlds=tuple(f"wheeled/{i}" for i in range(50)),
+        gs_frames=800,
+        val_worlds=("wheeled/100", "wheeled/101"),
+        val_frames=500,
+        arm_worlds=("arm/0", "arm/1", "arm/2"),
+        arm_frames=4000,
+        rate_hz=9.0,
+        steps={"vunet": 6000, "envnet": 6000, "objnet": 3000, "il": 3000},
+        policy=_POLICY,
+    ),
+    "paper": ReproducePreset(
+        size=128,
+        train_preset="paper",
+        gs_worlds=tuple(f"wheeled/{i}" for i in range(60)),
+        gs_frames=4000,
+        val_worlds=("wheeled/100", "wheeled/101", "wheeled/102"),
+        val_frames=2000,
+        arm_worlds=("arm/0", "arm/1", "arm/2"),
+        arm_frames=70000,
+        rate_hz=9.0,
+        steps={"vunet": 100_000, "envnet": 100_000, "objnet": 50_000, "il": 50_000},
+        policy=_POLICY,
+        pose_trials=250,
+        ro_trials=50,
+        object_trials=500,
+    ),
+}
+
+
+class _Record:
+    """``DIR/reproduce.json``: the preset, provenance, and per stage what it made and how long."""
+
+    def __init__(self, out: Path, preset: str) -> None:
+        from exdof.provenance import provenance
+
+        self.path = out / "reproduce.json"
+        self.doc = json.loads(self.path.read_text()) if self.path.exists() else {}
+        if self.doc and self.doc.get("preset") != preset:
+            raise ValueError(f"{out} holds a {self.doc.get('preset')!r} reproduction; use another --out for {preset!r}")
+        self.doc.update(preset=preset, settings=_jsonable(asdict(PRESETS[preset])), provenance=provenance())
+        self.doc.setdefault("stages", {})
+        self.save()
+
+    def stage(self, name: str, fn: Callable[[], dict]) -> dict:
+        t0 = time.perf_counter()
+        made = fn()
+        entry = {"made": made, "seconds": round(time.perf_counter() - t0, 1), "finished": _now()}
+        entry["runs"] = self.doc["stages"].get(name, {}).get("runs", 0) + 1
+        self.doc["stages"][name] = entry
+        self.save()
+        return made
+
+    def save(self) -> None:
+        tmp = self.path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(self.doc, indent=1))
+        tmp.replace(self.path)
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S")
+
+
+def _jsonable(x):
+    return json.loads(json.dumps(x))
+
+
+# ---------------------------------------------------------------------- stages
+def _data(p: ReproducePreset, out: Path, seed: int) -> dict:
+    from exdof.sim.collect import collect
+
+    d = out / "data"
+    made = {}
+    for name, robot, worlds, frames in (
+        ("gs", "wheeled", p.gs_worlds, p.gs_frames),
+        ("gs_val", "wheeled", p.val_worlds, p.val_frames),
+        ("arm", "arm", p.arm_worlds, p.arm_frames),
+    ):
+        res = collect(robot, list(worlds), frames, d / name, size=p.size, seed=seed, rate_hz=p.rate_hz)
+        made[name] = {"path": str(d / name), "worlds": len(worlds), "frames": frames * len(worlds), "status": res}
+    return made
+
+
+def _train(p: ReproducePreset, out: Path, seed: int, device: str | None) -> dict:
+    from exdof.train.configs import resolve
+    from exdof.train.run import train
+
+    d, r = out / "data", out / "runs"
+    made = {}
+
+    def run(model: str, cell: str, data: str, mode: str, **extra) -> str:
+        name = f"{model}_{cell.replace('+', 'plus').replace('-', 'minus')}"
+        opts = dict(p.policy) if model != "vunet" else {}
+        opts.update(extra)
+        cfg = resolve(
+            model,
+            p.train_preset,
+            data=(str(d / data),),
+            val_data=(str(d / "gs_val"),) if data == "gs" else (),
+            out=str(r / name),
+            mode=mode,
+            steps=p.steps[model],
+            seed=seed,
+            **opts,
+        )
+        train(cfg, device=device, progress=True)
+        made[name] = str(r / name)
+        return str(r / name)
+
+    for cell, data, mode in CELLS:
+        vunet = run("vunet", cell, data, mode)
+        run("envnet", cell, data, mode, vunet=vunet)
+        run("il", cell, data, mode)
+        if cell == "gs+":
+            run("objnet", cell, data, mode, vunet=vunet)
+    return made
+
+
+def _manifest(out: Path) -> Path:
+    """``DIR/manifest.json``: the runs of each (controller, data) cell."""
+    r = out / "runs"
+    doc: dict = {"envnet": {}, "il": {}, "ro": {}, "full": {}}
+    for cell, _, _ in CELLS:
+        s = cell.replace("+", "plus").replace("-", "minus")
+        doc["envnet"][cell] = {"vunet": str(r / f"vunet_{s}"), "envnet": str(r / f"envnet_{s}")}
+        doc["il"][cell] = {"il": str(r / f"il_{s}")}
+        doc["ro"][cell] = {"vunet": str(r / f"vunet_{s}")}
+    doc["full"]["gs+"] = {"envnet": str(r / "envnet_gsplus"), "objnet": str(r / "objnet_gsplus")}
+    path = out / "manifest.json"
+    path.write_text(json.dumps(doc, indent=1))
+    return path
+
+
+def _eval(p: ReproducePreset, out: Path, seed: int) -> dict:
+    from exdof.eval.methods import load_manifest, resolve
+    from exdof.eval.runner import EvalConfig, run_evaluation
+
+    manifest = load_manifest(_manifest(out))
+    cells = [c for c, _, _ in CELLS]
+    made = {}
+    jobs = (
+        ("pose", "pose-reaching", [f"{m}:{c}" for m in ("envnet", "il") for c in cells] + ["oracle", "still"], None),
+        ("pose_ro", "pose-reaching", [f"ro:{c}" for c in cells], None),
+        ("object", "object-reaching", ["envnet:gs+", "full:gs+", "oracle", "still"], None),
+    )
+    for name, protocol, methods, _ in jobs:
+        trials = {"pose": p.pose_trials, "pose_ro": p.ro_trials, "object": p.object_trials}[name]
+        ro = name == "pose_ro"
+        cfg = EvalConfig(
+            protocol={"name": protocol},
+            methods=resolve(methods, manifest),
+            worlds=list(p.eval_worlds),
+            trials=trials,
+            seed=seed,
+            steps=p.trial_steps,
+            threads=2 if ro else 1,  # RO is fastest as one process with both cores (docs/benchmarks.md)
+            record=1,
+        )
+        res = run_evaluation(cfg, out / "eval" / name, workers=0 if ro else p.workers)
+        made[name] = {"path": str(out / "eval" / name), **{k: res[k] for k in ("rows", "ran", "skipped")}}
+    return made
+
+
+def _report(out: Path) -> dict:
+    from exdof.eval.report import write_report
+    from exdof.eval.runner import read_rows, write_parquet
+
+    rows = []
+    for name in ("pose", "pose_ro", "object"):
+        d = out / "eval" / name
+        for r in read_rows(d):
+            rows.append({**r, "recording": str((d / r["recording"]).resolve()) if r["recording"] else ""})
+    if not rows:
+        raise ValueError(f"no evaluation rows under {out / 'eval'}: run the eval stage first")
+    combined = out / "eval" / "all"
+    combined.mkdir(parents=True, exist_ok=True)
+    write_parquet(rows, combined / "trials.parquet")
+    path = write_report(combined, out / "report.md")
+    return {"report": str(path), "trials": len(rows)}
+
+
+def reproduce(
+    preset: str = "smoke",
+    out: str | Path = "reproduce",
+    stages: tuple[str, ...] = STAGES,
+    seed: int = 0,
+    device: str | None = None,
+) -> dict:
+    """Run the ``stages`` of a reproduction into ``out``; returns ``reproduce.json``'s content."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; presets: {sorted(PRESETS)}")
+    bad = [s for s in stages if s not in STAGES]
+    if bad:
+        raise ValueError(f"unknown stages {bad}; stages: {STAGES}")
+    p, out = PRESETS[preset], Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rec = _Record(out, preset)
+    for stage in STAGES:
+        if stage not in stages:
+            continue
+        print(f"exdof reproduce: stage {stage} ({preset})", flush=True)
+        if stage == "data":
+            rec.stage("data", lambda: _data(p, out, seed))
+        elif stage == "train":
+            rec.stage("train", lambda: _train(p, out, seed, device))
+        elif stage == "eval":
+            rec.stage("eval", lambda: _eval(p, out, seed))
+        else:
+            rec.stage("report", lambda: _report(out))
+    return rec.doc
