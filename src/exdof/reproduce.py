@@ -14,8 +14,9 @@ Stages, each resumable (rerunning skips finished work) and recorded in ``DIR/rep
    worlds ``arm/0..2`` and held-out worlds. The manifest of runs is ``DIR/manifest.json``.
 4. ``report``: ``DIR/report.md`` (Tables I and II beside the paper's numbers, with figures).
 
-Layout of ``DIR``: ``data/{gs,gs_val,arm}``, ``runs/<model>_<cell>``, ``eval/{pose,pose_ro,
-object}``, ``manifest.json``, ``report.md``, ``reproduce.json``.
+Layout of ``DIR``: ``data/{gs_0,gs_1,...,gs_val,arm}`` (one GS set per camera mount),
+``runs/<model>_<cell>``, ``eval/{pose,pose_ro,object}``, ``manifest.json``, ``report.md``,
+``reproduce.json``.
 
 Presets: ``smoke`` (minutes on a CPU: wiring, CI), ``cpu`` (2 CPU cores, hours), ``paper``
 (the paper's sizes, for GPUs).
@@ -44,6 +45,9 @@ class ReproducePreset:
         size: pixels per lens of the data and the networks.
         train_preset: the :mod:`exdof.train.configs` preset (widths, batch, checkpoints).
         gs_worlds, gs_frames: the wheeled worlds of the GS data and frames per world.
+        gs_mounts: the wheeled robot's camera mounts ``(height m, pitch rad)``
+            (:func:`~exdof.sim.wheeled.camera_mount`); world ``i`` is recorded with mount
+            ``i mod len(gs_mounts)``, into one dataset per mount (``data/gs_0``, ``data/gs_1``...).
         val_worlds, val_frames: wheeled worlds of the validation set.
         arm_worlds, arm_frames: the arm data.
         rate_hz: the recording rate of both.
@@ -64,6 +68,7 @@ class ReproducePreset:
     arm_worlds: tuple[str, ...]
     arm_frames: int
     rate_hz: float
+    gs_mounts: tuple[tuple[float, float], ...] = ((0.9, 0.0),)
     steps: dict = field(default_factory=dict)
     policy: dict = field(default_factory=dict)
     eval_worlds: tuple[str, ...] = ("arm/0", "arm/1", "arm/2", "heldout/0", "heldout/1", "heldout/2")
@@ -75,6 +80,8 @@ class ReproducePreset:
 
 
 _POLICY = {"reverse_goals": 0.5, "max_angle": 0.9}
+#: GS4's mast (0.9 m, level) and a lower camera pitched down, as the arm's is over a desk.
+_MOUNTS = ((0.9, 0.0), (0.6, 0.4))
 
 PRESETS: dict[str, ReproducePreset] = {
     "smoke": ReproducePreset(
@@ -82,6 +89,7 @@ PRESETS: dict[str, ReproducePreset] = {
         train_preset="tiny",
         gs_worlds=("wheeled/0", "wheeled/1"),
         gs_frames=40,
+        gs_mounts=_MOUNTS,
         val_worlds=("wheeled/100",),
         val_frames=30,
         arm_worlds=("arm/0",),
@@ -101,6 +109,7 @@ PRESETS: dict[str, ReproducePreset] = {
         train_preset="cpu",
         gs_worlds=tuple(f"wheeled/{i}" for i in range(50)),
         gs_frames=800,
+        gs_mounts=_MOUNTS,
         val_worlds=("wheeled/100", "wheeled/101"),
         val_frames=500,
         arm_worlds=("arm/0", "arm/1", "arm/2"),
@@ -114,6 +123,7 @@ PRESETS: dict[str, ReproducePreset] = {
         train_preset="paper",
         gs_worlds=tuple(f"wheeled/{i}" for i in range(60)),
         gs_frames=4000,
+        gs_mounts=_MOUNTS,
         val_worlds=("wheeled/100", "wheeled/101", "wheeled/102"),
         val_frames=2000,
         arm_worlds=("arm/0", "arm/1", "arm/2"),
@@ -168,17 +178,23 @@ def _jsonable(x):
 # ---------------------------------------------------------------------- stages
 def _data(p: ReproducePreset, out: Path, seed: int) -> dict:
     from exdof.sim.collect import collect
+    from exdof.sim.wheeled import camera_mount
 
     d = out / "data"
     made = {}
-    for name, robot, worlds, frames in (
-        ("gs", "wheeled", p.gs_worlds, p.gs_frames),
-        ("gs_val", "wheeled", p.val_worlds, p.val_frames),
-        ("arm", "arm", p.arm_worlds, p.arm_frames),
-    ):
-        res = collect(robot, list(worlds), frames, d / name, size=p.size, seed=seed, rate_hz=p.rate_hz)
+    sets = [
+        (f"gs_{k}", "wheeled", p.gs_worlds[k :: len(p.gs_mounts)], p.gs_frames, camera_mount(*mount))
+        for k, mount in enumerate(p.gs_mounts)
+    ]
+    sets += [("gs_val", "wheeled", p.val_worlds, p.val_frames, None), ("arm", "arm", p.arm_worlds, p.arm_frames, None)]
+    for name, robot, worlds, frames, T_c in sets:
+        res = collect(robot, list(worlds), frames, d / name, size=p.size, seed=seed, rate_hz=p.rate_hz, T_c=T_c)
         made[name] = {"path": str(d / name), "worlds": len(worlds), "frames": frames * len(worlds), "status": res}
     return made
+
+
+def _gs_sets(p: ReproducePreset, out: Path) -> tuple[str, ...]:
+    return tuple(str(out / "data" / f"gs_{k}") for k in range(len(p.gs_mounts)))
 
 
 def _train(p: ReproducePreset, out: Path, seed: int, device: str | None) -> dict:
@@ -195,7 +211,7 @@ def _train(p: ReproducePreset, out: Path, seed: int, device: str | None) -> dict
         cfg = resolve(
             model,
             p.train_preset,
-            data=(str(d / data),),
+            data=_gs_sets(p, out) if data == "gs" else (str(d / data),),
             val_data=(str(d / "gs_val"),) if data == "gs" else (),
             out=str(r / name),
             mode=mode,

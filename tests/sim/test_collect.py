@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from exdof.cli.main import main
 from exdof.data import Dataset, check_dataset
@@ -64,3 +65,38 @@ def test_collect_at_another_rate(tmp_path):
     np.testing.assert_allclose(np.diff(ep["t"][...]), 1 / 9)
     want = explore(make_world("wheeled/0").layout, 8, seed=0, config=ExplorerConfig(rate_hz=9.0)).base
     np.testing.assert_array_equal(ep["base_pose"][...], want)
+
+
+def test_collect_wheeled_with_a_lower_pitched_camera(tmp_path):
+    """Another camera mount: the dataset records it as T_c, the camera poses are the base poses
+    times it, and the mast is cut below the camera (the robot covers no more of the view than
+    with the default mount)."""
+    import torch
+
+    from exdof.geometry import DualFisheye, planar_to_pose
+    from exdof.sim.wheeled import camera_mount
+
+    out = tmp_path / "low"
+    args = ["sim", "collect", "--robot", "wheeled", "--worlds", "wheeled/3", "--frames", "4", "--size", "32"]
+    assert main([*args, "--camera-height", "0.6", "--camera-pitch", "0.4", "--out", str(out)]) == 0
+    assert main([*args, "--out", str(tmp_path / "default")]) == 0
+    ds = Dataset(out)
+    T_c = camera_mount(0.6, 0.4)
+    np.testing.assert_allclose(ds.meta["T_c"], T_c)
+    ep = ds.episode(0)
+    base = planar_to_pose(torch.as_tensor(ep["base_pose"][...])).numpy()
+    np.testing.assert_allclose(ep["camera_pose"][...], base @ T_c, atol=1e-9)
+    assert np.allclose(ep["camera_pose"][:, 2, 3], 0.6)
+    assert np.allclose(ep["camera_pose"][:, 2, 0], -np.sin(0.4))  # the front lens looks down
+    # The mast ends below the camera: the robot shows only below it (the plates, nearer than at
+    # 0.9 m, cover more of the lower view), never in the upper half of the view sphere.
+    low = ep["mask"][...]
+    assert 0 < low.mean() < 0.25
+    rays, _ = DualFisheye(32).pixel_rays(dtype=torch.float64)
+    up = rays.reshape(-1, 3).numpy() @ T_c[:3, :3].T  # pixel rays in the base frame
+    assert (up[low.reshape(-1), 2] < 0.05).all()
+    assert check_dataset(out) == ([], [])
+    # The arm's camera has no such mount.
+    args = ["sim", "collect", "--robot", "arm", "--worlds", "arm/0", "--frames", "2", "--camera-height", "0.6"]
+    with pytest.raises(SystemExit, match="wheeled robot"):
+        main([*args, "--out", str(tmp_path / "arm")])

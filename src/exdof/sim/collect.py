@@ -8,6 +8,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from exdof.data.store import DatasetWriter, camera_meta
@@ -19,14 +20,15 @@ __all__ = ["collect", "collect_world", "episode_name"]
 RATE_HZ = 3.0
 
 
-def _meta(robot: str, size: int, command: str, rate_hz: float = RATE_HZ) -> dict:
+def _meta(robot: str, size: int, command: str, rate_hz: float = RATE_HZ, T_c: np.ndarray | None = None) -> dict:
     from exdof.sim.ur3e import T_FLANGE_CAMERA
     from exdof.sim.wheeled import default_T_c
 
+    T_c = default_T_c() if T_c is None else np.asarray(T_c, dtype=np.float64)
     return {
         "robot": robot,
         "camera": camera_meta(DualFisheye(size)),
-        "T_c": default_T_c().tolist() if robot == "wheeled" else None,
+        "T_c": T_c.tolist() if robot == "wheeled" else None,
         "T_flange_camera": T_FLANGE_CAMERA.tolist() if robot == "arm" else None,
         "rate_hz": rate_hz,
         "provenance": provenance(command=command, source="exdof sim collect"),
@@ -46,14 +48,16 @@ def collect_world(
     seed: int,
     position: int = 0,
     rate_hz: float = RATE_HZ,
+    T_c: np.ndarray | None = None,
 ) -> str:
     """Collect one episode of ``frames`` frames of ``robot`` in ``world_name`` at ``rate_hz`` into
-    dataset ``out``; returns what happened (``"written"`` or ``"skipped"``)."""
+    dataset ``out``; returns what happened (``"written"`` or ``"skipped"``). ``T_c``: the wheeled
+    robot's camera mount (:func:`~exdof.sim.wheeled.camera_mount`; default 0.9 m, level)."""
     from exdof.sim import make_world
     from exdof.sim.arm_explorer import collect_arm
     from exdof.sim.wheeled import ExplorerConfig, explore
 
-    writer = DatasetWriter(out, _meta(robot, size, " ".join(sys.argv), rate_hz))
+    writer = DatasetWriter(out, _meta(robot, size, " ".join(sys.argv), rate_hz, T_c))
     name = episode_name(robot, world_name, seed)
     if writer.has_episode(name):
         return "skipped"
@@ -61,11 +65,11 @@ def collect_world(
     cam = DualFisheye(size)
     bar = tqdm(total=frames, desc=f"{world_name:>12}", position=position, leave=False, unit="frame")
     if robot == "wheeled":
-        traj = explore(world.layout, frames, seed=seed, config=ExplorerConfig(rate_hz=rate_hz))
+        traj = explore(world.layout, frames, seed=seed, config=ExplorerConfig(rate_hz=rate_hz), T_c=T_c)
         ep = writer.episode(name, ("images", "t", "camera_pose", "commands", "base_pose"), world=world_name, seed=seed)
         for k in range(frames):
             x, y, yaw = traj.base[k]
-            T = world.set_wheeled_pose(x, y, yaw)
+            T = world.set_wheeled_pose(x, y, yaw, traj.T_c)
             if k == 0:
                 mask = world.robot_mask(T, cam)
             ep.append(
@@ -102,9 +106,11 @@ def collect(
     seed: int = 0,
     workers: int = 1,
     rate_hz: float = RATE_HZ,
+    T_c: np.ndarray | None = None,
 ) -> dict[str, str]:
     """Collect ``frames`` frames per world (one episode each) at ``rate_hz`` into ``out``;
-    resumable. A higher rate gives smaller steps between frames (finer goals for policies)."""
+    resumable. A higher rate gives smaller steps between frames (finer goals for policies).
+    ``T_c``: the wheeled robot's camera mount (one per dataset, kept in its metadata)."""
     from exdof.sim.worlds import parse_world_name
 
     for w in worlds:
@@ -115,16 +121,18 @@ def collect(
         raise ValueError(f"frames must be positive, got {frames}")
     if not rate_hz > 0:
         raise ValueError(f"rate_hz must be positive, got {rate_hz}")
-    DatasetWriter(out, _meta(robot, size, " ".join(sys.argv), rate_hz))  # create (or check) the dataset first
+    if T_c is not None and robot != "wheeled":
+        raise ValueError("a camera mount T_c is for the wheeled robot (the arm's camera is on its flange)")
+    DatasetWriter(out, _meta(robot, size, " ".join(sys.argv), rate_hz, T_c))  # create (or check) the dataset first
     results: dict[str, str] = {}
     if workers <= 1:
         for i, w in enumerate(worlds):
-            results[w] = collect_world(robot, w, frames, str(out), size, seed + i, rate_hz=rate_hz)
+            results[w] = collect_world(robot, w, frames, str(out), size, seed + i, rate_hz=rate_hz, T_c=T_c)
         return results
     # Spawned, not forked: every worker makes its own OpenGL context.
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
         futures = {
-            pool.submit(collect_world, robot, w, frames, str(out), size, seed + i, i % workers, rate_hz): w
+            pool.submit(collect_world, robot, w, frames, str(out), size, seed + i, i % workers, rate_hz, T_c): w
             for i, w in enumerate(worlds)
         }
         for f in tqdm(as_completed(futures), total=len(futures), desc="worlds", unit="world"):

@@ -22,19 +22,52 @@ import torch
 from exdof.geometry import integrate_unicycle, planar_to_pose
 from exdof.sim.worlds import Layout
 
-__all__ = ["BASE_RADIUS", "CAMERA_HEIGHT", "ExplorerConfig", "FreeSpace", "Trajectory", "explore", "default_T_c"]
+__all__ = [
+    "BASE_RADIUS",
+    "CAMERA_HEIGHT",
+    "ExplorerConfig",
+    "FreeSpace",
+    "Trajectory",
+    "camera_mount",
+    "default_T_c",
+    "explore",
+]
 
 BASE_RADIUS = 0.18  # m, Turtlebot2's footprint
 CAMERA_HEIGHT = 0.9  # m, the camera centre above the floor on the mast
 WALL_DECOR = 0.02  # m, how far decor on the walls stands into a room (with a margin)
 
 
+#: The lowest camera on the mast (m). The renderer clips what is nearer than about 13 cm along a
+#: cube face's axis (MuJoCo's ``znear`` times the world's extent), so the base's top plate
+#: (0.4 m) must stay 0.2 m below the camera; with a pitch up to 0.5 rad it is then > 0.17 m away.
+MIN_CAMERA_HEIGHT = 0.6
+MAX_CAMERA_PITCH = 0.5
+
+
+def camera_mount(height: float = CAMERA_HEIGHT, pitch: float = 0.0) -> np.ndarray:
+    """``T_base_from_camera`` ``(4, 4)``: the camera on the mast 5 cm behind the base centre,
+    ``height`` m above the floor, looking forward and pitched down by ``pitch`` rad (about the
+    camera's y axis, left; positive tilts the front lens toward the floor).
+
+    A lower, pitched-down camera sees the world as the arm's camera does near a desk, so wheeled
+    data from several mounts covers the arm's views better (the mast is rebuilt to the height;
+    see :meth:`exdof.sim.World.set_wheeled_pose`)."""
+    if not MIN_CAMERA_HEIGHT <= height <= 2.0:
+        raise ValueError(f"camera height must be in [{MIN_CAMERA_HEIGHT}, 2.0] m, got {height}")
+    if not abs(pitch) <= MAX_CAMERA_PITCH:
+        raise ValueError(f"camera pitch must be within +-{MAX_CAMERA_PITCH} rad, got {pitch}")
+    c, s = math.cos(pitch), math.sin(pitch)
+    T = np.eye(4)
+    T[:3, :3] = [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]  # Ry(pitch)
+    T[:3, 3] = (-0.05, 0.0, height)
+    return T
+
+
 def default_T_c() -> np.ndarray:
     """``T_base_from_camera`` ``(4, 4)``: the camera on the mast, 5 cm behind the base centre,
-    0.9 m up, looking forward."""
-    T = np.eye(4)
-    T[:3, 3] = (-0.05, 0.0, CAMERA_HEIGHT)
-    return T
+    0.9 m up, looking forward (:func:`camera_mount` with its defaults)."""
+    return camera_mount()
 
 
 class FreeSpace:

@@ -244,14 +244,25 @@ class World:
         return body == ancestor
 
     # ------------------------------------------------------------------ the wheeled robot, objects
-    def set_wheeled_pose(self, x: float, y: float, yaw: float) -> np.ndarray:
+    def set_wheeled_pose(self, x: float, y: float, yaw: float, T_c: np.ndarray | None = None) -> np.ndarray:
         """Place the wheeled robot's body at planar pose (x, y, yaw) (m, rad) and return its
-        camera pose ``T_world_camera`` (4x4)."""
+        camera pose ``T_world_camera`` (4x4). ``T_c``: the camera mount ``T_base_from_camera``
+        (default :func:`~exdof.sim.wheeled.default_T_c`); the mast is cut to end below it."""
         from exdof.sim.wheeled import default_T_c
 
+        T_c = default_T_c() if T_c is None else np.asarray(T_c, dtype=np.float64)
+        self._set_mast(float(T_c[2, 3]))
         self._set_mocap(WHEELED_BODY, (x, y, 0.0), yaw)
         T_base = planar_to_pose(torch.tensor([x, y, yaw], dtype=torch.float64)).numpy()
-        return T_base @ default_T_c()
+        return T_base @ T_c
+
+    def _set_mast(self, height: float) -> None:
+        """The mast from the base to just below a camera ``height`` m above the floor."""
+        m = self.model
+        mast, holder = m.geom("wheeled_mast").id, m.geom("wheeled_holder").id
+        m.geom_size[mast, 1] = (height - 0.06) / 2
+        m.geom_pos[mast, 2] = (height - 0.06) / 2
+        m.geom_pos[holder, 2] = height - 0.045
 
     def place_object(self, name: str, x: float, y: float, yaw: float = 0.0, z: float | None = None) -> None:
         """Stand object ``name`` (see :data:`exdof.sim.objects.OBJECTS`) at (x, y) with heading

@@ -339,9 +339,11 @@ def _add_wheeled_robot(spec: mujoco.MjSpec) -> None:
     ):
         g.contype = g.conaffinity = 0
     cam = default_T_c()[:3, 3]
-    mast = body.add_geom(type=cyl, size=[0.012, (CAMERA_HEIGHT - 0.06) / 2], rgba=grey)
+    mast = body.add_geom(name="wheeled_mast", type=cyl, size=[0.012, (CAMERA_HEIGHT - 0.06) / 2], rgba=grey)
     mast.pos = [cam[0], cam[1], (CAMERA_HEIGHT - 0.06) / 2]
-    holder = body.add_geom(type=box, size=[0.01, 0.02, 0.01], pos=[cam[0], cam[1], CAMERA_HEIGHT - 0.045], rgba=dark)
+    holder = body.add_geom(
+        name="wheeled_holder", type=box, size=[0.01, 0.02, 0.01], pos=[cam[0], cam[1], CAMERA_HEIGHT - 0.045], rgba=dark
+    )
     mast.contype = mast.conaffinity = holder.contype = holder.conaffinity = 0
 
 
