@@ -18,6 +18,13 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     doc = json.loads((out / "reproduce.json").read_text())
     assert list(doc["stages"]) == ["data", "train", "eval", "report"]
     assert doc["provenance"]["git"] and doc["settings"]["size"] == 16
+    # One GS set per camera mount, each with its own T_c; the Arm data from arm/0.
+    from exdof.data import Dataset
+    from exdof.sim.wheeled import camera_mount
+
+    for k, mount in enumerate(PRESETS["smoke"].gs_mounts):
+        assert Dataset(out / "data" / f"gs_{k}").meta["T_c"] == camera_mount(*mount).tolist()
+    assert Dataset(out / "data" / "arm").meta["robot"] == "arm"
     made = doc["stages"]["train"]["made"]
     assert set(made) == {f"{m}_{c}" for m in ("vunet", "envnet", "il") for c in ("gsminus", "gsplus", "arm")} | {
         "objnet_gsplus"
