@@ -279,20 +279,14 @@ def _eval(p: ReproducePreset, out: Path, seed: int) -> dict:
 
 def _report(out: Path) -> dict:
     from exdof.eval.report import write_report
-    from exdof.eval.runner import read_rows, write_parquet
+    from exdof.eval.runner import combine, read_rows
 
-    rows = []
-    for name in ("pose", "pose_ro", "object"):
-        d = out / "eval" / name
-        for r in read_rows(d):
-            rows.append({**r, "recording": str((d / r["recording"]).resolve()) if r["recording"] else ""})
-    if not rows:
+    dirs = [out / "eval" / name for name in ("pose", "pose_ro", "object")]
+    trials = sum(len(read_rows(d)) for d in dirs)
+    if not trials:
         raise ValueError(f"no evaluation rows under {out / 'eval'}: run the eval stage first")
-    combined = out / "eval" / "all"
-    combined.mkdir(parents=True, exist_ok=True)
-    write_parquet(rows, combined / "trials.parquet")
-    path = write_report(combined, out / "report.md")
-    return {"report": str(path), "trials": len(rows)}
+    path = write_report(combine(dirs, out / "eval" / "all"), out / "report.md")
+    return {"report": str(path), "trials": trials}
 
 
 def reproduce(

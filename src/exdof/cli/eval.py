@@ -120,18 +120,12 @@ def _report(args: argparse.Namespace) -> int:
     from exdof.eval.report import write_report
 
     if len(args.dirs) > 1:
-        from exdof.eval.runner import read_rows, write_parquet
+        from exdof.eval.runner import combine
 
-        out = args.out.parent if args.out else args.dirs[0].parent / "combined"
-        out.mkdir(parents=True, exist_ok=True)
-        rows = []
-        for d in args.dirs:  # recordings by absolute path: they stay in their folders
-            for r in read_rows(d):
-                rows.append({**r, "recording": str((d / r["recording"]).resolve()) if r["recording"] else ""})
-        if not rows:
-            raise ExdofError(f"no trials in {[str(d) for d in args.dirs]}")
-        write_parquet(rows, out / "trials.parquet")
-        run_dir = out
+        try:
+            run_dir = combine(args.dirs, args.out.parent if args.out else args.dirs[0].parent / "combined")
+        except ValueError as exc:
+            raise ExdofError(str(exc)) from exc
     else:
         run_dir = args.dirs[0]
     try:

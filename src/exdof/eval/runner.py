@@ -44,7 +44,16 @@ from exdof.eval.methods import MethodSpec
 from exdof.eval.metrics import SUCCESS_E_P
 from exdof.eval.protocols import Trial, make_protocol
 
-__all__ = ["COLUMNS", "EvalConfig", "SUCCESS_E_P", "read_rows", "run_evaluation", "run_job", "write_parquet"]
+__all__ = [
+    "COLUMNS",
+    "EvalConfig",
+    "SUCCESS_E_P",
+    "combine",
+    "read_rows",
+    "run_evaluation",
+    "run_job",
+    "write_parquet",
+]
 
 #: Config fields that fix the trials' results; a resumed run must match them.
 _FIXED = ("protocol", "seed", "steps", "period", "threads")
@@ -317,6 +326,22 @@ def write_parquet(rows: Iterable[dict], path: str | Path) -> Path:
     pq.write_table(table, tmp)
     tmp.replace(path)
     return path
+
+
+def combine(dirs: Iterable[str | Path], out: str | Path) -> Path:
+    """The rows of several evaluation folders as one ``out/trials.parquet`` (recordings by
+    absolute path, so they stay where they are); returns ``out``. Raises ``ValueError`` if
+    none has rows."""
+    out = Path(out)
+    rows, dirs = [], [Path(d) for d in dirs]
+    for d in dirs:
+        for r in read_rows(d):
+            rows.append({**r, "recording": str((d / r["recording"]).resolve()) if r["recording"] else ""})
+    if not rows:
+        raise ValueError(f"no trials in {[str(d) for d in dirs]}")
+    out.mkdir(parents=True, exist_ok=True)
+    write_parquet(rows, out / "trials.parquet")
+    return out
 
 
 def _row_id(row: dict) -> tuple[str, str]:
