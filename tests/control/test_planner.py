@@ -172,3 +172,39 @@ def test_bad_input_is_refused(arm):
         arm.execute(Trajectory(np.array([0.0, 1.0]), np.stack([READY + 0.5, READY + 0.6])))
     with pytest.raises(ValueError, match="limits"):
         arm.reset(np.full(6, 7.0))
+
+
+def test_very_short_moves_are_timed(arm):
+    """Moves TOPP-RA cannot resolve (hundredths of a degree) get the closed-form cosine timing:
+    the plan succeeds, ends exactly at the goal, and stays within the speed limits."""
+    planner = MotionPlanner(arm)
+    q0 = READY.copy()
+    for dq in (1e-6, 1e-4, 1e-3):
+        q1 = q0 + dq * np.array([1.0, -1.0, 0.5, 0.0, 1.0, -0.5])
+        plan = planner.plan_to_joints(q1, q0)
+        assert plan.ok, (dq, plan.reason)
+        traj = plan.trajectory
+        np.testing.assert_allclose(traj.q[-1], q1, atol=1e-12)
+        np.testing.assert_allclose(traj.q[0], q0, atol=1e-12)
+        if len(traj.t) > 1:
+            v = np.abs(np.diff(traj.q, axis=0) / np.diff(traj.t)[:, None])
+            assert (v <= planner.speed * np.asarray(arm.velocity_limits) * 1.01).all()
+
+
+def test_ik_wraps_are_chosen_within_the_limits():
+    """A joint whose nearest 2 pi equivalent is outside the limits takes the next one inside;
+    the UR3e's +-2 pi joints have two or three candidates."""
+    from exdof.control.planner import _wrap_within
+
+    limits = np.array([[-2 * np.pi, 2 * np.pi]] * 6)
+    ref = np.array([-6.0, 0.0, 0.0, 0.0, 0.0, 6.0])
+    q = np.array([0.5, 0.1, -0.1, 3.0, -3.0, -0.5])
+    out = _wrap_within(q, ref, limits)
+    # Joint 0: nearest to -6.0 is 0.5 - 2 pi = -5.78 (inside); joint 5: 6 - ... 5.78 (inside).
+    np.testing.assert_allclose(out, [0.5 - 2 * np.pi, 0.1, -0.1, 3.0, -3.0, -0.5 + 2 * np.pi])
+    ref = np.array([-6.1, 0.0, 0.0, 0.0, 0.0, 0.0])
+    q = np.array([-0.3, 0.0, 0.0, 0.0, 0.0, 0.0])  # nearest: -0.3 - 2 pi = -6.58, outside: take -0.3
+    np.testing.assert_allclose(_wrap_within(q, ref, limits)[0], -0.3)
+    tight = limits.copy()
+    tight[0] = (-0.1, 0.1)
+    assert _wrap_within(q + 3.0, ref, tight) is None  # no equivalent of 2.7 rad within +-0.1
