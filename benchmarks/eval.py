@@ -30,18 +30,9 @@ import time
 from pathlib import Path
 
 import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
+from exdof.cli.control import _runs
 from exdof.eval.methods import MethodSpec
 from exdof.eval.runner import EvalConfig, read_rows, run_evaluation
-
-
-def _runs(items: list[str]) -> dict[str, str]:
-    out = {}
-    for item in items:
-        role, sep, path = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--runs takes ROLE=DIR, got {item!r}")
-        out[role] = path
-    return out
 
 
 def _rows(out: Path) -> list[dict]:
@@ -51,14 +42,14 @@ def _rows(out: Path) -> list[dict]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--runs", nargs="+", required=True, metavar="ROLE=DIR", help="vunet= and envnet= runs")
+    ap.add_argument("--runs", nargs="+", required=True, metavar="[ROLE=]DIR", help="the vunet and envnet runs")
     ap.add_argument("--trials", type=int, default=8)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--methods", nargs="+", default=["envnet", "ro"])
     ap.add_argument("--world", default="arm/0")
     ap.add_argument("--out", type=Path, help="keep the evaluation folders here (default: a temporary folder)")
     args = ap.parse_args(argv)
-    runs = _runs(args.runs)
+    runs = {role: str(path) for role, path in _runs(args.runs).items()}
     root = args.out or Path(tempfile.mkdtemp(prefix="exdof_bench_eval_"))
     table = []
     try:

@@ -198,6 +198,7 @@ def _gs_sets(p: ReproducePreset, out: Path) -> tuple[str, ...]:
 
 
 def _train(p: ReproducePreset, out: Path, seed: int, device: str | None) -> dict:
+    from exdof.eval.methods import slug
     from exdof.train.configs import resolve
     from exdof.train.run import train
 
@@ -205,7 +206,7 @@ def _train(p: ReproducePreset, out: Path, seed: int, device: str | None) -> dict
     made = {}
 
     def run(model: str, cell: str, data: str, mode: str, **extra) -> str:
-        name = f"{model}_{cell.replace('+', 'plus').replace('-', 'minus')}"
+        name = f"{model}_{slug(cell)}"
         opts = dict(p.policy) if model != "vunet" else {}
         opts.update(extra)
         cfg = resolve(
@@ -234,10 +235,12 @@ def _train(p: ReproducePreset, out: Path, seed: int, device: str | None) -> dict
 
 def _manifest(out: Path) -> Path:
     """``DIR/manifest.json``: the runs of each (controller, data) cell."""
+    from exdof.eval.methods import slug
+
     r = out / "runs"
     doc: dict = {"envnet": {}, "il": {}, "ro": {}, "full": {}}
     for cell, _, _ in CELLS:
-        s = cell.replace("+", "plus").replace("-", "minus")
+        s = slug(cell)
         doc["envnet"][cell] = {"vunet": str(r / f"vunet_{s}"), "envnet": str(r / f"envnet_{s}")}
         doc["il"][cell] = {"il": str(r / f"il_{s}")}
         doc["ro"][cell] = {"vunet": str(r / f"vunet_{s}")}
@@ -255,11 +258,11 @@ def _eval(p: ReproducePreset, out: Path, seed: int) -> dict:
     cells = [c for c, _, _ in CELLS]
     made = {}
     jobs = (
-        ("pose", "pose-reaching", [f"{m}:{c}" for m in ("envnet", "il") for c in cells] + ["oracle", "still"], None),
-        ("pose_ro", "pose-reaching", [f"ro:{c}" for c in cells], None),
-        ("object", "object-reaching", ["envnet:gs+", "full:gs+", "oracle", "still"], None),
+        ("pose", "pose-reaching", [f"{m}:{c}" for m in ("envnet", "il") for c in cells] + ["oracle", "still"]),
+        ("pose_ro", "pose-reaching", [f"ro:{c}" for c in cells]),
+        ("object", "object-reaching", ["envnet:gs+", "full:gs+", "oracle", "still"]),
     )
-    for name, protocol, methods, _ in jobs:
+    for name, protocol, methods in jobs:
         trials = {"pose": p.pose_trials, "pose_ro": p.ro_trials, "object": p.object_trials}[name]
         ro = name == "pose_ro"
         cfg = EvalConfig(

@@ -32,20 +32,21 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     co.add_argument("--seed", type=int, default=0)
     co.add_argument("--workers", type=int, default=1, help="worker processes (one world each at a time)")
     co.add_argument("--rate", type=float, default=3.0, help="recording rate, Hz (default 3, like GS4)")
-    co.add_argument("--camera-height", type=float, default=0.9, help="wheeled: camera above the floor, m (default 0.9)")
-    co.add_argument("--camera-pitch", type=float, default=0.0, help="wheeled: camera pitched down, rad (default 0)")
+    co.add_argument("--camera-height", type=float, help="wheeled: camera above the floor, m (default 0.9)")
+    co.add_argument("--camera-pitch", type=float, help="wheeled: camera pitched down, rad (default 0)")
     co.set_defaults(func=run_collect)
 
 
 def run_collect(args: argparse.Namespace) -> int:
     from exdof.sim.collect import collect
-    from exdof.sim.wheeled import camera_mount
+    from exdof.sim.wheeled import CAMERA_HEIGHT, camera_mount
 
     try:
-        mount = (args.camera_height, args.camera_pitch) != (0.9, 0.0)
+        mount = args.camera_height is not None or args.camera_pitch is not None
         if mount and args.robot != "wheeled":
             raise ValueError("--camera-height and --camera-pitch are for the wheeled robot")
-        T_c = camera_mount(args.camera_height, args.camera_pitch) if mount else None
+        height = CAMERA_HEIGHT if args.camera_height is None else args.camera_height
+        T_c = camera_mount(height, args.camera_pitch or 0.0) if mount else None
         results = collect(
             args.robot, args.worlds, args.frames, args.out, args.size, args.seed, args.workers, args.rate, T_c
         )

@@ -255,13 +255,23 @@ class MotionPlanner:
         shortest within the velocity and acceleration limits (peak ``pi |dq| / 2T`` and
         ``pi^2 |dq| / 2T^2``), sampled at the resolution and checked."""
         dq = np.abs(q_goal - q0)
-        v = self.speed * np.asarray(self.robot.velocity_limits, dtype=np.float64)
-        a = self.speed * np.asarray(self.robot.acceleration_limits, dtype=np.float64)
+        v, a = self._limits()
         T = max(0.01, float(np.max(np.maximum(math.pi * dq / (2 * v), math.pi * np.sqrt(dq / (2 * a))))))
         n = max(2, math.ceil(T / 0.01) + 1, math.ceil(float(dq.max()) / (0.9 * self.resolution)) + 1)
         t = np.linspace(0.0, T, n)
         q = q0 + (q_goal - q0) * ((1.0 - np.cos(math.pi * t / T)) / 2.0)[:, None]
         q[-1] = q_goal
+        return self._checked(t, q, q_goal, method)
+
+    def _limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """The velocity and acceleration limits ``(6,)`` used: the robot's times ``speed``."""
+        v = self.speed * np.asarray(self.robot.velocity_limits, dtype=np.float64)
+        a = self.speed * np.asarray(self.robot.acceleration_limits, dtype=np.float64)
+        return v, a
+
+    def _checked(self, t: np.ndarray, q: np.ndarray, q_goal: np.ndarray, method: str) -> Plan:
+        """The timed samples ``q`` ``(K, 6)`` at ``t`` as a plan, if every one is within the limits
+        and collision-free."""
         if not all(self.robot.within_limits(x) for x in q):
             return Plan(False, "joint limits", goal=q_goal, info={"why": "the timed path leaves the limits"})
         if any(self.robot.in_collision(x) for x in q[1:]):
@@ -291,8 +301,7 @@ class MotionPlanner:
         keep = np.concatenate([[True], np.diff(s) > 1e-12])
         pts, s = pts[keep], s[keep]
         path = ta.SplineInterpolator(s / s[-1], pts, bc_type="natural")
-        v = self.speed * np.asarray(self.robot.velocity_limits, dtype=np.float64)
-        a = self.speed * np.asarray(self.robot.acceleration_limits, dtype=np.float64)
+        v, a = self._limits()
         cons = [
             constraint.JointVelocityConstraint(np.stack([-v, v], axis=1)),
             constraint.JointAccelerationConstraint(np.stack([-a, a], axis=1)),
@@ -317,8 +326,4 @@ class MotionPlanner:
             t = np.linspace(0.0, traj.duration, (n - 1) * k + 1)
             q = np.asarray(traj(t), dtype=np.float64)
             q[0], q[-1] = way[0], q_goal
-        if not all(self.robot.within_limits(x) for x in q):
-            return Plan(False, "joint limits", goal=q_goal, info={"why": "the timed path leaves the limits"})
-        if any(self.robot.in_collision(x) for x in q[1:]):
-            return Plan(False, "collision", goal=q_goal, info={"why": "the timed path collides"})
-        return Plan(True, trajectory=Trajectory(t, q), goal=q_goal, method=method)
+        return self._checked(t, q, q_goal, method)

@@ -31,14 +31,28 @@ import numpy as np
 import torch
 
 from exdof.control import CONTROLLERS, Controller, ControllerConfig, ControllerError, Decision, Plan, Trajectory
-from exdof.control.controllers import receding_horizon
+from exdof.control.controllers import NEEDS, OPTIONAL, receding_horizon
 from exdof.geometry import pose_to_action
 
-__all__ = ["BUILTIN", "METHODS", "MethodSpec", "OracleController", "StillController", "load_manifest", "resolve"]
+__all__ = [
+    "BUILTIN",
+    "METHODS",
+    "MethodSpec",
+    "OracleController",
+    "StillController",
+    "load_manifest",
+    "resolve",
+    "slug",
+]
 
 #: Methods that need no runs.
 BUILTIN = ("oracle", "still")
 METHODS = (*CONTROLLERS, *BUILTIN)
+
+
+def slug(label: str) -> str:
+    """A method or data label as a folder name: ``envnet:gs+`` -> ``envnet_gsplus``."""
+    return label.replace(":", "_").replace("+", "plus").replace("-", "minus")
 
 
 @dataclass(frozen=True)
@@ -108,19 +122,15 @@ def resolve(methods: list[str], manifest: dict | None = None, runs: dict[str, st
             if data not in cells:
                 have = sorted(cells) if cells else "none"
                 raise ControllerError(f"no run for {m!r} in the manifest (its {name} cells: {have}); pass --manifest")
-            from exdof.control.controllers import NEEDS, OPTIONAL
-
-            cell = {r: p for r, p in cells[data].items() if r in (*NEEDS[name], *OPTIONAL[name])}
-            out.append(MethodSpec(name, data, cell, settings))
+            given = cells[data]
+        elif runs:
+            given = runs
         else:
-            if not runs:
-                raise ControllerError(
-                    f"method {m!r} names no data cell: give it as {name}:<data> with --manifest, or pass --runs"
-                )
-            from exdof.control.controllers import NEEDS, OPTIONAL
-
-            cell = {r: p for r, p in runs.items() if r in (*NEEDS[name], *OPTIONAL[name])}
-            out.append(MethodSpec(name, "", cell, settings))
+            raise ControllerError(
+                f"method {m!r} names no data cell: give it as {name}:<data> with --manifest, or pass --runs"
+            )
+        roles = (*NEEDS[name], *OPTIONAL[name])  # the roles this controller uses; others are left out
+        out.append(MethodSpec(name, data, {r: p for r, p in given.items() if r in roles}, settings))
     labels = [s.label for s in out]
     if len(set(labels)) != len(labels):
         raise ControllerError(f"methods repeat: {labels}")

@@ -36,7 +36,7 @@ import torch
 from exdof import kinematics
 from exdof.geometry import action_to_pose
 
-__all__ = ["PROTOCOLS", "ObjectReaching", "PoseReaching", "Trial", "make_protocol"]
+__all__ = ["PROTOCOLS", "ObjectReaching", "PoseReaching", "Trial", "make_protocol", "protocol_from_dict"]
 
 #: Seeds of evaluation sequences start here; training collections use smaller seeds.
 EVAL_SEED_BASE = 10_000
@@ -97,13 +97,20 @@ def _pose(x: float, y: float, z: float, roll: float = 0.0, pitch: float = 0.0, y
     return action_to_pose(torch.tensor([x, y, z, roll, pitch, yaw], dtype=torch.float64)).numpy()
 
 
+@functools.lru_cache(maxsize=16)
+def shared_world(name: str):
+    """The compiled world ``name``, one per process (planning trials and running them share it)."""
+    from exdof.sim import make_world
+
+    return make_world(name)
+
+
 @functools.lru_cache(maxsize=8)
 def _robot(world_name: str):
     """A SimArm of the world (no rendering; the collision copy and kinematics), cached."""
     from exdof.control import SimArm
-    from exdof.sim import make_world
 
-    return SimArm(make_world(world_name))
+    return SimArm(shared_world(world_name))
 
 
 def _flat(T: np.ndarray) -> tuple[float, ...]:
@@ -315,6 +322,11 @@ def make_protocol(name: str, **options) -> PoseReaching | ObjectReaching:
     if bad:
         raise ValueError(f"{name} has no options {sorted(bad)}; its options: {sorted(known)}")
     return cls(**{k: _tuples(v) for k, v in options.items()})
+
+
+def protocol_from_dict(d: dict) -> PoseReaching | ObjectReaching:
+    """The protocol of ``{"name": ..., **options}`` (an evaluation config's, or a JSON one)."""
+    return make_protocol(d["name"], **{k: v for k, v in d.items() if k != "name"})
 
 
 def _tuples(v):

@@ -40,9 +40,9 @@ import numpy as np
 
 import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
 from exdof.control.episode import pose_errors
-from exdof.eval.methods import MethodSpec
+from exdof.eval.methods import MethodSpec, slug
 from exdof.eval.metrics import SUCCESS_E_P
-from exdof.eval.protocols import Trial, make_protocol
+from exdof.eval.protocols import Trial, protocol_from_dict, shared_world
 
 __all__ = [
     "COLUMNS",
@@ -144,8 +144,7 @@ class EvalConfig:
         self.make_protocol()  # validates the options
 
     def make_protocol(self):
-        opts = {k: v for k, v in self.protocol.items() if k != "name"}
-        return make_protocol(self.protocol["name"], **opts)
+        return protocol_from_dict(self.protocol)
 
     def to_dict(self) -> dict:
         return {
@@ -162,16 +161,7 @@ class EvalConfig:
 
 
 # ---------------------------------------------------------------------- one job (any process)
-_CACHE: dict = {"worlds": {}, "robots": {}, "controllers": {}}
-
-
-def _world(name: str):
-    from exdof.sim import make_world
-
-    w = _CACHE["worlds"]
-    if name not in w:
-        w[name] = make_world(name)
-    return w[name]
+_CACHE: dict = {"robots": {}, "controllers": {}}
 
 
 def _robot(world: str, camera):
@@ -181,7 +171,7 @@ def _robot(world: str, camera):
     key = (world, json.dumps(camera_meta(camera), sort_keys=True))
     r = _CACHE["robots"]
     if key not in r:
-        r[key] = SimArm(_world(world), camera=camera)
+        r[key] = SimArm(shared_world(world), camera=camera)
     return r[key]
 
 
@@ -199,8 +189,7 @@ def _family(world: str) -> str:
 
 def recording_dir(method: str, trial: Trial) -> str:
     """The recording folder of a trial, relative to the evaluation folder."""
-    safe = method.replace(":", "_").replace("+", "plus").replace("-", "minus")
-    return f"recordings/{safe}/{trial.world}/{trial.index:05d}"
+    return f"recordings/{slug(method)}/{trial.world}/{trial.index:05d}"
 
 
 def run_job(job: dict) -> dict:
@@ -218,7 +207,7 @@ def run_job(job: dict) -> dict:
     t0 = time.perf_counter()
     trial = Trial.from_dict(job["trial"])
     spec = MethodSpec(**job["method"])
-    protocol = make_protocol(job["protocol"]["name"], **{k: v for k, v in job["protocol"].items() if k != "name"})
+    protocol = protocol_from_dict(job["protocol"])
     ctrl = _controller(spec)
     camera = getattr(ctrl, "camera", None) or DualFisheye(64)
     robot = _robot(trial.world, camera)
@@ -289,12 +278,6 @@ def run_job(job: dict) -> dict:
         "dy": trial.displacement[1],
         "recording": rec,
     }
-
-
-def _init_worker(threads: int) -> None:
-    import torch
-
-    torch.set_num_threads(threads)
 
 
 # ---------------------------------------------------------------------- storage
@@ -368,7 +351,7 @@ class _Appender:
 
 
 # ---------------------------------------------------------------------- backends
-def _serial(jobs: list[dict], threads: int) -> Iterator[dict]:
+def _serial(jobs: list[dict]) -> Iterator[dict]:
     for job in jobs:
         yield run_job(job)
 
@@ -393,12 +376,12 @@ def _spawnable_main():
             setattr(main, k, v)
 
 
-def _processes(jobs: list[dict], workers: int, threads: int) -> Iterator[dict]:
+def _processes(jobs: list[dict], workers: int) -> Iterator[dict]:
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     ctx = mp.get_context("spawn")  # no GL context or torch thread pool crosses a fork
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(threads,)) as pool:
+    with ProcessPoolExecutor(workers, mp_context=ctx) as pool:  # run_job sets each trial's threads
         with _spawnable_main():
             pending = {pool.submit(run_job, j) for j in jobs}
         try:
@@ -411,7 +394,7 @@ def _processes(jobs: list[dict], workers: int, threads: int) -> Iterator[dict]:
                 f.cancel()
 
 
-def _ray(jobs: list[dict], address: str, threads: int) -> Iterator[dict]:
+def _ray(jobs: list[dict], address: str) -> Iterator[dict]:
     try:
         import ray
     except ImportError as exc:  # pragma: no cover - depends on the install
@@ -440,14 +423,14 @@ def _check_config(out: Path, config: EvalConfig) -> None:
     path = out / "config.json"
     new = config.to_dict()
     if path.exists():
-        old = json.loads(path.read_text())["config"]
+        doc = json.loads(path.read_text())
+        old = doc["config"]
         diff = [k for k in _FIXED if old.get(k) != new.get(k)]
         if diff:
             raise ValueError(
                 f"{out} holds an evaluation with other {diff} ({[old.get(k) for k in diff]} vs "
                 f"{[new.get(k) for k in diff]}); use a new --out folder"
             )
-        doc = json.loads(path.read_text())
         doc["config"] = new  # methods, worlds and trials may grow
         doc.setdefault("resumed", []).append(time.strftime("%Y-%m-%dT%H:%M:%S"))
     else:
@@ -508,11 +491,11 @@ def run_evaluation(
     if workers is None:
         workers = min(os.cpu_count() or 1, max(1, len(jobs)))
     if ray:
-        results = _ray(jobs, ray, config.threads)
+        results = _ray(jobs, ray)
     elif workers == 0 or len(jobs) <= 1:
-        results = _serial(jobs, config.threads)
+        results = _serial(jobs)
     else:
-        results = _processes(jobs, workers, config.threads)
+        results = _processes(jobs, workers)
     appender = _Appender(out / "trials.jsonl")
     bar = None
     if progress and jobs:
