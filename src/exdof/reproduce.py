@@ -224,7 +224,8 @@ def _train(p: ReproducePreset, out: Path, seed: int, device: str | None) -> dict
         made[name] = str(r / name)
         return str(r / name)
 
-    for cell, data, mode in CELLS:
+    # gs+ first: its VUNet, EnvNet and ObjNet are the ones `exdof demo` ships.
+    for cell, data, mode in sorted(CELLS, key=lambda c: c[0] != "gs+"):
         vunet = run("vunet", cell, data, mode)
         run("envnet", cell, data, mode, vunet=vunet)
         run("il", cell, data, mode)

@@ -56,3 +56,30 @@ def test_objects_can_be_placed_on_the_desk(arm0):
         arm0.place_object("piano", 0.0, 0.0)
     with pytest.raises(ValueError, match="no desk"):
         make_world("wheeled/0").place_object("box", 0.0, 0.0)
+
+
+def test_the_gripper_shows_where_it_projects():
+    """Independent check of the renderer's near clip: each finger tip, a few centimetres from the
+    camera, projected through the lens model, lands on an end-effector pixel of the static mask
+    (MuJoCo's default near clip of ~13 cm in these worlds had clipped it away)."""
+    import torch
+
+    from exdof.control.robot import SimArm
+    from exdof.kinematics import READY
+
+    arm = SimArm(make_world("arm/0"), camera=DualFisheye(64))
+    arm.reset(np.array(READY))
+    mask = arm.static_mask()
+    assert 0.05 < mask.mean() < 0.3
+    m, d = arm.world.model, arm.world.data
+    T = arm.camera_pose
+    for side in "lr":
+        g = m.body(f"ur3e_finger{side}").id
+        p_world = d.xpos[g] + d.xmat[g].reshape(3, 3) @ np.array([0.0, 0.0, 0.025])  # near the tip
+        ray = (np.linalg.inv(T) @ np.append(p_world, 1.0))[:3]  # in the camera body frame
+        assert 0.02 < np.linalg.norm(ray) < 0.13  # inside the old clip distance
+        lens, pix, valid = arm.camera.project(torch.tensor(ray[None]))
+        assert bool(valid[0]) and int(lens[0]) == 0
+        u, v = (round(float(c)) for c in pix[0])
+        assert v > 32 and u < 64  # the bottom of the front lens
+        assert mask[max(v - 1, 0) : v + 2, max(u - 1, 0) : u + 2].any()

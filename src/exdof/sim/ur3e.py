@@ -103,7 +103,15 @@ def add_ur3e(spec: mujoco.MjSpec, parent, pos, yaw: float, prefix: str = "ur3e_"
         finger.add_geom(type=box, size=[0.006, 0.012, 0.03], rgba=(0.3, 0.3, 0.3, 1.0), mass=0.05)
     # The camera: a small body at the camera frame, and a site marking that frame exactly.
     Rc, pc = T_FLANGE_CAMERA[:3, :3], T_FLANGE_CAMERA[:3, 3]
-    flange.add_geom(type=box, size=[0.012, 0.02, 0.02], pos=(pc + Rc @ np.array([-0.03, 0, 0])).tolist(), rgba=dark)
+    # Its holder hangs below the lenses (like a 360 camera's body), where both image circles
+    # see it only at their bottom edge, and reaches to the flange.
+    flange.add_geom(
+        type=box,
+        size=[0.01, 0.012, 0.02],
+        pos=(pc + Rc @ np.array([0.0, 0.0, -0.035])).tolist(),
+        quat=_mat_to_quat(Rc),
+        rgba=dark,
+    )
     flange.add_site(name=f"{prefix}camera", pos=pc.tolist(), quat=_mat_to_quat(Rc), size=[0.005])
     # The arm's geoms collide with the world but not with each other (contype 2 meets only
     # conaffinity 1 of the world's geoms): self-collision is the motion planner's job.

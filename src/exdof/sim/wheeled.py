@@ -38,9 +38,8 @@ CAMERA_HEIGHT = 0.9  # m, the camera centre above the floor on the mast
 WALL_DECOR = 0.02  # m, how far decor on the walls stands into a room (with a margin)
 
 
-#: The lowest camera on the mast (m). The renderer clips what is nearer than about 13 cm along a
-#: cube face's axis (MuJoCo's ``znear`` times the world's extent), so the base's top plate
-#: (0.4 m) must stay 0.2 m below the camera; with a pitch up to 0.5 rad it is then > 0.17 m away.
+#: The lowest camera on the mast (m): the base's top plate (0.4 m) stays 0.2 m below the camera,
+#: so that it covers only the bottom of the image circles, as GS4's Turtlebot did.
 MIN_CAMERA_HEIGHT = 0.6
 MAX_CAMERA_PITCH = 0.5
 

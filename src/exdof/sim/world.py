@@ -27,6 +27,11 @@ __all__ = ["RenderError", "RenderOptions", "World", "make_world"]
 #: Geom group of hidden geoms (MuJoCo renders groups 0-2 by default).
 HIDDEN_GROUP = 3
 
+#: The renderer's near clip (m), absolute. MuJoCo's default (``znear`` times the world's extent,
+#: about 13 cm in these worlds) would clip the gripper, the wrist and the camera's own holder out
+#: of the views; a real lens sees them from a few millimetres.
+NEAR_CLIP = 0.01
+
 
 class RenderError(ExdofError, RuntimeError):
     """No headless OpenGL context could be made."""
@@ -105,7 +110,7 @@ class FaceRenderer:
         )
         S = self.S
         tan_half = S / (S - 2.0 * MARGIN)
-        near = self.model.vis.map.znear * self.model.stat.extent
+        near = NEAR_CLIP
         for i, (fwd, up) in enumerate(FACES):
             for gl in self.scene.camera:  # both eyes of the (mono) scene
                 gl.pos[:] = p_world
