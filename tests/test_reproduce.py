@@ -37,6 +37,12 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     assert (ev["pose"]["rows"], ev["pose_ro"]["rows"], ev["object"]["rows"]) == (16, 6, 8)
     report = (out / "report.md").read_text()
     assert "Table I" in report and "Table II" in report and "GS⁻" in report and "Arm" in report
+    # The reproduction's summary: data sizes, one training row per run with its validation
+    # metric, and the curves.
+    assert "| gs_1 | 1 | 40 |" in report and "| arm | 1 | 40 |" in report
+    rows = [line for line in report.splitlines() if line.startswith(("| vunet_", "| envnet_", "| objnet_", "| il_"))]
+    assert len(rows) == 10 and all(" | 4 | " in r for r in rows)
+    assert (out / "report_figures" / "training_curves.png").stat().st_size > 10_000
     # Rerun the last stages: everything finished is skipped.
     doc = reproduce("smoke", out, ("eval", "report"))
     assert all(v["ran"] == 0 for v in doc["stages"]["eval"]["made"].values())

@@ -26,6 +26,7 @@ from exdof.geometry import (
     rotation_angle,
     rpy_to_matrix,
 )
+from exdof.pretrained import pretrained_runs
 
 __version__ = "0.1.0"
 
@@ -47,6 +48,7 @@ __all__ = [
     "matrix_to_rpy",
     "planar_to_pose",
     "pose_to_action",
+    "pretrained_runs",
     "random_rotation",
     "rotation_angle",
     "rpy_to_matrix",

@@ -290,7 +290,107 @@ def _report(out: Path) -> dict:
     if not trials:
         raise ValueError(f"no evaluation rows under {out / 'eval'}: run the eval stage first")
     path = write_report(combine(dirs, out / "eval" / "all"), out / "report.md")
+    body = path.read_text().split("\n", 1)[1]  # below the report's own title
+    path.write_text("\n".join(_summary(out)) + "\n" + body)
     return {"report": str(path), "trials": trials}
+
+
+def _train_log(run: Path) -> dict:
+    """From a run's ``metrics.csv``: the validation curves ``{metric: (steps, values)}``, the
+    training minutes implied by the logged throughput (validation excluded), and the batch."""
+    import csv
+
+    cfg = json.loads((run / "config.json").read_text())["config"]
+    curves: dict[str, tuple[list, list]] = {}
+    seconds, last = 0.0, 0
+    with open(run / "metrics.csv", newline="") as f:
+        for row in csv.DictReader(f):
+            step, value = int(row["step"]), float(row["value"])
+            if row["split"] == "val":
+                curves.setdefault(row["metric"], ([], []))
+                curves[row["metric"]][0].append(step)
+                curves[row["metric"]][1].append(value)
+            elif row["metric"] == "samples_per_s" and value > 0:
+                seconds += (step - last) * cfg["batch"] / value
+                last = step
+    return {"curves": curves, "minutes": seconds / 60, "steps": cfg["steps"], "batch": cfg["batch"]}
+
+
+def _summary(out: Path) -> list[str]:
+    """The reproduction's part of ``report.md``: preset and revision, data sizes, the trained runs
+    with their validation metrics and minutes, training curves, and the stages' wall times."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    doc = json.loads((out / "reproduce.json").read_text())
+    prov, stages = doc.get("provenance", {}), doc.get("stages", {})
+    lines = [
+        f"# Reproduction report (preset `{doc['preset']}`)",
+        "",
+        f"Made by `exdof reproduce --preset {doc['preset']}` (exdof {prov.get('exdof')}, git {prov.get('git')}, "
+        f"torch {prov.get('torch')}, on {prov.get('host')}). Stage wall times (last run of each; a resumed "
+        "stage counts only its last run):",
+        "",
+        "| stage | minutes | finished | runs |",
+        "|---|---|---|---|",
+    ]
+    for name in STAGES:
+        if name in stages:
+            e = stages[name]
+            lines.append(f"| {name} | {e['seconds'] / 60:.1f} | {e['finished']} | {e['runs']} |")
+    data = stages.get("data", {}).get("made", {})
+    if data:
+        lines += ["", "## Data", "", "| set | worlds | frames |", "|---|---|---|"]
+        for name, d in data.items():
+            lines.append(f"| {name} | {d['worlds']} | {d['frames']:,} |")
+    runs = sorted(p.parent for p in (out / "runs").glob("*/metrics.csv"))
+    if runs:
+        lines += [
+            "",
+            "## Training",
+            "",
+            "Validation metrics at the last step (VUNet: J_v, the masked L1 of predicted views over the "
+            "horizon; policies: J_i through the frozen VUNet and the correlation of predicted with true "
+            "actions, mean of the 6 axes). Minutes from the logged throughput (validation excluded).",
+            "",
+            "| run | steps | batch | minutes | J_v | J_i | action corr. |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        logs = {r.name: _train_log(r) for r in runs}
+        for name, log in logs.items():
+            c = log["curves"]
+
+            def last(key: str, c=c) -> str:
+                return f"{c[key][1][-1]:.4f}" if key in c else ""
+
+            corr = [c[k][1][-1] for k in c if k.startswith("corr_")]
+            corr_s = f"{sum(corr) / len(corr):.3f}" if corr else ""
+            lines.append(
+                f"| {name} | {log['steps']} | {log['batch']} | {log['minutes']:.0f} | "
+                f"{last('J_v')} | {last('J_i')} | {corr_s} |"
+            )
+        fig_dir = out / "report_figures"
+        fig_dir.mkdir(exist_ok=True)
+        fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
+        for name, log in logs.items():
+            c = log["curves"]
+            if "J_v" in c:
+                axes[0].plot(*c["J_v"], label=name)
+            if "J_i" in c:
+                axes[1].plot(*c["J_i"], label=name)
+        axes[0].set(title="VUNet-6DoF: validation J_v", xlabel="step")
+        axes[1].set(title="EnvNet / ObjNet: validation J_i", xlabel="step")
+        for ax in axes:
+            ax.legend(fontsize=7)
+            ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(fig_dir / "training_curves.png", dpi=110)
+        plt.close(fig)
+        lines += ["", "![training curves](report_figures/training_curves.png)"]
+    lines += ["", "# Evaluation", ""]
+    return lines
 
 
 def reproduce(

@@ -7,7 +7,7 @@ import sys
 from collections.abc import Sequence
 
 from exdof import __version__
-from exdof.cli import control, data, eval, reproduce, sim, train, vcr
+from exdof.cli import control, data, demo, eval, reproduce, sim, train, vcr
 from exdof.errors import ExdofError
 
 COMMANDS = {
@@ -18,6 +18,7 @@ COMMANDS = {
     "control": control,
     "eval": eval,
     "reproduce": reproduce,
+    "demo": demo,
 }
 
 

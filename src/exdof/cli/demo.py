@@ -1,0 +1,136 @@
+"""``exdof demo``: the full controller on the shipped weights, one episode, in about a minute;
+``exdof pretrained``: list, inspect and export shipped weights."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from exdof.errors import ExdofError
+
+#: The demo's defaults: a start 15-25 cm and <= 0.3 rad from the goal, 30 steps at 2 Hz.
+DEMO_WORLD, DEMO_SEED, DEMO_STEPS = "arm/0", 0, 30
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="run the full controller (EnvNet + ObjNet, shipped weights) on the simulated UR3e",
+        description=(
+            "Build the arm/0 world, take the goal view at exdof.kinematics.READY, start the arm 15-25 cm and "
+            "<= 0.3 rad away, and drive it back with the full controller (EnvNet far, ObjNet near, receding "
+            "horizon, motion planner) at 2 Hz, on the weights shipped in the package. Writes episode.mp4, "
+            "strip.png (start, goal, final view, error curve), metrics.json and the episode's records."
+        ),
+    )
+    p.add_argument("--out", type=Path, default=Path("exdof_demo"), help="output folder (default ./exdof_demo)")
+    p.add_argument("--world", default=DEMO_WORLD, help=f"an arm world (default {DEMO_WORLD})")
+    p.add_argument("--seed", type=int, default=DEMO_SEED, help=f"seed of the start pose (default {DEMO_SEED})")
+    p.add_argument("--steps", type=int, default=DEMO_STEPS, help=f"control periods (default {DEMO_STEPS})")
+    p.add_argument("--preset", default="cpu", help="which shipped weights (default cpu)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--no-video", action="store_true", help="skip episode.mp4")
+    p.set_defaults(func=run_demo)
+
+    q = sub.add_parser("pretrained", help="the weights shipped with exdof: list them, or export trained runs")
+    qs = q.add_subparsers(dest="action", required=True, metavar="ACTION")
+    ls = qs.add_parser("list", help="print the shipped runs and their provenance")
+    ls.add_argument("--preset", default="cpu")
+    ls.set_defaults(func=run_list)
+    ex = qs.add_parser("export", help="write trained runs as shipped weights (float16 safetensors + provenance)")
+    ex.add_argument("--runs", nargs="+", required=True, metavar="ROLE=RUN", help="vunet=RUN envnet=RUN objnet=RUN")
+    ex.add_argument("--out", type=Path, required=True, help="e.g. src/exdof/assets/pretrained/cpu")
+    ex.add_argument("--command", required=True, help="the command that made the runs (recorded)")
+    ex.add_argument("--dtype", choices=("float16", "float32"), default="float16")
+    ex.add_argument("--extra", type=Path, default=None, help="a JSON file of more provenance to record")
+    ex.set_defaults(func=run_export)
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
+    from exdof.control import SimArm, make_controller
+    from exdof.control.episode import run_episode, sample_start, write_episode
+    from exdof.eval.metrics import SUCCESS_E_P
+    from exdof.kinematics import READY
+    from exdof.pretrained import pretrained_runs
+    from exdof.provenance import provenance
+    from exdof.sim import make_world
+    from exdof.viz import episode_strip
+
+    if args.steps < 1:
+        raise ExdofError("--steps must be >= 1")
+    t0 = time.perf_counter()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    runs = pretrained_runs(args.preset)
+    ctrl = make_controller("full", runs={k: runs[k] for k in ("envnet", "objnet")}, seed=args.seed)
+    robot = SimArm(make_world(args.world), camera=ctrl.camera)
+    goal = np.array(READY)
+    start = sample_start(robot, goal, seed=args.seed)
+    print(f"exdof demo: {args.world}, full controller on the shipped {args.preset!r} weights, seed {args.seed}")
+    ep = run_episode(robot, ctrl, goal, start, steps=args.steps, progress=True, seed=args.seed)
+    out = Path(args.out)
+    s = ep.summary
+    initial = ep.records[0]["e_p"] if ep.records else float("nan")
+    meta = provenance(
+        command="exdof demo",
+        world=args.world,
+        seed=args.seed,
+        preset=args.preset,
+        runs={k: str(v) for k, v in runs.items()},
+        goal_joints=goal.tolist(),
+        start_joints=start.tolist(),
+    )
+    paths = write_episode(ep, out, video=not args.no_video, rerun=False, meta=meta)
+    paths["strip"] = episode_strip(ep, out / "strip.png", title=f"exdof demo: full controller, {args.world}")
+    metrics = {
+        "final_e_p": s["final_e_p"],
+        "final_e_r": s["final_e_r"],
+        "initial_e_p": initial,
+        "steps": s["steps"],
+        "success": bool(s["final_e_p"] < SUCCESS_E_P),
+        "stuck": s.get("stuck"),
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+    paths["metrics"] = out / "metrics.json"
+    paths["metrics"].write_text(json.dumps(metrics, indent=1))
+    verdict = "reached" if metrics["success"] else "did not reach"
+    print(
+        f"{verdict} the goal: e_p {100 * initial:.1f} cm -> {100 * s['final_e_p']:.1f} cm, "
+        f"e_r {s['final_e_r']:.3f} rad, {s['steps']} steps, {metrics['seconds']:.0f} s"
+    )
+    for kind in ("mp4", "strip", "metrics", "json"):
+        if kind in paths:
+            print(f"{kind}: {paths[kind]}")
+    return 0
+
+
+def run_list(args: argparse.Namespace) -> int:
+    from exdof.pretrained import pretrained_provenance, pretrained_runs
+
+    runs, doc = pretrained_runs(args.preset), pretrained_provenance(args.preset)
+    print(f"preset {args.preset!r}: {doc['bytes'] / 1e6:.1f} MB ({doc['dtype']}), made by: {doc['command']}")
+    for role, path in runs.items():
+        r = doc["roles"][role]
+        print(f"  {role}: {path}  (step {r['step']}, seed {r['seed']}, git {(r.get('provenance') or {}).get('git')})")
+    return 0
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from exdof.pretrained import export_runs
+
+    runs = {}
+    for item in args.runs:
+        role, sep, path = item.partition("=")
+        if not sep:
+            raise ExdofError(f"--runs takes ROLE=RUN items, got {item!r}")
+        runs[role] = Path(path)
+    extra = json.loads(args.extra.read_text()) if args.extra else None
+    out = export_runs(runs, args.out, command=args.command, dtype=args.dtype, extra=extra)
+    print(f"wrote {out}")
+    return 0

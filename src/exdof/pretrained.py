@@ -1,0 +1,185 @@
+"""Trained weights shipped inside the package, and the tool that makes them.
+
+Layout (``exdof/assets/pretrained/<preset>/``)::
+
+    provenance.json        per role: the source run, its resolved training config, seed, git
+                           revision, step, validation metrics, and the command that retrains it;
+                           per file: size and SHA-256
+    vunet/  model.json  model.safetensors      a checkpoint folder (float16 weights)
+    envnet/ model.json  model.safetensors
+    objnet/ model.json  model.safetensors
+
+Each role folder is a checkpoint folder, so :func:`exdof.models.load` and
+``make_controller(..., runs=pretrained_runs("cpu"))`` take it as they take a training run; float16
+weights are cast to the model's float32 on load. Nothing is downloaded: the files are part of the
+wheel. ``exdof pretrained export`` writes them from trained runs (``exdof reproduce`` makes those).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+from exdof.errors import ExdofError
+
+__all__ = ["PRETRAINED", "ROLES", "export_runs", "pretrained_provenance", "pretrained_runs"]
+
+#: Where the shipped weights live.
+PRETRAINED = Path(__file__).resolve().parent / "assets" / "pretrained"
+#: The roles shipped, in :func:`~exdof.control.make_controller`'s names.
+ROLES = ("vunet", "envnet", "objnet")
+
+
+def pretrained_runs(preset: str = "cpu") -> dict[str, Path]:
+    """The shipped runs of ``preset`` by role (``vunet``, ``envnet``, ``objnet``), each a
+    checkpoint folder for :func:`exdof.models.load` or ``make_controller(runs=...)``."""
+    root = PRETRAINED / preset
+    if not (root / "provenance.json").exists():
+        have = sorted(p.parent.name for p in PRETRAINED.glob("*/provenance.json"))
+        raise ExdofError(f"no shipped weights for preset {preset!r} (shipped: {have or 'none'})")
+    runs = {role: root / role for role in ROLES if (root / role / "model.json").exists()}
+    missing = [r for r in json.loads((root / "provenance.json").read_text())["roles"] if r not in runs]
+    if missing:
+        raise ExdofError(f"{root} is incomplete: {missing} listed in provenance.json but missing")
+    return runs
+
+
+def pretrained_provenance(preset: str = "cpu") -> dict:
+    """The ``provenance.json`` of the shipped ``preset``."""
+    pretrained_runs(preset)  # the clear error when it is missing
+    return json.loads((PRETRAINED / preset / "provenance.json").read_text())
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def export_runs(
+    runs: dict[str, str | Path],
+    out: str | Path,
+    command: str,
+    dtype: str = "float16",
+    max_mb: float = 25.0,
+    extra: dict | None = None,
+) -> Path:
+    """Write the latest checkpoints of ``runs`` (role -> training run folder) to ``out`` as
+    shipped weights (``dtype`` ``float16`` or ``float32``), with ``provenance.json``.
+
+    Args:
+        command: the command that made the runs (recorded; e.g. the ``exdof reproduce`` line).
+        max_mb: refuse to write more than this in all (the package's size budget).
+        extra: more provenance (e.g. the reproduction's data sizes).
+
+    Returns ``out``. The folder is written beside as ``out.partial`` and renamed when complete.
+    """
+    import torch
+    from safetensors.torch import load_file, save_file
+
+    from exdof.models.io import _read_json, checkpoint_dir
+    from exdof.provenance import provenance
+
+    if dtype not in ("float16", "float32"):
+        raise ValueError(f"dtype must be float16 or float32, got {dtype!r}")
+    bad = sorted(set(runs) - set(ROLES))
+    if bad:
+        raise ValueError(f"unknown roles {bad}; roles: {ROLES}")
+    out = Path(out)
+    tmp = out.with_name(out.name + ".partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    doc: dict = {
+        "format": "exdof-pretrained",
+        "version": 1,
+        "command": command,
+        "dtype": dtype,
+        "exported": provenance(),
+        "roles": {},
+        **(extra or {}),
+    }
+    total = 0
+    for role, run in runs.items():
+        run = Path(run)
+        ckpt = checkpoint_dir(run)
+        desc = _read_json(ckpt / "model.json")
+        kind = desc.get("config", {}).get("kind", "vunet") if desc.get("type") == "policy" else "vunet"
+        if kind != role:
+            raise ValueError(f"{run} is a {kind} run, given as the {role} run")
+        d = tmp / role
+        d.mkdir()
+        shutil.copyfile(ckpt / "model.json", d / "model.json")
+        weights = load_file(str(ckpt / "model.safetensors"))
+        cast = getattr(torch, dtype)
+        weights = {k: (v.to(cast) if v.is_floating_point() else v).contiguous() for k, v in weights.items()}
+        save_file(weights, str(d / "model.safetensors"))
+        cfg_path, met_path = run / "config.json", run / "metrics.json"
+        cfg = json.loads(cfg_path.read_text()) if cfg_path.exists() else {}
+        cfg_t = cfg.get("config", {})
+        files = {}
+        for f in sorted(d.iterdir()):
+            files[f.name] = {"bytes": f.stat().st_size, "sha256": _sha256(f)}
+            total += f.stat().st_size
+        doc["roles"][role] = {
+            "source": str(run),
+            "checkpoint": ckpt.name,
+            "step": desc.get("step"),
+            "seed": cfg_t.get("seed"),
+            "data": cfg_t.get("data"),
+            "val_data": cfg_t.get("val_data"),
+            "train_command": _train_command(cfg_t),
+            "config": cfg_t,
+            "provenance": cfg.get("provenance"),
+            "metrics": json.loads(met_path.read_text()) if met_path.exists() else None,
+            "files": files,
+        }
+    if total > max_mb * 1e6:
+        shutil.rmtree(tmp)
+        raise ExdofError(f"the shipped weights would take {total / 1e6:.1f} MB, more than {max_mb} MB")
+    doc["bytes"] = total
+    (tmp / "provenance.json").write_text(json.dumps(doc, indent=1))
+    if out.exists():
+        shutil.rmtree(out)
+    tmp.replace(out)
+    return out
+
+
+def _train_command(cfg: dict) -> str:
+    """The ``exdof train`` line that retrains a run of resolved config ``cfg`` (its data, preset,
+    mode, steps, seed and the settings that differ from the preset's defaults)."""
+    if not cfg:
+        return ""
+    from exdof.train.configs import resolve
+
+    base = resolve(cfg["model"], cfg["preset"], data=tuple(cfg["data"]), out=cfg["out"], vunet=cfg.get("vunet"))
+    base = base.to_dict()
+    parts = ["exdof train", cfg["model"], "--preset", cfg["preset"], "--data", *cfg["data"]]
+    if cfg.get("val_data"):
+        parts += ["--val-data", *cfg["val_data"]]
+    parts += ["--out", cfg["out"]]
+    flags = {
+        "vunet": "--vunet",
+        "arch": "--arch",
+        "mode": "--mode",
+        "max_angle": "--max-angle",
+        "goal_curriculum": "--goal-curriculum",
+        "reverse_goals": "--reverse-goals",
+        "goal_min_index": "--goal-min-index",
+        "goal_max_index": "--goal-max-index",
+        "init": "--init",
+        "steps": "--steps",
+        "batch": "--batch",
+        "lr": "--lr",
+        "seed": "--seed",
+        "size": "--size",
+    }
+    for key, flag in flags.items():
+        value = cfg.get(key)
+        if value is not None and (value != base.get(key) or key in ("steps", "seed", "mode", "vunet")):
+            parts += [flag, str(value)]
+    return " ".join(parts)

@@ -1,0 +1,85 @@
+"""Shipped weights: the export round trip (float16 within tolerance of the run), the size budget,
+the integrity of the weights in the package, and `exdof demo` on them."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import pytest
+import torch
+
+import exdof
+from exdof.errors import ExdofError
+from exdof.models import Policy, PolicyConfig, VUNetConfig, load, make_vunet
+from exdof.models.io import save_checkpoint
+from exdof.pretrained import PRETRAINED, export_runs
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Tiny random runs as ``exdof train`` lays them out (a checkpoint named by latest.json)."""
+    root = tmp_path_factory.mktemp("runs")
+    torch.manual_seed(0)
+    models = {
+        "vunet": make_vunet(VUNetConfig(size=16, horizon=4, widths=(4,) * 5)),
+        "envnet": Policy(PolicyConfig(kind="envnet", size=16, horizon=4, widths=(4,) * 4)),
+        "objnet": Policy(PolicyConfig(kind="objnet", size=16, horizon=4, widths=(4,) * 4)),
+    }
+    out = {}
+    for role, model in models.items():
+        run = root / role
+        save_checkpoint(run / "checkpoints" / "step_0000010", model, state={"step": 10})
+        (run / "latest.json").write_text(json.dumps({"checkpoint": "checkpoints/step_0000010"}))
+        (run / "metrics.json").write_text(json.dumps({"step": 10, "J_v": 0.5}))
+        out[role] = run
+    return out
+
+
+def test_export_round_trip_float16(runs, tmp_path):
+    out = export_runs(runs, tmp_path / "cpu", command="pytest")
+    doc = json.loads((out / "provenance.json").read_text())
+    assert set(doc["roles"]) == {"vunet", "envnet", "objnet"} and doc["dtype"] == "float16"
+    assert doc["roles"]["vunet"]["metrics"] == {"step": 10, "J_v": 0.5}
+    gen = torch.Generator().manual_seed(0)
+    image = torch.rand(2, 3, 16, 32, generator=gen)
+    goal = torch.rand(2, 3, 16, 32, generator=gen)
+    actions = 0.1 * torch.randn(2, 4, 6, generator=gen)
+    for role, run in runs.items():
+        files = doc["roles"][role]["files"]
+        for name, meta in files.items():  # the recorded hashes are the files' own
+            assert hashlib.sha256((out / role / name).read_bytes()).hexdigest() == meta["sha256"]
+        a, b = load(run), load(out / role)
+        if role == "vunet":
+            ya, yb = a.predict(image, actions), b.predict(image, actions)
+        else:
+            ya, yb = a.act(image, goal), b.act(image, goal)
+        assert not torch.equal(ya, yb)  # float16 did change the weights ...
+        torch.testing.assert_close(ya, yb, atol=2e-2, rtol=2e-2)  # ... within float16's rounding
+
+
+def test_export_refuses_bad_input(runs, tmp_path):
+    with pytest.raises(ValueError, match="envnet run, given as the objnet run"):
+        export_runs({"objnet": runs["envnet"]}, tmp_path / "a", command="x")
+    with pytest.raises(ValueError, match="unknown roles"):
+        export_runs({"il": runs["envnet"]}, tmp_path / "b", command="x")
+    with pytest.raises(ExdofError, match="more than"):
+        export_runs(runs, tmp_path / "c", command="x", max_mb=0.001)
+    assert not (tmp_path / "c").exists() and not (tmp_path / "c.partial").exists()
+    with pytest.raises(ExdofError, match="no shipped weights for preset 'nope'"):
+        exdof.pretrained_runs("nope")
+
+
+def test_package_data_ships_the_weights():
+    """pyproject's package data covers the shipped files (a wheel would lack them otherwise)."""
+    import tomllib
+    from fnmatch import fnmatch
+    from pathlib import Path
+
+    root = Path(exdof.__file__).resolve().parents[2]
+    patterns = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["exdof"]
+    pkg = Path(exdof.__file__).resolve().parent
+    for f in PRETRAINED.rglob("*"):
+        if f.is_file():
+            rel = f.relative_to(pkg).as_posix()
+            assert any(fnmatch(rel, p) for p in patterns), rel
