@@ -8,7 +8,7 @@ Stages, each resumable (rerunning skips finished work) and recorded in ``DIR/rep
    Sim test worlds, as in the paper).
 2. ``train``: for each training-data cell ``gs-`` (GS data without VCR), ``gs+`` (GS data with
    VCR) and ``arm`` (arm data): VUNet-6DoF, EnvNet (through that VUNet) and IL; and ObjNet on
-   ``gs+``. One recipe for every cell, so only the data differs.
+   ``gs+``, fine-tuned from its EnvNet. One recipe for every cell, so only the data differs.
 3. ``eval``: random pose reaching with MPC (``envnet``), IL and RO on each cell, plus the
    ``oracle`` and ``still`` bounds; object reaching with EnvNet and Full on ``gs+``; in the Sim
    worlds ``arm/0..2`` and held-out worlds. The manifest of runs is ``DIR/manifest.json``.
@@ -115,7 +115,9 @@ PRESETS: dict[str, ReproducePreset] = {
         arm_worlds=("arm/0", "arm/1", "arm/2"),
         arm_frames=4000,
         rate_hz=9.0,
-        steps={"vunet": 6000, "envnet": 6000, "objnet": 3000, "il": 3000},
+        # EnvNet at 6,000 steps plateaus 5-12 cm from goals in closed loop (validation action
+        # correlation ~0.5); the longer run is what reached 3-4 cm before (docs/control.md).
+        steps={"vunet": 6000, "envnet": 12000, "objnet": 3000, "il": 3000},
         policy=_POLICY,
     ),
     "paper": ReproducePreset(
@@ -227,10 +229,10 @@ def _train(p: ReproducePreset, out: Path, seed: int, device: str | None) -> dict
     # gs+ first: its VUNet, EnvNet and ObjNet are the ones `exdof demo` ships.
     for cell, data, mode in sorted(CELLS, key=lambda c: c[0] != "gs+"):
         vunet = run("vunet", cell, data, mode)
-        run("envnet", cell, data, mode, vunet=vunet)
+        envnet = run("envnet", cell, data, mode, vunet=vunet)
         run("il", cell, data, mode)
-        if cell == "gs+":
-            run("objnet", cell, data, mode, vunet=vunet)
+        if cell == "gs+":  # ObjNet starts from the cell's EnvNet (same network, RoI loss)
+            run("objnet", cell, data, mode, vunet=vunet, init=envnet)
     return made
 
 

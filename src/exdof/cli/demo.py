@@ -12,6 +12,9 @@ from exdof.errors import ExdofError
 
 #: The demo's defaults: a start 15-25 cm and <= 0.3 rad from the goal, 30 steps at 2 Hz.
 DEMO_WORLD, DEMO_SEED, DEMO_STEPS = "arm/0", 0, 30
+#: Goals: ``grasp``, the object-reaching grasp pose over an object on the desk (the object in
+#: ObjNet's region of interest); ``ready``, the arm's READY pose (no object).
+SCENES = ("grasp", "ready")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -19,7 +22,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "demo",
         help="run the full controller (EnvNet + ObjNet, shipped weights) on the simulated UR3e",
         description=(
-            "Build the arm/0 world, take the goal view at exdof.kinematics.READY, start the arm 15-25 cm and "
+            "Build the arm/0 world, put an object on the desk, take the goal view at the grasp pose over it "
+            "(object reaching's, or --scene ready: exdof.kinematics.READY), start the arm 15-25 cm and "
             "<= 0.3 rad away, and drive it back with the full controller (EnvNet far, ObjNet near, receding "
             "horizon, motion planner) at 2 Hz, on the weights shipped in the package. Writes episode.mp4, "
             "strip.png (start, goal, final view, error curve), metrics.json and the episode's records."
@@ -28,6 +32,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("exdof_demo"), help="output folder (default ./exdof_demo)")
     p.add_argument("--world", default=DEMO_WORLD, help=f"an arm world (default {DEMO_WORLD})")
     p.add_argument("--seed", type=int, default=DEMO_SEED, help=f"seed of the start pose (default {DEMO_SEED})")
+    p.add_argument("--scene", choices=SCENES, default="grasp", help="goal: over an object on the desk (grasp) or READY")
+    p.add_argument("--object", default="can", help="grasp: which object (exdof.sim.objects.OBJECTS)")
     p.add_argument("--steps", type=int, default=DEMO_STEPS, help=f"control periods (default {DEMO_STEPS})")
     p.add_argument("--preset", default="cpu", help="which shipped weights (default cpu)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
@@ -53,13 +59,15 @@ def run_demo(args: argparse.Namespace) -> int:
     import torch
 
     import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
-    from exdof.control import SimArm, make_controller
+    from exdof.control import MotionPlanner, SimArm, make_controller
     from exdof.control.episode import run_episode, sample_start, write_episode
     from exdof.eval.metrics import SUCCESS_E_P
+    from exdof.eval.protocols import ObjectReaching
     from exdof.kinematics import READY
     from exdof.pretrained import pretrained_runs
     from exdof.provenance import provenance
     from exdof.sim import make_world
+    from exdof.sim.objects import OBJECTS
     from exdof.viz import episode_strip
 
     if args.steps < 1:
@@ -69,10 +77,29 @@ def run_demo(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     runs = pretrained_runs(args.preset)
     ctrl = make_controller("full", runs={k: runs[k] for k in ("envnet", "objnet")}, seed=args.seed)
-    robot = SimArm(make_world(args.world), camera=ctrl.camera)
-    goal = np.array(READY)
+    world = make_world(args.world)
+    if not world.has_arm:
+        raise ExdofError(f"world {args.world!r} has no arm: use arm/0..2 or heldout/<seed>")
+    robot = SimArm(world, camera=ctrl.camera)
+    if args.scene == "grasp":
+        origin, G = ObjectReaching().frames(args.world)
+        for name in OBJECTS:
+            world.park_object(name)
+        if args.object not in OBJECTS:
+            raise ExdofError(f"unknown object {args.object!r}; the objects are {OBJECTS}")
+        world.place_object(args.object, float(origin[0]), float(origin[1]))
+        goals, reason = MotionPlanner(robot).ik_goals(G, np.array(READY))
+        if not goals:
+            raise ExdofError(f"{args.world}: the grasp pose is not reachable ({reason})")
+        goal = goals[0]
+    else:
+        goal = np.array(READY)
     start = sample_start(robot, goal, seed=args.seed)
-    print(f"exdof demo: {args.world}, full controller on the shipped {args.preset!r} weights, seed {args.seed}")
+    where = f"over the {args.object}" if args.scene == "grasp" else "at READY"
+    print(
+        f"exdof demo: {args.world}, goal {where}, full controller on the shipped {args.preset!r} weights, "
+        f"seed {args.seed}"
+    )
     ep = run_episode(robot, ctrl, goal, start, steps=args.steps, progress=True, seed=args.seed)
     out = Path(args.out)
     s = ep.summary
@@ -82,6 +109,8 @@ def run_demo(args: argparse.Namespace) -> int:
         world=args.world,
         seed=args.seed,
         preset=args.preset,
+        scene=args.scene,
+        object=args.object if args.scene == "grasp" else None,
         runs={k: str(v) for k, v in runs.items()},
         goal_joints=goal.tolist(),
         start_joints=start.tolist(),
