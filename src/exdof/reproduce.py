@@ -79,7 +79,10 @@ class ReproducePreset:
     workers: int | None = None
 
 
-_POLICY = {"reverse_goals": 0.5, "max_angle": 0.9}
+#: The policies' goals (docs/control.md): half the pairs played backwards (a wheeled robot only
+#: drives forward), and the current view sometimes its own goal ("still goals": without them a
+#: policy never learns to stop and, in closed loop, hovers 5-15 cm from the goal).
+_POLICY = {"reverse_goals": 0.5, "max_angle": 0.9, "goal_min_index": 0}
 #: GS4's mast (0.9 m, level) and a lower camera pitched down, as the arm's is over a desk.
 _MOUNTS = ((0.9, 0.0), (0.6, 0.4))
 
