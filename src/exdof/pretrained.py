@@ -38,7 +38,11 @@ def pretrained_runs(preset: str = "cpu") -> dict[str, Path]:
     root = PRETRAINED / preset
     if not (root / "provenance.json").exists():
         have = sorted(p.parent.name for p in PRETRAINED.glob("*/provenance.json"))
-        raise ExdofError(f"no shipped weights for preset {preset!r} (shipped: {have or 'none'})")
+        raise ExdofError(
+            f"no shipped weights for preset {preset!r} (shipped: {have or 'none'}); write trained runs there "
+            f"with `exdof pretrained export --runs vunet=RUN envnet=RUN objnet=RUN --out {root}`, or run "
+            "`exdof control --runs ...` on your own runs"
+        )
     runs = {role: root / role for role in ROLES if (root / role / "model.json").exists()}
     missing = [r for r in json.loads((root / "provenance.json").read_text())["roles"] if r not in runs]
     if missing:
