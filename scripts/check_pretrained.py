@@ -22,7 +22,7 @@ def main() -> None:
     from exdof.train.run import train
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--roles", nargs="+", default=["vunet", "envnet", "objnet"])
+    ap.add_argument("--roles", nargs="+", choices=("vunet", "envnet", "objnet"), default=["vunet", "envnet", "objnet"])
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--through-shipped", action="store_true", help="policies train through the shipped VUNet")
@@ -31,7 +31,9 @@ def main() -> None:
     doc, runs = pretrained_provenance(args.preset), pretrained_runs(args.preset)
     result = {}
     for role in args.roles:
-        rec = doc["roles"][role]
+        rec = doc["roles"].get(role)
+        if not rec or not rec.get("config"):
+            raise SystemExit(f"{role}: provenance.json records no training config to retrain from")
         cfg = dict(rec["config"])
         missing = [d for d in [*cfg["data"], *(cfg.get("val_data") or [])] if not Path(d).exists()]
         if missing:
@@ -39,6 +41,8 @@ def main() -> None:
         cfg["out"] = str(args.out / role)
         if args.through_shipped and cfg.get("vunet"):
             cfg["vunet"] = str(runs["vunet"])
+        elif rec.get("vunet_checkpoint"):  # the very VUNet checkpoint the run trained through
+            cfg["vunet"] = rec["vunet_checkpoint"]
         for key in ("data", "val_data", "widths", "pool_scales", "roi"):
             if cfg.get(key) is not None:
                 cfg[key] = tuple(cfg[key])
@@ -52,8 +56,8 @@ def main() -> None:
         print(f"{role}: metric  recorded  retrained")
         for k in sorted(set(old) & set(new) - {"step"}):
             print(f"  {k:12s} {old[k]:.5f}  {new[k]:.5f}")
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "check.json").write_text(json.dumps(result, indent=1))
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "check.json").write_text(json.dumps(result, indent=1))  # after every role
 
 
 if __name__ == "__main__":

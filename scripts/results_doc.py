@@ -25,7 +25,7 @@ def main() -> None:
         shutil.rmtree(figs)
     shutil.copytree(args.dir / "report_figures", figs)
     text = report.read_text().replace("](report_figures/", f"]({figs.name}/")
-    text = text.replace(str(args.dir.resolve()), "DIR").replace(str(args.dir), "DIR")
+    text = text.replace(str(args.dir.resolve()) + "/", "DIR/").replace(str(args.dir.resolve()) + "`", "DIR`")
     intro = args.out.parent / f"{args.out.stem}_intro.md"
     if intro.exists():
         text = intro.read_text().rstrip() + "\n\n" + text

@@ -1,5 +1,6 @@
-"""Shipped weights: the export round trip (float16 within tolerance of the run), the size budget,
-the integrity of the weights in the package, and `exdof demo` on them."""
+"""Shipped weights: the export round trip (float16 within tolerance of the run, hashes), the
+refusals (roles, size budget, never replacing a folder that is not an export), and the package
+data patterns that carry them into a wheel."""
 
 from __future__ import annotations
 
@@ -59,9 +60,13 @@ def test_export_round_trip_float16(runs, tmp_path):
 
 
 def test_export_refuses_bad_input(runs, tmp_path):
-    with pytest.raises(ValueError, match="envnet run, given as the objnet run"):
+    with pytest.raises(ExdofError, match="envnet run, given as the objnet run"):
         export_runs({"objnet": runs["envnet"]}, tmp_path / "a", command="x")
-    with pytest.raises(ValueError, match="unknown roles"):
+    assert not (tmp_path / "a").exists() and not (tmp_path / "a.partial").exists()
+    with pytest.raises(ExdofError, match="is not an exdof export"):  # e.g. a run given as --out
+        export_runs(runs, runs["vunet"], command="x")
+    assert (runs["vunet"] / "latest.json").exists()
+    with pytest.raises(ExdofError, match="unknown roles"):
         export_runs({"il": runs["envnet"]}, tmp_path / "b", command="x")
     with pytest.raises(ExdofError, match="more than"):
         export_runs(runs, tmp_path / "c", command="x", max_mb=0.001)
@@ -83,3 +88,37 @@ def test_package_data_ships_the_weights():
         if f.is_file():
             rel = f.relative_to(pkg).as_posix()
             assert any(fnmatch(rel, p) for p in patterns), rel
+
+
+def test_the_recorded_train_command_rebuilds_the_config():
+    """`_train_command`'s line, parsed by `exdof train`'s own parser, resolves to the recorded
+    config (quoting kept); fields without a flag are listed, not silently dropped."""
+    import shlex
+
+    from exdof.cli.main import build_parser
+    from exdof.cli.train import config_from_args
+    from exdof.pretrained import _train_command
+    from exdof.train.configs import resolve
+
+    cfg = resolve(
+        "envnet",
+        "cpu",
+        data=("/d/gs 0", "/d/gs_1"),
+        val_data=("/d/val",),
+        out="/tmp/my runs/x",
+        vunet="/v",
+        widths=(8, 16, 16, 16, 16, 16),
+        pool_scales=(2, 4),
+        goal_min_index=0,
+        reverse_goals=0.5,
+        max_angle=0.9,
+        steps=123,
+        seed=7,
+        checkpoint_every=50,
+    ).to_dict()
+    line, misses = _train_command(cfg)
+    assert misses == []
+    args = build_parser().parse_args(shlex.split(line)[1:])
+    assert config_from_args(args).to_dict() == cfg
+    cfg["k_r"] = 0.5  # no flag: reported
+    assert _train_command(cfg)[1] == ["k_r"]

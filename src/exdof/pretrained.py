@@ -77,27 +77,61 @@ def export_runs(
 
     Args:
         command: the command that made the runs (recorded; e.g. the ``exdof reproduce`` line).
-        max_mb: refuse to write more than this in all (the package's size budget).
-        extra: more provenance (e.g. the reproduction's data sizes).
+        max_mb: refuse to write more than this in all, ``provenance.json`` included (the
+            package's size budget).
+        extra: more provenance (e.g. the reproduction's data sizes), stored under ``"extra"``.
 
-    Returns ``out``. The folder is written beside as ``out.partial`` and renamed when complete.
+    Returns ``out``. The folder is written beside as ``out.partial`` and renamed when complete;
+    an existing ``out`` is replaced only if it is an export itself (never a run or a preset root).
     """
+    out = Path(out)
+    if dtype not in ("float16", "float32"):
+        raise ExdofError(f"dtype must be float16 or float32, got {dtype!r}")
+    bad = sorted(set(runs) - set(ROLES))
+    if bad or not runs:
+        raise ExdofError(f"unknown roles {bad}; roles: {ROLES}" if bad else "no runs to export")
+    if out.exists() and not _is_export(out):
+        raise ExdofError(f"{out} exists and is not an exdof export (no provenance.json of one): not replacing it")
+    tmp = out.with_name(out.name + ".partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        doc = _export_into(tmp, runs, command, dtype, extra)
+        if doc["bytes"] > max_mb * 1e6:
+            raise ExdofError(f"the shipped weights would take {doc['bytes'] / 1e6:.1f} MB, more than {max_mb} MB")
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if out.exists():
+        shutil.rmtree(out)
+    tmp.replace(out)
+    return out
+
+
+def _is_export(folder: Path) -> bool:
+    try:
+        return json.loads((folder / "provenance.json").read_text()).get("format") == "exdof-pretrained"
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _kind(desc: dict, run: Path) -> str:
+    """The role a checkpoint's ``model.json`` describes: ``vunet`` or the policy's kind."""
+    if desc.get("type") == "vunet":
+        return "vunet"
+    if desc.get("type") == "policy":
+        return desc.get("config", {}).get("kind", "envnet")
+    raise ExdofError(f"{run}: unknown model type {desc.get('type')!r}")
+
+
+def _export_into(tmp: Path, runs: dict[str, str | Path], command: str, dtype: str, extra: dict | None) -> dict:
     import torch
     from safetensors.torch import load_file, save_file
 
     from exdof.models.io import _read_json, checkpoint_dir
     from exdof.provenance import provenance
 
-    if dtype not in ("float16", "float32"):
-        raise ValueError(f"dtype must be float16 or float32, got {dtype!r}")
-    bad = sorted(set(runs) - set(ROLES))
-    if bad:
-        raise ValueError(f"unknown roles {bad}; roles: {ROLES}")
-    out = Path(out)
-    tmp = out.with_name(out.name + ".partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
     doc: dict = {
         "format": "exdof-pretrained",
         "version": 1,
@@ -105,16 +139,16 @@ def export_runs(
         "dtype": dtype,
         "exported": provenance(),
         "roles": {},
-        **(extra or {}),
+        "extra": extra or {},
     }
     total = 0
     for role, run in runs.items():
         run = Path(run)
         ckpt = checkpoint_dir(run)
         desc = _read_json(ckpt / "model.json")
-        kind = desc.get("config", {}).get("kind", "vunet") if desc.get("type") == "policy" else "vunet"
+        kind = _kind(desc, run)
         if kind != role:
-            raise ValueError(f"{run} is a {kind} run, given as the {role} run")
+            raise ExdofError(f"{run} is a {kind} run, given as the {role} run")
         d = tmp / role
         d.mkdir()
         shutil.copyfile(ckpt / "model.json", d / "model.json")
@@ -125,6 +159,7 @@ def export_runs(
         cfg_path, met_path = run / "config.json", run / "metrics.json"
         cfg = json.loads(cfg_path.read_text()) if cfg_path.exists() else {}
         cfg_t = cfg.get("config", {})
+        command_line, unexpressed = _train_command(cfg_t)
         files = {}
         for f in sorted(d.iterdir()):
             files[f.name] = {"bytes": f.stat().st_size, "sha256": _sha256(f)}
@@ -136,54 +171,70 @@ def export_runs(
             "seed": cfg_t.get("seed"),
             "data": cfg_t.get("data"),
             "val_data": cfg_t.get("val_data"),
-            "train_command": _train_command(cfg_t),
+            "vunet_checkpoint": cfg.get("vunet_checkpoint"),
+            "train_command": command_line,
+            "train_command_misses": unexpressed,
             "config": cfg_t,
             "provenance": cfg.get("provenance"),
             "metrics": json.loads(met_path.read_text()) if met_path.exists() else None,
             "files": files,
         }
-    if total > max_mb * 1e6:
-        shutil.rmtree(tmp)
-        raise ExdofError(f"the shipped weights would take {total / 1e6:.1f} MB, more than {max_mb} MB")
-    doc["bytes"] = total
+    text = json.dumps(doc, indent=1)
+    doc["bytes"] = total + len(text.encode()) + 20
     (tmp / "provenance.json").write_text(json.dumps(doc, indent=1))
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.replace(out)
-    return out
+    return doc
 
 
-def _train_command(cfg: dict) -> str:
-    """The ``exdof train`` line that retrains a run of resolved config ``cfg`` (its data, preset,
-    mode, steps, seed and the settings that differ from the preset's defaults)."""
-    if not cfg:
-        return ""
+#: ``exdof train`` flags of TrainConfig fields (cli/train.py); other fields have no flag.
+_FLAGS = {
+    "vunet": "--vunet",
+    "arch": "--arch",
+    "mode": "--mode",
+    "max_angle": "--max-angle",
+    "goal_curriculum": "--goal-curriculum",
+    "reverse_goals": "--reverse-goals",
+    "goal_min_index": "--goal-min-index",
+    "goal_max_index": "--goal-max-index",
+    "init": "--init",
+    "steps": "--steps",
+    "batch": "--batch",
+    "lr": "--lr",
+    "seed": "--seed",
+    "size": "--size",
+    "widths": "--widths",
+    "pool_scales": "--pool-scales",
+    "workers": "--workers",
+    "checkpoint_every": "--checkpoint-every",
+    "val_every": "--val-every",
+}
+
+
+def _train_command(cfg: dict) -> tuple[str, list[str]]:
+    """``(line, misses)``: the ``exdof train`` line that retrains a run of resolved config ``cfg``
+    (its data, preset, and every setting with a flag that differs from the preset's default, plus
+    steps, seed, mode and vunet always), and the fields that differ from the defaults but have no
+    flag (the line alone does not reproduce those; the recorded config does)."""
+    import shlex
+
+    if not cfg or "model" not in cfg or "preset" not in cfg or not cfg.get("data"):
+        return "", []
     from exdof.train.configs import resolve
 
-    base = resolve(cfg["model"], cfg["preset"], data=tuple(cfg["data"]), out=cfg["out"], vunet=cfg.get("vunet"))
-    base = base.to_dict()
-    parts = ["exdof train", cfg["model"], "--preset", cfg["preset"], "--data", *cfg["data"]]
+    try:
+        base = resolve(
+            cfg["model"], cfg["preset"], data=tuple(cfg["data"]), out=cfg.get("out", "RUN"), vunet=cfg.get("vunet")
+        ).to_dict()
+    except ValueError:
+        return "", []
+    parts = ["exdof", "train", cfg["model"], "--preset", cfg["preset"], "--data", *map(str, cfg["data"])]
     if cfg.get("val_data"):
-        parts += ["--val-data", *cfg["val_data"]]
-    parts += ["--out", cfg["out"]]
-    flags = {
-        "vunet": "--vunet",
-        "arch": "--arch",
-        "mode": "--mode",
-        "max_angle": "--max-angle",
-        "goal_curriculum": "--goal-curriculum",
-        "reverse_goals": "--reverse-goals",
-        "goal_min_index": "--goal-min-index",
-        "goal_max_index": "--goal-max-index",
-        "init": "--init",
-        "steps": "--steps",
-        "batch": "--batch",
-        "lr": "--lr",
-        "seed": "--seed",
-        "size": "--size",
-    }
-    for key, flag in flags.items():
+        parts += ["--val-data", *map(str, cfg["val_data"])]
+    parts += ["--out", str(cfg.get("out", "RUN"))]
+    for key, flag in _FLAGS.items():
         value = cfg.get(key)
-        if value is not None and (value != base.get(key) or key in ("steps", "seed", "mode", "vunet")):
-            parts += [flag, str(value)]
-    return " ".join(parts)
+        if value is None or (value == base.get(key) and key not in ("steps", "seed", "mode", "vunet")):
+            continue
+        parts += [flag, *map(str, value)] if isinstance(value, list | tuple) else [flag, str(value)]
+    skip = {"model", "preset", "data", "val_data", "out", "extra", *_FLAGS}
+    misses = sorted(k for k, v in cfg.items() if k not in skip and v != base.get(k))
+    return shlex.join(parts), misses

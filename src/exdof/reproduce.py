@@ -146,14 +146,14 @@ PRESETS: dict[str, ReproducePreset] = {
 class _Record:
     """``DIR/reproduce.json``: the preset, provenance, and per stage what it made and how long."""
 
-    def __init__(self, out: Path, preset: str) -> None:
+    def __init__(self, out: Path, preset: str, seed: int) -> None:
         from exdof.provenance import provenance
 
         self.path = out / "reproduce.json"
         self.doc = json.loads(self.path.read_text()) if self.path.exists() else {}
         if self.doc and self.doc.get("preset") != preset:
             raise ValueError(f"{out} holds a {self.doc.get('preset')!r} reproduction; use another --out for {preset!r}")
-        self.doc.update(preset=preset, settings=_jsonable(asdict(PRESETS[preset])), provenance=provenance())
+        self.doc.update(preset=preset, seed=seed, settings=_jsonable(asdict(PRESETS[preset])), provenance=provenance())
         self.doc.setdefault("stages", {})
         self.save()
 
@@ -302,7 +302,7 @@ def _report(out: Path) -> dict:
 
 def _train_log(run: Path) -> dict:
     """From a run's ``metrics.csv``: the validation curves ``{metric: (steps, values)}``, the
-    training minutes implied by the logged throughput (validation excluded), and the batch."""
+    training minutes implied by the logged throughput, and the batch."""
     import csv
 
     cfg = json.loads((run / "config.json").read_text())["config"]
@@ -334,7 +334,8 @@ def _summary(out: Path) -> list[str]:
     lines = [
         f"# Reproduction report (preset `{doc['preset']}`)",
         "",
-        f"Made by `exdof reproduce --preset {doc['preset']}` (exdof {prov.get('exdof')}, git {prov.get('git')}, "
+        f"Made by `exdof reproduce --preset {doc['preset']} --seed {doc.get('seed', 0)}` "
+        f"(exdof {prov.get('exdof')}, git {prov.get('git')}, "
         f"torch {prov.get('torch')}, on {prov.get('host')}). Stage wall times (last run of each; a resumed "
         "stage counts only its last run):",
         "",
@@ -358,7 +359,7 @@ def _summary(out: Path) -> list[str]:
             "",
             "Validation metrics at the last step (VUNet: J_v, the masked L1 of predicted views over the "
             "horizon; policies: J_i through the frozen VUNet and the correlation of predicted with true "
-            "actions, mean of the 6 axes). Minutes from the logged throughput (validation excluded).",
+            "actions, mean of the 6 axes). Minutes: the training time implied by the logged throughput.",
             "",
             "| run | steps | batch | minutes | J_v | J_i | action corr. |",
             "|---|---|---|---|---|---|---|",
@@ -413,7 +414,7 @@ def reproduce(
         raise ValueError(f"unknown stages {bad}; stages: {STAGES}")
     p, out = PRESETS[preset], Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    rec = _Record(out, preset)
+    rec = _Record(out, preset, seed)
     for stage in STAGES:
         if stage not in stages:
             continue

@@ -48,7 +48,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     ex = qs.add_parser("export", help="write trained runs as shipped weights (float16 safetensors + provenance)")
     ex.add_argument("--runs", nargs="+", required=True, metavar="ROLE=RUN", help="vunet=RUN envnet=RUN objnet=RUN")
     ex.add_argument("--out", type=Path, required=True, help="e.g. src/exdof/assets/pretrained/cpu")
-    ex.add_argument("--command", required=True, help="the command that made the runs (recorded)")
+    ex.add_argument("--made-by", required=True, help="the command that made the runs (recorded)")
     ex.add_argument("--dtype", choices=("float16", "float32"), default="float16")
     ex.add_argument("--extra", type=Path, default=None, help="a JSON file of more provenance to record")
     ex.set_defaults(func=run_export)
@@ -76,7 +76,7 @@ def run_demo(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     runs = pretrained_runs(args.preset)
-    ctrl = make_controller("full", runs={k: runs[k] for k in ("envnet", "objnet")}, seed=args.seed)
+    ctrl = make_controller("full", runs={k: runs.get(k) for k in ("envnet", "objnet")}, seed=args.seed)
     world = make_world(args.world)
     if not world.has_arm:
         raise ExdofError(f"world {args.world!r} has no arm: use arm/0..2 or heldout/<seed>")
@@ -160,6 +160,6 @@ def run_export(args: argparse.Namespace) -> int:
             raise ExdofError(f"--runs takes ROLE=RUN items, got {item!r}")
         runs[role] = Path(path)
     extra = json.loads(args.extra.read_text()) if args.extra else None
-    out = export_runs(runs, args.out, command=args.command, dtype=args.dtype, extra=extra)
+    out = export_runs(runs, args.out, command=args.made_by, dtype=args.dtype, extra=extra)
     print(f"wrote {out}")
     return 0

@@ -63,11 +63,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     q.set_defaults(func=run_predict)
 
 
-def run_train(args: argparse.Namespace) -> int:
-    from exdof.train import resolve, train
+def config_from_args(args: argparse.Namespace):
+    """The :class:`~exdof.train.TrainConfig` of parsed ``exdof train`` arguments."""
+    from exdof.train import resolve
 
     try:
-        config = resolve(
+        return resolve(
             args.model,
             args.preset,
             data=tuple(str(d) for d in args.data),
@@ -95,6 +96,12 @@ def run_train(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise ExdofError(str(exc)) from exc
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from exdof.train import train
+
+    config = config_from_args(args)
     run = train(config, device=args.device)
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"{run}: trained to step {config.steps} (metrics.csv, metrics.json, val/, checkpoints/)")
