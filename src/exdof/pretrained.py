@@ -116,20 +116,11 @@ def _is_export(folder: Path) -> bool:
         return False
 
 
-def _kind(desc: dict, run: Path) -> str:
-    """The role a checkpoint's ``model.json`` describes: ``vunet`` or the policy's kind."""
-    if desc.get("type") == "vunet":
-        return "vunet"
-    if desc.get("type") == "policy":
-        return desc.get("config", {}).get("kind", "envnet")
-    raise ExdofError(f"{run}: unknown model type {desc.get('type')!r}")
-
-
 def _export_into(tmp: Path, runs: dict[str, str | Path], command: str, dtype: str, extra: dict | None) -> dict:
     import torch
     from safetensors.torch import load_file, save_file
 
-    from exdof.models.io import _read_json, checkpoint_dir
+    from exdof.models.io import _read_json, checkpoint_dir, role_of
     from exdof.provenance import provenance
 
     doc: dict = {
@@ -146,7 +137,7 @@ def _export_into(tmp: Path, runs: dict[str, str | Path], command: str, dtype: st
         run = Path(run)
         ckpt = checkpoint_dir(run)
         desc = _read_json(ckpt / "model.json")
-        kind = _kind(desc, run)
+        kind = role_of(desc, run)
         if kind != role:
             raise ExdofError(f"{run} is a {kind} run, given as the {role} run")
         d = tmp / role

@@ -287,17 +287,18 @@ def _eval(p: ReproducePreset, out: Path, seed: int) -> dict:
 
 
 def _report(out: Path) -> dict:
+    import pyarrow.parquet as pq
+
     from exdof.eval.report import write_report
-    from exdof.eval.runner import combine, read_rows
+    from exdof.eval.runner import combine
 
     dirs = [out / "eval" / name for name in ("pose", "pose_ro", "object")]
-    trials = sum(len(read_rows(d)) for d in dirs)
-    if not trials:
-        raise ValueError(f"no evaluation rows under {out / 'eval'}: run the eval stage first")
-    path = write_report(combine(dirs, out / "eval" / "all"), out / "report.md")
-    body = path.read_text().split("\n", 1)[1]  # below the report's own title
-    path.write_text("\n".join(_summary(out)) + "\n" + body)
-    return {"report": str(path), "trials": trials}
+    try:
+        combined = combine(dirs, out / "eval" / "all")
+    except ValueError:
+        raise ValueError(f"no evaluation rows under {out / 'eval'}: run the eval stage first") from None
+    path = write_report(combined, out / "report.md", preamble=_summary(out))
+    return {"report": str(path), "trials": pq.read_metadata(combined / "trials.parquet").num_rows}
 
 
 def _train_log(run: Path) -> dict:
@@ -395,7 +396,7 @@ def _summary(out: Path) -> list[str]:
         fig.savefig(fig_dir / "training_curves.png", dpi=110)
         plt.close(fig)
         lines += ["", "![training curves](report_figures/training_curves.png)"]
-    lines += ["", "# Evaluation", ""]
+    lines += ["", "# Evaluation"]
     return lines
 
 

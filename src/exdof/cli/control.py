@@ -25,14 +25,14 @@ def _joints(text: str | None, name: str) -> np.ndarray | None:
 
 def _runs(items: list[str]) -> dict[str, Path]:
     """``ROLE=DIR`` or plain ``DIR`` (the role read from the run: ``vunet`` or the policy's kind)."""
-    from exdof.models.io import read_model_json
+    from exdof.models.io import read_model_json, role_of
 
     runs: dict[str, Path] = {}
     for item in items:
         role, sep, path = item.partition("=")
         if not sep:
-            desc = read_model_json(item)  # CheckpointError names a missing or foreign folder
-            role, path = (desc["type"] if desc.get("type") == "vunet" else desc["config"]["kind"]), item
+            # CheckpointError names a missing or foreign folder
+            role, path = role_of(read_model_json(item), item), item
         if role in runs:
             raise ExdofError(f"two {role} runs given: {runs[role]} and {path}")
         runs[role] = Path(path)

@@ -46,7 +46,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     ls.add_argument("--preset", default="cpu")
     ls.set_defaults(func=run_list)
     ex = qs.add_parser("export", help="write trained runs as shipped weights (float16 safetensors + provenance)")
-    ex.add_argument("--runs", nargs="+", required=True, metavar="ROLE=RUN", help="vunet=RUN envnet=RUN objnet=RUN")
+    ex.add_argument(
+        "--runs", nargs="+", required=True, metavar="[ROLE=]RUN", help="vunet=RUN envnet=RUN objnet=RUN (or plain RUNs)"
+    )
     ex.add_argument("--out", type=Path, required=True, help="e.g. src/exdof/assets/pretrained/cpu")
     ex.add_argument("--made-by", required=True, help="the command that made the runs (recorded)")
     ex.add_argument("--dtype", choices=("float16", "float32"), default="float16")
@@ -59,14 +61,13 @@ def run_demo(args: argparse.Namespace) -> int:
     import torch
 
     import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
-    from exdof.control import MotionPlanner, SimArm, make_controller
+    from exdof.control import SimArm, make_controller
     from exdof.control.episode import run_episode, sample_start, write_episode
     from exdof.eval.metrics import SUCCESS_E_P
-    from exdof.eval.protocols import ObjectReaching
+    from exdof.eval.protocols import ObjectReaching, shared_world
     from exdof.kinematics import READY
     from exdof.pretrained import pretrained_runs
     from exdof.provenance import provenance
-    from exdof.sim import make_world
     from exdof.sim.objects import OBJECTS
     from exdof.viz import episode_strip
 
@@ -77,21 +78,20 @@ def run_demo(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     runs = pretrained_runs(args.preset)
     ctrl = make_controller("full", runs={k: runs.get(k) for k in ("envnet", "objnet")}, seed=args.seed)
-    world = make_world(args.world)
+    if args.scene == "grasp" and args.object not in OBJECTS:
+        raise ExdofError(f"unknown object {args.object!r}; the objects are {OBJECTS}")
+    world = shared_world(args.world)  # the one the protocol's grasp pose is planned in
     if not world.has_arm:
         raise ExdofError(f"world {args.world!r} has no arm: use arm/0..2 or heldout/<seed>")
     robot = SimArm(world, camera=ctrl.camera)
     if args.scene == "grasp":
-        origin, G = ObjectReaching().frames(args.world)
+        try:
+            origin, _, goal = ObjectReaching().grasp(args.world)
+        except ValueError as exc:
+            raise ExdofError(str(exc)) from exc
         for name in OBJECTS:
             world.park_object(name)
-        if args.object not in OBJECTS:
-            raise ExdofError(f"unknown object {args.object!r}; the objects are {OBJECTS}")
         world.place_object(args.object, float(origin[0]), float(origin[1]))
-        goals, reason = MotionPlanner(robot).ik_goals(G, np.array(READY))
-        if not goals:
-            raise ExdofError(f"{args.world}: the grasp pose is not reachable ({reason})")
-        goal = goals[0]
     else:
         goal = np.array(READY)
     start = sample_start(robot, goal, seed=args.seed)
@@ -151,14 +151,10 @@ def run_list(args: argparse.Namespace) -> int:
 
 
 def run_export(args: argparse.Namespace) -> int:
+    from exdof.cli.control import _runs
     from exdof.pretrained import export_runs
 
-    runs = {}
-    for item in args.runs:
-        role, sep, path = item.partition("=")
-        if not sep:
-            raise ExdofError(f"--runs takes ROLE=RUN items, got {item!r}")
-        runs[role] = Path(path)
+    runs = _runs(args.runs)
     extra = json.loads(args.extra.read_text()) if args.extra else None
     out = export_runs(runs, args.out, command=args.made_by, dtype=args.dtype, extra=extra)
     print(f"wrote {out}")

@@ -254,6 +254,12 @@ class ObjectReaching:
         G = Tb @ at @ toward_room @ _pose(0, 0, 0, 0, self.pitch, 0)
         return origin[:3], G
 
+    def grasp(self, world: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(origin (3,), T_world_grasp (4, 4), q_grasp (6,))``: :meth:`frames` and the joints of
+        the grasp pose (``ValueError`` if it is out of reach)."""
+        origin, G = self.frames(world)
+        return origin, G, self._ik(world, G, "grasp pose")
+
     def _ik(self, world: str, T: np.ndarray, what: str) -> np.ndarray:
         from exdof.control import MotionPlanner
 
@@ -265,8 +271,7 @@ class ObjectReaching:
     def trials(self, world: str, n: int, seed: int = 0, start: int = 0) -> list[Trial]:
         """Trials ``start .. start + n - 1`` of ``world``: object ``k mod 5``, start pose
         ``(k div 5) mod len(starts)``, a uniform displacement."""
-        origin, G = self.frames(world)
-        q_goal = self._ik(world, G, "grasp pose")
+        origin, G, q_goal = self.grasp(world)
         q_starts = [self._ik(world, G @ _pose(*s), f"start pose {s}") for s in self.starts]
         Tb = _robot(world).T_world_base
         along, across = Tb[:3, 1], -Tb[:3, 0]  # base +y runs along the desk; base -x into the room

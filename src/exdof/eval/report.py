@@ -659,7 +659,7 @@ def _figures(
 # --------------------------------------------------------------------------------------------
 
 
-def write_report(run_dir: str | Path, out: str | Path | None = None) -> Path:
+def write_report(run_dir: str | Path, out: str | Path | None = None, preamble: Sequence[str] = ()) -> Path:
     """Write the Markdown report of a run and its figures; returns the Markdown's path.
 
     ``run_dir`` is the runner's output directory (or its ``trials.parquet``); recordings are
@@ -668,7 +668,8 @@ def write_report(run_dir: str | Path, out: str | Path | None = None) -> Path:
     header (trials, worlds, methods per protocol), Table I (pose reaching, if any) and Table II
     (object reaching, if any) beside the paper's numbers, the stricter rates per protocol, and
     the figures: trial distribution, success against initial distance/angle, final-error
-    histograms and, per protocol, one example episode strip.
+    histograms and, per protocol, one example episode strip. ``preamble``: Markdown lines that
+    replace the report's title (e.g. a reproduction's summary, ending in its own heading).
     """
     file = _trials_path(run_dir)
     run_dir = file.parent
@@ -686,6 +687,8 @@ def write_report(run_dir: str | Path, out: str | Path | None = None) -> Path:
     stats = {(s["protocol"], s["method"], s["data"], s["family"]): s for s in summary}
 
     lines = _header(cols, run_dir, protocols)
+    if preamble:
+        lines = [*preamble, *lines[1:]]  # the header's first line is the title
     if POSE in protocols:
         lines += _table_i(cols, stats)
     if OBJECT in protocols:

@@ -27,7 +27,16 @@ from torch import nn
 
 from exdof.errors import ExdofError
 
-__all__ = ["CheckpointError", "FORMAT", "load", "checkpoint_dir", "save_checkpoint", "read_model_json", "build"]
+__all__ = [
+    "CheckpointError",
+    "FORMAT",
+    "build",
+    "checkpoint_dir",
+    "load",
+    "read_model_json",
+    "role_of",
+    "save_checkpoint",
+]
 
 FORMAT = "exdof-model"
 VERSION = 1
@@ -166,6 +175,16 @@ def checkpoint_dir(run: str | Path) -> Path:
 
 def read_model_json(run: str | Path) -> dict[str, Any]:
     return _read_json(checkpoint_dir(run) / "model.json")
+
+
+def role_of(description: dict[str, Any], where: str | Path = "") -> str:
+    """The role a ``model.json`` description plays in a controller: ``vunet``, or a policy's
+    kind (``envnet``, ``objnet``, ``il``); :class:`CheckpointError` for another type."""
+    if description.get("type") == "vunet":
+        return "vunet"
+    if description.get("type") == "policy":
+        return description.get("config", {}).get("kind", "envnet")
+    raise CheckpointError(f"{where}: unknown model type {description.get('type')!r}")
 
 
 def load_weights(model: nn.Module, path: str | Path) -> None:

@@ -31,6 +31,7 @@ __all__ = [
     "camera_mount",
     "default_T_c",
     "explore",
+    "mast_geometry",
 ]
 
 BASE_RADIUS = 0.18  # m, Turtlebot2's footprint
@@ -61,6 +62,12 @@ def camera_mount(height: float = CAMERA_HEIGHT, pitch: float = 0.0) -> np.ndarra
     T[:3, :3] = [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]  # Ry(pitch)
     T[:3, 3] = (-0.05, 0.0, height)
     return T
+
+
+def mast_geometry(height: float) -> tuple[float, float]:
+    """``(mast half-length, holder centre z)`` (m) for a camera ``height`` m above the floor: the
+    mast stands on the floor and ends 6 cm below the camera, the holder 4.5 cm below it."""
+    return (height - 0.06) / 2, height - 0.045
 
 
 def default_T_c() -> np.ndarray:

@@ -263,11 +263,12 @@ class World:
 
     def _set_mast(self, height: float) -> None:
         """The mast from the base to just below a camera ``height`` m above the floor."""
+        from exdof.sim.wheeled import mast_geometry
+
         m = self.model
         mast, holder = m.geom("wheeled_mast").id, m.geom("wheeled_holder").id
-        m.geom_size[mast, 1] = (height - 0.06) / 2
-        m.geom_pos[mast, 2] = (height - 0.06) / 2
-        m.geom_pos[holder, 2] = height - 0.045
+        m.geom_size[mast, 1], m.geom_pos[holder, 2] = mast_geometry(height)
+        m.geom_pos[mast, 2] = m.geom_size[mast, 1]
 
     def place_object(self, name: str, x: float, y: float, yaw: float = 0.0, z: float | None = None) -> None:
         """Stand object ``name`` (see :data:`exdof.sim.objects.OBJECTS`) at (x, y) with heading

@@ -327,7 +327,7 @@ WHEELED_BODY = "wheeled_base"
 def _add_wheeled_robot(spec: mujoco.MjSpec) -> None:
     """The wheeled robot's visible body (a mocap body, parked below the floor until placed): a
     Turtlebot2-like disc base with two plates and a mast carrying the camera at 0.9 m."""
-    from exdof.sim.wheeled import BASE_RADIUS, CAMERA_HEIGHT, default_T_c
+    from exdof.sim.wheeled import BASE_RADIUS, CAMERA_HEIGHT, default_T_c, mast_geometry
 
     body = spec.worldbody.add_body(name=WHEELED_BODY, pos=[0.0, 0.0, -20.0], mocap=True)
     cyl, box = mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_BOX
@@ -339,10 +339,10 @@ def _add_wheeled_robot(spec: mujoco.MjSpec) -> None:
     ):
         g.contype = g.conaffinity = 0
     cam = default_T_c()[:3, 3]
-    mast = body.add_geom(name="wheeled_mast", type=cyl, size=[0.012, (CAMERA_HEIGHT - 0.06) / 2], rgba=grey)
-    mast.pos = [cam[0], cam[1], (CAMERA_HEIGHT - 0.06) / 2]
+    half, holder_z = mast_geometry(CAMERA_HEIGHT)
+    mast = body.add_geom(name="wheeled_mast", type=cyl, size=[0.012, half], pos=[cam[0], cam[1], half], rgba=grey)
     holder = body.add_geom(
-        name="wheeled_holder", type=box, size=[0.01, 0.02, 0.01], pos=[cam[0], cam[1], CAMERA_HEIGHT - 0.045], rgba=dark
+        name="wheeled_holder", type=box, size=[0.01, 0.02, 0.01], pos=[cam[0], cam[1], holder_z], rgba=dark
     )
     mast.contype = mast.conaffinity = holder.contype = holder.conaffinity = 0
 
