@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import exdof
+import exdof.pretrained as pretrained
 from exdof.errors import ExdofError
 from exdof.models import Policy, PolicyConfig, VUNetConfig, load, make_vunet
 from exdof.models.io import save_checkpoint
@@ -57,6 +58,20 @@ def test_export_round_trip_float16(runs, tmp_path):
             ya, yb = a.act(image, goal), b.act(image, goal)
         assert not torch.equal(ya, yb)  # float16 did change the weights ...
         torch.testing.assert_close(ya, yb, atol=2e-2, rtol=2e-2)  # ... within float16's rounding
+
+
+def test_controller_settings_travel_with_the_weights(runs, tmp_path, monkeypatch):
+    export_runs(runs, tmp_path / "p", command="pytest", controller={"gain": [0.5, 1.0], "mask_robot": True})
+    monkeypatch.setattr(pretrained, "PRETRAINED", tmp_path)
+    settings = pretrained.pretrained_settings("p")
+    assert settings == {"gain": (0.5, 1.0), "mask_robot": True}
+    ctrl = exdof.control.make_controller("full", runs=pretrained.pretrained_runs("p"), **settings)
+    assert ctrl.config.gain == (0.5, 1.0) and ctrl.config.mask_robot
+    with pytest.raises(ExdofError, match="unknown controller settings"):
+        export_runs(runs, tmp_path / "q", command="x", controller={"gian": [1, 1]})
+    with pytest.raises(ExdofError, match="gain"):
+        export_runs(runs, tmp_path / "q", command="x", controller={"gain": [0, 1]})
+    assert not (tmp_path / "q").exists()
 
 
 def test_export_refuses_bad_input(runs, tmp_path):

@@ -24,7 +24,7 @@ from pathlib import Path
 
 from exdof.errors import ExdofError
 
-__all__ = ["PRETRAINED", "ROLES", "export_runs", "pretrained_provenance", "pretrained_runs"]
+__all__ = ["PRETRAINED", "ROLES", "export_runs", "pretrained_provenance", "pretrained_runs", "pretrained_settings"]
 
 #: Where the shipped weights live.
 PRETRAINED = Path(__file__).resolve().parent / "assets" / "pretrained"
@@ -56,6 +56,14 @@ def pretrained_provenance(preset: str = "cpu") -> dict:
     return json.loads((PRETRAINED / preset / "provenance.json").read_text())
 
 
+def pretrained_settings(preset: str = "cpu") -> dict:
+    """The controller settings the shipped ``preset`` was exported with (``{}``: the defaults),
+    as keyword arguments of :func:`exdof.control.make_controller`; list-valued fields such as
+    ``gain`` come back as tuples."""
+    doc = pretrained_provenance(preset).get("controller") or {}
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in doc.items()}
+
+
 def _sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -71,6 +79,7 @@ def export_runs(
     dtype: str = "float16",
     max_mb: float = 25.0,
     extra: dict | None = None,
+    controller: dict | None = None,
 ) -> Path:
     """Write the latest checkpoints of ``runs`` (role -> training run folder) to ``out`` as
     shipped weights (``dtype`` ``float16`` or ``float32``), with ``provenance.json``.
@@ -80,6 +89,9 @@ def export_runs(
         max_mb: refuse to write more than this in all, ``provenance.json`` included (the
             package's size budget).
         extra: more provenance (e.g. the reproduction's data sizes), stored under ``"extra"``.
+        controller: :class:`~exdof.control.ControllerConfig` settings the weights are meant to
+            run with (e.g. ``{"gain": [0.5, 1.0], "mask_robot": True}``), stored under
+            ``"controller"`` and given back by :func:`pretrained_settings`.
 
     Returns ``out``. The folder is written beside as ``out.partial`` and renamed when complete;
     an existing ``out`` is replaced only if it is an export itself (never a run or a preset root).
@@ -92,12 +104,13 @@ def export_runs(
         raise ExdofError(f"unknown roles {bad}; roles: {ROLES}" if bad else "no runs to export")
     if out.exists() and not _is_export(out):
         raise ExdofError(f"{out} exists and is not an exdof export (no provenance.json of one): not replacing it")
+    controller = _check_settings(controller or {})
     tmp = out.with_name(out.name + ".partial")
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     try:
-        doc = _export_into(tmp, runs, command, dtype, extra)
+        doc = _export_into(tmp, runs, command, dtype, extra, controller)
         if doc["bytes"] > max_mb * 1e6:
             raise ExdofError(f"the shipped weights would take {doc['bytes'] / 1e6:.1f} MB, more than {max_mb} MB")
     except BaseException:
@@ -116,7 +129,26 @@ def _is_export(folder: Path) -> bool:
         return False
 
 
-def _export_into(tmp: Path, runs: dict[str, str | Path], command: str, dtype: str, extra: dict | None) -> dict:
+def _check_settings(settings: dict) -> dict:
+    """``settings`` if they build a :class:`~exdof.control.ControllerConfig`, JSON-ready."""
+    from dataclasses import fields
+
+    from exdof.control import ControllerConfig
+
+    known = {f.name for f in fields(ControllerConfig)}
+    bad = sorted(set(settings) - known)
+    if bad:
+        raise ExdofError(f"unknown controller settings {bad}; known: {sorted(known)}")
+    try:
+        ControllerConfig(**settings)
+    except (TypeError, ValueError) as exc:
+        raise ExdofError(f"controller settings {settings}: {exc}") from exc
+    return json.loads(json.dumps(settings))
+
+
+def _export_into(
+    tmp: Path, runs: dict[str, str | Path], command: str, dtype: str, extra: dict | None, controller: dict
+) -> dict:
     import torch
     from safetensors.torch import load_file, save_file
 
@@ -130,6 +162,7 @@ def _export_into(tmp: Path, runs: dict[str, str | Path], command: str, dtype: st
         "dtype": dtype,
         "exported": provenance(),
         "roles": {},
+        "controller": controller,
         "extra": extra or {},
     }
     total = 0

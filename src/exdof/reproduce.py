@@ -53,6 +53,9 @@ class ReproducePreset:
         rate_hz: the recording rate of both.
         steps: optimizer steps per model.
         policy: extra training settings of the policies (EnvNet, ObjNet, IL).
+        controller: controller settings per evaluated controller (``envnet``, ``full``...),
+            :class:`~exdof.control.ControllerConfig` fields, written to the manifest's
+            ``"settings"``; the shipped weights are exported with those of ``full``.
         eval_worlds: the evaluation worlds (``arm/*`` Sim, ``heldout/*`` Held-out).
         pose_trials, ro_trials, object_trials: trials per world.
         trial_steps: control steps per trial.
@@ -71,6 +74,7 @@ class ReproducePreset:
     gs_mounts: tuple[tuple[float, float], ...] = ((0.9, 0.0),)
     steps: dict = field(default_factory=dict)
     policy: dict = field(default_factory=dict)
+    controller: dict = field(default_factory=dict)
     eval_worlds: tuple[str, ...] = ("arm/0", "arm/1", "arm/2", "heldout/0", "heldout/1", "heldout/2")
     pose_trials: int = 50
     ro_trials: int = 15
@@ -233,13 +237,13 @@ def _train(p: ReproducePreset, out: Path, seed: int, device: str | None) -> dict
     for cell, data, mode in sorted(CELLS, key=lambda c: c[0] != "gs+"):
         vunet = run("vunet", cell, data, mode)
         envnet = run("envnet", cell, data, mode, vunet=vunet)
-        run("il", cell, data, mode)
         if cell == "gs+":  # ObjNet starts from the cell's EnvNet (same network, RoI loss)
             run("objnet", cell, data, mode, vunet=vunet, init=envnet)
+        run("il", cell, data, mode)
     return made
 
 
-def _manifest(out: Path) -> Path:
+def _manifest(out: Path, p: ReproducePreset) -> Path:
     """``DIR/manifest.json``: the runs of each (controller, data) cell."""
     from exdof.eval.methods import slug
 
@@ -251,6 +255,7 @@ def _manifest(out: Path) -> Path:
         doc["il"][cell] = {"il": str(r / f"il_{s}")}
         doc["ro"][cell] = {"vunet": str(r / f"vunet_{s}")}
     doc["full"]["gs+"] = {"envnet": str(r / "envnet_gsplus"), "objnet": str(r / "objnet_gsplus")}
+    doc["settings"] = _jsonable(p.controller)
     path = out / "manifest.json"
     path.write_text(json.dumps(doc, indent=1))
     return path
@@ -260,7 +265,7 @@ def _eval(p: ReproducePreset, out: Path, seed: int) -> dict:
     from exdof.eval.methods import load_manifest, resolve
     from exdof.eval.runner import EvalConfig, run_evaluation
 
-    manifest = load_manifest(_manifest(out))
+    manifest = load_manifest(_manifest(out, p))
     cells = [c for c, _, _ in CELLS]
     made = {}
     jobs = (

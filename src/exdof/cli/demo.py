@@ -37,6 +37,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=DEMO_STEPS, help=f"control periods (default {DEMO_STEPS})")
     p.add_argument("--preset", default="cpu", help="which shipped weights (default cpu)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="controller settings over those shipped with the weights (e.g. gain=[1,1] mask_robot=false)",
+    )
     p.add_argument("--no-video", action="store_true", help="skip episode.mp4")
     p.set_defaults(func=run_demo)
 
@@ -53,6 +60,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     ex.add_argument("--made-by", required=True, help="the command that made the runs (recorded)")
     ex.add_argument("--dtype", choices=("float16", "float32"), default="float16")
     ex.add_argument("--extra", type=Path, default=None, help="a JSON file of more provenance to record")
+    ex.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="controller settings the weights run with (exdof demo uses them), e.g. gain=[0.5,1] mask_robot=true",
+    )
     ex.set_defaults(func=run_export)
 
 
@@ -61,12 +75,13 @@ def run_demo(args: argparse.Namespace) -> int:
     import torch
 
     import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
+    from exdof.cli.eval import _settings
     from exdof.control import SimArm, make_controller
     from exdof.control.episode import run_episode, sample_start, write_episode
     from exdof.eval.metrics import SUCCESS_E_P
     from exdof.eval.protocols import ObjectReaching, shared_world
     from exdof.kinematics import READY
-    from exdof.pretrained import pretrained_runs
+    from exdof.pretrained import pretrained_runs, pretrained_settings
     from exdof.provenance import provenance
     from exdof.sim.objects import OBJECTS
     from exdof.viz import episode_strip
@@ -77,7 +92,8 @@ def run_demo(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     runs = pretrained_runs(args.preset)
-    ctrl = make_controller("full", runs={k: runs.get(k) for k in ("envnet", "objnet")}, seed=args.seed)
+    settings = {**pretrained_settings(args.preset), **_settings(args.set), "seed": args.seed}
+    ctrl = make_controller("full", runs={k: runs.get(k) for k in ("envnet", "objnet")}, **settings)
     if args.scene == "grasp" and args.object not in OBJECTS:
         raise ExdofError(f"unknown object {args.object!r}; the objects are {OBJECTS}")
     world = shared_world(args.world)  # the one the protocol's grasp pose is planned in
@@ -112,6 +128,7 @@ def run_demo(args: argparse.Namespace) -> int:
         scene=args.scene,
         object=args.object if args.scene == "grasp" else None,
         runs={k: str(v) for k, v in runs.items()},
+        controller=settings,
         goal_joints=goal.tolist(),
         start_joints=start.tolist(),
     )
@@ -147,6 +164,7 @@ def run_list(args: argparse.Namespace) -> int:
     for role, path in runs.items():
         r = doc["roles"][role]
         print(f"  {role}: {path}  (step {r['step']}, seed {r['seed']}, git {(r.get('provenance') or {}).get('git')})")
+    print(f"  controller settings: {doc.get('controller') or 'defaults'}")
     return 0
 
 
@@ -155,7 +173,10 @@ def run_export(args: argparse.Namespace) -> int:
     from exdof.pretrained import export_runs
 
     runs = _runs(args.runs)
+    from exdof.cli.eval import _settings
+
     extra = json.loads(args.extra.read_text()) if args.extra else None
-    out = export_runs(runs, args.out, command=args.made_by, dtype=args.dtype, extra=extra)
+    controller = _settings(args.set)
+    out = export_runs(runs, args.out, command=args.made_by, dtype=args.dtype, extra=extra, controller=controller)
     print(f"wrote {out}")
     return 0
