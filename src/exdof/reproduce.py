@@ -233,8 +233,10 @@ def _train(p: ReproducePreset, out: Path, seed: int, device: str | None) -> dict
         made[name] = str(r / name)
         return str(r / name)
 
-    # gs+ first: its VUNet, EnvNet and ObjNet are the ones `exdof demo` ships.
-    for cell, data, mode in sorted(CELLS, key=lambda c: c[0] != "gs+"):
+    # gs+ first: its VUNet, EnvNet and ObjNet are the ones `exdof demo` ships; then arm, the
+    # in-domain reference that tells a transfer gap (GS -> arm) from a model that cannot do the task.
+    order = {"gs+": 0, "arm": 1}
+    for cell, data, mode in sorted(CELLS, key=lambda c: order.get(c[0], 2)):
         vunet = run("vunet", cell, data, mode)
         envnet = run("envnet", cell, data, mode, vunet=vunet)
         if cell == "gs+":  # ObjNet starts from the cell's EnvNet (same network, RoI loss)
