@@ -58,10 +58,73 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         q.add_argument("--out", type=Path, required=True)
         q.add_argument("--no-progress", action="store_true")
         q.set_defaults(func=_run, protocol=name)
+    o = esub.add_parser(
+        "open-loop",
+        help="compare policies' first actions with recorded motion of any dataset (a transfer check)",
+        description=(
+            "Feed each policy goal pairs from DATA (e.g. the target robot's own recordings) and compare its first "
+            "action with the recorded relative pose per DoF: correlation, slope (1: right scale) and RMSE. "
+            "A policy that reads its wheeled validation data well and the arm's poorly has a transfer gap."
+        ),
+    )
+    o.add_argument("--runs", nargs="+", required=True, metavar="[LABEL=]RUN", help="policy run or checkpoint folders")
+    o.add_argument("--data", type=Path, required=True, help="a dataset folder (exdof layout)")
+    o.add_argument("--mode", default="arm", choices=("arm", "gs+", "gs-"), help="pair sampling (default arm)")
+    o.add_argument("--pairs", type=int, default=1024, help="goal pairs drawn (default 1024)")
+    o.add_argument("--max-angle", type=float, default=None, help="keep pairs with every |rotation| below (rad)")
+    o.add_argument("--max-distance", type=float, default=None, help="keep pairs with translation below (m)")
+    o.add_argument("--seed", type=int, default=0)
+    o.add_argument("--out", type=Path, help="write open_loop.json and open_loop.png here")
+    o.set_defaults(func=_open_loop)
     r = esub.add_parser("report", help="write the report (tables, intervals, figures) of an evaluation folder")
     r.add_argument("dirs", nargs="+", type=Path, help="evaluation folders (their trials.parquet are combined)")
     r.add_argument("-o", "--out", type=Path, help="the Markdown file (default: DIR/report.md)")
     r.set_defaults(func=_report)
+
+
+def _open_loop(args: argparse.Namespace) -> int:
+    from exdof.eval.offline import DOF, open_loop
+    from exdof.provenance import provenance
+
+    results = {}
+    for item in args.runs:
+        label, sep, path = item.partition("=")
+        label, path = (label, path) if sep else (Path(item).name, item)
+        res = open_loop(
+            path,
+            args.data,
+            mode=args.mode,
+            pairs=args.pairs,
+            max_angle=args.max_angle,
+            max_distance=args.max_distance,
+            seed=args.seed,
+        )
+        results[label] = res
+        print(f"{label}: {len(res.truth)} of {res.drawn} pairs from {args.data}")
+        print("  dof    corr  slope   rmse  std_truth")
+        for name in DOF:
+            m = res.metrics[name]
+            print(f"  {name:6s} {m['corr']:5.2f} {m['slope']:6.2f} {m['rmse']:6.3f}  {m['std_truth']:.3f}")
+    if args.out:
+        from exdof.train.run import policy_figure
+
+        args.out.mkdir(parents=True, exist_ok=True)
+        doc = {
+            "data": str(args.data),
+            "settings": {k: getattr(args, k) for k in ("mode", "pairs", "max_angle", "max_distance", "seed")},
+            "runs": {
+                label: {"run": item, **r.to_json()} for (label, r), item in zip(results.items(), args.runs, strict=True)
+            },
+            "provenance": provenance(command="exdof eval open-loop"),
+        }
+        (args.out / "open_loop.json").write_text(json.dumps(doc, indent=1))
+        rows = {
+            k: {"pred": r.pred, "truth": r.truth, **{s: {d: r.metrics[d][s] for d in DOF} for s in ("corr", "slope")}}
+            for k, r in results.items()
+        }
+        policy_figure(rows, args.out / "open_loop.png")
+        print(f"wrote {args.out / 'open_loop.json'} and {args.out / 'open_loop.png'}")
+    return 0
 
 
 def _settings(items: list[str]) -> dict:

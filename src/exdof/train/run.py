@@ -315,7 +315,8 @@ def _vunet_figure(model, sample, path: Path) -> None:
 
 def policy_figure(results: dict[str, dict], path: Path) -> None:
     """First action against the true relative pose of the goal, per DoF: one row per labelled
-    :func:`policy_correlations` result."""
+    :func:`policy_correlations` result (optionally with a per-DoF ``"slope"``); the dashed line
+    is a perfect reading."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -328,7 +329,10 @@ def policy_figure(results: dict[str, dict], path: Path) -> None:
         for k, name in enumerate(DOF):
             ax = axes[r, k]
             ax.scatter(out["truth"][:, k], out["pred"][:, k], s=3, alpha=0.4)
-            ax.set_title(f"{label}: {name}, r = {out['corr'][name]:.2f}", fontsize=8)
+            ax.axline((0.0, 0.0), slope=1.0, ls="--", lw=0.8, color="0.5")  # a perfect reading
+            slope = out.get("slope", {}).get(name)
+            extra = f", slope {slope:.2f}" if slope is not None else ""
+            ax.set_title(f"{label}: {name}, r = {out['corr'][name]:.2f}{extra}", fontsize=8)
             if k == 0:
                 ax.set_ylabel("first action")
             if r == len(results) - 1:

@@ -1,0 +1,129 @@
+"""Open-loop transfer check: how well a policy reads recorded motion of another robot or world.
+
+Closed-loop trials (:mod:`exdof.eval.runner`) say whether a controller reaches its goals, not
+why it misses. This check feeds a policy (EnvNet, ObjNet, IL) goal pairs ``(I(0), I(i))`` from
+any dataset, e.g. the target robot's own recordings, and compares its first action with the
+recorded relative pose of the goal per DoF:
+
+- ``corr``: Pearson correlation (does it read the direction of the motion?);
+- ``slope``: least-squares slope of prediction on truth (1: the right scale; < 1 it
+  under-reads the motion, > 1 it over-reads it; a controller gain cannot fix a low ``corr``);
+- ``rmse``: root-mean-square error, in the DoF's unit (m or rad).
+
+A policy trained on wheeled-robot data that scores well on the wheeled validation set and poorly
+on the arm's recordings has a transfer gap (scene depth, camera height, the arm in view), not
+a training failure. Pairs are drawn as in training (:func:`exdof.data.samples.goal_pairs`,
+moving goals only) from windows of the policy's horizon; ``max_angle`` and ``max_distance``
+keep only the pairs whose true relative pose is within reach of the policy's training range.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from exdof.errors import ExdofError
+from exdof.train.run import DOF
+
+__all__ = ["DOF", "OpenLoop", "open_loop", "transfer_metrics"]
+
+
+@dataclass
+class OpenLoop:
+    """One policy on one dataset.
+
+    Attributes:
+        metrics: per DoF name, ``{"corr", "slope", "rmse", "std_truth", "std_pred"}``.
+        pred, truth: ``(n, 6)`` first actions and true relative poses ``(x, y, z, roll, pitch,
+            yaw)`` of the goal in the camera body frame at step 0 (m, rad), after the filter.
+        drawn: pairs drawn before the filter.
+    """
+
+    metrics: dict[str, dict[str, float]]
+    pred: np.ndarray
+    truth: np.ndarray
+    drawn: int
+
+    def to_json(self) -> dict:
+        return {"metrics": self.metrics, "pairs": len(self.truth), "drawn": int(self.drawn)}
+
+
+def transfer_metrics(pred: np.ndarray, truth: np.ndarray) -> dict[str, dict[str, float]]:
+    """Per-DoF ``corr``, ``slope`` (least squares of ``pred`` on ``truth``), ``rmse`` and the
+    standard deviations of ``pred, truth (n, 6)``; corr and slope are 0 for a constant column."""
+    pred, truth = np.asarray(pred, dtype=np.float64), np.asarray(truth, dtype=np.float64)
+    if pred.shape != truth.shape or pred.ndim != 2 or pred.shape[1] != 6:
+        raise ValueError(f"pred and truth must both be (n, 6), got {pred.shape} and {truth.shape}")
+    out = {}
+    for k, name in enumerate(DOF):
+        p, t = pred[:, k], truth[:, k]
+        sp, st = float(p.std()), float(t.std())
+        ok = len(t) > 1 and sp > 1e-12 and st > 1e-12
+        tc = t - t.mean()
+        out[name] = {
+            "corr": float(np.corrcoef(p, t)[0, 1]) if ok else 0.0,
+            "slope": float(tc @ (p - p.mean()) / (tc @ tc)) if st > 1e-12 else 0.0,
+            "rmse": float(np.sqrt(np.mean((p - t) ** 2))) if len(t) else float("nan"),
+            "std_truth": st,
+            "std_pred": sp,
+        }
+    return out
+
+
+def open_loop(
+    run: str | Path,
+    data: str | Path,
+    *,
+    mode: str = "arm",
+    pairs: int = 1024,
+    batch: int = 32,
+    stride: int | None = None,
+    max_angle: float | None = None,
+    max_distance: float | None = None,
+    seed: int = 0,
+    device: str = "cpu",
+) -> OpenLoop:
+    """Feed the policy of ``run`` (a run or checkpoint folder) goal pairs from ``data``.
+
+    Args:
+        mode: the sampling mode of the pairs (:class:`~exdof.data.samples.SampleConfig`):
+            ``arm`` (the recorded 6-DoF motion as it is; use it for arm recordings), or
+            ``gs+``/``gs-`` (wheeled data, with or without the virtual rotations of training).
+        pairs: goal pairs to draw, one per window (at most the dataset's windows).
+        stride: frames between steps (default: the run's, else 1).
+        max_angle: keep pairs whose true |roll|, |pitch|, |yaw| are all below this (rad).
+        max_distance: keep pairs whose true translation is shorter than this (m).
+    """
+    from exdof.data.samples import SampleConfig, Windows
+    from exdof.models import Policy, load
+    from exdof.train.run import fixed_batches, policy_correlations
+
+    run = Path(run)
+    model = load(run, device=device).eval()
+    if not isinstance(model, Policy):
+        raise ExdofError(f"{run} is not a policy run (EnvNet, ObjNet or IL): got {type(model).__name__}")
+    cfg_path = run / "config.json"
+    if stride is None:
+        stride = json.loads(cfg_path.read_text()).get("config", {}).get("stride", 1) if cfg_path.exists() else 1
+    windows = Windows(data, horizon=model.config.horizon, stride=stride)
+    if windows.camera.size != model.config.size:
+        raise ExdofError(f"{data} has {windows.camera.size} px per lens; the policy takes {model.config.size}")
+    if len(windows) == 0:
+        raise ExdofError(f"{data} has no window of {model.config.horizon + 1} frames at stride {stride}")
+    sample_config = SampleConfig(horizon=model.config.horizon, stride=stride, mode=mode)
+    if pairs < 2:
+        raise ExdofError(f"pairs must be >= 2, got {pairs}")
+    batches = fixed_batches(windows, sample_config, windows.camera, batch, pairs, seed, device=device)
+    res = policy_correlations(model, batches)
+    pred, truth = res["pred"], res["truth"]
+    keep = np.ones(len(truth), dtype=bool)
+    if max_angle is not None:
+        keep &= np.abs(truth[:, 3:]).max(axis=1) < max_angle
+    if max_distance is not None:
+        keep &= np.linalg.norm(truth[:, :3], axis=1) < max_distance
+    if keep.sum() < 2:
+        raise ExdofError(f"only {int(keep.sum())} of {len(truth)} pairs are within max_angle/max_distance")
+    return OpenLoop(transfer_metrics(pred[keep], truth[keep]), pred[keep], truth[keep], len(truth))

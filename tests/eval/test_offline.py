@@ -1,0 +1,68 @@
+"""The open-loop transfer check: its statistics against numpy on known relations, its filter, and
+end to end through a trained (tiny) policy on a collected arm dataset and ``exdof eval open-loop``."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from exdof.errors import ExdofError
+from exdof.eval.offline import DOF, open_loop, transfer_metrics
+
+
+def test_transfer_metrics_recover_known_scale_and_noise():
+    rng = np.random.default_rng(0)
+    truth = rng.normal(size=(20000, 6)) * [0.1, 0.1, 0.1, 0.2, 0.2, 0.3]
+    scale = np.array([0.5, 1.0, 2.0, 0.25, 1.0, 1.5])
+    noise = rng.normal(size=truth.shape) * 0.02
+    pred = truth * scale + noise + 0.01
+    m = transfer_metrics(pred, truth)
+    for k, name in enumerate(DOF):
+        assert m[name]["slope"] == pytest.approx(scale[k], rel=0.03)
+        sp = np.sqrt((scale[k] * truth[:, k].std()) ** 2 + 0.02**2)
+        assert m[name]["corr"] == pytest.approx(scale[k] * truth[:, k].std() / sp, abs=0.01)
+        assert m[name]["rmse"] == pytest.approx(np.sqrt(np.mean((pred[:, k] - truth[:, k]) ** 2)))
+    const = transfer_metrics(np.zeros_like(truth), truth)
+    assert all(const[n]["corr"] == 0.0 and const[n]["slope"] == 0.0 for n in DOF)
+    with pytest.raises(ValueError, match=r"\(n, 6\)"):
+        transfer_metrics(pred[:, :5], truth[:, :5])
+
+
+@pytest.fixture(scope="module")
+def arm_and_policy(tmp_path_factory):
+    from exdof.sim.collect import collect
+    from exdof.train import resolve, train
+
+    root = tmp_path_factory.mktemp("ol")
+    data = root / "arm"
+    collect("arm", ["arm/0"], 40, data, size=16)
+    run = root / "il"
+    train(resolve("il", "tiny", data=(str(data),), out=str(run), mode="arm", steps=3), progress=False)
+    return data, run
+
+
+def test_open_loop_reads_the_recorded_motion_and_filters(arm_and_policy, tmp_path):
+    data, run = arm_and_policy
+    full = open_loop(run, data, pairs=1000, batch=16)
+    assert full.drawn == 32  # one pair per window: 40 frames hold 32 windows of 8 steps
+    assert full.truth.shape == full.pred.shape == (32, 6)
+    assert np.abs(full.truth).max() > 0  # real recorded motion, not zeros
+    near = open_loop(run, data, pairs=1000, batch=16, max_angle=0.2, max_distance=0.1)
+    assert len(near.truth) < 32 or np.abs(full.truth[:, 3:]).max() < 0.2
+    assert (np.abs(near.truth[:, 3:]) < 0.2).all() and (np.linalg.norm(near.truth[:, :3], axis=1) < 0.1).all()
+    # same seed, same pairs: the unfiltered truths contain the filtered ones
+    assert all(any(np.allclose(t, u) for u in full.truth) for t in near.truth)
+    with pytest.raises(ExdofError, match="pairs are within"):
+        open_loop(run, data, pairs=32, batch=16, max_distance=1e-9)
+
+    from exdof.cli.main import main
+
+    assert (
+        main(["eval", "open-loop", "--runs", f"il={run}", "--data", str(data), "--pairs", "16", "--out", str(tmp_path)])
+        == 0
+    )
+    doc = json.loads((tmp_path / "open_loop.json").read_text())
+    assert doc["runs"]["il"]["pairs"] == 16 and set(doc["runs"]["il"]["metrics"]) == set(DOF)
+    assert (tmp_path / "open_loop.png").stat().st_size > 1000
