@@ -131,17 +131,11 @@ def _is_export(folder: Path) -> bool:
 
 def _check_settings(settings: dict) -> dict:
     """``settings`` if they build a :class:`~exdof.control.ControllerConfig`, JSON-ready."""
-    from dataclasses import fields
+    from exdof.control.controllers import controller_config
 
-    from exdof.control import ControllerConfig
-
-    known = {f.name for f in fields(ControllerConfig)}
-    bad = sorted(set(settings) - known)
-    if bad:
-        raise ExdofError(f"unknown controller settings {bad}; known: {sorted(known)}")
     try:
-        ControllerConfig(**settings)
-    except (TypeError, ValueError) as exc:
+        controller_config(**settings)
+    except TypeError as exc:
         raise ExdofError(f"controller settings {settings}: {exc}") from exc
     return json.loads(json.dumps(settings))
 

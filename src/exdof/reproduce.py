@@ -55,7 +55,8 @@ class ReproducePreset:
         policy: extra training settings of the policies (EnvNet, ObjNet, IL).
         controller: controller settings per evaluated controller (``envnet``, ``full``...),
             :class:`~exdof.control.ControllerConfig` fields, written to the manifest's
-            ``"settings"``; the shipped weights are exported with those of ``full``.
+            ``"settings"``; export shipped weights with those of ``full``
+            (``exdof pretrained export --set``), as ``exdof demo`` runs them.
         eval_worlds: the evaluation worlds (``arm/*`` Sim, ``heldout/*`` Held-out).
         pose_trials, ro_trials, object_trials: trials per world.
         trial_steps: control steps per trial.

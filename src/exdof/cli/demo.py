@@ -170,11 +170,10 @@ def run_list(args: argparse.Namespace) -> int:
 
 def run_export(args: argparse.Namespace) -> int:
     from exdof.cli.control import _runs
+    from exdof.cli.eval import _settings
     from exdof.pretrained import export_runs
 
     runs = _runs(args.runs)
-    from exdof.cli.eval import _settings
-
     extra = json.loads(args.extra.read_text()) if args.extra else None
     controller = _settings(args.set)
     out = export_runs(runs, args.out, command=args.made_by, dtype=args.dtype, extra=extra, controller=controller)

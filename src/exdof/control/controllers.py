@@ -450,6 +450,16 @@ def _camera_key(cam: DualFisheye) -> dict:
     return meta
 
 
+def controller_config(config: ControllerConfig | None = None, **overrides) -> ControllerConfig:
+    """``config`` (default: the defaults) with ``overrides`` replacing its fields; an unknown
+    field or an invalid value is a :class:`ControllerError`."""
+    known = {f.name for f in fields(ControllerConfig)}
+    bad = set(overrides) - known
+    if bad:
+        raise ControllerError(f"unknown controller settings {sorted(bad)}; known: {sorted(known)}")
+    return ControllerConfig(**{**(config.__dict__ if config else {}), **overrides})
+
+
 def make_controller(
     name: str,
     runs: dict[str, str | Path] | None = None,
@@ -470,11 +480,7 @@ def make_controller(
     """
     if name not in CONTROLLERS:
         raise ControllerError(f"unknown controller {name!r}; choose one of {CONTROLLERS}")
-    known = {f.name for f in fields(ControllerConfig)}
-    bad = set(overrides) - known
-    if bad:
-        raise ControllerError(f"unknown controller settings {sorted(bad)}; known: {sorted(known)}")
-    config = ControllerConfig(**{**(config.__dict__ if config else {}), **overrides})
+    config = controller_config(config, **overrides)
     runs = {k: v for k, v in (runs or {}).items() if v is not None}
     have = dict(models or {})
     missing = [r for r in NEEDS[name] if r not in runs and r not in have]

@@ -11,7 +11,7 @@ recorded relative pose of the goal per DoF:
 - ``rmse``: root-mean-square error, in the DoF's unit (m or rad).
 
 A policy trained on wheeled-robot data that scores well on the wheeled validation set and poorly
-on the arm's recordings has a transfer gap (scene depth, camera height, the arm in view), not
+on the arm's recordings has a transfer gap (scenes or motions unlike its training data), not
 a training failure. Pairs are drawn as in training (:func:`exdof.data.samples.goal_pairs`,
 moving goals only) from windows of the policy's horizon; ``max_angle`` and ``max_distance``
 keep only the pairs whose true relative pose is within reach of the policy's training range.
@@ -101,6 +101,8 @@ def open_loop(
     from exdof.models import Policy, load
     from exdof.train.run import fixed_batches, policy_correlations
 
+    if pairs < 2:
+        raise ExdofError(f"pairs must be >= 2, got {pairs}")
     run = Path(run)
     model = load(run, device=device).eval()
     if not isinstance(model, Policy):
@@ -114,8 +116,6 @@ def open_loop(
     if len(windows) == 0:
         raise ExdofError(f"{data} has no window of {model.config.horizon + 1} frames at stride {stride}")
     sample_config = SampleConfig(horizon=model.config.horizon, stride=stride, mode=mode)
-    if pairs < 2:
-        raise ExdofError(f"pairs must be >= 2, got {pairs}")
     batches = fixed_batches(windows, sample_config, windows.camera, batch, pairs, seed, device=device)
     res = policy_correlations(model, batches)
     pred, truth = res["pred"], res["truth"]
