@@ -24,6 +24,7 @@ import torch
 import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
 from exdof import kinematics
 from exdof.cli.control import _runs
+from exdof.cli.eval import _settings
 from exdof.control import SimArm, make_controller
 from exdof.control.episode import run_episode, sample_start, write_episode
 from exdof.provenance import provenance
@@ -42,11 +43,13 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--mask-robot", action="store_true")
     ap.add_argument("--gain", type=float, nargs=2, default=(1.0, 1.0), metavar=("T", "R"))
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="other controller settings")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     runs = _runs(args.runs)
-    ctrl = make_controller(args.controller, runs=runs, mask_robot=args.mask_robot, gain=tuple(args.gain))
+    settings = _settings(args.set)
+    ctrl = make_controller(args.controller, runs=runs, mask_robot=args.mask_robot, gain=tuple(args.gain), **settings)
     robot = SimArm(make_world(args.world), camera=ctrl.camera)
     goal = np.array(kinematics.READY)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -70,6 +73,7 @@ def main(argv=None) -> int:
         "controller": args.controller,
         "mask_robot": args.mask_robot,
         "gain": list(args.gain),
+        "settings": settings,
         "world": args.world,
         "episodes": args.episodes,
         "success_rate_final_5cm": float((final < 0.05).mean()),

@@ -7,6 +7,7 @@ from __future__ import annotations
 import hashlib
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -15,7 +16,7 @@ import exdof.pretrained as pretrained
 from exdof.errors import ExdofError
 from exdof.models import Policy, PolicyConfig, VUNetConfig, load, make_vunet
 from exdof.models.io import save_checkpoint
-from exdof.pretrained import PRETRAINED, export_runs
+from exdof.pretrained import PRETRAINED, export_runs, pretrained_provenance, pretrained_settings
 
 
 @pytest.fixture(scope="module")
@@ -137,3 +138,42 @@ def test_the_recorded_train_command_rebuilds_the_config():
     assert config_from_args(args).to_dict() == cfg
     cfg["k_r"] = 0.5  # no flag: reported
     assert _train_command(cfg)[1] == ["k_r"]
+
+
+# ---------------------------------------------------------------------- the shipped weights
+def test_the_shipped_weights_are_whole_and_load():
+    runs = exdof.pretrained_runs("cpu")
+    assert set(runs) == {"vunet", "envnet", "objnet"}
+    doc = pretrained_provenance("cpu")
+    total = 0
+    for role, path in runs.items():
+        r = doc["roles"][role]
+        assert r["seed"] is not None and r["train_command"].startswith("exdof train")
+        for name, meta in r["files"].items():
+            data = (path / name).read_bytes()
+            assert hashlib.sha256(data).hexdigest() == meta["sha256"], f"{role}/{name} differs from provenance.json"
+            total += len(data)
+    on_disk = sum(f.stat().st_size for f in PRETRAINED.joinpath("cpu").rglob("*") if f.is_file())
+    assert total < on_disk and abs(doc["bytes"] - on_disk) < 100 and on_disk <= 25e6  # bytes: the folder in all
+    from exdof.control import make_controller
+
+    settings = pretrained_settings("cpu")
+    ctrl = make_controller("full", runs=runs, **settings)
+    assert ctrl.camera.size == load(runs["vunet"]).config.size
+    assert ctrl.config.refine_iters == settings.get("refine_iters", 0)
+
+
+def test_demo_writes_its_files_and_reaches_the_goal(tmp_path):
+    """`exdof demo` end to end on the shipped weights (the README's main job)."""
+    from exdof.cli.main import main
+
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--threads", "2"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics) >= {"final_e_p", "final_e_r", "steps", "success"}
+    assert 0.15 <= metrics["initial_e_p"] <= 0.25  # the start is 15-25 cm away
+    for name in ("episode.mp4", "strip.png", "episode.json", "steps.csv"):
+        assert (out / name).stat().st_size > 1000, name
+    ep = json.loads((out / "episode.json").read_text())
+    assert np.isclose(ep["summary"]["final_e_p"], metrics["final_e_p"])
+    assert metrics["success"] and metrics["final_e_p"] < 0.05, metrics

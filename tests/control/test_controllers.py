@@ -12,11 +12,13 @@ import torch
 
 from exdof import kinematics
 from exdof.control import (
+    ControllerConfig,
     ControllerError,
     MotionPlanner,
     cem,
     make_controller,
     receding_horizon,
+    refine,
     select,
 )
 from exdof.control.controllers import GoalCost
@@ -247,3 +249,65 @@ def test_gain_scales_the_chosen_sequence(arm):
     np.testing.assert_allclose(d.proposals["envnet"], a, atol=1e-6)  # proposals stay as proposed
     with pytest.raises(ControllerError, match="gain"):
         make_controller("envnet", models={"envnet": constant_policy("envnet", a)}, gain=(0.0, 1.0))
+
+
+# ---------------------------------------------------------------------- refinement through the VUNet
+def test_refine_minimises_a_known_quadratic_within_its_radius():
+    start = torch.zeros(6)
+    near = torch.tensor([0.05, -0.03, 0.02, 0.1, -0.05, 0.15])
+
+    def cost_to(target):
+        return lambda a: ((a.view(-1, 6) - target) ** 2).sum(-1)
+
+    best, (before, after) = refine(cost_to(near), start, iterations=200, lr=0.01)
+    assert after < 1e-4 * before
+    torch.testing.assert_close(best, near, atol=2e-3, rtol=0)
+    # A batch of starts is refined each on its own cost.
+    targets = torch.stack([near, -near, torch.zeros(6)])
+    best, costs = refine(lambda a: ((a.view(-1, 6) - targets) ** 2).sum(-1), torch.zeros(3, 6), 200)
+    assert best.shape == (3, 6) and costs.shape == (3, 2)
+    torch.testing.assert_close(best, targets, atol=2e-3, rtol=0)
+    # A target beyond the trust region: each element stops at start +- radius.
+    far = torch.tensor([0.5, 0.0, 0.0, 0.0, 0.0, -0.6])
+    best, _ = refine(cost_to(far), start, iterations=300, lr=0.01, radius=(0.1, 0.2))
+    torch.testing.assert_close(best, torch.tensor([0.1, 0.0, 0.0, 0.0, 0.0, -0.2]), atol=2e-3, rtol=0)
+    # No iterations: the start itself, its cost twice.
+    best, costs = refine(cost_to(near), start, iterations=0)
+    assert torch.equal(best, start) and costs[0] == costs[1]
+
+
+def test_refinement_turns_a_still_proposal_toward_a_rendered_goal(arm, tmp_path):
+    """EnvNet proposes not to move; the goal is the view after a known 0.15 rad yaw (which the
+    depth VUNet renders exactly whatever its depth). The refined first action turns by it, the
+    rest of the sequence is the policy's, and J_i falls."""
+    torch.manual_seed(0)
+    vunet = make_vunet(VUNetConfig(arch="depth", size=SIZE, horizon=8, widths=(8,) * 6)).eval()
+    save_checkpoint(tmp_path / "vunet", vunet)
+    still = np.zeros((8, 6))
+    save_checkpoint(tmp_path / "envnet", constant_policy("envnet", still))
+    runs = {"envnet": tmp_path / "envnet", "vunet": tmp_path / "vunet"}
+    ctrl = make_controller("envnet", runs=runs, refine_iters=60, refine_lr=0.01)
+    arm.reset(READY)
+    yaw = 0.15
+    Rz = np.array(
+        [[math.cos(yaw), -math.sin(yaw), 0, 0], [math.sin(yaw), math.cos(yaw), 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
+    )
+    ctrl.reset(arm.world.render(arm.camera_pose @ Rz, arm.camera))
+    d = ctrl.act(arm.image(), arm)
+    assert d.costs[1] < 0.5 * d.costs[0], d.costs
+    assert abs(d.actions[0, 5] - yaw) < 0.03, d.actions[0]
+    assert np.abs(d.actions[0, 3:5]).max() < 0.03 and np.abs(d.actions[0, :3]).max() < 0.05
+    np.testing.assert_allclose(d.actions[1:], still[1:], atol=1e-6)
+    # The paper's system (no refinement) executes the proposal as it is.
+    plain = make_controller("envnet", runs=runs)
+    plain.reset(arm.world.render(arm.camera_pose @ Rz, arm.camera))
+    np.testing.assert_allclose(plain.act(arm.image(), arm).actions, still, atol=1e-6)
+
+
+def test_refinement_settings_are_checked(tmp_path):
+    save_checkpoint(tmp_path / "envnet", constant_policy("envnet", np.zeros((8, 6))))
+    with pytest.raises(ControllerError, match="VUNet"):
+        make_controller("envnet", runs={"envnet": tmp_path / "envnet"}, refine_iters=10)
+    for bad in ({"refine_iters": -1}, {"refine_lr": 0.0}, {"refine_radius": (0.1, 0.0)}, {"refine_radius": (0.1,)}):
+        with pytest.raises(ControllerError):
+            ControllerConfig(**bad)

@@ -66,3 +66,36 @@ def test_open_loop_reads_the_recorded_motion_and_filters(arm_and_policy, tmp_pat
     doc = json.loads((tmp_path / "open_loop.json").read_text())
     assert doc["runs"]["il"]["pairs"] == 16 and set(doc["runs"]["il"]["metrics"]) == set(DOF)
     assert (tmp_path / "open_loop.png").stat().st_size > 1000
+
+
+def test_refined_open_loop_stays_in_its_trust_region_and_reads_rotations_better(arm_and_policy, tmp_path):
+    """Refinement through an untrained depth VUNet (it renders rotations exactly whatever its
+    depth): each refined action stays within the radius of the policy's, and the rotations
+    of the recorded motion are read better than the 3-step policy reads them."""
+    import torch
+
+    from exdof.models import VUNetConfig, make_vunet
+    from exdof.models.io import save_checkpoint
+
+    data, run = arm_and_policy
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "vunet", make_vunet(VUNetConfig(arch="depth", size=16, horizon=8, widths=(8,) * 5)))
+    kw = {"pairs": 32, "batch": 16, "max_angle": 0.3, "vunet": tmp_path / "vunet", "refine_radius": (0.1, 0.4)}
+    res = open_loop(run, data, refine_iters=60, **kw)
+    r = res.refined
+    assert r is not None and np.array_equal(r.truth, res.truth)
+    step = np.abs(r.pred - res.pred)
+    assert (step[:, :3] <= 0.1 + 1e-6).all() and (step[:, 3:] <= 0.4 + 1e-6).all()
+    assert step.max() > 1e-3  # it moved
+    err_policy = np.abs(res.pred[:, 3:] - res.truth[:, 3:]).mean()
+    err_refined = np.abs(r.pred[:, 3:] - r.truth[:, 3:]).mean()
+    assert err_refined < 0.7 * err_policy, (err_refined, err_policy)
+    with pytest.raises(ExdofError, match="VUNet"):
+        open_loop(run, data, pairs=32, refine_iters=5)
+
+    from exdof.cli.main import main
+
+    args = ["eval", "open-loop", "--runs", f"il={run}", "--data", str(data), "--pairs", "16", "--out", str(tmp_path)]
+    assert main([*args, "--vunet", str(tmp_path / "vunet"), "--refine-iters", "5"]) == 0
+    doc = json.loads((tmp_path / "open_loop.json").read_text())
+    assert set(doc["runs"]["il"]["refined"]["metrics"]) == set(DOF) and doc["settings"]["refine_iters"] == 5

@@ -36,7 +36,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--object", default="can", help="grasp: which object (exdof.sim.objects.OBJECTS)")
     p.add_argument("--steps", type=int, default=DEMO_STEPS, help=f"control periods (default {DEMO_STEPS})")
     p.add_argument("--preset", default="cpu", help="which shipped weights (default cpu)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch CPU threads (default 1: the same episode on any machine; another count rounds floats "
+        "differently, and a closed loop turns that into another episode)",
+    )
     p.add_argument(
         "--set",
         nargs="+",
@@ -93,7 +99,9 @@ def run_demo(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     runs = pretrained_runs(args.preset)
     settings = {**pretrained_settings(args.preset), **_settings(args.set), "seed": args.seed}
-    ctrl = make_controller("full", runs={k: runs.get(k) for k in ("envnet", "objnet")}, **settings)
+    # The VUNet serves the refinement (refine_iters) when the shipped settings ask for it.
+    roles = ("envnet", "objnet", "vunet") if settings.get("refine_iters") else ("envnet", "objnet")
+    ctrl = make_controller("full", runs={k: runs.get(k) for k in roles}, **settings)
     if args.scene == "grasp" and args.object not in OBJECTS:
         raise ExdofError(f"unknown object {args.object!r}; the objects are {OBJECTS}")
     world = shared_world(args.world)  # the one the protocol's grasp pose is planned in

@@ -74,6 +74,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     o.add_argument("--max-angle", type=float, default=None, help="keep pairs with every |rotation| below (rad)")
     o.add_argument("--max-distance", type=float, default=None, help="keep pairs with translation below (m)")
     o.add_argument("--seed", type=int, default=0)
+    o.add_argument("--vunet", type=Path, help="a depth VUNet run: also score each first action refined through it")
+    o.add_argument("--refine-iters", type=int, default=40, help="Adam steps of the refinement (with --vunet)")
+    o.add_argument("--refine-lr", type=float, default=0.01)
     o.add_argument("--out", type=Path, help="write open_loop.json and open_loop.png here")
     o.set_defaults(func=_open_loop)
     r = esub.add_parser("report", help="write the report (tables, intervals, figures) of an evaluation folder")
@@ -83,6 +86,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _open_loop(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from exdof.eval.offline import DOF, open_loop
     from exdof.provenance import provenance
 
@@ -98,29 +103,48 @@ def _open_loop(args: argparse.Namespace) -> int:
             max_angle=args.max_angle,
             max_distance=args.max_distance,
             seed=args.seed,
+            vunet=args.vunet,
+            refine_iters=args.refine_iters if args.vunet else 0,
+            refine_lr=args.refine_lr,
         )
         results[label] = res
         print(f"{label}: {len(res.truth)} of {res.drawn} pairs from {args.data}")
-        print("  dof    corr  slope   rmse  std_truth")
-        for name in DOF:
-            m = res.metrics[name]
-            print(f"  {name:6s} {m['corr']:5.2f} {m['slope']:6.2f} {m['rmse']:6.3f}  {m['std_truth']:.3f}")
+        shown = [(label, res)] + ([(f"{label}+refine", res.refined)] if res.refined is not None else [])
+        for name_, r in shown:
+            err = np.linalg.norm(r.pred[:, :3] - r.truth[:, :3], axis=1)
+            print(f"  {name_}: translation error median {100 * np.median(err):.1f} cm")
+            print("  dof    corr  slope   rmse  std_truth")
+            for name in DOF:
+                m = r.metrics[name]
+                print(f"  {name:6s} {m['corr']:5.2f} {m['slope']:6.2f} {m['rmse']:6.3f}  {m['std_truth']:.3f}")
     if args.out:
         from exdof.train.run import policy_figure
 
         args.out.mkdir(parents=True, exist_ok=True)
         doc = {
             "data": str(args.data),
-            "settings": {k: getattr(args, k) for k in ("mode", "pairs", "max_angle", "max_distance", "seed")},
+            "settings": {
+                **{k: getattr(args, k) for k in ("mode", "pairs", "max_angle", "max_distance", "seed")},
+                **(
+                    {"vunet": str(args.vunet), "refine_iters": args.refine_iters, "refine_lr": args.refine_lr}
+                    if args.vunet
+                    else {}
+                ),
+            },
             "runs": {
                 label: {"run": item, **r.to_json()} for (label, r), item in zip(results.items(), args.runs, strict=True)
             },
             "provenance": provenance(command="exdof eval open-loop"),
         }
         (args.out / "open_loop.json").write_text(json.dumps(doc, indent=1))
+        scored = {}
+        for k, r in results.items():
+            scored[k] = r
+            if r.refined is not None:
+                scored[f"{k}+refine"] = r.refined
         rows = {
             k: {"pred": r.pred, "truth": r.truth, **{s: {d: r.metrics[d][s] for d in DOF} for s in ("corr", "slope")}}
-            for k, r in results.items()
+            for k, r in scored.items()
         }
         policy_figure(rows, args.out / "open_loop.png")
         print(f"wrote {args.out / 'open_loop.json'} and {args.out / 'open_loop.png'}")

@@ -11,6 +11,7 @@ from exdof.control.controllers import (
     cem,
     make_controller,
     receding_horizon,
+    refine,
     select,
 )
 from exdof.control.planner import REASONS, MotionPlanner, Plan
@@ -32,5 +33,6 @@ __all__ = [
     "cem",
     "make_controller",
     "receding_horizon",
+    "refine",
     "select",
 ]

@@ -16,6 +16,15 @@ never moves the arm: the caller executes ``decision.plan.trajectory``.
   VUNet, ``M`` sequences a round from a Gaussian whose mean starts at zero, refitted to the
   ``K`` lowest costs ``J_i`` for ``iterations`` rounds; the best sequence seen is executed.
 
+Beyond the paper, ``refine_iters > 0`` refines a proposal's first action by gradient descent on
+the same ``J_i`` through the frozen VUNet (:func:`refine`): the policy's proposal is the
+starting point of a local search. ``envnet``, ``il`` and ``ro`` refine their sequence; ``full``
+refines EnvNet's before the selector looks at it (so the selector judges the refined estimate of
+the way to the goal), and ObjNet's when it is chosen. A policy reads rotations well
+and translations poorly from 64 px views, while the predictor, given the pose, resolves
+translations to about a centimetre (docs/control.md, "Refinement through the predictor"). The
+default ``0`` is the paper's system.
+
 Images go through the preprocessing of training, taken from each run's saved model config
 (lens size and camera model): uint8 ``(H, 2H, 3)`` -> float ``(1, 3, H, 2H)`` in [0, 1],
 area-resized when the robot's camera has another pixel count (same lens model required). The
@@ -49,6 +58,7 @@ __all__ = [
     "cem",
     "make_controller",
     "receding_horizon",
+    "refine",
     "select",
 ]
 
@@ -80,6 +90,10 @@ class ControllerConfig:
         gain: factors on the translation and rotation elements of the chosen sequence before it
             is planned (1, 1: as proposed). A policy trained in scenes of another depth scale
             misjudges translations in proportion (see docs/control.md).
+        refine_iters: Adam steps of :func:`refine` on a proposal's first action (0: off, the
+            paper's system; needs a VUNet run).
+        refine_lr: the Adam step size of :func:`refine` (m, rad).
+        refine_radius: how far (m, rad) each element may move from the proposal.
         seed: CEM's sampling seed (set again by every ``reset``).
         device: torch device of the networks.
     """
@@ -94,6 +108,9 @@ class ControllerConfig:
     pool_scales: tuple[int, ...] | None = None
     mask_robot: bool = False
     gain: tuple[float, float] = (1.0, 1.0)
+    refine_iters: int = 0
+    refine_lr: float = 0.01
+    refine_radius: tuple[float, float] = (0.1, 0.2)
     seed: int = 0
     device: str = "cpu"
 
@@ -110,6 +127,13 @@ class ControllerConfig:
             raise ControllerError(f"gain is (translation, rotation), both > 0, got {self.gain}")
         if min(self.cem_std) <= 0 or min(self.cem_bound) <= 0:
             raise ControllerError("cem_std and cem_bound must be > 0")
+        object.__setattr__(self, "refine_radius", tuple(float(v) for v in self.refine_radius))
+        if len(self.refine_radius) != 2 or min(self.refine_radius) <= 0:
+            raise ControllerError(f"refine_radius is (translation, rotation), both > 0, got {self.refine_radius}")
+        if self.refine_iters < 0 or self.refine_lr <= 0:
+            raise ControllerError(
+                f"refine_iters must be >= 0 and refine_lr > 0, got {self.refine_iters} and {self.refine_lr}"
+            )
 
 
 @dataclass
@@ -124,7 +148,8 @@ class Decision:
         stuck: every step of the sequence failed to plan.
         attempts: ``(i, reason)`` of every planning attempt, in order.
         proposals: each policy's sequence ``(N, 6)`` this step (both for ``full``).
-        costs: for ``ro``, the best cost J_i after each CEM round.
+        costs: for ``ro``, the best cost J_i after each CEM round; with ``refine_iters``, then
+            J_i of the chosen first action before and after its refinement.
         seconds: wall time of ``policy`` (networks, CEM), ``plan`` (planner) and ``total``.
     """
 
@@ -206,6 +231,45 @@ def cem(
     return best, history
 
 
+def refine(
+    cost, action: Tensor, iterations: int, lr: float = 0.01, radius: tuple[float, float] = (0.1, 0.2)
+) -> tuple[Tensor, Tensor]:
+    """Gradient descent (Adam) on a predictor's cost from ``action`` ``(6,)`` or ``(B, 6)``,
+    each element kept within ``radius`` (m, rad) of its start (a trust region: far from the
+    proposal the predictor's cost has other minima, e.g. where the view leaves the room).
+
+    Args:
+        cost: ``actions (B, 1, 6) -> (B,)`` (the first action of a one-step sequence), differentiable.
+
+    Returns:
+        ``(best, costs)``: per start, the action of the lowest cost seen (the start included),
+        shaped like ``action``; ``costs`` ``(..., 2)``: the cost at the start and the lowest.
+        Gradients flow through the predictor only to the actions; the networks stay frozen.
+    """
+    lead = action.shape[:-1]
+    start = action.detach().clone().float().reshape(-1, 1, 6)
+    r = torch.tensor([radius[0]] * 3 + [radius[1]] * 3, dtype=start.dtype, device=start.device)
+    lo, hi = start - r, start + r
+    a = start.clone().requires_grad_(True)
+    opt = torch.optim.Adam([a], lr=lr)
+    best, best_cost, first = start.clone(), None, None
+    with torch.enable_grad():
+        for _ in range(iterations + 1):
+            c = cost(a)
+            value = c.detach().float()
+            if first is None:
+                first, best_cost = value.clone(), value.clone()
+            better = value < best_cost
+            best[better] = a.detach()[better]
+            best_cost = torch.where(better, value, best_cost)
+            opt.zero_grad()
+            c.sum().backward()
+            opt.step()
+            with torch.no_grad():
+                a.copy_(torch.maximum(torch.minimum(a, hi), lo))
+    return best.reshape(*lead, 6), torch.stack([first, best_cost], -1).reshape(*lead, 2)
+
+
 class GoalCost:
     """``J_i`` of many predictions against one goal: the training cost (masked L1 plus the
     pooled L1 terms of :func:`exdof.models.losses.image_loss`), per sequence.
@@ -267,6 +331,14 @@ class Controller:
         self._planners: dict[int, MotionPlanner] = {}
         self.planner_options = dict(planner_options or {})
         self.generator = torch.Generator().manual_seed(config.seed)
+        self.vunet = models.get("vunet")
+        if config.refine_iters and self.vunet is None:
+            raise ControllerError("refine_iters needs a VUNet run (runs={'vunet': ...})")
+        from exdof.models.vunet import DepthVUNet
+
+        self._depth = isinstance(self.vunet, DepthVUNet)
+        self.scales = config.pool_scales or tuple(k for k in (2, 4, 8, 16, 32) if k <= self.size // 2)
+        self._mask_key = None
 
     # -------------------------------------------------------------- images
     def preprocess(self, image: np.ndarray | Tensor) -> Tensor:
@@ -309,6 +381,38 @@ class Controller:
             union = union | self._goal_mask
         return torch.where(union, self._goal, x)
 
+    def _mask(self, robot: Robot) -> Tensor:
+        """Inside the circles, minus the end-effector pixels, at the model's size ``(S, 2S)``."""
+        if self._mask_key != id(robot):
+            self._m = self.camera.circle_mask(self.device) & ~self._mask_tensor(robot.static_mask())
+            self._mask_key = id(robot)
+        return self._m
+
+    def cost_fn(self, image: Tensor, robot: Robot):
+        """``actions (M, N, 6) -> J_i (M,)`` through the VUNet for the current image against the
+        goal (the masked L1 plus the pooled terms of training)."""
+        j_i = GoalCost(self._goal, self._mask(robot), self.scales)
+        if self._depth:
+            rho = self.vunet.inverse_depth(image)  # once per control step
+
+            def cost(actions: Tensor) -> Tensor:
+                return j_i(self.vunet.render(image, rho, actions.to(self.device)))
+        else:
+
+            def cost(actions: Tensor) -> Tensor:
+                return j_i(self.vunet(image.expand(actions.shape[0], -1, -1, -1), actions.to(self.device)))
+
+        return cost
+
+    def refined(self, actions: Tensor, image: Tensor, robot: Robot) -> tuple[Tensor, list[float]]:
+        """``actions`` ``(N, 6)`` with the first refined through the VUNet (``refine_iters``),
+        and ``[J before, J after]``; unchanged and ``[]`` when the refinement is off."""
+        c = self.config
+        if not c.refine_iters:
+            return actions, []
+        first, j = refine(self.cost_fn(image, robot), actions[0], c.refine_iters, c.refine_lr, c.refine_radius)
+        return torch.cat([first[None].to(actions.dtype), actions[1:]]), [float(v) for v in j]
+
     def planner(self, robot: Robot) -> MotionPlanner:
         key = id(robot)
         if key not in self._planners:
@@ -327,7 +431,7 @@ class Controller:
             raise ControllerError("call reset(goal_image) before act")
         t0 = time.perf_counter()
         x = self._without_robot(self.preprocess(image), robot)
-        with torch.inference_mode():
+        with torch.no_grad():  # not inference mode: the refinement takes gradients inside
             policy, actions, proposals, costs = self.propose(x, robot)
         seq = actions.detach().double().cpu().numpy() * np.repeat(np.asarray(self.config.gain, dtype=np.float64), 3)
         t1 = time.perf_counter()
@@ -366,7 +470,8 @@ class PolicyController(Controller):
 
     def propose(self, image, robot):
         a = self.models[self.name].act(image, self._goal)[0]
-        return self.name, a, {self.name: a.double().cpu().numpy()}, []
+        refined, costs = self.refined(a, image, robot)
+        return self.name, refined, {self.name: a.double().cpu().numpy()}, costs
 
 
 class FullController(Controller):
@@ -378,46 +483,18 @@ class FullController(Controller):
         env = self.models["envnet"].act(image, self._goal)[0]
         obj = self.models["objnet"].act(image, self._goal)[0]
         proposals = {"envnet": env.double().cpu().numpy(), "objnet": obj.double().cpu().numpy()}
-        who = select(proposals["envnet"], proposals["objnet"], self.config.eta_p, self.config.eta_r)
-        return who, (obj if who == "objnet" else env), proposals, []
+        env, costs = self.refined(env, image, robot)  # the selector judges the refined estimate
+        who = select(env.double().cpu().numpy(), proposals["objnet"], self.config.eta_p, self.config.eta_r)
+        if who == "objnet":
+            obj, costs = self.refined(obj, image, robot)
+            return who, obj, proposals, costs
+        return who, env, proposals, costs
 
 
 class ROController(Controller):
     """``ro``: CEM through the frozen VUNet, cost J_i against the goal image."""
 
     name = "ro"
-
-    def __init__(self, models, config, planner_options=None) -> None:
-        super().__init__(models, config, planner_options)
-        from exdof.models.vunet import DepthVUNet
-
-        self.vunet = models["vunet"]
-        self._depth = isinstance(self.vunet, DepthVUNet)
-        S = self.size
-        self.scales = config.pool_scales or tuple(k for k in (2, 4, 8, 16, 32) if k <= S // 2)
-        self._mask_key = None
-
-    def _mask(self, robot: Robot) -> Tensor:
-        """Inside the circles, minus the end-effector pixels, at the model's size ``(S, 2S)``."""
-        if self._mask_key != id(robot):
-            self._m = self.camera.circle_mask(self.device) & ~self._mask_tensor(robot.static_mask())
-            self._mask_key = id(robot)
-        return self._m
-
-    def cost_fn(self, image: Tensor, robot: Robot):
-        """``actions (M, N, 6) -> J_i (M,)`` for the current image against the goal."""
-        j_i = GoalCost(self._goal, self._mask(robot), self.scales)
-        if self._depth:
-            rho = self.vunet.inverse_depth(image)  # once per control step
-
-            def cost(actions: Tensor) -> Tensor:
-                return j_i(self.vunet.render(image, rho, actions.to(self.device)))
-        else:
-
-            def cost(actions: Tensor) -> Tensor:
-                return j_i(self.vunet(image.expand(actions.shape[0], -1, -1, -1), actions.to(self.device)))
-
-        return cost
 
     def propose(self, image, robot):
         c = self.config
@@ -431,7 +508,8 @@ class ROController(Controller):
             bound=c.cem_bound,
             generator=self.generator,
         )
-        return "ro", best, {"ro": best.double().numpy()}, history
+        refined, j = self.refined(best, image, robot)
+        return "ro", refined, {"ro": best.double().numpy()}, history + j
 
 
 # ---------------------------------------------------------------------- construction

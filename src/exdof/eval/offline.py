@@ -15,6 +15,11 @@ on the arm's recordings has a transfer gap (scenes or motions unlike its trainin
 a training failure. Pairs are drawn as in training (:func:`exdof.data.samples.goal_pairs`,
 moving goals only) from windows of the policy's horizon; ``max_angle`` and ``max_distance``
 keep only the pairs whose true relative pose is within reach of the policy's training range.
+
+With a VUNet run and ``refine_iters``, each first action is also refined by gradient descent on
+``J_i`` through the frozen VUNet (:func:`exdof.control.refine`, as the controllers'
+``refine_iters`` setting does) and scored the same way (``OpenLoop.refined``): what the
+predictor adds to the policy's reading.
 """
 
 from __future__ import annotations
@@ -46,9 +51,13 @@ class OpenLoop:
     pred: np.ndarray
     truth: np.ndarray
     drawn: int
+    refined: OpenLoop | None = None
 
     def to_json(self) -> dict:
-        return {"metrics": self.metrics, "pairs": len(self.truth), "drawn": int(self.drawn)}
+        doc = {"metrics": self.metrics, "pairs": len(self.truth), "drawn": int(self.drawn)}
+        if self.refined is not None:
+            doc["refined"] = self.refined.to_json()
+        return doc
 
 
 def transfer_metrics(pred: np.ndarray, truth: np.ndarray) -> dict[str, dict[str, float]]:
@@ -85,6 +94,10 @@ def open_loop(
     max_distance: float | None = None,
     seed: int = 0,
     device: str = "cpu",
+    vunet: str | Path | None = None,
+    refine_iters: int = 0,
+    refine_lr: float = 0.01,
+    refine_radius: tuple[float, float] = (0.1, 0.2),
 ) -> OpenLoop:
     """Feed the policy of ``run`` (a run or checkpoint folder) goal pairs from ``data``.
 
@@ -96,6 +109,9 @@ def open_loop(
         stride: frames between steps (default: the run's, else 1).
         max_angle: keep pairs whose true |roll|, |pitch|, |yaw| are all below this (rad).
         max_distance: keep pairs whose true translation is shorter than this (m).
+        vunet, refine_iters, refine_lr, refine_radius: refine each first action through this
+            VUNet run (``OpenLoop.refined``); the cost is the controllers' ``J_i`` (masked L1
+            plus pooled terms 2..H/2, masks of the goal pairs).
     """
     from exdof.data.samples import SampleConfig, Windows
     from exdof.models import Policy, load
@@ -117,8 +133,15 @@ def open_loop(
         raise ExdofError(f"{data} has no window of {model.config.horizon + 1} frames at stride {stride}")
     sample_config = SampleConfig(horizon=model.config.horizon, stride=stride, mode=mode)
     batches = fixed_batches(windows, sample_config, windows.camera, batch, pairs, seed, device=device)
+    states = [gen.get_state() for _, gen in batches]  # the goal draws, replayed for the refinement
     res = policy_correlations(model, batches)
     pred, truth = res["pred"], res["truth"]
+    refined = None
+    if refine_iters:
+        if vunet is None:
+            raise ExdofError("refine_iters needs a VUNet run (vunet=...)")
+        net = load(vunet, expect="vunet", device=device).eval()
+        refined = _refined(net, pred, batches, states, model.config.size, refine_iters, refine_lr, refine_radius)
     keep = np.ones(len(truth), dtype=bool)
     if max_angle is not None:
         keep &= np.abs(truth[:, 3:]).max(axis=1) < max_angle
@@ -126,4 +149,45 @@ def open_loop(
         keep &= np.linalg.norm(truth[:, :3], axis=1) < max_distance
     if keep.sum() < 2:
         raise ExdofError(f"only {int(keep.sum())} of {len(truth)} pairs are within max_angle/max_distance")
-    return OpenLoop(transfer_metrics(pred[keep], truth[keep]), pred[keep], truth[keep], len(truth))
+    out = OpenLoop(transfer_metrics(pred[keep], truth[keep]), pred[keep], truth[keep], len(truth))
+    if refined is not None:
+        r = refined[keep]
+        out.refined = OpenLoop(transfer_metrics(r, truth[keep]), r, truth[keep], len(truth))
+    return out
+
+
+def _refined(vunet, pred: np.ndarray, batches, states, size: int, iters: int, lr: float, radius) -> np.ndarray:
+    """The first actions ``pred`` ``(n, 6)`` (in the order of ``batches``' pairs) refined
+    through ``vunet`` against each pair's goal; ``states``: each batch generator's state before
+    its goal pairs were drawn."""
+    import torch
+
+    from exdof.control import refine
+    from exdof.data.samples import goal_pairs
+    from exdof.models.losses import masked_l1, pooled_l1
+    from exdof.models.vunet import DepthVUNet
+
+    if not isinstance(vunet, DepthVUNet):
+        raise ExdofError("refinement needs a depth VUNet (arch 'depth')")
+    if vunet.config.size != size:
+        raise ExdofError(f"the VUNet takes {vunet.config.size} px per lens, the policy {size}")
+    vunet.requires_grad_(False)
+    scales = tuple(k for k in (2, 4, 8, 16, 32) if k <= size // 2)
+    out, k = [], 0
+    for (sample, _), state in zip(batches, states, strict=True):
+        g = torch.Generator()
+        g.set_state(state)
+        I0, IG, _, mask, *_ = goal_pairs(sample, g)
+        B = I0.shape[0]
+        with torch.no_grad():
+            rho = vunet.inverse_depth(I0)
+
+        def cost(a, I0=I0, IG=IG, mask=mask, rho=rho):
+            p = vunet.render(I0, rho, a)
+            return (masked_l1(p, IG[:, None], mask[:, None]) + pooled_l1(p, IG[:, None], mask[:, None], scales))[:, 0]
+
+        start = torch.as_tensor(pred[k : k + B], dtype=torch.float32)
+        best, _ = refine(cost, start, iters, lr, radius)
+        out.append(best.numpy())
+        k += B
+    return np.concatenate(out)
