@@ -168,7 +168,7 @@ def test_demo_writes_its_files_and_reaches_the_goal(tmp_path):
     from exdof.cli.main import main
 
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--threads", "2"]) == 0
+    assert main(["demo", "--out", str(out)]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics) >= {"final_e_p", "final_e_r", "steps", "success"}
     assert 0.15 <= metrics["initial_e_p"] <= 0.25  # the start is 15-25 cm away
