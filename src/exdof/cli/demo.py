@@ -77,6 +77,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run_demo(args: argparse.Namespace) -> int:
+    """The demo, with torch's thread count restored afterwards (it runs in-process from tests
+    and notebooks too, and the count changes every later float reduction)."""
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        return _demo(args)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _demo(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
