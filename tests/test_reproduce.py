@@ -33,8 +33,10 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     manifest = json.loads((out / "manifest.json").read_text())
     assert set(manifest["envnet"]) == {"gs-", "gs+", "arm"} and set(manifest["full"]) == {"gs+"}
     ev = doc["stages"]["eval"]["made"]
-    # pose: (envnet, il) x 3 cells + oracle + still = 8 methods; RO: 3; object: 4; 2 worlds, 1 trial
-    assert (ev["pose"]["rows"], ev["pose_ro"]["rows"], ev["object"]["rows"]) == (16, 6, 8)
+    # pose: (envnet, il) x 3 cells + envnet+refine + oracle + still = 9 methods; RO: 3; object:
+    # envnet, full, full+refine, oracle, still = 5; 2 worlds, 1 trial
+    assert (ev["pose"]["rows"], ev["pose_ro"]["rows"], ev["object"]["rows"]) == (18, 6, 10)
+    assert manifest["settings"]["envnet+refine"] == {"refine_iters": 40} and "vunet" in manifest["full"]["gs+"]
     report = (out / "report.md").read_text()
     assert "Table I" in report and "Table II" in report and "GS⁻" in report and "Arm" in report
     # The reproduction's summary: data sizes, one training row per run with its validation

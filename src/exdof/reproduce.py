@@ -56,7 +56,9 @@ class ReproducePreset:
         controller: controller settings per evaluated controller (``envnet``, ``full``...),
             :class:`~exdof.control.ControllerConfig` fields, written to the manifest's
             ``"settings"``; export shipped weights with those of ``full``
-            (``exdof pretrained export --set``), as ``exdof demo`` runs them.
+            (``exdof pretrained export --set``), as ``exdof demo`` runs them. The variants
+            ``envnet+refine`` and ``full+refine`` (the refinement through the VUNet, beyond the
+            paper) are evaluated on gs+ beside the paper's methods.
         eval_worlds: the evaluation worlds (``arm/*`` Sim, ``heldout/*`` Held-out).
         pose_trials, ro_trials, object_trials: trials per world.
         trial_steps: control steps per trial.
@@ -75,7 +77,7 @@ class ReproducePreset:
     gs_mounts: tuple[tuple[float, float], ...] = ((0.9, 0.0),)
     steps: dict = field(default_factory=dict)
     policy: dict = field(default_factory=dict)
-    controller: dict = field(default_factory=dict)
+    controller: dict = field(default_factory=lambda: dict(_REFINE))
     eval_worlds: tuple[str, ...] = ("arm/0", "arm/1", "arm/2", "heldout/0", "heldout/1", "heldout/2")
     pose_trials: int = 50
     ro_trials: int = 15
@@ -88,6 +90,12 @@ class ReproducePreset:
 #: drives forward), and the current view sometimes its own goal ("still goals": without them a
 #: policy never learns to stop and, in closed loop, hovers 5-15 cm from the goal).
 _POLICY = {"reverse_goals": 0.5, "max_angle": 0.9, "goal_min_index": 0}
+#: The refined variants of the evaluation (docs/control.md, "Refinement through the predictor"):
+#: the shipped weights' settings.
+_REFINE = {
+    "envnet+refine": {"refine_iters": 40},
+    "full+refine": {"refine_iters": 40, "eta_p": 0.08, "eta_r": 0.1},
+}
 #: GS4's mast (0.9 m, level) and a lower camera pitched down, as the arm's is over a desk.
 _MOUNTS = ((0.9, 0.0), (0.6, 0.4))
 
@@ -257,7 +265,11 @@ def _manifest(out: Path, p: ReproducePreset) -> Path:
         doc["envnet"][cell] = {"vunet": str(r / f"vunet_{s}"), "envnet": str(r / f"envnet_{s}")}
         doc["il"][cell] = {"il": str(r / f"il_{s}")}
         doc["ro"][cell] = {"vunet": str(r / f"vunet_{s}")}
-    doc["full"]["gs+"] = {"envnet": str(r / "envnet_gsplus"), "objnet": str(r / "objnet_gsplus")}
+    doc["full"]["gs+"] = {
+        "vunet": str(r / "vunet_gsplus"),  # for the refined variant
+        "envnet": str(r / "envnet_gsplus"),
+        "objnet": str(r / "objnet_gsplus"),
+    }
     doc["settings"] = _jsonable(p.controller)
     path = out / "manifest.json"
     path.write_text(json.dumps(doc, indent=1))
@@ -272,9 +284,13 @@ def _eval(p: ReproducePreset, out: Path, seed: int) -> dict:
     cells = [c for c, _, _ in CELLS]
     made = {}
     jobs = (
-        ("pose", "pose-reaching", [f"{m}:{c}" for m in ("envnet", "il") for c in cells] + ["oracle", "still"]),
+        (
+            "pose",
+            "pose-reaching",
+            [f"{m}:{c}" for m in ("envnet", "il") for c in cells] + ["envnet+refine:gs+", "oracle", "still"],
+        ),
         ("pose_ro", "pose-reaching", [f"ro:{c}" for c in cells]),
-        ("object", "object-reaching", ["envnet:gs+", "full:gs+", "oracle", "still"]),
+        ("object", "object-reaching", ["envnet:gs+", "full:gs+", "full+refine:gs+", "oracle", "still"]),
     )
     for name, protocol, methods in jobs:
         trials = {"pose": p.pose_trials, "pose_ro": p.ro_trials, "object": p.object_trials}[name]

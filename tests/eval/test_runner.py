@@ -157,6 +157,44 @@ def test_methods_from_a_manifest(tmp_path, tiny_runs):
         resolve(["mpc"], None)
 
 
+def test_a_method_variant_runs_the_same_controller_with_its_own_settings(tmp_path, tiny_runs):
+    """``envnet+refine:gs+``: EnvNet's runs, the variant's settings over the controller's, its
+    rows under their own method name (beside the plain method's), and a report that lists it."""
+    runs = {"envnet": tiny_runs["envnet"], "vunet": tiny_runs["vunet"]}
+    settings = {"envnet": {"gain": [0.5, 1.0]}, "envnet+refine": {"refine_iters": 3}}
+    (tmp_path / "m.json").write_text(json.dumps({"envnet": {"gs+": runs}, "settings": settings}))
+    from exdof.eval.methods import load_manifest
+
+    manifest = load_manifest(tmp_path / "m.json")
+    plain, refined = resolve(["envnet:gs+", "envnet+refine:gs+"], manifest)
+    assert (refined.name, refined.variant, refined.method, refined.label) == (
+        "envnet",
+        "refine",
+        "envnet+refine",
+        "envnet+refine:gs+",
+    )
+    assert refined.settings == {"gain": [0.5, 1.0], "refine_iters": 3} and refined.runs == plain.runs
+    assert refined.build().config.refine_iters == 3 and plain.build().config.refine_iters == 0
+    with pytest.raises(Exception, match="no 'envnet\\+fast'"):
+        resolve(["envnet+fast:gs+"], manifest)
+    with pytest.raises(Exception, match="no data label or variant"):
+        resolve(["still+refine"], manifest)
+
+    cfg = EvalConfig(
+        protocol={"name": "pose-reaching"},
+        methods=[plain, refined],
+        worlds=["arm/0"],
+        trials=1,
+        steps=2,
+        seed=0,
+    )
+    run_evaluation(cfg, tmp_path / "ev", workers=0, progress=False)
+    rows = read_rows(tmp_path / "ev")
+    assert sorted(r["method"] for r in rows) == ["envnet", "envnet+refine"]
+    assert main(["eval", "report", str(tmp_path / "ev"), "-o", str(tmp_path / "r.md")]) == 0
+    assert "envnet+refine" in (tmp_path / "r.md").read_text()
+
+
 @pytest.mark.slow
 def test_ray_runs_give_the_rows_of_a_serial_run(tmp_path, tiny_runs):
     """The same trials as Ray tasks on a local Ray cluster (started by the runner): the same

@@ -18,6 +18,10 @@ settings under ``"settings"``::
      "settings": {"envnet": {"mask_robot": true}}}
 
 Relative run folders are resolved against the manifest's folder.
+
+A method may name a variant, ``controller+variant[:data]`` (e.g. ``envnet+refine:gs+``): the
+same controller and runs, with the settings of ``"settings"`` -> ``"envnet+refine"`` over those
+of ``"envnet"``; its rows are reported under ``envnet+refine``, beside the plain method.
 """
 
 from __future__ import annotations
@@ -64,14 +68,26 @@ class MethodSpec:
     data: str = ""
     runs: dict[str, str] = field(default_factory=dict)
     settings: dict = field(default_factory=dict)
+    variant: str = ""
+
+    @property
+    def method(self) -> str:
+        """``name`` or ``name+variant``: the method column of the trials."""
+        return f"{self.name}+{self.variant}" if self.variant else self.name
 
     @property
     def label(self) -> str:
-        """``name:data`` (or ``name`` alone for a method without data): the method's key."""
-        return f"{self.name}:{self.data}" if self.data else self.name
+        """``method:data`` (or ``method`` alone for a method without data): the method's key."""
+        return f"{self.method}:{self.data}" if self.data else self.method
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "data": self.data, "runs": dict(self.runs), "settings": dict(self.settings)}
+        return {
+            "name": self.name,
+            "data": self.data,
+            "runs": dict(self.runs),
+            "settings": dict(self.settings),
+            "variant": self.variant,
+        }
 
     def build(self, horizon: int = 8, device: str = "cpu") -> Controller:
         """The controller (models loaded from the runs)."""
@@ -108,15 +124,23 @@ def resolve(methods: list[str], manifest: dict | None = None, runs: dict[str, st
     data takes ``runs`` (role -> folder) instead."""
     out = []
     for m in methods:
-        name, _, data = m.partition(":")
+        method, _, data = m.partition(":")
+        name, _, variant = method.partition("+")
         if name not in METHODS:
             raise ControllerError(f"unknown method {name!r}; methods: {METHODS}")
         if name in BUILTIN:
-            if data:
-                raise ControllerError(f"{name} needs no runs and takes no data label (got {m!r})")
+            if data or variant:
+                raise ControllerError(f"{name} needs no runs and takes no data label or variant (got {m!r})")
             out.append(MethodSpec(name))
             continue
-        settings = dict((manifest or {}).get("settings", {}).get(name, {}))
+        known = (manifest or {}).get("settings", {})
+        settings = dict(known.get(name, {}))
+        if variant:
+            if method not in known:
+                raise ControllerError(
+                    f"method {m!r} names the variant {variant!r}, but the manifest's settings have no {method!r}"
+                )
+            settings.update(known[method])
         if data:
             cells = (manifest or {}).get(name, {})
             if data not in cells:
@@ -130,7 +154,7 @@ def resolve(methods: list[str], manifest: dict | None = None, runs: dict[str, st
                 f"method {m!r} names no data cell: give it as {name}:<data> with --manifest, or pass --runs"
             )
         roles = (*NEEDS[name], *OPTIONAL[name])  # the roles this controller uses; others are left out
-        out.append(MethodSpec(name, data, {r: p for r, p in given.items() if r in roles}, settings))
+        out.append(MethodSpec(name, data, {r: p for r, p in given.items() if r in roles}, settings, variant))
     labels = [s.label for s in out]
     if len(set(labels)) != len(labels):
         raise ControllerError(f"methods repeat: {labels}")

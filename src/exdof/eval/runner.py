@@ -251,7 +251,7 @@ def run_job(job: dict) -> dict:
     return {
         "key": trial.key,
         "protocol": trial.protocol,
-        "method": spec.name,
+        "method": spec.method,
         "data": spec.data,
         "world": trial.world,
         "family": _family(trial.world),
