@@ -71,9 +71,9 @@ def main(argv=None) -> int:
     final = np.array([r["final_e_p"] for r in rows])
     overall = {
         "controller": args.controller,
-        "mask_robot": args.mask_robot,
-        "gain": list(args.gain),
-        "settings": settings,
+        "mask_robot": bool(settings["mask_robot"]),
+        "gain": list(settings["gain"]),
+        "settings": {k: v for k, v in settings.items() if k not in ("mask_robot", "gain")},
         "world": args.world,
         "episodes": args.episodes,
         "success_rate_final_5cm": float((final < 0.05).mean()),

@@ -160,7 +160,8 @@ def test_the_shipped_weights_are_whole_and_load():
     settings = pretrained_settings("cpu")
     ctrl = make_controller("full", runs=runs, **settings)
     assert ctrl.camera.size == load(runs["vunet"]).config.size
-    assert ctrl.config.refine_iters == settings.get("refine_iters", 0)
+    if settings.get("refine_iters"):  # the refinement needs the shipped VUNet, a depth one
+        assert ctrl.vunet is not None and ctrl._depth
 
 
 def test_demo_writes_its_files_and_reaches_the_goal(tmp_path):

@@ -24,6 +24,7 @@ Presets: ``smoke`` (minutes on a CPU: wiring, CI), ``cpu`` (2 CPU cores, hours),
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 from collections.abc import Callable
@@ -77,7 +78,7 @@ class ReproducePreset:
     gs_mounts: tuple[tuple[float, float], ...] = ((0.9, 0.0),)
     steps: dict = field(default_factory=dict)
     policy: dict = field(default_factory=dict)
-    controller: dict = field(default_factory=lambda: dict(_REFINE))
+    controller: dict = field(default_factory=lambda: copy.deepcopy(_REFINE))
     eval_worlds: tuple[str, ...] = ("arm/0", "arm/1", "arm/2", "heldout/0", "heldout/1", "heldout/2")
     pose_trials: int = 50
     ro_trials: int = 15
@@ -291,6 +292,11 @@ def _eval(p: ReproducePreset, out: Path, seed: int) -> dict:
         ),
         ("pose_ro", "pose-reaching", [f"ro:{c}" for c in cells]),
         ("object", "object-reaching", ["envnet:gs+", "full:gs+", "full+refine:gs+", "oracle", "still"]),
+    )
+    # A variant runs only where the preset gives its settings (a custom ``controller`` may not).
+    jobs = tuple(
+        (name, protocol, [m for m in methods if "+" not in m.partition(":")[0] or m.partition(":")[0] in p.controller])
+        for name, protocol, methods in jobs
     )
     for name, protocol, methods in jobs:
         trials = {"pose": p.pose_trials, "pose_ro": p.ro_trials, "object": p.object_trials}[name]

@@ -304,10 +304,50 @@ def test_refinement_turns_a_still_proposal_toward_a_rendered_goal(arm, tmp_path)
     np.testing.assert_allclose(plain.act(arm.image(), arm).actions, still, atol=1e-6)
 
 
+def test_full_refines_envnet_before_the_selector_and_objnet_when_chosen(arm, tmp_path):
+    """The goal is the current view. EnvNet's first action turns 0.25 rad (over eta_r), its
+    other steps barely move: unrefined, the selector keeps EnvNet; refined, the first action
+    comes back under eta_r, the selector hands over to ObjNet, and ObjNet's 0.12 rad turn is
+    refined toward not moving too."""
+    torch.manual_seed(0)
+    vunet = make_vunet(VUNetConfig(arch="depth", size=SIZE, horizon=8, widths=(8,) * 6)).eval()
+    save_checkpoint(tmp_path / "vunet", vunet)
+    env = np.zeros((8, 6))
+    env[0, 5] = 0.25
+    obj = np.tile([0.0, 0.0, 0.0, 0.0, 0.0, 0.12], (8, 1))
+    save_checkpoint(tmp_path / "envnet", constant_policy("envnet", env))
+    save_checkpoint(tmp_path / "objnet", constant_policy("objnet", obj))
+    runs = {k: tmp_path / k for k in ("envnet", "objnet", "vunet")}
+    arm.reset(READY)
+    view = arm.image()
+    plain = make_controller("full", runs=runs)
+    plain.reset(view)
+    assert plain.act(view, arm).policy == "envnet"
+    ctrl = make_controller("full", runs=runs, refine_iters=60, refine_lr=0.01)
+    ctrl.reset(view)
+    d = ctrl.act(view, arm)
+    assert d.policy == "objnet", d.actions[0]
+    assert abs(d.actions[0, 5]) < 0.04 and d.costs[1] < d.costs[0]
+    np.testing.assert_allclose(d.actions[1:], obj[1:], atol=1e-6)  # ObjNet's fallbacks as proposed
+    np.testing.assert_allclose(d.proposals["envnet"], env, atol=1e-6)  # proposals stay raw
+
+
 def test_refinement_settings_are_checked(tmp_path):
     save_checkpoint(tmp_path / "envnet", constant_policy("envnet", np.zeros((8, 6))))
     with pytest.raises(ControllerError, match="VUNet"):
         make_controller("envnet", runs={"envnet": tmp_path / "envnet"}, refine_iters=10)
-    for bad in ({"refine_iters": -1}, {"refine_lr": 0.0}, {"refine_radius": (0.1, 0.0)}, {"refine_radius": (0.1,)}):
+    bad_settings = (
+        {"refine_iters": -1},
+        {"refine_iters": 2.5},
+        {"refine_lr": 0.0},
+        {"refine_radius": (0.1, 0.0)},
+        {"refine_radius": (0.1,)},
+        {"refine_radius": 0.1},
+    )
+    for bad in bad_settings:
         with pytest.raises(ControllerError):
             ControllerConfig(**bad)
+    flow = make_vunet(VUNetConfig(arch="flow", size=SIZE, horizon=8, widths=(8,) * 6))
+    save_checkpoint(tmp_path / "flow", flow)
+    with pytest.raises(ControllerError, match="depth VUNet"):
+        make_controller("envnet", runs={"envnet": tmp_path / "envnet", "vunet": tmp_path / "flow"}, refine_iters=10)

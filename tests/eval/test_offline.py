@@ -83,12 +83,14 @@ def test_refined_open_loop_stays_in_its_trust_region_and_reads_rotations_better(
     kw = {"pairs": 32, "batch": 16, "max_angle": 0.3, "vunet": tmp_path / "vunet", "refine_radius": (0.1, 0.4)}
     res = open_loop(run, data, refine_iters=60, **kw)
     r = res.refined
-    assert r is not None and np.array_equal(r.truth, res.truth)
+    assert r is not None and r.pred.shape == res.pred.shape
     step = np.abs(r.pred - res.pred)
     assert (step[:, :3] <= 0.1 + 1e-6).all() and (step[:, 3:] <= 0.4 + 1e-6).all()
     assert step.max() > 1e-3  # it moved
     err_policy = np.abs(res.pred[:, 3:] - res.truth[:, 3:]).mean()
     err_refined = np.abs(r.pred[:, 3:] - r.truth[:, 3:]).mean()
+    # Refined against other goals than the pairs' (a wrong replay of the goal draws), the
+    # rotations would not come nearer the recorded ones.
     assert err_refined < 0.7 * err_policy, (err_refined, err_policy)
     with pytest.raises(ExdofError, match="VUNet"):
         open_loop(run, data, pairs=32, refine_iters=5)

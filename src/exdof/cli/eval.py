@@ -75,7 +75,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     o.add_argument("--max-distance", type=float, default=None, help="keep pairs with translation below (m)")
     o.add_argument("--seed", type=int, default=0)
     o.add_argument("--vunet", type=Path, help="a depth VUNet run: also score each first action refined through it")
-    o.add_argument("--refine-iters", type=int, default=40, help="Adam steps of the refinement (with --vunet)")
+    o.add_argument(
+        "--refine-iters", type=int, default=None, help="Adam steps of the refinement (with --vunet; default 40)"
+    )
     o.add_argument("--refine-lr", type=float, default=0.01)
     o.add_argument("--out", type=Path, help="write open_loop.json and open_loop.png here")
     o.set_defaults(func=_open_loop)
@@ -91,6 +93,10 @@ def _open_loop(args: argparse.Namespace) -> int:
     from exdof.eval.offline import DOF, open_loop
     from exdof.provenance import provenance
 
+    if args.refine_iters is not None and args.vunet is None:
+        raise ExdofError("--refine-iters refines through a VUNet: pass --vunet RUN")
+    if args.vunet is not None and args.refine_iters is None:
+        args.refine_iters = 40
     results = {}
     for item in args.runs:
         label, sep, path = item.partition("=")

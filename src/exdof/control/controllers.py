@@ -19,8 +19,9 @@ never moves the arm: the caller executes ``decision.plan.trajectory``.
 Beyond the paper, ``refine_iters > 0`` refines a proposal's first action by gradient descent on
 the same ``J_i`` through the frozen VUNet (:func:`refine`): the policy's proposal is the
 starting point of a local search. ``envnet``, ``il`` and ``ro`` refine their sequence; ``full``
-refines EnvNet's before the selector looks at it (so the selector judges the refined estimate of
-the way to the goal), and ObjNet's when it is chosen. A policy reads rotations well
+refines EnvNet's first action before the selector looks at the sequence (so the selector sees the
+refined estimate of the way to the goal, and EnvNet's steps 2..N as proposed), and ObjNet's when
+it is chosen. A policy reads rotations well
 and translations poorly from 64 px views, while the predictor, given the pose, resolves
 translations to about a centimetre (docs/control.md, "Refinement through the predictor"). The
 default ``0`` is the paper's system.
@@ -88,7 +89,7 @@ class ControllerConfig:
             links move with the joints; the wheeled robot of the training data never moved in
             its own view). Needs ``robot.self_mask()`` and the goal's mask at ``reset``.
         gain: factors on the translation and rotation elements of the chosen sequence before it
-            is planned (1, 1: as proposed). A policy trained in scenes of another depth scale
+            is planned (1, 1: as proposed), after any refinement. A policy trained in scenes of another depth scale
             misjudges translations in proportion (see docs/control.md).
         refine_iters: Adam steps of :func:`refine` on a proposal's first action (0: off, the
             paper's system; needs a VUNet run).
@@ -122,12 +123,20 @@ class ControllerConfig:
                 f"CEM needs 1 <= K <= M and >= 1 iteration, got M={self.cem_samples}, K={self.cem_elites}, "
                 f"{self.cem_iterations} iterations"
             )
-        object.__setattr__(self, "gain", tuple(float(g) for g in self.gain))
+        try:
+            object.__setattr__(self, "gain", tuple(float(g) for g in self.gain))
+        except TypeError:
+            raise ControllerError(f"gain is (translation, rotation), got {self.gain!r}") from None
         if len(self.gain) != 2 or min(self.gain) <= 0:
             raise ControllerError(f"gain is (translation, rotation), both > 0, got {self.gain}")
         if min(self.cem_std) <= 0 or min(self.cem_bound) <= 0:
             raise ControllerError("cem_std and cem_bound must be > 0")
-        object.__setattr__(self, "refine_radius", tuple(float(v) for v in self.refine_radius))
+        try:
+            object.__setattr__(self, "refine_radius", tuple(float(v) for v in self.refine_radius))
+        except TypeError:
+            raise ControllerError(f"refine_radius is (translation, rotation), got {self.refine_radius!r}") from None
+        if not isinstance(self.refine_iters, int) or isinstance(self.refine_iters, bool):
+            raise ControllerError(f"refine_iters must be an integer, got {self.refine_iters!r}")
         if len(self.refine_radius) != 2 or min(self.refine_radius) <= 0:
             raise ControllerError(f"refine_radius is (translation, rotation), both > 0, got {self.refine_radius}")
         if self.refine_iters < 0 or self.refine_lr <= 0:
@@ -148,8 +157,9 @@ class Decision:
         stuck: every step of the sequence failed to plan.
         attempts: ``(i, reason)`` of every planning attempt, in order.
         proposals: each policy's sequence ``(N, 6)`` this step (both for ``full``).
-        costs: for ``ro``, the best cost J_i after each CEM round; with ``refine_iters``, then
-            J_i of the chosen first action before and after its refinement.
+        costs: for ``ro``, the best cost J_i after each CEM round (the mean over the N steps);
+            with ``refine_iters``, then J_i of the chosen first action alone (a one-step
+            sequence) before and after its refinement.
         seconds: wall time of ``policy`` (networks, CEM), ``plan`` (planner) and ``total``.
     """
 
@@ -244,8 +254,11 @@ def refine(
     Returns:
         ``(best, costs)``: per start, the action of the lowest cost seen (the start included),
         shaped like ``action``; ``costs`` ``(..., 2)``: the cost at the start and the lowest.
-        Gradients flow through the predictor only to the actions; the networks stay frozen.
+        Only the actions are optimised; freeze the networks inside ``cost`` beforehand
+        (``requires_grad_(False)``, as :func:`make_controller` does), or their ``.grad`` fills.
     """
+    if torch.is_inference_mode_enabled():
+        raise ControllerError("refine needs gradients: call it outside torch.inference_mode()")
     lead = action.shape[:-1]
     start = action.detach().clone().float().reshape(-1, 1, 6)
     r = torch.tensor([radius[0]] * 3 + [radius[1]] * 3, dtype=start.dtype, device=start.device)
@@ -254,7 +267,7 @@ def refine(
     opt = torch.optim.Adam([a], lr=lr)
     best, best_cost, first = start.clone(), None, None
     with torch.enable_grad():
-        for _ in range(iterations + 1):
+        for k in range(iterations + 1):
             c = cost(a)
             value = c.detach().float()
             if first is None:
@@ -262,6 +275,8 @@ def refine(
             better = value < best_cost
             best[better] = a.detach()[better]
             best_cost = torch.where(better, value, best_cost)
+            if k == iterations:
+                break
             opt.zero_grad()
             c.sum().backward()
             opt.step()
@@ -337,6 +352,10 @@ class Controller:
         from exdof.models.vunet import DepthVUNet
 
         self._depth = isinstance(self.vunet, DepthVUNet)
+        if config.refine_iters and not self._depth:
+            raise ControllerError(
+                "refine_iters needs a depth VUNet (arch 'depth'): a flow VUNet predicts whole sequences"
+            )
         self.scales = config.pool_scales or tuple(k for k in (2, 4, 8, 16, 32) if k <= self.size // 2)
         self._mask_key = None
 
@@ -483,7 +502,7 @@ class FullController(Controller):
         env = self.models["envnet"].act(image, self._goal)[0]
         obj = self.models["objnet"].act(image, self._goal)[0]
         proposals = {"envnet": env.double().cpu().numpy(), "objnet": obj.double().cpu().numpy()}
-        env, costs = self.refined(env, image, robot)  # the selector judges the refined estimate
+        env, costs = self.refined(env, image, robot)  # the selector sees the refined first action
         who = select(env.double().cpu().numpy(), proposals["objnet"], self.config.eta_p, self.config.eta_r)
         if who == "objnet":
             obj, costs = self.refined(obj, image, robot)

@@ -186,8 +186,8 @@ def _refined(vunet, pred: np.ndarray, batches, states, size: int, iters: int, lr
             p = vunet.render(I0, rho, a)
             return (masked_l1(p, IG[:, None], mask[:, None]) + pooled_l1(p, IG[:, None], mask[:, None], scales))[:, 0]
 
-        start = torch.as_tensor(pred[k : k + B], dtype=torch.float32)
+        start = torch.as_tensor(pred[k : k + B], dtype=torch.float32, device=I0.device)
         best, _ = refine(cost, start, iters, lr, radius)
-        out.append(best.numpy())
+        out.append(best.cpu().numpy())
         k += B
     return np.concatenate(out)
