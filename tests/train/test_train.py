@@ -143,8 +143,15 @@ def test_a_resumed_policy_run_keeps_its_vunet_checkpoint(gs, tmp_path):
     train(resolve("envnet", "tiny", data=(str(gs),), out=str(e), steps=2, vunet=str(v)), progress=False)
     train(resolve("vunet", "tiny", data=(str(gs),), out=str(v), steps=4), progress=False)  # the VUNet goes on
     train(resolve("envnet", "tiny", data=(str(gs),), out=str(e), steps=4, vunet=str(v)), progress=False)
-    pinned = json.loads((e / "config.json").read_text())["vunet_checkpoint"]
-    assert pinned.endswith("step_0000002")
+    doc = json.loads((e / "config.json").read_text())
+    assert doc["vunet_checkpoint"].endswith("step_0000002")
+    # The first segment's provenance stays; the resume that trained is appended, one that had
+    # nothing left to train is not.
+    first = doc["provenance"]
+    assert [r["step"] for r in doc["resumed"]] == [2] and doc["resumed"][0]["git"] == first["git"]
+    train(resolve("envnet", "tiny", data=(str(gs),), out=str(e), steps=4, vunet=str(v)), progress=False)
+    again = json.loads((e / "config.json").read_text())
+    assert again["provenance"] == first and [r["step"] for r in again["resumed"]] == [2]
 
 
 def test_goal_limits():

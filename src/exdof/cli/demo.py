@@ -132,10 +132,13 @@ def _demo(args: argparse.Namespace) -> int:
         goal = np.array(READY)
     start = sample_start(robot, goal, seed=args.seed)
     where = f"over the {args.object}" if args.scene == "grasp" else "at READY"
+    shown = {k: v for k, v in settings.items() if k != "seed"}
     print(
         f"exdof demo: {args.world}, goal {where}, full controller on the shipped {args.preset!r} weights, "
-        f"seed {args.seed}"
+        f"seed {args.seed}" + (f"; settings {shown}" if shown else "")
     )
+    if ctrl.config.refine_iters:
+        print("  (refine_iters: each proposal refined through the VUNet, beyond the paper; docs/control.md)")
     ep = run_episode(robot, ctrl, goal, start, steps=args.steps, progress=True, seed=args.seed)
     out = Path(args.out)
     s = ep.summary

@@ -4,6 +4,7 @@
 
     RUN/
       config.json        the resolved TrainConfig, world size, provenance (git revision, versions)
+                         of the first segment, and ``resumed``: each later segment's
       latest.json        {"checkpoint": "checkpoints/step_0001000", "step": 1000}
       checkpoints/step_*/ weights, optimizer and RNG state (exdof.models.io)
       metrics.csv        step, split, metric, value (train every log_every steps, val at val_every)
@@ -458,12 +459,20 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
     elif config.init:  # a fresh run starting from another run's weights (fine-tuning)
         load_weights(model, checkpoint_dir(config.init) / "model.safetensors")
     if lead:
+        # ``provenance`` is the run's first segment's; each resume that trains appends its own
+        # (step it resumed from, revision, versions), so a run made across revisions says so.
+        before = json.loads((run / "config.json").read_text()) if (run / "config.json").exists() else {}
+        now = provenance()
+        resumed = list(before.get("resumed", []))
+        if start and start < config.steps:
+            resumed.append({"step": start, **now})
         (run / "config.json").write_text(
             json.dumps(
                 {
                     "config": config.to_dict(),
                     "world_size": world,
-                    "provenance": provenance(),
+                    "provenance": before.get("provenance") or now,
+                    **({"resumed": resumed} if resumed else {}),
                     **({"vunet_checkpoint": str(vunet_ckpt.resolve())} if vunet_ckpt is not None else {}),
                 },
                 indent=2,
