@@ -10,6 +10,8 @@ from the goal, so the numbers exclude rendering. Beside the controllers, in the 
 
 - ``ro (naive)``: the same CEM with the VUNet fed one copy of the image per candidate and the
   generic training loss per candidate, the peer of the optimised cost path;
+- ``envnet+refine``, ``full+refine``: with the refinement through the VUNet (``refine_iters=40``,
+  the shipped weights' settings; beyond the paper), beside the same controllers without it;
 - the planner alone on 200 random relative targets (5-20 cm, up to 0.3 rad): success rate,
   the share solved by the straight path, and the median time.
 
@@ -117,14 +119,18 @@ def main(argv=None) -> int:
             print(f"| {'(cuda)':<12} | {'-':<6} | {'n/a':>9} | {'':>7} | {'':>10} | {'':>13} |")
             continue
         models = _models(runs, device)
+        env, full = {"envnet": models["envnet"]}, {"envnet": models["envnet"], "objnet": models["objnet"]}
+        refine = {"refine_iters": 40}  # the shipped weights' refinement through the VUNet
         combos = {
-            "envnet": {"envnet": models["envnet"]},
-            "full": {"envnet": models["envnet"], "objnet": models["objnet"]},
-            "il": {"il": models["il"]},
-            "ro": {"vunet": models["vunet"]},
+            "envnet": ("envnet", env, {}),
+            "full": ("full", full, {}),
+            "il": ("il", {"il": models["il"]}, {}),
+            "ro": ("ro", {"vunet": models["vunet"]}, {}),
+            "envnet+refine": ("envnet", {**env, "vunet": models["vunet"]}, refine),
+            "full+refine": ("full", {**full, "vunet": models["vunet"]}, {**refine, "eta_p": 0.08, "eta_r": 0.1}),
         }
-        for name, ms in combos.items():
-            ctrl = make_controller(name, models=ms, device=device)
+        for name, (controller, ms, settings) in combos.items():
+            ctrl = make_controller(controller, models=ms, device=device, **settings)
             r = _time_controller(ctrl, robot, views, goal, args.calls)
             print(
                 f"| {name:<12} | {device:<6} | {r['median_ms']:9.1f} | {r['p90_ms']:7.1f} | {r['plan_ms']:10.1f} | "
