@@ -48,8 +48,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     runs = _runs(args.runs)
-    settings = _settings(args.set)
-    ctrl = make_controller(args.controller, runs=runs, mask_robot=args.mask_robot, gain=tuple(args.gain), **settings)
+    settings = {"mask_robot": args.mask_robot, "gain": tuple(args.gain), **_settings(args.set)}
+    ctrl = make_controller(args.controller, runs=runs, **settings)
     robot = SimArm(make_world(args.world), camera=ctrl.camera)
     goal = np.array(kinematics.READY)
     args.out.mkdir(parents=True, exist_ok=True)
