@@ -39,7 +39,7 @@ def main(argv=None) -> int:
 
     from exdof.data.samples import SampleConfig, Windows, goal_pairs
     from exdof.models import load
-    from exdof.models.losses import masked_l1, pooled_l1
+    from exdof.models.losses import masked_l1, policy_pool_scales, pooled_l1
     from exdof.models.vunet import DepthVUNet
     from exdof.provenance import provenance
     from exdof.train.run import fixed_batches
@@ -52,7 +52,7 @@ def main(argv=None) -> int:
     win = Windows(args.data, horizon=N, stride=1)
     sample_config = SampleConfig(horizon=N, stride=1, mode=args.mode)
     batches = fixed_batches(win, sample_config, win.camera, 16, args.pairs, args.seed)
-    scales = tuple(k for k in (2, 4, 8, 16, 32) if k <= H // 2)
+    scales = policy_pool_scales(H)
     deltas = torch.linspace(-0.15, 0.15, 25)
     err = {a: [] for a in "xyz"}
     depth = {a: [] for a in "xyz"}

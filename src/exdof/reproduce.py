@@ -293,11 +293,12 @@ def _eval(p: ReproducePreset, out: Path, seed: int) -> dict:
         ("pose_ro", "pose-reaching", [f"ro:{c}" for c in cells]),
         ("object", "object-reaching", ["envnet:gs+", "full:gs+", "full+refine:gs+", "oracle", "still"]),
     )
-    # A variant runs only where the preset gives its settings (a custom ``controller`` may not).
-    jobs = tuple(
-        (name, protocol, [m for m in methods if "+" not in m.partition(":")[0] or m.partition(":")[0] in p.controller])
-        for name, protocol, methods in jobs
-    )
+
+    def given(method: str) -> bool:  # a variant runs only where the preset gives its settings
+        name = method.partition(":")[0]
+        return "+" not in name or name in p.controller
+
+    jobs = tuple((name, protocol, [m for m in methods if given(m)]) for name, protocol, methods in jobs)
     for name, protocol, methods in jobs:
         trials = {"pose": p.pose_trials, "pose_ro": p.ro_trials, "object": p.object_trials}[name]
         ro = name == "pose_ro"

@@ -21,10 +21,9 @@ the same ``J_i`` through the frozen VUNet (:func:`refine`): the policy's proposa
 starting point of a local search. ``envnet``, ``il`` and ``ro`` refine their sequence; ``full``
 refines EnvNet's first action before the selector looks at the sequence (so the selector sees the
 refined estimate of the way to the goal, and EnvNet's steps 2..N as proposed), and ObjNet's when
-it is chosen. A policy reads rotations well
-and translations poorly from 64 px views, while the predictor, given the pose, resolves
-translations to about a centimetre (docs/control.md, "Refinement through the predictor"). The
-default ``0`` is the paper's system.
+it is chosen. A policy reads rotations well and translations poorly from 64 px views, while the
+predictor, given the pose, resolves translations to about a centimetre (docs/control.md,
+"Refinement through the predictor"). The default ``0`` is the paper's system.
 
 Images go through the preprocessing of training, taken from each run's saved model config
 (lens size and camera model): uint8 ``(H, 2H, 3)`` -> float ``(1, 3, H, 2H)`` in [0, 1],
@@ -48,6 +47,7 @@ from exdof.control.planner import MotionPlanner, Plan
 from exdof.control.robot import Robot
 from exdof.errors import ExdofError
 from exdof.geometry import DualFisheye, action_to_pose
+from exdof.models.losses import policy_pool_scales
 
 __all__ = [
     "CONTROLLERS",
@@ -89,8 +89,8 @@ class ControllerConfig:
             links move with the joints; the wheeled robot of the training data never moved in
             its own view). Needs ``robot.self_mask()`` and the goal's mask at ``reset``.
         gain: factors on the translation and rotation elements of the chosen sequence before it
-            is planned (1, 1: as proposed), after any refinement. A policy trained in scenes of another depth scale
-            misjudges translations in proportion (see docs/control.md).
+            is planned (1, 1: as proposed), after any refinement. A policy trained in scenes of
+            another depth scale misjudges translations in proportion (see docs/control.md).
         refine_iters: Adam steps of :func:`refine` on a proposal's first action (0: off, the
             paper's system; needs a VUNet run).
         refine_lr: the Adam step size of :func:`refine` (m, rad).
@@ -356,7 +356,7 @@ class Controller:
             raise ControllerError(
                 "refine_iters needs a depth VUNet (arch 'depth'): a flow VUNet predicts whole sequences"
             )
-        self.scales = config.pool_scales or tuple(k for k in (2, 4, 8, 16, 32) if k <= self.size // 2)
+        self.scales = config.pool_scales or policy_pool_scales(self.size)
         self._mask_key = None
 
     # -------------------------------------------------------------- images
@@ -423,13 +423,15 @@ class Controller:
 
         return cost
 
-    def refined(self, actions: Tensor, image: Tensor, robot: Robot) -> tuple[Tensor, list[float]]:
+    def refined(self, actions: Tensor, image: Tensor, robot: Robot, cost=None) -> tuple[Tensor, list[float]]:
         """``actions`` ``(N, 6)`` with the first refined through the VUNet (``refine_iters``),
-        and ``[J before, J after]``; unchanged and ``[]`` when the refinement is off."""
+        and ``[J before, J after]``; unchanged and ``[]`` when the refinement is off. ``cost``:
+        this step's :meth:`cost_fn`, when the caller refines more than one proposal."""
         c = self.config
         if not c.refine_iters:
             return actions, []
-        first, j = refine(self.cost_fn(image, robot), actions[0], c.refine_iters, c.refine_lr, c.refine_radius)
+        cost = cost if cost is not None else self.cost_fn(image, robot)
+        first, j = refine(cost, actions[0], c.refine_iters, c.refine_lr, c.refine_radius)
         return torch.cat([first[None].to(actions.dtype), actions[1:]]), [float(v) for v in j]
 
     def planner(self, robot: Robot) -> MotionPlanner:
@@ -502,10 +504,12 @@ class FullController(Controller):
         env = self.models["envnet"].act(image, self._goal)[0]
         obj = self.models["objnet"].act(image, self._goal)[0]
         proposals = {"envnet": env.double().cpu().numpy(), "objnet": obj.double().cpu().numpy()}
-        env, costs = self.refined(env, image, robot)  # the selector sees the refined first action
+        # One cost (one inverse depth of the view) serves both refinements.
+        cost = self.cost_fn(image, robot) if self.config.refine_iters else None
+        env, costs = self.refined(env, image, robot, cost)  # the selector sees the refined first action
         who = select(env.double().cpu().numpy(), proposals["objnet"], self.config.eta_p, self.config.eta_r)
         if who == "objnet":
-            obj, costs = self.refined(obj, image, robot)
+            obj, costs = self.refined(obj, image, robot, cost)
             return who, obj, proposals, costs
         return who, env, proposals, costs
 

@@ -164,7 +164,7 @@ def _refined(vunet, pred: np.ndarray, batches, states, size: int, iters: int, lr
 
     from exdof.control import refine
     from exdof.data.samples import goal_pairs
-    from exdof.models.losses import masked_l1, pooled_l1
+    from exdof.models.losses import masked_l1, policy_pool_scales, pooled_l1
     from exdof.models.vunet import DepthVUNet
 
     if not isinstance(vunet, DepthVUNet):
@@ -172,7 +172,7 @@ def _refined(vunet, pred: np.ndarray, batches, states, size: int, iters: int, lr
     if vunet.config.size != size:
         raise ExdofError(f"the VUNet takes {vunet.config.size} px per lens, the policy {size}")
     vunet.requires_grad_(False)
-    scales = tuple(k for k in (2, 4, 8, 16, 32) if k <= size // 2)
+    scales = policy_pool_scales(size)
     out, k = [], 0
     for (sample, _), state in zip(batches, states, strict=True):
         g = torch.Generator()

@@ -18,7 +18,13 @@ from __future__ import annotations
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["masked_l1", "pooled_l1", "image_loss", "action_regulariser"]
+__all__ = ["masked_l1", "pooled_l1", "image_loss", "action_regulariser", "policy_pool_scales"]
+
+
+def policy_pool_scales(size: int) -> tuple[int, ...]:
+    """The pooled terms of policy training (and of the controllers' cost J_i) for lenses of
+    ``size`` px: 2, 4, ... 32, up to ``size / 2``."""
+    return tuple(k for k in (2, 4, 8, 16, 32) if k <= size // 2)
 
 
 def masked_l1(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:

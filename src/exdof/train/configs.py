@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from exdof.data.samples import MODES
+from exdof.models.losses import policy_pool_scales
 
 __all__ = ["MODELS", "PRESETS", "TrainConfig", "resolve"]
 
@@ -167,7 +168,7 @@ def resolve(model: str, preset: str = "cpu", **overrides: Any) -> TrainConfig:
     base.update({k: v for k, v in overrides.items() if v is not None})
     if model in ("envnet", "objnet") and overrides.get("pool_scales") is None:
         # Coarser image terms for policies: their gradients reach farther (REFERENCE.md, sec. 6).
-        base["pool_scales"] = tuple(k for k in (2, 4, 8, 16, 32) if k <= base["size"] // 2)
+        base["pool_scales"] = policy_pool_scales(base["size"])
     for key in ("data", "val_data", "widths", "pool_scales", "roi"):
         if base.get(key) is not None:
             base[key] = tuple(base[key])

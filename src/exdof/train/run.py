@@ -444,9 +444,9 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
     # The frozen VUNet is pinned to one checkpoint, recorded in config.json, so that a resumed
     # policy run trains through the same predictor even if the VUNet run went on meanwhile.
     vunet_ckpt = vunet = None
+    before = json.loads((run / "config.json").read_text()) if (run / "config.json").exists() else {}
     if config.model in ("envnet", "objnet"):
-        old = json.loads((run / "config.json").read_text()) if (run / "config.json").exists() else {}
-        vunet_ckpt = Path(old["vunet_checkpoint"]) if "vunet_checkpoint" in old else checkpoint_dir(config.vunet)
+        vunet_ckpt = Path(before["vunet_checkpoint"]) if "vunet_checkpoint" in before else checkpoint_dir(config.vunet)
         vunet = _frozen_vunet(config, device, vunet_ckpt)
     if vunet is not None and camera_meta(vunet.camera) != camera_meta(camera):
         raise TrainError(f"the VUNet {config.vunet} was trained for another camera model than the data's")
@@ -461,7 +461,6 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
     if lead:
         # ``provenance`` is the run's first segment's; each resume that trains appends its own
         # (step it resumed from, revision, versions), so a run made across revisions says so.
-        before = json.loads((run / "config.json").read_text()) if (run / "config.json").exists() else {}
         now = provenance()
         resumed = list(before.get("resumed", []))
         if start and start < config.steps:
