@@ -6,7 +6,9 @@ For each role, the recorded training config (``provenance.json`` -> roles -> con
 steps, every setting) is trained again into ``OUT/<role>`` (resumable: rerun after a stop); a
 policy trains through the VUNet its config names, or, with ``--through-shipped``, through the
 shipped VUNet. Prints the recorded and the new validation metrics side by side and writes them
-to ``OUT/check.json``. The data must be where the config says (``exdof reproduce`` makes it).
+to ``OUT/check.json``, and whether the retrained weights, exported as the shipped ones were, are the
+same bytes. The data must be where the config says (``exdof reproduce`` makes it). A finished run
+already in ``OUT/<role>`` (e.g. a link to a reproduction's run) is compared without training.
 """
 
 from __future__ import annotations
@@ -17,7 +19,9 @@ from pathlib import Path
 
 
 def main() -> None:
+    from exdof.models.io import cast_weights, checkpoint_dir
     from exdof.pretrained import pretrained_provenance, pretrained_runs
+    from exdof.provenance import sha256_file
     from exdof.train.configs import TrainConfig
     from exdof.train.run import train
 
@@ -52,10 +56,19 @@ def main() -> None:
         train(tc, device=args.device, progress=True)
         new = json.loads((Path(tc.out) / "metrics.json").read_text())
         old = rec["metrics"] or {}
-        result[role] = {"recorded": old, "retrained": new}
+        # The retrained weights exported as the shipped ones were: the same bytes means the same
+        # weights (every metric then matches, not only the validation ones).
+        export = args.out / f"{role}.export.safetensors"
+        cast_weights(checkpoint_dir(tc.out) / "model.safetensors", export, doc.get("dtype", "float16"))
+        same = sha256_file(export) == rec["files"]["model.safetensors"]["sha256"]
+        export.unlink()
+        result[role] = {"recorded": old, "retrained": new, "export_identical": same}
         print(f"{role}: metric  recorded  retrained")
         for k in sorted(set(old) & set(new) - {"step"}):
             print(f"  {k:12s} {old[k]:.5f}  {new[k]:.5f}")
+        print(
+            f"{role}: the {doc.get('dtype', 'float16')} export is {'identical to' if same else 'not'} the shipped one"
+        )
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "check.json").write_text(json.dumps(result, indent=1))  # after every role
 

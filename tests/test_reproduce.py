@@ -14,7 +14,8 @@ from exdof.reproduce import PRESETS, reproduce
 
 def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     out = tmp_path / "rep"
-    assert main(["reproduce", "--preset", "smoke", "--out", str(out)]) == 0
+    bundle = tmp_path / "bundle"
+    assert main(["reproduce", "--preset", "smoke", "--out", str(out), "--bundle", str(bundle)]) == 0
     doc = json.loads((out / "reproduce.json").read_text())
     assert list(doc["stages"]) == ["data", "train", "eval", "report"]
     assert doc["provenance"]["git"] and doc["settings"]["size"] == 16
@@ -49,6 +50,61 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     doc = reproduce("smoke", out, ("eval", "report"))
     assert all(v["ran"] == 0 for v in doc["stages"]["eval"]["made"].values())
     assert doc["stages"]["eval"]["runs"] == 2
+    _check_bundle(out, bundle, report, tmp_path / "elsewhere")
+
+
+def _check_bundle(out: Path, bundle: Path, report: str, fresh: Path) -> None:
+    """The bundle carries the finished work: a fresh folder restored from it trains nothing
+    (and needs no data), runs no trial, and reports the same tables."""
+    import torch
+
+    from exdof.models.io import checkpoint_dir
+    from exdof.models.io import load as load_model
+
+    runs = sorted(p.name for p in (bundle / "runs").iterdir())
+    assert runs == sorted(p.name for p in (out / "runs").iterdir())
+    for name in runs:
+        assert json.loads((bundle / "runs" / name / "bundle.json").read_text())["dtype"] == "float16"
+    doc = reproduce("smoke", fresh, ("train", "eval", "report"), bundle=bundle)
+    assert not (fresh / "data").exists()  # the train stage skipped every (restored) run
+    assert all(v["ran"] == 0 and v["rows"] > 0 for v in doc["stages"]["eval"]["made"].values())
+    # The stage history is carried: the eval stage's first run (the one bundled) and this one.
+    assert len(doc["stages"]["eval"]["history"]) == 2 and len(doc["stages"]["data"]["history"]) == 1
+    a, b = load_model(out / "runs" / "vunet_gsplus"), load_model(fresh / "runs" / "vunet_gsplus")
+    assert checkpoint_dir(fresh / "runs" / "vunet_gsplus").name == checkpoint_dir(out / "runs" / "vunet_gsplus").name
+    for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+        if x.is_floating_point():
+            torch.testing.assert_close(y, x.half().float(), rtol=0, atol=0, msg=k)  # float16 values exactly
+    tables = [line for line in report.splitlines() if line.startswith("|") and "minutes" not in line]
+    again = (fresh / "report.md").read_text().splitlines()
+    assert [line for line in again if line.startswith("|") and "minutes" not in line][: len(tables)] == tables
+
+
+def test_bundle_merges_rows_and_records(tmp_path):
+    from exdof.bundle import _merge_record, _merge_rows, finished_step
+
+    row = {"method": "envnet", "data": "gs+", "key": "arm/0/0", "e_p": 0.1}
+    src, dst = tmp_path / "a" / "trials.jsonl", tmp_path / "b" / "trials.jsonl"
+    src.parent.mkdir()
+    dst.parent.mkdir()
+    src.write_text(json.dumps(row) + "\n" + json.dumps({**row, "key": "arm/0/1"}) + "\n")
+    dst.write_text(json.dumps({**row, "e_p": 0.2}) + "\n" + '{"method": "env')  # a line cut off by a kill
+    assert _merge_rows(src, dst) == 2
+    got = [json.loads(line) for line in dst.read_text().splitlines()]
+    assert [(r["key"], r["e_p"]) for r in got] == [("arm/0/0", 0.2), ("arm/0/1", 0.1)]  # dst's row kept
+    one = {"finished": "2026-01-01T00:00:00", "seconds": 60.0, "made": {}, "runs": 1}
+    two = {"finished": "2026-01-02T00:00:00", "seconds": 30.0, "made": {}, "runs": 1}
+    (tmp_path / "r1.json").write_text(json.dumps({"preset": "cpu", "stages": {"train": one}}))
+    (tmp_path / "r2.json").write_text(json.dumps({"preset": "cpu", "stages": {"train": two, "data": one}}))
+    _merge_record(tmp_path / "r1.json", tmp_path / "r2.json")
+    doc = json.loads((tmp_path / "r1.json").read_text())
+    assert doc["stages"]["train"]["finished"] == two["finished"]
+    assert [h["seconds"] for h in doc["stages"]["train"]["history"]] == [60.0, 30.0]
+    assert set(doc["stages"]) == {"train", "data"}
+    (tmp_path / "r3.json").write_text(json.dumps({"preset": "paper", "stages": {}}))
+    with pytest.raises(ValueError, match="paper"):
+        _merge_record(tmp_path / "r1.json", tmp_path / "r3.json")
+    assert finished_step(tmp_path / "nothing") is None
 
 
 def test_bad_input_is_refused(tmp_path):
@@ -57,6 +113,8 @@ def test_bad_input_is_refused(tmp_path):
     with pytest.raises(ValueError, match="unknown stages"):
         reproduce("smoke", tmp_path, ("collect",))
     reproduce("smoke", tmp_path, ())
+    with pytest.raises(ValueError, match="cells"):
+        reproduce("smoke", tmp_path, ("train",), cells=("gs",))
     with pytest.raises(ValueError, match="smoke"):
         reproduce("cpu", tmp_path, ())
     assert PRESETS["cpu"].gs_worlds[0].startswith("wheeled/") and len(PRESETS["cpu"].gs_worlds) >= 50

@@ -17,7 +17,6 @@ wheel. ``exdof pretrained export`` writes them from trained runs (``exdof reprod
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -62,14 +61,6 @@ def pretrained_settings(preset: str = "cpu") -> dict:
     ``gain`` come back as tuples."""
     doc = pretrained_provenance(preset).get("controller") or {}
     return {k: tuple(v) if isinstance(v, list) else v for k, v in doc.items()}
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def export_runs(
@@ -143,11 +134,9 @@ def _check_settings(settings: dict) -> dict:
 def _export_into(
     tmp: Path, runs: dict[str, str | Path], command: str, dtype: str, extra: dict | None, controller: dict
 ) -> dict:
-    import torch
-    from safetensors.torch import load_file, save_file
 
-    from exdof.models.io import _read_json, checkpoint_dir, role_of
-    from exdof.provenance import provenance
+    from exdof.models.io import _read_json, cast_weights, checkpoint_dir, role_of
+    from exdof.provenance import provenance, sha256_file
 
     doc: dict = {
         "format": "exdof-pretrained",
@@ -170,17 +159,14 @@ def _export_into(
         d = tmp / role
         d.mkdir()
         shutil.copyfile(ckpt / "model.json", d / "model.json")
-        weights = load_file(str(ckpt / "model.safetensors"))
-        cast = getattr(torch, dtype)
-        weights = {k: (v.to(cast) if v.is_floating_point() else v).contiguous() for k, v in weights.items()}
-        save_file(weights, str(d / "model.safetensors"))
+        cast_weights(ckpt / "model.safetensors", d / "model.safetensors", dtype)
         cfg_path, met_path = run / "config.json", run / "metrics.json"
         cfg = json.loads(cfg_path.read_text()) if cfg_path.exists() else {}
         cfg_t = cfg.get("config", {})
         command_line, unexpressed = _train_command(cfg_t)
         files = {}
         for f in sorted(d.iterdir()):
-            files[f.name] = {"bytes": f.stat().st_size, "sha256": _sha256(f)}
+            files[f.name] = {"bytes": f.stat().st_size, "sha256": sha256_file(f)}
             total += f.stat().st_size
         doc["roles"][role] = {
             "source": str(run),

@@ -2,13 +2,23 @@
 
 from __future__ import annotations
 
+import hashlib
 import platform
 import subprocess
 from pathlib import Path
 
 from exdof import __version__
 
-__all__ = ["git_revision", "provenance"]
+__all__ = ["git_revision", "provenance", "sha256_file"]
+
+
+def sha256_file(path: str | Path) -> str:
+    """The SHA-256 of a file's bytes, as hex."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def git_revision() -> str:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -95,7 +96,7 @@ _POLICY = {"reverse_goals": 0.5, "max_angle": 0.9, "goal_min_index": 0}
 #: the shipped weights' settings.
 _REFINE = {
     "envnet+refine": {"refine_iters": 40},
-    "full+refine": {"refine_iters": 40, "eta_p": 0.08, "eta_r": 0.1},
+    "full+refine": {"refine_iters": 40, "eta_p": 0.08, "eta_r": 0.1, "other_before_stuck": True},
 }
 #: GS4's mast (0.9 m, level) and a lower camera pitched down, as the arm's is over a desk.
 _MOUNTS = ((0.9, 0.0), (0.6, 0.4))
@@ -175,7 +176,17 @@ class _Record:
         t0 = time.perf_counter()
         made = fn()
         entry = {"made": made, "seconds": round(time.perf_counter() - t0, 1), "finished": _now()}
-        entry["runs"] = self.doc["stages"].get(name, {}).get("runs", 0) + 1
+        prev = self.doc["stages"].get(name, {})
+        entry["runs"] = prev.get("runs", 0) + 1
+        # Every earlier run of the stage (a stage run in pieces, across restarts or machines)
+        # stays under "history", so the report can give the stage's total time.
+        history = {(h["finished"], h["seconds"]): h for h in prev.get("history", [])}
+        for e in (prev, entry):
+            if e:
+                history.setdefault(
+                    (e["finished"], e["seconds"]), {k: e[k] for k in ("finished", "seconds", "made") if k in e}
+                )
+        entry["history"] = [history[k] for k in sorted(history)]  # this run included
         self.doc["stages"][name] = entry
         self.save()
         return made
@@ -206,8 +217,13 @@ def _data(p: ReproducePreset, out: Path, seed: int) -> dict:
         for k, mount in enumerate(p.gs_mounts)
     ]
     sets += [("gs_val", "wheeled", p.val_worlds, p.val_frames, None), ("arm", "arm", p.arm_worlds, p.arm_frames, None)]
+    workers = max(1, p.workers if p.workers is not None else (os.cpu_count() or 1))
     for name, robot, worlds, frames, T_c in sets:
-        res = collect(robot, list(worlds), frames, d / name, size=p.size, seed=seed, rate_hz=p.rate_hz, T_c=T_c)
+        # Each world is one episode with its own seed, and episodes are read in name order, so
+        # the data does not depend on the number of workers.
+        res = collect(
+            robot, list(worlds), frames, d / name, size=p.size, seed=seed, rate_hz=p.rate_hz, T_c=T_c, workers=workers
+        )
         made[name] = {"path": str(d / name), "worlds": len(worlds), "frames": frames * len(worlds), "status": res}
     return made
 
@@ -216,7 +232,10 @@ def _gs_sets(p: ReproducePreset, out: Path) -> tuple[str, ...]:
     return tuple(str(out / "data" / f"gs_{k}") for k in range(len(p.gs_mounts)))
 
 
-def _train(p: ReproducePreset, out: Path, seed: int, device: str | None) -> dict:
+def _train(
+    p: ReproducePreset, out: Path, seed: int, device: str | None, cells: tuple[str, ...], saved: Callable[[], object]
+) -> dict:
+    from exdof.bundle import finished_step
     from exdof.eval.methods import slug
     from exdof.train.configs import resolve
     from exdof.train.run import train
@@ -226,6 +245,10 @@ def _train(p: ReproducePreset, out: Path, seed: int, device: str | None) -> dict
 
     def run(model: str, cell: str, data: str, mode: str, **extra) -> str:
         name = f"{model}_{slug(cell)}"
+        made[name] = str(r / name)
+        if finished_step(r / name) is not None and finished_step(r / name) >= p.steps[model]:
+            print(f"exdof reproduce: {name} is trained ({p.steps[model]} steps), skipped", flush=True)
+            return str(r / name)  # (restored from a bundle, or finished before: needs no data)
         opts = dict(p.policy) if model != "vunet" else {}
         opts.update(extra)
         cfg = resolve(
@@ -240,13 +263,15 @@ def _train(p: ReproducePreset, out: Path, seed: int, device: str | None) -> dict
             **opts,
         )
         train(cfg, device=device, progress=True)
-        made[name] = str(r / name)
+        saved()
         return str(r / name)
 
     # gs+ first: its VUNet, EnvNet and ObjNet are the ones `exdof demo` ships; then arm, the
     # in-domain reference that tells a transfer gap (GS -> arm) from a model that cannot do the task.
     order = {"gs+": 0, "arm": 1}
     for cell, data, mode in sorted(CELLS, key=lambda c: order.get(c[0], 2)):
+        if cell not in cells:
+            continue
         vunet = run("vunet", cell, data, mode)
         envnet = run("envnet", cell, data, mode, vunet=vunet)
         if cell == "gs+":  # ObjNet starts from the cell's EnvNet (same network, RoI loss)
@@ -277,7 +302,7 @@ def _manifest(out: Path, p: ReproducePreset) -> Path:
     return path
 
 
-def _eval(p: ReproducePreset, out: Path, seed: int) -> dict:
+def _eval(p: ReproducePreset, out: Path, seed: int, saved: Callable[[], object]) -> dict:
     from exdof.eval.methods import load_manifest, resolve
     from exdof.eval.runner import EvalConfig, run_evaluation
 
@@ -314,6 +339,7 @@ def _eval(p: ReproducePreset, out: Path, seed: int) -> dict:
         )
         res = run_evaluation(cfg, out / "eval" / name, workers=0 if ro else p.workers)
         made[name] = {"path": str(out / "eval" / name), **{k: res[k] for k in ("rows", "ran", "skipped")}}
+        saved()
     return made
 
 
@@ -368,16 +394,18 @@ def _summary(out: Path) -> list[str]:
         "",
         f"Made by `exdof reproduce --preset {doc['preset']} --seed {doc.get('seed', 0)}` "
         f"(exdof {prov.get('exdof')}, git {prov.get('git')}, "
-        f"torch {prov.get('torch')}, on {prov.get('host')}). Stage wall times (last run of each; a resumed "
-        "stage counts only its last run):",
+        f"torch {prov.get('torch')}, on {prov.get('host')}). Stage wall times: the last run of "
+        "each, and all its runs together (a stage resumed after a stop, or run in pieces on several machines):",
         "",
-        "| stage | minutes | finished | runs |",
-        "|---|---|---|---|",
+        "| stage | minutes (last run) | minutes (all runs) | runs | last finished |",
+        "|---|---|---|---|---|",
     ]
     for name in STAGES:
         if name in stages:
             e = stages[name]
-            lines.append(f"| {name} | {e['seconds'] / 60:.1f} | {e['finished']} | {e['runs']} |")
+            total = sum(h["seconds"] for h in e.get("history", [])) or e["seconds"]
+            runs = len(e.get("history", [])) or e["runs"]
+            lines.append(f"| {name} | {e['seconds'] / 60:.1f} | {total / 60:.1f} | {runs} | {e['finished']} |")
     data = stages.get("data", {}).get("made", {})
     if data:
         lines += ["", "## Data", "", "| set | worlds | frames |", "|---|---|---|"]
@@ -437,26 +465,51 @@ def reproduce(
     stages: tuple[str, ...] = STAGES,
     seed: int = 0,
     device: str | None = None,
+    cells: tuple[str, ...] | None = None,
+    bundle: str | Path | None = None,
 ) -> dict:
-    """Run the ``stages`` of a reproduction into ``out``; returns ``reproduce.json``'s content."""
+    """Run the ``stages`` of a reproduction into ``out``; returns ``reproduce.json``'s content.
+
+    ``cells``: train only these training-data cells (default: all of :data:`CELLS`), e.g. to
+    spread the train stage over sessions or machines; the other stages are unaffected.
+    ``bundle``: a folder that carries the finished work across machines (:mod:`exdof.bundle`):
+    restored into ``out`` first, written after each run and evaluation job and at the end."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; presets: {sorted(PRESETS)}")
     bad = [s for s in stages if s not in STAGES]
     if bad:
         raise ValueError(f"unknown stages {bad}; stages: {STAGES}")
+    names = tuple(c for c, _, _ in CELLS)
+    cells = names if cells is None else tuple(cells)
+    if not cells or set(cells) - set(names):
+        raise ValueError(f"cells must be some of {names}, got {cells}")
     p, out = PRESETS[preset], Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    if bundle is not None:
+        from exdof.bundle import pack, restore
+
+        got = restore(bundle, out)
+        if got["runs"] or got["eval"]:
+            print(f"exdof reproduce: restored from {bundle}: runs {got['runs']}, evaluation rows {got['eval']}")
     rec = _Record(out, preset, seed)
-    for stage in STAGES:
-        if stage not in stages:
-            continue
-        print(f"exdof reproduce: stage {stage} ({preset})", flush=True)
-        if stage == "data":
-            rec.stage("data", lambda: _data(p, out, seed))
-        elif stage == "train":
-            rec.stage("train", lambda: _train(p, out, seed, device))
-        elif stage == "eval":
-            rec.stage("eval", lambda: _eval(p, out, seed))
-        else:
-            rec.stage("report", lambda: _report(out))
+
+    def saved() -> None:  # after each training run and evaluation job
+        if bundle is not None:
+            pack(out, bundle)
+
+    try:
+        for stage in STAGES:
+            if stage not in stages:
+                continue
+            print(f"exdof reproduce: stage {stage} ({preset})", flush=True)
+            if stage == "data":
+                rec.stage("data", lambda: _data(p, out, seed))
+            elif stage == "train":
+                rec.stage("train", lambda: _train(p, out, seed, device, cells, saved))
+            elif stage == "eval":
+                rec.stage("eval", lambda: _eval(p, out, seed, saved))
+            else:
+                rec.stage("report", lambda: _report(out))
+    finally:  # also on an error or Ctrl-C: what finished is kept
+        saved()
     return rec.doc

@@ -9,7 +9,7 @@ from exdof.errors import ExdofError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from exdof.reproduce import PRESETS, STAGES
+    from exdof.reproduce import CELLS, PRESETS, STAGES
 
     p = sub.add_parser(
         "reproduce",
@@ -23,6 +23,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", choices=sorted(PRESETS), default="smoke", help="smoke, cpu or paper")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--stage", nargs="+", choices=STAGES, help="run only these stages (default: all, in order)")
+    p.add_argument("--cells", nargs="+", choices=[c for c, _, _ in CELLS], help="train only these cells (default: all)")
+    p.add_argument(
+        "--bundle",
+        type=Path,
+        help="carry the finished work in this folder (e.g. in a git checkout) when DIR does not persist: "
+        "restored into DIR first, written after each training run and evaluation job (exdof.bundle)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", help="training device (default: cuda if available)")
     p.set_defaults(func=run)
@@ -32,7 +39,15 @@ def run(args: argparse.Namespace) -> int:
     from exdof.reproduce import STAGES, reproduce
 
     try:
-        doc = reproduce(args.preset, args.out, tuple(args.stage or STAGES), seed=args.seed, device=args.device)
+        doc = reproduce(
+            args.preset,
+            args.out,
+            tuple(args.stage or STAGES),
+            seed=args.seed,
+            device=args.device,
+            cells=args.cells,
+            bundle=args.bundle,
+        )
     except (ValueError, FileNotFoundError) as exc:
         raise ExdofError(str(exc)) from exc
     for name, st in doc["stages"].items():

@@ -28,6 +28,7 @@ from torch import nn
 from exdof.errors import ExdofError
 
 __all__ = [
+    "cast_weights",
     "CheckpointError",
     "FORMAT",
     "build",
@@ -151,6 +152,24 @@ def load_optimizer(path: str | Path, optimizer: torch.optim.Optimizer) -> dict[s
     optimizer.load_state_dict({"state": state, "param_groups": meta["optimizer"]["param_groups"]})
     torch.set_rng_state(tensors["rng.torch"])
     return meta
+
+
+def cast_weights(src: str | Path, dst: str | Path, dtype: str = "float16") -> Path:
+    """Write the safetensors weights ``src`` to ``dst`` with floating tensors cast to ``dtype``
+    (``float16`` or ``float32``; others unchanged), through a temporary name. Loading casts back
+    to the model's dtype (:func:`load_weights`). Returns ``dst``."""
+    from safetensors.torch import load_file, save_file
+
+    if dtype not in ("float16", "float32"):
+        raise ExdofError(f"dtype must be float16 or float32, got {dtype!r}")
+    cast = getattr(torch, dtype)
+    weights = load_file(str(src))
+    weights = {k: (v.to(cast) if v.is_floating_point() else v).contiguous() for k, v in weights.items()}
+    dst = Path(dst)
+    tmp = dst.with_name(dst.name + ".partial")
+    save_file(weights, str(tmp))
+    os.replace(tmp, dst)
+    return dst
 
 
 def checkpoint_dir(run: str | Path) -> Path:

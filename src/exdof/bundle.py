@@ -1,0 +1,203 @@
+"""A reproduction's bundle: what ``exdof reproduce`` made, small enough to commit, so that a
+reproduction whose working folder does not survive (a session, a spot machine, a CI runner)
+goes on elsewhere: ``exdof reproduce --preset P --out DIR --bundle BUNDLE``.
+
+At the start the finished work in ``BUNDLE`` that ``DIR`` lacks is restored into ``DIR``; after
+each training run and evaluation job, and when the command stops (also on an error or Ctrl-C),
+``DIR``'s finished work is written to ``BUNDLE``. The data is not bundled: the data stage
+remakes it (the same seeds give the same episodes), and only training needs it.
+
+Layout of ``BUNDLE``::
+
+    reproduce.json            the record of the stages (merged: a stage run in several places
+                              keeps each place's seconds under "history")
+    runs/<name>/              a finished training run:
+        model.json            its last checkpoint's description
+        model.safetensors     its weights, float16 (half the size; see "dtype" in bundle.json)
+        config.json, metrics.json, metrics.csv   as the run wrote them (curves, provenance)
+        bundle.json           {"step", "dtype", "source_sha256": SHA-256 of the float32 weights}
+    eval/<job>/               an evaluation job: config.json, plan.json, trials.jsonl (resumable:
+                              the runner skips the trials it holds), recordings' strip.png and
+                              episode.json (not the MP4 and Rerun files)
+    manifest.json, report.md, report_figures/
+
+A restored run is a finished run folder (``checkpoints/step_N`` with ``latest.json``), so
+training skips it and evaluation loads it; its weights are the float16 values (in float32 after
+loading). Only finished runs are bundled: a run stopped mid-way resumes from its checkpoints in
+``DIR`` only.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+__all__ = ["finished_step", "pack", "restore"]
+
+#: Per evaluation job, the files that are bundled (recordings: only these names).
+_EVAL_FILES = ("config.json", "plan.json", "trials.jsonl")
+_RECORDING_FILES = ("strip.png", "episode.json")
+_RUN_FILES = ("config.json", "metrics.json", "metrics.csv")
+
+
+def _write_json(path: Path, doc: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=1))
+    tmp.replace(path)
+
+
+def _copy(src: Path, dst: Path) -> None:
+    """Copy ``src`` to ``dst`` through a temporary name (a kill never leaves half a file)."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(dst.name + ".tmp")
+    shutil.copyfile(src, tmp)
+    tmp.replace(dst)
+
+
+def finished_step(run: str | Path) -> int | None:
+    """The step of ``run``'s last checkpoint if the run reached its configured steps, else
+    ``None`` (no run, a run stopped mid-way, or one without ``config.json``)."""
+    run = Path(run)
+    try:
+        latest = json.loads((run / "latest.json").read_text())
+        steps = json.loads((run / "config.json").read_text())["config"]["steps"]
+    except (OSError, ValueError, KeyError):
+        return None
+    step = int(latest.get("step", -1))
+    ckpt = run / str(latest.get("checkpoint", ""))
+    if step < steps or not (ckpt / "model.safetensors").is_file():
+        return None
+    return step
+
+
+def _merge_record(dst: Path, src: Path) -> None:
+    """Merge the ``reproduce.json`` at ``src`` into the one at ``dst`` (created if missing).
+
+    A stage known to one side only is taken from it. A stage known to both keeps the later
+    finish as its entry, and under ``"history"`` every distinct run of it (finish time,
+    seconds, what it made), so the report can give the total time of a stage run in pieces.
+    """
+    new = json.loads(src.read_text())
+    if not dst.exists():
+        _write_json(dst, new)
+        return
+    doc = json.loads(dst.read_text())
+    if doc.get("preset") != new.get("preset"):
+        raise ValueError(f"{dst} records a {doc.get('preset')!r} reproduction, {src} a {new.get('preset')!r} one")
+    stages = doc.setdefault("stages", {})
+    for name, entry in new.get("stages", {}).items():
+        old = stages.get(name)
+        history = {(h["finished"], h["seconds"]): h for h in (old or {}).get("history", []) + entry.get("history", [])}
+        for e in (old, entry):
+            if e:
+                history.setdefault(
+                    (e["finished"], e["seconds"]), {k: e[k] for k in ("finished", "seconds", "made") if k in e}
+                )
+        latest = entry if not old or entry["finished"] >= old["finished"] else old
+        stages[name] = {**latest, "history": [history[k] for k in sorted(history)]}
+    doc["provenance"] = new.get("provenance", doc.get("provenance"))
+    _write_json(dst, doc)
+
+
+def pack(out: str | Path, bundle: str | Path) -> dict:
+    """Write ``out``'s finished work to ``bundle`` (see the module docstring); returns what it
+    wrote: ``{"runs": [names], "eval": {job: trials}}``. Idempotent: a run whose float32
+    weights are unchanged since the last pack is not rewritten."""
+    from exdof.models.io import cast_weights
+    from exdof.provenance import sha256_file
+
+    out, bundle = Path(out), Path(bundle)
+    bundle.mkdir(parents=True, exist_ok=True)
+    wrote: dict = {"runs": [], "eval": {}}
+    for run in sorted(p for p in (out / "runs").glob("*") if p.is_dir()):
+        step = finished_step(run)
+        if step is None or (run / "bundle.json").exists():  # unfinished, or itself restored
+            continue
+        ckpt = run / json.loads((run / "latest.json").read_text())["checkpoint"]
+        digest = sha256_file(ckpt / "model.safetensors")
+        dst = bundle / "runs" / run.name
+        meta_path = dst / "bundle.json"
+        if meta_path.exists() and json.loads(meta_path.read_text()).get("source_sha256") == digest:
+            continue
+        dst.mkdir(parents=True, exist_ok=True)
+        cast_weights(ckpt / "model.safetensors", dst / "model.safetensors", "float16")
+        _copy(ckpt / "model.json", dst / "model.json")
+        for name in _RUN_FILES:
+            if (run / name).exists():
+                _copy(run / name, dst / name)
+        _write_json(meta_path, {"step": step, "checkpoint": ckpt.name, "dtype": "float16", "source_sha256": digest})
+        wrote["runs"].append(run.name)
+    for job in sorted(p for p in (out / "eval").glob("*") if p.is_dir() and (p / "trials.jsonl").exists()):
+        dst = bundle / "eval" / job.name
+        for name in _EVAL_FILES:
+            if (job / name).exists():
+                _copy(job / name, dst / name)
+        for f in job.glob("recordings/**/*"):
+            if f.name in _RECORDING_FILES and f.is_file():
+                target = dst / f.relative_to(job)
+                if not target.exists() or target.stat().st_size != f.stat().st_size:
+                    _copy(f, target)
+        wrote["eval"][job.name] = sum(1 for line in (job / "trials.jsonl").read_text().splitlines() if line.strip())
+    for name in ("manifest.json", "report.md"):
+        if (out / name).exists():
+            _copy(out / name, bundle / name)
+    if (out / "report_figures").is_dir():
+        for f in (out / "report_figures").iterdir():
+            _copy(f, bundle / "report_figures" / f.name)
+    if (out / "reproduce.json").exists():
+        _merge_record(bundle / "reproduce.json", out / "reproduce.json")
+    return wrote
+
+
+def restore(bundle: str | Path, out: str | Path) -> dict:
+    """Restore into ``out`` the finished work of ``bundle`` that ``out`` lacks; returns
+    ``{"runs": [names], "eval": {job: trials}}``. A run ``out`` already finished, or is
+    training (it has a ``latest.json``), is left alone; an evaluation job's rows are merged (the
+    union of both sides' trials, by trial)."""
+    out, bundle = Path(out), Path(bundle)
+    done: dict = {"runs": [], "eval": {}}
+    if not bundle.exists():
+        return done
+    for src in sorted(p for p in (bundle / "runs").glob("*") if (p / "bundle.json").exists()):
+        run = out / "runs" / src.name
+        if (run / "latest.json").exists():
+            continue
+        meta = json.loads((src / "bundle.json").read_text())
+        ckpt = run / "checkpoints" / meta["checkpoint"]
+        for name in ("model.json", "model.safetensors"):
+            _copy(src / name, ckpt / name)
+        for name in _RUN_FILES:
+            if (src / name).exists():
+                _copy(src / name, run / name)
+        _write_json(run / "bundle.json", {**meta, "restored_from": str(bundle.resolve())})
+        _write_json(run / "latest.json", {"checkpoint": f"checkpoints/{meta['checkpoint']}", "step": meta["step"]})
+        done["runs"].append(src.name)
+    for src in sorted(p for p in (bundle / "eval").glob("*") if (p / "trials.jsonl").exists()):
+        job = out / "eval" / src.name
+        for f in src.rglob("*"):
+            if f.is_file() and f.name != "trials.jsonl" and not (job / f.relative_to(src)).exists():
+                _copy(f, job / f.relative_to(src))
+        done["eval"][src.name] = _merge_rows(src / "trials.jsonl", job / "trials.jsonl")
+    if (bundle / "reproduce.json").exists():
+        _merge_record(out / "reproduce.json", bundle / "reproduce.json")
+    return done
+
+
+def _merge_rows(src: Path, dst: Path) -> int:
+    """Append to ``dst`` the rows of ``src`` it lacks (a row is keyed by method, data and trial
+    key, as the runner keys them); returns the rows ``dst`` then holds."""
+    from exdof.eval.runner import _row_id, read_rows
+
+    have = read_rows(dst.parent) if dst.exists() else []
+    seen = {_row_id(r) for r in have}
+    extra = [r for r in read_rows(src.parent) if _row_id(r) not in seen]
+    if extra:
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        text = dst.read_text() if dst.exists() else ""
+        if text and not text.endswith("\n"):  # a line cut off by a kill
+            text = text[: text.rfind("\n") + 1]
+        tmp = dst.with_name(dst.name + ".tmp")
+        tmp.write_text(text + "".join(json.dumps(r) + "\n" for r in extra))
+        tmp.replace(dst)
+    return len(have) + len(extra)
