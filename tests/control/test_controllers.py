@@ -135,6 +135,48 @@ def test_stuck_when_every_step_fails(arm):
     np.testing.assert_array_equal(arm.joints, q)
 
 
+def test_full_tries_the_other_policy_before_it_is_stuck(arm):
+    """``other_before_stuck``: when no step of the selected sequence plans, the other policy's
+    sequence is planned before the system is stuck (off: the paper's system, stuck)."""
+    far = np.zeros((8, 6))
+    far[:, 0] = np.linspace(0.9, 0.99, 8)  # ~1 m forward, beyond reach: EnvNet's sequence fails
+    near = np.tile([0.0, 0.03, 0.0, 0.0, 0.0, 0.0], (8, 1))  # ObjNet's plans at step 1
+    models = {"envnet": constant_policy("envnet", far), "objnet": constant_policy("objnet", near)}
+    arm.reset(READY)
+    view = arm.image()
+    paper = make_controller("full", models=models)
+    paper.reset(view)
+    d = paper.act(view, arm)
+    assert d.policy == "envnet" and d.stuck and len(d.attempts) == 8 and not d.switched
+    ctrl = make_controller("full", models=models, other_before_stuck=True)
+    ctrl.reset(view)
+    d = ctrl.act(view, arm)
+    assert d.policy == "objnet" and d.switched and not d.stuck and d.index == 1
+    assert [r for _, r in d.attempts] == ["unreachable"] * 8 + ["ok"]
+    np.testing.assert_allclose(d.actions, near, atol=1e-6)
+    np.testing.assert_allclose(d.plan.target, arm.camera_pose_at(arm.joints) @ _pose(near[0]), atol=1e-6)
+    # Both fail: stuck after 2N attempts. And the other way round (ObjNet selected, EnvNet's
+    # sequence used).
+    both = make_controller(
+        "full",
+        models={"envnet": constant_policy("envnet", far), "objnet": constant_policy("objnet", far)},
+        other_before_stuck=True,
+    )
+    both.reset(view)
+    d = both.act(view, arm)
+    assert d.stuck and len(d.attempts) == 16 and not d.switched
+    small = np.tile([0.0, 0.0, 0.02, 0.0, 0.0, 0.0], (8, 1))  # under the thresholds: ObjNet
+    swap = make_controller(
+        "full",
+        models={"envnet": constant_policy("envnet", small), "objnet": constant_policy("objnet", far)},
+        other_before_stuck=True,
+    )
+    swap.reset(view)
+    d = swap.act(view, arm)
+    assert d.policy == "envnet" and d.switched and d.index == 1
+    np.testing.assert_allclose(d.actions, small, atol=1e-6)
+
+
 # ---------------------------------------------------------------------- CEM
 def test_goal_cost_equals_the_training_cost():
     cam = DualFisheye(SIZE)

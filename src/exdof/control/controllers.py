@@ -95,6 +95,9 @@ class ControllerConfig:
             paper's system; needs a VUNet run).
         refine_lr: the Adam step size of :func:`refine` (m, rad).
         refine_radius: how far (m, rad) each element may move from the proposal.
+        other_before_stuck: ``full`` only: when no step of the selected policy's sequence plans,
+            try the other policy's sequence (EnvNet's as refined, ObjNet's as proposed) before
+            the system is stuck (False: the paper's system, stuck after the selected N steps).
         seed: CEM's sampling seed (set again by every ``reset``).
         device: torch device of the networks.
     """
@@ -112,6 +115,7 @@ class ControllerConfig:
     refine_iters: int = 0
     refine_lr: float = 0.01
     refine_radius: tuple[float, float] = (0.1, 0.2)
+    other_before_stuck: bool = False
     seed: int = 0
     device: str = "cpu"
 
@@ -155,7 +159,10 @@ class Decision:
         policy: who proposed the sequence: ``envnet``, ``objnet``, ``il`` or ``ro``.
         plan: the successful plan (``None`` when stuck).
         stuck: every step of the sequence failed to plan.
-        attempts: ``(i, reason)`` of every planning attempt, in order.
+        attempts: ``(i, reason)`` of every planning attempt, in order (with
+            ``other_before_stuck``, the other policy's attempts follow the selected one's).
+        switched: the selected policy's sequence did not plan and the other's did
+            (``other_before_stuck``); ``policy`` and ``actions`` are then the other's.
         proposals: each policy's sequence ``(N, 6)`` this step (both for ``full``).
         costs: for ``ro``, the best cost J_i after each CEM round (the mean over the N steps);
             with ``refine_iters``, then J_i of the chosen first action alone (a one-step
@@ -172,6 +179,7 @@ class Decision:
     proposals: dict[str, np.ndarray] = field(default_factory=dict)
     costs: list[float] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
+    switched: bool = False
 
 
 # ---------------------------------------------------------------------- the parts, testable alone
@@ -451,12 +459,22 @@ class Controller:
         if self._goal is None:
             raise ControllerError("call reset(goal_image) before act")
         t0 = time.perf_counter()
+        self._other = None  # the other policy's (name, sequence), set by propose (full)
         x = self._without_robot(self.preprocess(image), robot)
         with torch.no_grad():  # not inference mode: the refinement takes gradients inside
             policy, actions, proposals, costs = self.propose(x, robot)
-        seq = actions.detach().double().cpu().numpy() * np.repeat(np.asarray(self.config.gain, dtype=np.float64), 3)
+        gain = np.repeat(np.asarray(self.config.gain, dtype=np.float64), 3)
+        seq = actions.detach().double().cpu().numpy() * gain
         t1 = time.perf_counter()
         index, plan, attempts = receding_horizon(seq, self.planner(robot))
+        switched = False
+        if index is None and self._other is not None:  # other_before_stuck (full)
+            other_policy, other = self._other
+            other = other.detach().double().cpu().numpy() * gain
+            index, plan, more = receding_horizon(other, self.planner(robot))
+            attempts += more
+            if index is not None:
+                policy, seq, switched = other_policy, other, True
         t2 = time.perf_counter()
         return Decision(
             actions=seq,
@@ -468,6 +486,7 @@ class Controller:
             proposals=proposals,
             costs=costs,
             seconds={"policy": t1 - t0, "plan": t2 - t1, "total": t2 - t0},
+            switched=switched,
         )
 
     def predict(self, image: np.ndarray, actions: np.ndarray) -> np.ndarray | None:
@@ -509,8 +528,12 @@ class FullController(Controller):
         env, costs = self.refined(env, image, robot, cost)  # the selector sees the refined first action
         who = select(env.double().cpu().numpy(), proposals["objnet"], self.config.eta_p, self.config.eta_r)
         if who == "objnet":
+            if self.config.other_before_stuck:
+                self._other = ("envnet", env)
             obj, costs = self.refined(obj, image, robot, cost)
             return who, obj, proposals, costs
+        if self.config.other_before_stuck:
+            self._other = ("objnet", obj)
         return who, env, proposals, costs
 
 

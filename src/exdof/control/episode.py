@@ -125,6 +125,7 @@ def _record(k: int, robot: Robot, goal_pose: np.ndarray, decision: Decision | No
             policy=decision.policy,
             index=decision.index,
             stuck=decision.stuck,
+            switched=decision.switched,
             actions=decision.actions.tolist(),
             proposals={k: v.tolist() for k, v in decision.proposals.items()},
             attempts=[list(a) for a in decision.attempts],
