@@ -120,14 +120,15 @@ def main(argv=None) -> int:
             continue
         models = _models(runs, device)
         env, full = {"envnet": models["envnet"]}, {"envnet": models["envnet"], "objnet": models["objnet"]}
-        refine = {"refine_iters": 40}  # the shipped weights' refinement through the VUNet
+        from exdof.reproduce import _REFINE  # the evaluated (and shipped) refined variants' settings
+
         combos = {
             "envnet": ("envnet", env, {}),
             "full": ("full", full, {}),
             "il": ("il", {"il": models["il"]}, {}),
             "ro": ("ro", {"vunet": models["vunet"]}, {}),
-            "envnet+refine": ("envnet", {**env, "vunet": models["vunet"]}, refine),
-            "full+refine": ("full", {**full, "vunet": models["vunet"]}, {**refine, "eta_p": 0.08, "eta_r": 0.1}),
+            "envnet+refine": ("envnet", {**env, "vunet": models["vunet"]}, _REFINE["envnet+refine"]),
+            "full+refine": ("full", {**full, "vunet": models["vunet"]}, _REFINE["full+refine"]),
         }
         for name, (controller, ms, settings) in combos.items():
             ctrl = make_controller(controller, models=ms, device=device, **settings)

@@ -115,6 +115,10 @@ def test_bad_input_is_refused(tmp_path):
     reproduce("smoke", tmp_path, ())
     with pytest.raises(ValueError, match="cells"):
         reproduce("smoke", tmp_path, ("train",), cells=("gs",))
+    with pytest.raises(ValueError, match="models"):
+        reproduce("smoke", tmp_path, ("train",), models=("gan",))
+    with pytest.raises(ValueError, match="vunet_gsplus, which is not trained"):
+        reproduce("smoke", tmp_path, ("train",), cells=("gs+",), models=("envnet",))
     with pytest.raises(ValueError, match="smoke"):
         reproduce("cpu", tmp_path, ())
     assert PRESETS["cpu"].gs_worlds[0].startswith("wheeled/") and len(PRESETS["cpu"].gs_worlds) >= 50

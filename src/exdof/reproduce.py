@@ -32,9 +32,11 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-__all__ = ["CELLS", "PRESETS", "ReproducePreset", "STAGES", "reproduce"]
+__all__ = ["CELLS", "MODELS", "PRESETS", "ReproducePreset", "STAGES", "reproduce"]
 
 STAGES = ("data", "train", "eval", "report")
+#: The models the train stage trains per cell (ObjNet on gs+ only).
+MODELS = ("vunet", "envnet", "objnet", "il")
 #: The training-data cells: (label, data set, sample mode).
 CELLS = (("gs-", "gs", "gs-"), ("gs+", "gs", "gs+"), ("arm", "arm", "arm"))
 
@@ -233,7 +235,13 @@ def _gs_sets(p: ReproducePreset, out: Path) -> tuple[str, ...]:
 
 
 def _train(
-    p: ReproducePreset, out: Path, seed: int, device: str | None, cells: tuple[str, ...], saved: Callable[[], object]
+    p: ReproducePreset,
+    out: Path,
+    seed: int,
+    device: str | None,
+    cells: tuple[str, ...],
+    models: tuple[str, ...],
+    saved: Callable[[], object],
 ) -> dict:
     from exdof.bundle import finished_step
     from exdof.eval.methods import slug
@@ -245,10 +253,17 @@ def _train(
 
     def run(model: str, cell: str, data: str, mode: str, **extra) -> str:
         name = f"{model}_{slug(cell)}"
-        made[name] = str(r / name)
-        if finished_step(r / name) is not None and finished_step(r / name) >= p.steps[model]:
+        step = finished_step(r / name)
+        if step is not None and step >= p.steps[model]:
             print(f"exdof reproduce: {name} is trained ({p.steps[model]} steps), skipped", flush=True)
+            made[name] = str(r / name)
             return str(r / name)  # (restored from a bundle, or finished before: needs no data)
+        if model not in models:
+            return str(r / name)
+        for dep in (extra.get("vunet"), extra.get("init")):
+            if dep is not None and finished_step(dep) is None:
+                raise ValueError(f"{name} trains from {Path(dep).name}, which is not trained: train it first")
+        made[name] = str(r / name)
         opts = dict(p.policy) if model != "vunet" else {}
         opts.update(extra)
         cfg = resolve(
@@ -467,11 +482,14 @@ def reproduce(
     device: str | None = None,
     cells: tuple[str, ...] | None = None,
     bundle: str | Path | None = None,
+    models: tuple[str, ...] | None = None,
 ) -> dict:
     """Run the ``stages`` of a reproduction into ``out``; returns ``reproduce.json``'s content.
 
     ``cells``: train only these training-data cells (default: all of :data:`CELLS`), e.g. to
     spread the train stage over sessions or machines; the other stages are unaffected.
+    ``models``: train only these of :data:`MODELS` (default: all); a policy needs its VUNet (and
+    ObjNet its EnvNet) trained before.
     ``bundle``: a folder that carries the finished work across machines (:mod:`exdof.bundle`):
     restored into ``out`` first, written after each run and evaluation job and at the end."""
     if preset not in PRESETS:
@@ -483,6 +501,9 @@ def reproduce(
     cells = names if cells is None else tuple(cells)
     if not cells or set(cells) - set(names):
         raise ValueError(f"cells must be some of {names}, got {cells}")
+    models = MODELS if models is None else tuple(models)
+    if not models or set(models) - set(MODELS):
+        raise ValueError(f"models must be some of {MODELS}, got {models}")
     p, out = PRESETS[preset], Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if bundle is not None:
@@ -505,7 +526,7 @@ def reproduce(
             if stage == "data":
                 rec.stage("data", lambda: _data(p, out, seed))
             elif stage == "train":
-                rec.stage("train", lambda: _train(p, out, seed, device, cells, saved))
+                rec.stage("train", lambda: _train(p, out, seed, device, cells, models, saved))
             elif stage == "eval":
                 rec.stage("eval", lambda: _eval(p, out, seed, saved))
             else:

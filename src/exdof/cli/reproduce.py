@@ -9,7 +9,7 @@ from exdof.errors import ExdofError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from exdof.reproduce import CELLS, PRESETS, STAGES
+    from exdof.reproduce import CELLS, MODELS, PRESETS, STAGES
 
     p = sub.add_parser(
         "reproduce",
@@ -24,6 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--stage", nargs="+", choices=STAGES, help="run only these stages (default: all, in order)")
     p.add_argument("--cells", nargs="+", choices=[c for c, _, _ in CELLS], help="train only these cells (default: all)")
+    p.add_argument("--models", nargs="+", choices=MODELS, help="train only these models (default: all)")
     p.add_argument(
         "--bundle",
         type=Path,
@@ -46,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed,
             device=args.device,
             cells=args.cells,
+            models=args.models,
             bundle=args.bundle,
         )
     except (ValueError, FileNotFoundError) as exc:
