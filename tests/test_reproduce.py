@@ -42,7 +42,11 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     assert "Table I" in report and "Table II" in report and "GS⁻" in report and "Arm" in report
     # The reproduction's summary: data sizes, one training row per run with its validation
     # metric, and the curves.
-    assert "| gs_1 | 1 | 40 |" in report and "| arm | 1 | 40 |" in report
+    assert "| gs_1 | 1 | 40 | " in report and "| arm | 1 | 40 | " in report
+    from exdof.data import Dataset
+
+    digest = doc["stages"]["data"]["made"]["arm"]["digest"]
+    assert digest == Dataset(out / "data" / "arm").digest() and f"| {digest[:12]} | none |" in report
     rows = [line for line in report.splitlines() if line.startswith(("| vunet_", "| envnet_", "| objnet_", "| il_"))]
     assert len(rows) == 10 and all(" | 4 | " in r for r in rows)
     assert (out / "report_figures" / "training_curves.png").stat().st_size > 10_000

@@ -209,6 +209,7 @@ def _jsonable(x):
 
 # ---------------------------------------------------------------------- stages
 def _data(p: ReproducePreset, out: Path, seed: int) -> dict:
+    from exdof.data import Dataset
     from exdof.sim.collect import collect
     from exdof.sim.wheeled import camera_mount
 
@@ -226,7 +227,15 @@ def _data(p: ReproducePreset, out: Path, seed: int) -> dict:
         res = collect(
             robot, list(worlds), frames, d / name, size=p.size, seed=seed, rate_hz=p.rate_hz, T_c=T_c, workers=workers
         )
-        made[name] = {"path": str(d / name), "worlds": len(worlds), "frames": frames * len(worlds), "status": res}
+        made[name] = {
+            "path": str(d / name),
+            "worlds": len(worlds),
+            "frames": frames * len(worlds),
+            "status": res,
+            # The same seeds give the same episodes on the same machine; another CPU may round the
+            # physics differently: the digest says whether a reproduction made in pieces saw one data.
+            "digest": Dataset(d / name).digest(),
+        }
     return made
 
 
@@ -423,9 +432,25 @@ def _summary(out: Path) -> list[str]:
             lines.append(f"| {name} | {e['seconds'] / 60:.1f} | {total / 60:.1f} | {runs} | {e['finished']} |")
     data = stages.get("data", {}).get("made", {})
     if data:
-        lines += ["", "## Data", "", "| set | worlds | frames |", "|---|---|---|"]
+        # Each run of the data stage (one per session of a reproduction made in pieces) recorded
+        # a digest per set: one digest means every model of the report trained on the same data.
+        seen: dict[str, set] = {}
+        for h in stages["data"].get("history", []) or [stages["data"]]:
+            for name, d in (h.get("made") or {}).items():
+                if d.get("digest"):
+                    seen.setdefault(name, set()).add(d["digest"])
+        lines += [
+            "",
+            "## Data",
+            "",
+            "| set | worlds | frames | digest (SHA-256) | runs of the data stage that made other data |",
+            "|---|---|---|---|---|",
+        ]
         for name, d in data.items():
-            lines.append(f"| {name} | {d['worlds']} | {d['frames']:,} |")
+            other = len(seen.get(name, set()) - {d.get("digest")})
+            lines.append(
+                f"| {name} | {d['worlds']} | {d['frames']:,} | {(d.get('digest') or '-')[:12]} | {other or 'none'} |"
+            )
     runs = sorted(p.parent for p in (out / "runs").glob("*/metrics.csv"))
     if runs:
         lines += [

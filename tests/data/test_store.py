@@ -58,6 +58,14 @@ def test_round_trip_is_identical(tmp_path):
     assert check_dataset(tmp_path) == ([], [])
 
 
+def test_digest_tells_equal_data_from_different_data(tmp_path):
+    for name, seed in (("a", 0), ("b", 0), ("c", 1)):
+        _write(tmp_path / name, "ep0", _frames(20, seed))
+    _write(tmp_path / "d", "ep9", _frames(20, 0))  # the same frames in an episode of another name
+    d = {name: Dataset(tmp_path / name).digest() for name in "abcd"}
+    assert d["a"] == d["b"] and len({d["a"], d["c"], d["d"]}) == 3
+
+
 def test_bad_frames_are_refused_with_the_episode_named(tmp_path):
     ep = DatasetWriter(tmp_path, META).episode("ep1", ARRAYS)
     f = _frames(1)[0]

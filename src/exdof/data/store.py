@@ -377,6 +377,15 @@ class Dataset:
             raise DatasetError(f"cannot open episode {path} ({type(exc).__name__}: {exc})") from exc
         return Episode(path, group)
 
+    def digest(self) -> str:
+        """SHA-256 over every committed episode's name and recorded checksums (from their
+        metadata; the arrays are not read): equal digests mean the same data, bit for bit."""
+        h = hashlib.sha256()
+        for i, path in enumerate(self.episode_paths):
+            sums = self.episode(i).attrs.get("checksums", {})
+            h.update(json.dumps([path.name, sorted(sums.items())]).encode())
+        return h.hexdigest()
+
     @property
     def partial(self) -> list[Path]:
         return sorted((self.root / "episodes").glob(".*.zarr.partial"))
