@@ -79,9 +79,12 @@ def _check_bundle(out: Path, bundle: Path, report: str, fresh: Path) -> None:
     for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
         if x.is_floating_point():
             torch.testing.assert_close(y, x.half().float(), rtol=0, atol=0, msg=k)  # float16 values exactly
-    tables = [line for line in report.splitlines() if line.startswith("|") and "minutes" not in line]
-    again = (fresh / "report.md").read_text().splitlines()
-    assert [line for line in again if line.startswith("|") and "minutes" not in line][: len(tables)] == tables
+
+    def evaluation_tables(text: str) -> list[str]:  # Tables I and II and the rest of the evaluation
+        return [line for line in text.split("\n# Evaluation", 1)[1].splitlines() if line.startswith("|")]
+
+    tables = evaluation_tables(report)
+    assert len(tables) > 10 and evaluation_tables((fresh / "report.md").read_text()) == tables
 
 
 def test_bundle_merges_rows_and_records(tmp_path):

@@ -275,7 +275,10 @@ def test_batch_with_one_rotation_and_chunking_match_per_image():
     R = random_rotation(40, generator=torch.Generator().manual_seed(1))
     batched = cam.rotate(img, R)  # 40 > one chunk: exercises the chunked path
     single = torch.stack([cam.rotate(img[i], R[i]) for i in range(0, 40, 7)])
-    torch.testing.assert_close(batched[::7], single, atol=1e-6, rtol=0)
+    # The same per-image result up to float32 rounding of the sampling grid: the batched path's
+    # matrix products round differently on some CPUs (2.6e-5 seen on an AMD EPYC, under 1e-6 on
+    # an Intel Xeon), i.e. sample positions within ~1e-4 px on these random-noise images.
+    torch.testing.assert_close(batched[::7], single, atol=1e-4, rtol=0)
     shared = cam.rotate(img[:3], R[0])
     torch.testing.assert_close(shared, torch.stack([cam.rotate(img[i], R[0]) for i in range(3)]))
 
