@@ -141,38 +141,28 @@ def test_full_tries_the_other_policy_before_it_is_stuck(arm):
     far = np.zeros((8, 6))
     far[:, 0] = np.linspace(0.9, 0.99, 8)  # ~1 m forward, beyond reach: EnvNet's sequence fails
     near = np.tile([0.0, 0.03, 0.0, 0.0, 0.0, 0.0], (8, 1))  # ObjNet's plans at step 1
-    models = {"envnet": constant_policy("envnet", far), "objnet": constant_policy("objnet", near)}
     arm.reset(READY)
     view = arm.image()
-    paper = make_controller("full", models=models)
-    paper.reset(view)
-    d = paper.act(view, arm)
+
+    def decide(env: np.ndarray, obj: np.ndarray, **settings):
+        models = {"envnet": constant_policy("envnet", env), "objnet": constant_policy("objnet", obj)}
+        ctrl = make_controller("full", models=models, **settings)
+        ctrl.reset(view)
+        return ctrl.act(view, arm)
+
+    d = decide(far, near)  # the paper's system
     assert d.policy == "envnet" and d.stuck and len(d.attempts) == 8 and not d.switched
-    ctrl = make_controller("full", models=models, other_before_stuck=True)
-    ctrl.reset(view)
-    d = ctrl.act(view, arm)
+    d = decide(far, near, other_before_stuck=True)
     assert d.policy == "objnet" and d.switched and not d.stuck and d.index == 1
     assert [r for _, r in d.attempts] == ["unreachable"] * 8 + ["ok"]
     np.testing.assert_allclose(d.actions, near, atol=1e-6)
     np.testing.assert_allclose(d.plan.target, arm.camera_pose_at(arm.joints) @ _pose(near[0]), atol=1e-6)
     # Both fail: stuck after 2N attempts. And the other way round (ObjNet selected, EnvNet's
     # sequence used).
-    both = make_controller(
-        "full",
-        models={"envnet": constant_policy("envnet", far), "objnet": constant_policy("objnet", far)},
-        other_before_stuck=True,
-    )
-    both.reset(view)
-    d = both.act(view, arm)
+    d = decide(far, far, other_before_stuck=True)
     assert d.stuck and len(d.attempts) == 16 and not d.switched
     small = np.tile([0.0, 0.0, 0.02, 0.0, 0.0, 0.0], (8, 1))  # under the thresholds: ObjNet
-    swap = make_controller(
-        "full",
-        models={"envnet": constant_policy("envnet", small), "objnet": constant_policy("objnet", far)},
-        other_before_stuck=True,
-    )
-    swap.reset(view)
-    d = swap.act(view, arm)
+    d = decide(small, far, other_before_stuck=True)
     assert d.policy == "envnet" and d.switched and d.index == 1
     np.testing.assert_allclose(d.actions, small, atol=1e-6)
 
