@@ -35,7 +35,7 @@ import json
 import shutil
 from pathlib import Path
 
-__all__ = ["finished_step", "pack", "restore"]
+__all__ = ["finished_step", "pack", "restore", "stage_history"]
 
 #: Per evaluation job, the files that are bundled (recordings: only these names).
 _EVAL_FILES = ("config.json", "plan.json", "trials.jsonl")
@@ -73,6 +73,16 @@ def finished_step(run: str | Path) -> int | None:
     return step
 
 
+def stage_history(*entries: dict | None) -> list[dict]:
+    """Every distinct run of a stage (``finished``, ``seconds``, ``made``) in the ``reproduce.json``
+    stage ``entries`` given (``None`` skipped) and in their ``"history"``, in order of finish."""
+    runs: dict = {}
+    for e in entries:
+        for h in [*(e or {}).get("history", []), *([e] if e else [])]:
+            runs.setdefault((h["finished"], h["seconds"]), {k: h[k] for k in ("finished", "seconds", "made") if k in h})
+    return [runs[k] for k in sorted(runs)]
+
+
 def _merge_record(dst: Path, src: Path) -> None:
     """Merge the ``reproduce.json`` at ``src`` into the one at ``dst`` (created if missing).
 
@@ -90,14 +100,8 @@ def _merge_record(dst: Path, src: Path) -> None:
     stages = doc.setdefault("stages", {})
     for name, entry in new.get("stages", {}).items():
         old = stages.get(name)
-        history = {(h["finished"], h["seconds"]): h for h in (old or {}).get("history", []) + entry.get("history", [])}
-        for e in (old, entry):
-            if e:
-                history.setdefault(
-                    (e["finished"], e["seconds"]), {k: e[k] for k in ("finished", "seconds", "made") if k in e}
-                )
         latest = entry if not old or entry["finished"] >= old["finished"] else old
-        stages[name] = {**latest, "history": [history[k] for k in sorted(history)]}
+        stages[name] = {**latest, "history": stage_history(old, entry)}
     doc["provenance"] = new.get("provenance", doc.get("provenance"))
     _write_json(dst, doc)
 
@@ -106,6 +110,7 @@ def pack(out: str | Path, bundle: str | Path) -> dict:
     """Write ``out``'s finished work to ``bundle`` (see the module docstring); returns what it
     wrote: ``{"runs": [names], "eval": {job: trials}}``. Idempotent: a run whose float32
     weights are unchanged since the last pack is not rewritten."""
+    from exdof.eval.runner import read_rows
     from exdof.models.io import cast_weights
     from exdof.provenance import sha256_file
 
@@ -140,7 +145,7 @@ def pack(out: str | Path, bundle: str | Path) -> dict:
                 target = dst / f.relative_to(job)
                 if not target.exists() or target.stat().st_size != f.stat().st_size:
                     _copy(f, target)
-        wrote["eval"][job.name] = sum(1 for line in (job / "trials.jsonl").read_text().splitlines() if line.strip())
+        wrote["eval"][job.name] = len(read_rows(job))
     for name in ("manifest.json", "report.md"):
         if (out / name).exists():
             _copy(out / name, bundle / name)
@@ -189,17 +194,15 @@ def restore(bundle: str | Path, out: str | Path) -> dict:
 def _merge_rows(src: Path, dst: Path) -> int:
     """Append to ``dst`` the rows of ``src`` it lacks (a row is keyed by method, data and trial
     key, as the runner keys them); returns the rows ``dst`` then holds."""
-    from exdof.eval.runner import _row_id, read_rows
+    from exdof.eval.runner import _Appender, _row_id, read_rows
 
     have = read_rows(dst.parent) if dst.exists() else []
     seen = {_row_id(r) for r in have}
     extra = [r for r in read_rows(src.parent) if _row_id(r) not in seen]
     if extra:
         dst.parent.mkdir(parents=True, exist_ok=True)
-        text = dst.read_text() if dst.exists() else ""
-        if text and not text.endswith("\n"):  # a line cut off by a kill
-            text = text[: text.rfind("\n") + 1]
-        tmp = dst.with_name(dst.name + ".tmp")
-        tmp.write_text(text + "".join(json.dumps(r) + "\n" for r in extra))
-        tmp.replace(dst)
+        rows = _Appender(dst)  # the runner's own appender: repairs a line cut off by a kill
+        for r in extra:
+            rows.add(r)
+        rows.close()
     return len(have) + len(extra)

@@ -134,7 +134,6 @@ def _check_settings(settings: dict) -> dict:
 def _export_into(
     tmp: Path, runs: dict[str, str | Path], command: str, dtype: str, extra: dict | None, controller: dict
 ) -> dict:
-
     from exdof.models.io import _read_json, cast_weights, checkpoint_dir, role_of
     from exdof.provenance import provenance, sha256_file
 

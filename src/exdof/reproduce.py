@@ -175,20 +175,16 @@ class _Record:
         self.save()
 
     def stage(self, name: str, fn: Callable[[], dict]) -> dict:
+        from exdof.bundle import stage_history
+
         t0 = time.perf_counter()
         made = fn()
         entry = {"made": made, "seconds": round(time.perf_counter() - t0, 1), "finished": _now()}
-        prev = self.doc["stages"].get(name, {})
-        entry["runs"] = prev.get("runs", 0) + 1
-        # Every earlier run of the stage (a stage run in pieces, across restarts or machines)
-        # stays under "history", so the report can give the stage's total time.
-        history = {(h["finished"], h["seconds"]): h for h in prev.get("history", [])}
-        for e in (prev, entry):
-            if e:
-                history.setdefault(
-                    (e["finished"], e["seconds"]), {k: e[k] for k in ("finished", "seconds", "made") if k in e}
-                )
-        entry["history"] = [history[k] for k in sorted(history)]  # this run included
+        prev = self.doc["stages"].get(name)
+        entry["runs"] = (prev or {}).get("runs", 0) + 1
+        # Every run of the stage (one run in pieces, across restarts or machines), this one
+        # included, stays under "history", so the report can give the stage's total time.
+        entry["history"] = stage_history(prev, entry)
         self.doc["stages"][name] = entry
         self.save()
         return made
