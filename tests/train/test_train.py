@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -152,6 +153,23 @@ def test_a_resumed_policy_run_keeps_its_vunet_checkpoint(gs, tmp_path):
     train(resolve("envnet", "tiny", data=(str(gs),), out=str(e), steps=4, vunet=str(v)), progress=False)
     again = json.loads((e / "config.json").read_text())
     assert again["provenance"] == first and [r["step"] for r in again["resumed"]] == [2]
+
+
+def test_a_run_stopped_before_its_first_checkpoint_starts_afresh(gs, tmp_path):
+    # The state a run killed before its first checkpoint leaves: config.json, no latest.json.
+    v, e = tmp_path / "v", tmp_path / "e"
+    train(resolve("vunet", "tiny", data=(str(gs),), out=str(v), steps=2), progress=False)
+    train(resolve("envnet", "tiny", data=(str(gs),), out=str(e), steps=2, vunet=str(v)), progress=False)
+    doc = json.loads((e / "config.json").read_text())
+    doc["provenance"]["git"] = "an-older-revision"
+    (e / "config.json").write_text(json.dumps(doc))
+    (e / "latest.json").unlink()
+    shutil.rmtree(e / "checkpoints")
+    train(resolve("vunet", "tiny", data=(str(gs),), out=str(v), steps=4), progress=False)  # the VUNet goes on
+    train(resolve("envnet", "tiny", data=(str(gs),), out=str(e), steps=2, vunet=str(v)), progress=False)
+    again = json.loads((e / "config.json").read_text())
+    assert again["provenance"]["git"] != "an-older-revision" and "resumed" not in again
+    assert again["vunet_checkpoint"].endswith("step_0000004")
 
 
 def test_goal_limits():

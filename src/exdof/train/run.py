@@ -444,7 +444,10 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
     # The frozen VUNet is pinned to one checkpoint, recorded in config.json, so that a resumed
     # policy run trains through the same predictor even if the VUNet run went on meanwhile.
     vunet_ckpt = vunet = None
-    before = json.loads((run / "config.json").read_text()) if (run / "config.json").exists() else {}
+    # A folder whose run was stopped before its first checkpoint holds a config.json but nothing
+    # trained: that run starts afresh, with this segment's provenance and VUNet checkpoint.
+    trained = (run / "latest.json").exists()
+    before = json.loads((run / "config.json").read_text()) if trained else {}
     if config.model in ("envnet", "objnet"):
         vunet_ckpt = Path(before["vunet_checkpoint"]) if "vunet_checkpoint" in before else checkpoint_dir(config.vunet)
         vunet = _frozen_vunet(config, device, vunet_ckpt)
@@ -452,7 +455,7 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
         raise TrainError(f"the VUNet {config.vunet} was trained for another camera model than the data's")
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     start = 0
-    if (run / "latest.json").exists():
+    if trained:
         ckpt = checkpoint_dir(run)
         load_weights(model, ckpt / "model.safetensors")
         start = int(load_optimizer(ckpt, opt)["step"])
