@@ -54,7 +54,27 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     doc = reproduce("smoke", out, ("eval", "report"))
     assert all(v["ran"] == 0 for v in doc["stages"]["eval"]["made"].values())
     assert doc["stages"]["eval"]["runs"] == 2
+    _check_results_doc(out, report, tmp_path / "docs")
     _check_bundle(out, bundle, report, tmp_path / "elsewhere")
+
+
+def _check_results_doc(out: Path, report: str, docs: Path) -> None:
+    """``scripts/results_doc.py`` makes docs/results.md of a report: the intro above it, every
+    figure link pointing at a copied figure, no path of the machine left, the trials copied."""
+    import re
+    import subprocess
+    import sys
+
+    docs.mkdir()
+    (docs / "results_intro.md").write_text("# Results\n\nWhat the numbers say.\n")
+    script = Path(__file__).resolve().parents[1] / "scripts" / "results_doc.py"
+    subprocess.run([sys.executable, str(script), str(out), str(docs / "results.md")], check=True)
+    text = (docs / "results.md").read_text()
+    assert text.startswith("# Results\n\nWhat the numbers say.\n\n# Reproduction report")
+    links = re.findall(r"\]\(([^)]+\.png)\)", text)
+    assert links and all((docs / link).is_file() for link in links)
+    assert str(out.resolve()) not in text and "Table I" in text
+    assert (docs / "runs" / "results" / "trials.parquet").stat().st_size > 0
 
 
 def _check_bundle(out: Path, bundle: Path, report: str, fresh: Path) -> None:
