@@ -19,6 +19,7 @@ from pathlib import Path
 
 
 def main() -> None:
+    from exdof.bundle import finished_step
     from exdof.models.io import cast_weights, checkpoint_dir
     from exdof.pretrained import pretrained_provenance, pretrained_runs
     from exdof.provenance import sha256_file
@@ -52,25 +53,46 @@ def main() -> None:
                 cfg[key] = tuple(cfg[key])
         tc = TrainConfig(**cfg)
         tc.validate()
-        print(f"{role}: retraining {tc.steps} steps into {tc.out}", flush=True)
-        train(tc, device=args.device, progress=True)
+        if finished_step(Path(tc.out)) == tc.steps:  # e.g. a link to a reproduction's finished run
+            print(f"{role}: {tc.out} is trained ({tc.steps} steps); comparing", flush=True)
+        else:
+            print(f"{role}: retraining {tc.steps} steps into {tc.out}", flush=True)
+            train(tc, device=args.device, progress=True)
         new = json.loads((Path(tc.out) / "metrics.json").read_text())
         old = rec["metrics"] or {}
+        sd = _late_sd(Path(tc.out) / "metrics.csv", tc.steps)
         # The retrained weights exported as the shipped ones were: the same bytes means the same
         # weights (every metric then matches, not only the validation ones).
         export = args.out / f"{role}.export.safetensors"
         cast_weights(checkpoint_dir(tc.out) / "model.safetensors", export, doc.get("dtype", "float16"))
         same = sha256_file(export) == rec["files"]["model.safetensors"]["sha256"]
         export.unlink()
-        result[role] = {"recorded": old, "retrained": new, "export_identical": same}
-        print(f"{role}: metric  recorded  retrained")
+        result[role] = {"recorded": old, "retrained": new, "late_sd": sd, "export_identical": same}
+        print(f"{role}: metric  recorded  retrained  difference  in sd of the retrain's last quarter")
         for k in sorted(set(old) & set(new) - {"step"}):
-            print(f"  {k:12s} {old[k]:.5f}  {new[k]:.5f}")
+            z = f"{(new[k] - old[k]) / sd[k]:+.2f}" if sd.get(k) else "-"
+            print(f"  {k:12s} {old[k]:.5f}  {new[k]:.5f}  {new[k] - old[k]:+.5f}  {z}")
         print(
             f"{role}: the {doc.get('dtype', 'float16')} export is {'identical to' if same else 'not'} the shipped one"
         )
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "check.json").write_text(json.dumps(result, indent=1))  # after every role
+
+
+def _late_sd(csv_path: Path, steps: int) -> dict[str, float]:
+    """The noise of a run's validation metrics: their standard deviation over the validations
+    of the last quarter of its steps (the run has converged there; what varies is the batches
+    and the weights' last moves). A retrain within about 2 of these of the recorded metric
+    differs by no more than the run differs from itself."""
+    import csv
+    import statistics
+
+    vals: dict[str, list[float]] = {}
+    with open(csv_path, newline="") as f:
+        for row in csv.DictReader(f):
+            if row["split"] == "val" and int(row["step"]) > steps * 3 // 4:
+                vals.setdefault(row["metric"], []).append(float(row["value"]))
+    return {k: statistics.stdev(v) for k, v in vals.items() if len(v) > 1}
 
 
 if __name__ == "__main__":
