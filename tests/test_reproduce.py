@@ -54,6 +54,13 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     doc = reproduce("smoke", out, ("eval", "report"))
     assert all(v["ran"] == 0 for v in doc["stages"]["eval"]["made"].values())
     assert doc["stages"]["eval"]["runs"] == 2
+    # One job alone: it is skipped as finished, and the record keeps the other jobs.
+    doc = reproduce("smoke", out, ("eval",), jobs=("object",))
+    assert doc["stages"]["eval"]["made"]["object"]["ran"] == 0 and set(doc["stages"]["eval"]["made"]) == {
+        "pose",
+        "pose_ro",
+        "object",
+    }
     _check_results_doc(out, report, tmp_path / "docs")
     _check_bundle(out, bundle, report, tmp_path / "elsewhere")
 
@@ -146,6 +153,10 @@ def test_bad_input_is_refused(tmp_path):
         reproduce("smoke", tmp_path, ("train",), models=("gan",))
     with pytest.raises(ValueError, match="vunet_gsplus, which is not trained"):
         reproduce("smoke", tmp_path, ("train",), cells=("gs+",), models=("envnet",))
+    with pytest.raises(ValueError, match="jobs"):
+        reproduce("smoke", tmp_path, ("eval",), jobs=("table",))
+    with pytest.raises(ValueError, match="'object' needs envnet_gsplus, objnet_gsplus, vunet_gsplus, which are not"):
+        reproduce("smoke", tmp_path, ("eval",), jobs=("object",))
     with pytest.raises(ValueError, match="smoke"):
         reproduce("cpu", tmp_path, ())
     assert PRESETS["cpu"].gs_worlds[0].startswith("wheeled/") and len(PRESETS["cpu"].gs_worlds) >= 50

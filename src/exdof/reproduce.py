@@ -39,6 +39,9 @@ STAGES = ("data", "train", "eval", "report")
 MODELS = ("vunet", "envnet", "objnet", "il")
 #: The training-data cells: (label, data set, sample mode).
 CELLS = (("gs-", "gs", "gs-"), ("gs+", "gs", "gs+"), ("arm", "arm", "arm"))
+#: The eval stage's jobs, in order: pose reaching (MPC, IL and the baselines), pose reaching by
+#: runtime optimisation (RO, the slow one) and object reaching (Table II).
+EVAL_JOBS = ("pose", "pose_ro", "object")
 
 
 @dataclass(frozen=True)
@@ -322,7 +325,10 @@ def _manifest(out: Path, p: ReproducePreset) -> Path:
     return path
 
 
-def _eval(p: ReproducePreset, out: Path, seed: int, saved: Callable[[], object]) -> dict:
+def _eval(
+    p: ReproducePreset, out: Path, seed: int, saved: Callable[[], object], only: tuple[str, ...] = EVAL_JOBS
+) -> dict:
+    from exdof.bundle import finished_step
     from exdof.eval.methods import load_manifest, resolve
     from exdof.eval.runner import EvalConfig, run_evaluation
 
@@ -343,7 +349,15 @@ def _eval(p: ReproducePreset, out: Path, seed: int, saved: Callable[[], object])
         name = method.partition(":")[0]
         return "+" not in name or name in p.controller
 
-    jobs = tuple((name, protocol, [m for m in methods if given(m)]) for name, protocol, methods in jobs)
+    jobs = tuple((name, protocol, [m for m in methods if given(m)]) for name, protocol, methods in jobs if name in only)
+    for name, _, methods in jobs:  # refuse before any trial runs, not when a worker loads a missing run
+        specs = resolve(methods, manifest)
+        missing = sorted({Path(r).name for s in specs for r in s.runs.values() if finished_step(r) is None})
+        if missing:
+            raise ValueError(
+                f"the eval job {name!r} needs {', '.join(missing)}, which {'is' if len(missing) == 1 else 'are'} "
+                "not trained: run the train stage first (or leave the job out with --jobs)"
+            )
     for name, protocol, methods in jobs:
         trials = {"pose": p.pose_trials, "pose_ro": p.ro_trials, "object": p.object_trials}[name]
         ro = name == "pose_ro"
@@ -504,6 +518,7 @@ def reproduce(
     cells: tuple[str, ...] | None = None,
     bundle: str | Path | None = None,
     models: tuple[str, ...] | None = None,
+    jobs: tuple[str, ...] | None = None,
 ) -> dict:
     """Run the ``stages`` of a reproduction into ``out``; returns ``reproduce.json``'s content.
 
@@ -511,6 +526,8 @@ def reproduce(
     spread the train stage over sessions or machines; the other stages are unaffected.
     ``models``: train only these of :data:`MODELS` (default: all); a policy needs its VUNet (and
     ObjNet its EnvNet) trained before.
+    ``jobs``: run only these of the eval stage's :data:`EVAL_JOBS` (default: all), e.g. the jobs
+    whose runs are trained while another cell still trains; each job needs all of its runs.
     ``bundle``: a folder that carries the finished work across machines (:mod:`exdof.bundle`):
     restored into ``out`` first, written after each run and evaluation job and at the end."""
     if preset not in PRESETS:
@@ -525,6 +542,9 @@ def reproduce(
     models = MODELS if models is None else tuple(models)
     if not models or set(models) - set(MODELS):
         raise ValueError(f"models must be some of {MODELS}, got {models}")
+    jobs = EVAL_JOBS if jobs is None else tuple(jobs)
+    if not jobs or set(jobs) - set(EVAL_JOBS):
+        raise ValueError(f"jobs must be some of {EVAL_JOBS}, got {jobs}")
     p, out = PRESETS[preset], Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if bundle is not None:
@@ -549,7 +569,8 @@ def reproduce(
             elif stage == "train":
                 rec.stage("train", lambda: _train(p, out, seed, device, cells, models, saved))
             elif stage == "eval":
-                rec.stage("eval", lambda: _eval(p, out, seed, saved))
+                before = rec.doc["stages"].get("eval", {}).get("made", {})  # the jobs another run made
+                rec.stage("eval", lambda before=before: {**before, **_eval(p, out, seed, saved, jobs)})
             else:
                 rec.stage("report", lambda: _report(out))
     finally:  # also on an error or Ctrl-C: what finished is kept

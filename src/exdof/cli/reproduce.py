@@ -9,7 +9,7 @@ from exdof.errors import ExdofError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from exdof.reproduce import CELLS, MODELS, PRESETS, STAGES
+    from exdof.reproduce import CELLS, EVAL_JOBS, MODELS, PRESETS, STAGES
 
     p = sub.add_parser(
         "reproduce",
@@ -25,6 +25,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stage", nargs="+", choices=STAGES, help="run only these stages (default: all, in order)")
     p.add_argument("--cells", nargs="+", choices=[c for c, _, _ in CELLS], help="train only these cells (default: all)")
     p.add_argument("--models", nargs="+", choices=MODELS, help="train only these models (default: all)")
+    p.add_argument(
+        "--jobs", nargs="+", choices=EVAL_JOBS, help="run only these evaluation jobs (default: all; pose_ro is RO)"
+    )
     p.add_argument(
         "--bundle",
         type=Path,
@@ -48,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
             device=args.device,
             cells=args.cells,
             models=args.models,
+            jobs=args.jobs,
             bundle=args.bundle,
         )
     except (ValueError, FileNotFoundError) as exc:
