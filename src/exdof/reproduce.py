@@ -349,21 +349,24 @@ def _eval(
         name = method.partition(":")[0]
         return "+" not in name or name in p.controller
 
-    jobs = tuple((name, protocol, [m for m in methods if given(m)]) for name, protocol, methods in jobs if name in only)
-    for name, _, methods in jobs:  # refuse before any trial runs, not when a worker loads a missing run
-        specs = resolve(methods, manifest)
+    jobs = tuple(
+        (name, protocol, resolve([m for m in methods if given(m)], manifest))
+        for name, protocol, methods in jobs
+        if name in only
+    )
+    for name, _, specs in jobs:  # refuse before any trial runs, not when a worker loads a missing run
         missing = sorted({Path(r).name for s in specs for r in s.runs.values() if finished_step(r) is None})
         if missing:
             raise ValueError(
                 f"the eval job {name!r} needs {', '.join(missing)}, which {'is' if len(missing) == 1 else 'are'} "
                 "not trained: run the train stage first (or leave the job out with --jobs)"
             )
-    for name, protocol, methods in jobs:
+    for name, protocol, specs in jobs:
         trials = {"pose": p.pose_trials, "pose_ro": p.ro_trials, "object": p.object_trials}[name]
         ro = name == "pose_ro"
         cfg = EvalConfig(
             protocol={"name": protocol},
-            methods=resolve(methods, manifest),
+            methods=specs,
             worlds=list(p.eval_worlds),
             trials=trials,
             seed=seed,
@@ -383,7 +386,7 @@ def _report(out: Path) -> dict:
     from exdof.eval.report import write_report
     from exdof.eval.runner import combine
 
-    dirs = [out / "eval" / name for name in ("pose", "pose_ro", "object")]
+    dirs = [out / "eval" / name for name in EVAL_JOBS]
     try:
         combined = combine(dirs, out / "eval" / "all")
     except ValueError:
