@@ -161,3 +161,41 @@ def test_bad_input_is_refused(tmp_path):
         reproduce("cpu", tmp_path, ())
     assert PRESETS["cpu"].gs_worlds[0].startswith("wheeled/") and len(PRESETS["cpu"].gs_worlds) >= 50
     assert not set(PRESETS["cpu"].gs_worlds) & set(PRESETS["cpu"].val_worlds)
+
+
+def test_periodic_bundle_write_while_a_job_runs(tmp_path):
+    """The eval stage bundles its rows every PACK_EVERY_S: ``_every`` calls on a timer, goes on
+    past a failing call, and stops with its block; a pack taken mid-write of a row restores the
+    finished rows only."""
+    import threading
+    import time
+
+    from exdof.bundle import pack, restore
+    from exdof.reproduce import _every
+
+    calls, done = [], threading.Event()
+
+    def tick() -> None:
+        calls.append(time.monotonic())
+        if len(calls) == 1:
+            raise OSError("disk full")
+        if len(calls) >= 3:
+            done.set()
+
+    with pytest.warns(UserWarning, match="disk full"), _every(0.01, tick):
+        assert done.wait(10.0)
+    n = len(calls)
+    time.sleep(0.05)
+    assert len(calls) == n  # stopped with the block
+    with _every(None, tick):
+        time.sleep(0.05)
+    assert len(calls) == n
+
+    row = {"method": "envnet", "data": "gs+", "key": "arm/0/0", "e_p": 0.1}
+    job = tmp_path / "out" / "eval" / "pose"
+    job.mkdir(parents=True)
+    (job / "trials.jsonl").write_text(json.dumps(row) + "\n" + json.dumps({**row, "key": "arm/0/1"})[:20])
+    assert pack(tmp_path / "out", tmp_path / "bundle")["eval"] == {"pose": 1}
+    assert restore(tmp_path / "bundle", tmp_path / "again")["eval"] == {"pose": 1}
+    got = (tmp_path / "again" / "eval" / "pose" / "trials.jsonl").read_text()
+    assert [json.loads(line)["key"] for line in got.splitlines()] == ["arm/0/0"]

@@ -24,10 +24,13 @@ Presets: ``smoke`` (minutes on a CPU: wiring, CI), ``cpu`` (2 CPU cores, hours),
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import os
+import threading
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -42,6 +45,9 @@ CELLS = (("gs-", "gs", "gs-"), ("gs+", "gs", "gs+"), ("arm", "arm", "arm"))
 #: The eval stage's jobs, in order: pose reaching (MPC, IL and the baselines), pose reaching by
 #: runtime optimisation (RO, the slow one) and object reaching (Table II).
 EVAL_JOBS = ("pose", "pose_ro", "object")
+#: Seconds between the bundle writes while an evaluation job runs (its rows are also bundled
+#: after each job), so a killed job loses at most this much of its rows in the bundle.
+PACK_EVERY_S = 600.0
 
 
 @dataclass(frozen=True)
@@ -512,6 +518,31 @@ def _summary(out: Path) -> list[str]:
     return lines
 
 
+@contextlib.contextmanager
+def _every(seconds: float | None, fn: Callable[[], object]):
+    """Call ``fn`` every ``seconds`` (wall time) in a daemon thread while the block runs
+    (``None``: never). A failing call warns and the block goes on; the thread is joined on exit."""
+    if seconds is None:
+        yield
+        return
+    stop = threading.Event()
+
+    def loop() -> None:
+        while not stop.wait(seconds):
+            try:
+                fn()
+            except Exception as e:  # a full disk must not stop an evaluation job
+                warnings.warn(f"exdof reproduce: the periodic bundle write failed: {e!r}", stacklevel=1)
+
+    t = threading.Thread(target=loop, name="exdof-reproduce-bundle", daemon=True)
+    t.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        t.join()
+
+
 def reproduce(
     preset: str = "smoke",
     out: str | Path = "reproduce",
@@ -532,7 +563,8 @@ def reproduce(
     ``jobs``: run only these of the eval stage's :data:`EVAL_JOBS` (default: all), e.g. the jobs
     whose runs are trained while another cell still trains; each job needs all of its runs.
     ``bundle``: a folder that carries the finished work across machines (:mod:`exdof.bundle`):
-    restored into ``out`` first, written after each run and evaluation job and at the end."""
+    restored into ``out`` first, written after each run and evaluation job, every
+    :data:`PACK_EVERY_S` while an evaluation job runs, and at the end."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; presets: {sorted(PRESETS)}")
     bad = [s for s in stages if s not in STAGES]
@@ -558,9 +590,12 @@ def reproduce(
             print(f"exdof reproduce: restored from {bundle}: runs {got['runs']}, evaluation rows {got['eval']}")
     rec = _Record(out, preset, seed)
 
-    def saved() -> None:  # after each training run and evaluation job
+    lock = threading.Lock()  # the periodic write (a thread) and the main thread's writes
+
+    def saved() -> None:  # after each training run and evaluation job, and every PACK_EVERY_S in eval
         if bundle is not None:
-            pack(out, bundle)
+            with lock:
+                pack(out, bundle)
 
     try:
         for stage in STAGES:
@@ -573,7 +608,8 @@ def reproduce(
                 rec.stage("train", lambda: _train(p, out, seed, device, cells, models, saved))
             elif stage == "eval":
                 before = rec.doc["stages"].get("eval", {}).get("made", {})  # the jobs another run made
-                rec.stage("eval", lambda before=before: {**before, **_eval(p, out, seed, saved, jobs)})
+                with _every(PACK_EVERY_S if bundle is not None else None, saved):
+                    rec.stage("eval", lambda before=before: {**before, **_eval(p, out, seed, saved, jobs)})
             else:
                 rec.stage("report", lambda: _report(out))
     finally:  # also on an error or Ctrl-C: what finished is kept
