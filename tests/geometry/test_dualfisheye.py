@@ -249,8 +249,8 @@ def test_ground_truth_would_catch_seams():
     w = cam.rotation_warp(R.float())
     # The same positions in the same padded buffer, but with the black band left outside the
     # circles instead of exdof's rim fill.
-    buf = cam._source_buffer(taken)
-    band, _ = cam._band(buf.device)
+    buf = cam.vcr.source_buffer(taken)
+    band, _ = cam.vcr.rim_band(buf.device)
     buf.view(*buf.shape[:2], -1)[:, :, band] = 0.0
     naive = F.grid_sample(buf, w.grid, mode="bilinear", padding_mode="zeros", align_corners=False)
     err = (naive.double() - truth).abs().permute(1, 0, 2, 3)[:, w.valid]

@@ -567,11 +567,11 @@ def _horizon(models: dict) -> int:
 
 
 def _camera_key(cam: DualFisheye) -> dict:
-    from exdof.data.store import camera_meta
-
-    meta = camera_meta(cam)
-    meta.pop("size", None)
-    return meta
+    """The camera model up to its size (:meth:`DualFisheye.to_dict` without ``size``): runs
+    trained at different sizes of one camera may serve one controller."""
+    key = cam.to_dict()
+    del key["size"]
+    return key
 
 
 def controller_config(config: ControllerConfig | None = None, **overrides) -> ControllerConfig:

@@ -15,7 +15,8 @@ Layout::
 
     DIR/
       dataset.json                 format, version, robot ("wheeled" or "arm"), camera model
-                                   (size, fov, lens, T_l), T_c, rate_hz, provenance
+                                   (DualFisheye.to_dict: size, fov, lens, T_l), T_c, rate_hz,
+                                   provenance
       episodes/
         <name>.zarr/               one committed episode (a zarr v3 group)
           images      (T, H, 2H, 3) uint8   chunks of 8 frames, blosc-lz4 (no shuffle)
@@ -36,7 +37,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import shutil
 from dataclasses import dataclass
@@ -78,22 +78,19 @@ IMAGE_CHUNK = 8
 
 
 def camera_meta(cam) -> dict[str, Any]:
-    """The ``camera`` entry of ``dataset.json`` for a :class:`~exdof.geometry.DualFisheye`."""
-    out = {"size": cam.size, "fov": cam.fov, "lens": cam.lens.name, "T_l": cam.T_l.tolist()}
-    if cam.lens.name == "kannala_brandt":
-        out["lens_params"] = {k: getattr(cam.lens, k) for k in ("k1", "k2", "k3", "k4", "theta_limit")}
-    return out
+    """The ``camera`` entry of ``dataset.json`` for a :class:`~exdof.geometry.DualFisheye`: its
+    :meth:`~exdof.geometry.DualFisheye.to_dict` (``size``, ``fov``, ``lens``, ``T_l`` and, for a
+    Kannala-Brandt lens, ``lens_params``)."""
+    return cam.to_dict()
 
 
 def camera_from_meta(meta: dict[str, Any]):
-    """The :class:`~exdof.geometry.DualFisheye` of a ``camera`` entry (inverse of :func:`camera_meta`)."""
-    from exdof.geometry import DualFisheye, KannalaBrandt
+    """The :class:`~exdof.geometry.DualFisheye` of a ``camera`` entry (inverse of :func:`camera_meta`),
+    by :meth:`~exdof.geometry.DualFisheye.from_dict`; a bad entry is a :class:`DatasetError`."""
+    from exdof.geometry import DualFisheye
 
     try:
-        lens = meta.get("lens", "equidistant")
-        if lens == "kannala_brandt":
-            lens = KannalaBrandt(**meta.get("lens_params", {}))
-        return DualFisheye(int(meta["size"]), fov=float(meta.get("fov", math.pi)), lens=lens, T_l=meta.get("T_l"))
+        return DualFisheye.from_dict(meta)
     except (KeyError, TypeError, ValueError) as exc:
         raise DatasetError(f"camera entry {meta!r} is not a valid camera model ({exc})") from exc
 
@@ -204,9 +201,11 @@ class DatasetWriter:
 
     Args:
         root: the dataset folder.
-        meta: ``robot`` (``"wheeled"`` or ``"arm"``), ``camera`` (``size``, ``fov``, ``lens``,
-            ``T_l``), ``T_c`` (4x4 or None), ``rate_hz`` and ``provenance``. Reopening a dataset
-            with different metadata (other than provenance) is an error.
+        meta: ``robot`` (``"wheeled"`` or ``"arm"``), ``camera`` (a
+            :class:`~exdof.geometry.DualFisheye` or its :meth:`~exdof.geometry.DualFisheye.to_dict`:
+            ``size``, ``fov``, ``lens``, ``T_l``), ``T_c`` (4x4 or None), ``rate_hz`` and
+            ``provenance``. Reopening a dataset with different metadata (other than provenance)
+            is an error.
     """
 
     def __init__(self, root: str | Path, meta: dict[str, Any]) -> None:
@@ -217,6 +216,8 @@ class DatasetWriter:
         (self.root / "episodes").mkdir(parents=True, exist_ok=True)
         path = self.root / "dataset.json"
         meta = {"format": FORMAT, "version": VERSION, **meta}
+        if not isinstance(meta["camera"], dict):
+            meta["camera"] = camera_meta(meta["camera"])
         if path.exists():
             old = json.loads(path.read_text())
             same = {k: v for k, v in old.items() if k != "provenance"} == {

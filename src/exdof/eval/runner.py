@@ -166,9 +166,8 @@ _CACHE: dict = {"robots": {}, "controllers": {}}
 
 def _robot(world: str, camera):
     from exdof.control import SimArm
-    from exdof.data.store import camera_meta
 
-    key = (world, json.dumps(camera_meta(camera), sort_keys=True))
+    key = (world, camera)  # equal cameras (same to_dict) share an arm
     r = _CACHE["robots"]
     if key not in r:
         r[key] = SimArm(shared_world(world), camera=camera)

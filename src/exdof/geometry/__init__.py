@@ -1,4 +1,4 @@
-"""Geometry core: lens models, the dual-fisheye camera and VCR, SE(3) tools, conversions.
+"""Geometry core: lens models, the dual-fisheye camera (dualfisheye) and its warps (vcr), SE(3) tools, conversions.
 
 Pure, batched torch code with no I/O; it imports nothing of exdof but :mod:`exdof.errors`.
 """
@@ -30,6 +30,7 @@ from exdof.geometry.se3 import (
     rotation_angle,
     rpy_to_matrix,
 )
+from exdof.geometry.vcr import VCR
 
 __all__ = [
     "LENS_MODELS",
@@ -41,6 +42,7 @@ __all__ = [
     "LensModel",
     "Orthographic",
     "Stereographic",
+    "VCR",
     "Warp",
     "action_to_pose",
     "as_pose",

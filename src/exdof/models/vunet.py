@@ -226,7 +226,7 @@ class DepthVUNet(VUNet):
         B, N = actions.shape[:2]
         T = action_to_pose(actions)  # (B, N, 4, 4): camera i in camera 0
         R, t = T[..., :3, :3], T[..., :3, 3]
-        rays, _ = cam._pixel_rays(actions.dtype, actions.device)  # (H, 2H, 3)
+        rays, _ = cam.pixel_rays(actions.dtype, actions.device, copy=False)  # (H, 2H, 3), body frame, read only
         Rd = torch.einsum("bnij,hwj->bnhwi", R, rays).reshape(B * N, H, 2 * H, 3)
         tt = t.reshape(B * N, 1, 1, 3)
         if image.shape[0] == 1 and rho.shape[0] == 1 and B * N > 1:
