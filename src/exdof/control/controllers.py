@@ -45,7 +45,7 @@ from torch import Tensor
 
 from exdof.control.planner import MotionPlanner, Plan
 from exdof.control.robot import Robot
-from exdof.errors import ExdofError
+from exdof.errors import ControllerError
 from exdof.geometry import DualFisheye, action_to_pose
 from exdof.models.losses import policy_pool_scales
 
@@ -67,10 +67,6 @@ CONTROLLERS = ("envnet", "full", "il", "ro")
 #: The runs each controller needs (and may use).
 NEEDS = {"envnet": ("envnet",), "full": ("envnet", "objnet"), "il": ("il",), "ro": ("vunet",)}
 OPTIONAL = {"envnet": ("vunet",), "full": ("vunet",), "il": ("vunet",), "ro": ()}
-
-
-class ControllerError(ExdofError, ValueError):
-    """A controller cannot be built or used as asked (missing runs, mismatched models, images)."""
 
 
 @dataclass(frozen=True)

@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from exdof.errors import ExdofError
+from exdof.errors import DatasetError
 
 __all__ = [
     "FORMAT",
@@ -96,10 +96,6 @@ def camera_from_meta(meta: dict[str, Any]):
         return DualFisheye(int(meta["size"]), fov=float(meta.get("fov", math.pi)), lens=lens, T_l=meta.get("T_l"))
     except (KeyError, TypeError, ValueError) as exc:
         raise DatasetError(f"camera entry {meta!r} is not a valid camera model ({exc})") from exc
-
-
-class DatasetError(ExdofError, ValueError):
-    """A dataset is malformed, corrupt or incomplete; the message names the file and episode."""
 
 
 def _zarr():

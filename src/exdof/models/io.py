@@ -25,7 +25,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from exdof.errors import ExdofError
+from exdof.errors import CheckpointError, ConfigError
 
 __all__ = [
     "cast_weights",
@@ -41,10 +41,6 @@ __all__ = [
 
 FORMAT = "exdof-model"
 VERSION = 1
-
-
-class CheckpointError(ExdofError, ValueError):
-    """A checkpoint is missing, incomplete, or of another model than expected."""
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -161,7 +157,7 @@ def cast_weights(src: str | Path, dst: str | Path, dtype: str = "float16") -> Pa
     from safetensors.torch import load_file, save_file
 
     if dtype not in ("float16", "float32"):
-        raise ExdofError(f"dtype must be float16 or float32, got {dtype!r}")
+        raise ConfigError(f"dtype must be float16 or float32, got {dtype!r}")
     cast = getattr(torch, dtype)
     weights = load_file(str(src))
     weights = {k: (v.to(cast) if v.is_floating_point() else v).contiguous() for k, v in weights.items()}

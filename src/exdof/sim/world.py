@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 import torch
 
-from exdof.errors import ExdofError
+from exdof.errors import ConfigError, RenderError, ShapeError, WorldError
 from exdof.geometry import DualFisheye, planar_to_pose
 from exdof.sim import _gl
 from exdof.sim.camera import FACES, MARGIN, CubemapLookup
@@ -31,10 +31,6 @@ HIDDEN_GROUP = 3
 #: about 13 cm in these worlds) would clip the gripper, the wrist and the camera's own holder out
 #: of the views; a real lens sees them from a few millimetres.
 NEAR_CLIP = 0.01
-
-
-class RenderError(ExdofError, RuntimeError):
-    """No headless OpenGL context could be made."""
 
 
 @dataclass(frozen=True)
@@ -58,13 +54,16 @@ class FaceRenderer:
     def __init__(self, model: mujoco.MjModel, face_size: int, shadows: bool = False) -> None:
         S = face_size
         if 6 * S > model.vis.global_.offwidth or S > model.vis.global_.offheight:
-            raise ValueError(f"face size {S} needs an offscreen buffer of at least {6 * S} x {S}")
+            raise ConfigError(
+                f"face size {S} needs an offscreen buffer of at least {6 * S} x {S}, the model has "
+                f"{model.vis.global_.offwidth} x {model.vis.global_.offheight}: use a smaller face size or camera"
+            )
         self.model, self.S = model, S
         try:
             from mujoco import gl_context
 
             if gl_context.GLContext is None:
-                raise RuntimeError("no OpenGL backend selected")
+                raise RenderError("no OpenGL backend selected")
             self._gl = gl_context.GLContext(6 * S, S)
             self._gl.make_current()
             self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
@@ -198,7 +197,7 @@ class World:
         with the camera body frame (face order :data:`exdof.sim.camera.FACES`)."""
         T = np.asarray(T_world_camera, dtype=np.float64)
         if T.shape != (4, 4) or not np.isfinite(T).all():
-            raise ValueError(f"T_world_camera must be a finite 4x4 pose, got shape {T.shape}")
+            raise ShapeError(f"T_world_camera must be a finite 4x4 pose, got shape {T.shape}")
         return self._renderer(face_size).render(self.data, T[:3, :3], T[:3, 3])
 
     def render(self, T_world_camera: np.ndarray, camera: DualFisheye, face_size: int | None = None) -> np.ndarray:
@@ -237,8 +236,7 @@ class World:
 
     @property
     def _end_effector_geoms(self) -> np.ndarray:
-        if not self.has_arm:
-            raise ValueError(f"world {self.name!r} has no arm (arm/ and heldout/ worlds do)")
+        self.check_arm()
         flange = self.model.body("ur3e_flange").id
         bodies = [b for b in range(self.model.nbody) if self._descends(b, flange)]
         return np.flatnonzero(np.isin(self.model.geom_bodyid, bodies))
@@ -274,9 +272,9 @@ class World:
         """Stand object ``name`` (see :data:`exdof.sim.objects.OBJECTS`) at (x, y) with heading
         ``yaw``, on the desk top by default (z: the surface height, m)."""
         if name not in OBJECTS:
-            raise ValueError(f"unknown object {name!r}; the objects are {OBJECTS}")
+            raise ConfigError(f"unknown object {name!r}; the objects are {OBJECTS}")
         if not self.has_arm:
-            raise ValueError(f"world {self.name!r} has no desk or objects (arm/ and heldout/ worlds do)")
+            raise WorldError(f"world {self.name!r} has no desk or objects (arm/ and heldout/ worlds do)")
         self._set_mocap(f"obj_{name}", (x, y, self.layout.desk[1] if z is None else z), yaw)
 
     def park_object(self, name: str) -> None:
@@ -291,17 +289,20 @@ class World:
         mujoco.mj_kinematics(self.model, self.data)
 
     # ------------------------------------------------------------------ the arm
+    def check_arm(self) -> None:
+        """:class:`~exdof.errors.WorldError` unless this world has the UR3e (arm/ and heldout/ worlds)."""
+        if not self.has_arm:
+            raise WorldError(f"world {self.name!r} has no arm (arm/ and heldout/ worlds do)")
+
     def set_arm_joints(self, q: np.ndarray) -> None:
         """Set the arm's joint angles ``(6,)`` (rad) kinematically (no dynamics) and update poses."""
-        if not self.has_arm:
-            raise ValueError(f"world {self.name!r} has no arm (arm/ and heldout/ worlds do)")
+        self.check_arm()
         self.data.qpos[self._arm_qpos] = np.asarray(q, dtype=np.float64)
         mujoco.mj_kinematics(self.model, self.data)
 
     def arm_base_pose(self) -> np.ndarray:
         """``T_world_base`` ``(4, 4)``: the arm's DH base frame {0} on the desk."""
-        if not self.has_arm:
-            raise ValueError(f"world {self.name!r} has no arm (arm/ and heldout/ worlds do)")
+        self.check_arm()
         x, y, z, yaw = self.layout.arm_base
         c, s = np.cos(yaw), np.sin(yaw)
         return np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, z], [0.0, 0.0, 0.0, 1.0]])
@@ -312,8 +313,7 @@ class World:
 
     def arm_camera_pose(self) -> np.ndarray:
         """``T_world_camera`` ``(4, 4)``: the end-effector camera's body frame in the world."""
-        if not self.has_arm:
-            raise ValueError(f"world {self.name!r} has no arm (arm/ and heldout/ worlds do)")
+        self.check_arm()
         site = self.data.site("ur3e_camera")
         T = np.eye(4)
         T[:3, :3] = site.xmat.reshape(3, 3)

@@ -39,7 +39,7 @@ from tqdm import tqdm
 
 from exdof.data.samples import SampleConfig, Windows, augment, goal_pairs
 from exdof.data.store import camera_meta
-from exdof.errors import ExdofError
+from exdof.errors import ExdofError, TrainError
 from exdof.models import Policy, PolicyConfig, VUNetConfig, make_vunet
 from exdof.models.io import checkpoint_dir, load, load_optimizer, load_weights, save_checkpoint
 from exdof.models.losses import action_regulariser, image_loss
@@ -57,10 +57,6 @@ __all__ = [
 ]
 
 DOF = ("x", "y", "z", "roll", "pitch", "yaw")
-
-
-class TrainError(ExdofError, RuntimeError):
-    """A run cannot start or resume (wrong data, a run made with another config, ...)."""
 
 
 # ----------------------------------------------------------------------------- data
