@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from exdof.control.robot import Robot, Trajectory
+from exdof.errors import ConfigError, ShapeError
 
 __all__ = ["REASONS", "MotionPlanner", "Plan"]
 
@@ -113,9 +114,9 @@ class MotionPlanner:
         rrt_iterations: int = 1500,
     ) -> None:
         if not 0 < speed <= 1:
-            raise ValueError(f"speed must be in (0, 1], got {speed}")
+            raise ConfigError(f"speed must be in (0, 1] (a fraction of the joint speed limits), got {speed}")
         if resolution <= 0 or timeout <= 0:
-            raise ValueError("resolution and timeout must be > 0")
+            raise ConfigError(f"resolution and timeout must be > 0, got {resolution} rad and {timeout} s")
         self.robot, self.resolution, self.speed, self.timeout, self.seed = robot, resolution, speed, timeout, seed
         self.rrt_iterations = rrt_iterations
 
@@ -125,7 +126,7 @@ class MotionPlanner:
         (metres); ``q_start`` defaults to the robot's joints."""
         T_rel = np.asarray(T_rel, dtype=np.float64)
         if T_rel.shape != (4, 4) or not np.isfinite(T_rel).all():
-            raise ValueError(f"T_rel must be a finite 4x4 pose, got shape {T_rel.shape}")
+            raise ShapeError(f"T_rel must be a finite 4x4 pose, got shape {T_rel.shape}")
         q0 = self.robot.joints if q_start is None else np.asarray(q_start, dtype=np.float64)
         target = self.robot.camera_pose_at(q0) @ T_rel
         return self.plan_to_pose(target, q0)

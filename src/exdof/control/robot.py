@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from exdof import kinematics as ur3e
+from exdof.errors import RobotError, ShapeError
 from exdof.geometry import DualFisheye
 
 __all__ = ["Execution", "Robot", "SimArm", "Trajectory"]
@@ -35,11 +36,14 @@ class Trajectory:
     def __post_init__(self) -> None:
         t, q = np.asarray(self.t, dtype=np.float64), np.asarray(self.q, dtype=np.float64)
         if t.ndim != 1 or q.shape != (t.shape[0], 6) or t.shape[0] < 1:
-            raise ValueError(f"a trajectory needs t (K,) and q (K, 6) with K >= 1, got {t.shape} and {q.shape}")
+            raise ShapeError(f"a trajectory needs t (K,) and q (K, 6) with K >= 1, got {t.shape} and {q.shape}")
         if not (np.isfinite(t).all() and np.isfinite(q).all()):
-            raise ValueError("trajectory times and joints must be finite")
+            raise RobotError("trajectory times and joints must be finite")
         if t[0] != 0.0 or (np.diff(t) <= 0).any():
-            raise ValueError("trajectory times must start at 0 and increase")
+            raise RobotError(
+                f"trajectory times must start at 0 and increase, got t[0] = {t[0]} and "
+                f"{int((np.diff(t) <= 0).sum())} steps that do not increase"
+            )
         object.__setattr__(self, "t", t)
         object.__setattr__(self, "q", q)
 
@@ -185,8 +189,7 @@ class SimArm(Robot):
     ) -> None:
         import mujoco
 
-        if not world.has_arm:
-            raise ValueError(f"world {world.name!r} has no arm (arm/ and heldout/ worlds do)")
+        world.check_arm()
         self._mj = mujoco
         self.world = world
         self.camera = camera if camera is not None else DualFisheye(64)
@@ -256,7 +259,7 @@ class SimArm(Robot):
         next depends on ``q`` only (not on earlier motion)."""
         q = self._check_q(q)
         if not self.within_limits(q):
-            raise ValueError(f"joints {np.round(q, 3).tolist()} are outside the limits")
+            raise RobotError(f"joints {np.round(q, 3).tolist()} are outside the limits")
         m, d = self.world.model, self.world.data
         # Everything else (the fingers) back at rest, and the solver's warm start cleared (it
         # carries the previous motion into the next steps): a reset state evolves the same
@@ -295,11 +298,11 @@ class SimArm(Robot):
         m, d = self.world.model, self.world.data
         q0 = self.joints
         if np.abs(trajectory.q[0] - q0).max() > 0.01:
-            raise ValueError(
+            raise RobotError(
                 f"the trajectory starts {np.abs(trajectory.q[0] - q0).max():.3f} rad away from the current joints"
             )
         if not all(self.within_limits(q) for q in trajectory.q):
-            raise ValueError("the trajectory leaves the joint limits")
+            raise RobotError("the trajectory leaves the joint limits")
         dt = m.opt.timestep
         n_track = int(np.ceil(trajectory.duration / dt))
         n_settle = int(np.ceil(self.settle_max / dt))
@@ -339,7 +342,7 @@ class SimArm(Robot):
     def _check_q(q) -> np.ndarray:
         q = np.asarray(q, dtype=np.float64)
         if q.shape != (6,) or not np.isfinite(q).all():
-            raise ValueError(f"joints must be 6 finite angles (rad), got {q.shape}")
+            raise ShapeError(f"joints must be 6 finite angles (rad), got {q.shape}")
         return q
 
     @property

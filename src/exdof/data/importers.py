@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from exdof.data.store import DatasetError, DatasetWriter, camera_meta
-from exdof.errors import ImageFileError
+from exdof.errors import ConfigError, ImageFileError
 from exdof.geometry import DualFisheye, integrate_unicycle, planar_to_pose
 from exdof.geometry.equirect import equirect_to_dualfisheye
 from exdof.geometry.theta import THETA_S_1280x720, ThetaLayout, crop_dual_fisheye
@@ -108,7 +108,7 @@ def _to_dualfisheye(img: torch.Tensor, size: int, source: str, layout: ThetaLayo
     elif source == "equirect":
         out = equirect_to_dualfisheye(x, DualFisheye(size))
     else:
-        raise ValueError(f"unknown image layout {source!r}: dualfisheye, theta or equirect")
+        raise ConfigError(f"unknown image layout {source!r}: use dualfisheye, theta or equirect")
     return out[0].round().clamp(0, 255).to(torch.uint8).permute(1, 2, 0).numpy()
 
 

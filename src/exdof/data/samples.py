@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 
 from exdof.data.store import ChunkReader, Dataset, DatasetError, camera_from_meta
+from exdof.errors import ConfigError
 from exdof.geometry import (
     DualFisheye,
     action_to_pose,
@@ -71,9 +72,9 @@ class SampleConfig:
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+            raise ConfigError(f"SampleConfig mode must be one of {MODES}, got {self.mode!r}")
         if self.horizon < 1 or self.stride < 1:
-            raise ValueError(f"horizon and stride must be >= 1, got {self.horizon}, {self.stride}")
+            raise ConfigError(f"SampleConfig horizon and stride must be >= 1, got {self.horizon}, {self.stride}")
 
 
 class Windows(torch.utils.data.Dataset):
@@ -88,7 +89,7 @@ class Windows(torch.utils.data.Dataset):
         self, root, horizon: int = 8, stride: int = 1, split: str | None = None, val_fraction: float = 0.1
     ) -> None:
         if split not in (None, "train", "val"):
-            raise ValueError(f"split must be None, 'train' or 'val', got {split!r}")
+            raise ConfigError(f"split must be None, 'train' or 'val', got {split!r}")
         self.root, self.horizon, self.stride = root, horizon, stride
         self.ds = Dataset(root)
         self.camera = camera_from_meta(self.ds.meta["camera"])
@@ -289,7 +290,7 @@ def goal_pairs(
     images = sample["images"]
     B, S = images.shape[:2]
     if min_index not in (0, 1):
-        raise ValueError(f"min_index must be 0 or 1, got {min_index}")
+        raise ConfigError(f"min_index must be 0 or 1, got {min_index}")
     top = S if max_index is None else max(2, min(S, max_index + 1))
     i = torch.randint(min_index, top, (B,), generator=generator).to(images.device)
     if reverse > 0:

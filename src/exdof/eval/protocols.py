@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from exdof import kinematics
+from exdof.errors import ConfigError, EvalError, RobotError
 from exdof.geometry import action_to_pose
 
 __all__ = ["PROTOCOLS", "ObjectReaching", "PoseReaching", "Trial", "make_protocol", "protocol_from_dict"]
@@ -137,11 +138,11 @@ class PoseReaching:
     def __post_init__(self) -> None:
         lo, hi = self.distance
         if not 0 <= lo < hi:
-            raise ValueError(f"distance must be a range 0 <= lo < hi (m), got {self.distance}")
+            raise ConfigError(f"distance must be a range 0 <= lo < hi (m), got {self.distance}")
         if not 0 < self.max_angle <= math.pi:
-            raise ValueError(f"max_angle must be in (0, pi], got {self.max_angle}")
+            raise ConfigError(f"max_angle must be in (0, pi], got {self.max_angle}")
         if self.frames < 2:
-            raise ValueError("frames must be >= 2")
+            raise ConfigError(f"frames must be >= 2, got {self.frames}")
 
     def to_dict(self) -> dict:
         return {"name": self.name, **{k: v for k, v in asdict(self).items() if k != "name"}}
@@ -167,7 +168,7 @@ class PoseReaching:
         ok = (d >= self.distance[0]) & (d <= self.distance[1]) & (ang <= self.max_angle)
         pairs = np.argwhere(ok)
         if len(pairs) == 0:
-            raise ValueError(
+            raise EvalError(
                 f"{world}: no pair of sequence frames is {self.distance} m and <= {self.max_angle} rad apart; "
                 "widen the ranges or record more frames"
             )
@@ -232,12 +233,14 @@ class ObjectReaching:
         from exdof.sim.objects import OBJECTS
 
         if self.range_x < 0 or self.range_y < 0:
-            raise ValueError("object ranges must be >= 0")
+            raise ConfigError(f"object ranges must be >= 0, got range_x={self.range_x}, range_y={self.range_y}")
         bad = set(self.objects) - set(OBJECTS)
         if bad or not self.objects:
-            raise ValueError(f"unknown objects {sorted(bad)}; the objects are {OBJECTS}")
+            raise ConfigError(f"unknown objects {sorted(bad)}; the objects are {OBJECTS}")
         if not self.starts or any(len(s) != 6 for s in self.starts):
-            raise ValueError("starts must be one or more 6-element offsets (x, y, z, roll, pitch, yaw)")
+            raise ConfigError(
+                f"starts must be one or more 6-element offsets (x, y, z, roll, pitch, yaw), got {self.starts}"
+            )
 
     def to_dict(self) -> dict:
         return {"name": self.name, **{k: v for k, v in asdict(self).items() if k != "name"}}
@@ -256,7 +259,7 @@ class ObjectReaching:
 
     def grasp(self, world: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(origin (3,), T_world_grasp (4, 4), q_grasp (6,))``: :meth:`frames` and the joints of
-        the grasp pose (``ValueError`` if it is out of reach)."""
+        the grasp pose (:class:`~exdof.errors.RobotError` if it is out of reach)."""
         origin, G = self.frames(world)
         return origin, G, self._ik(world, G, "grasp pose")
 
@@ -265,7 +268,7 @@ class ObjectReaching:
 
         goals, reason = MotionPlanner(_robot(world)).ik_goals(T, np.asarray(kinematics.READY))
         if not goals:
-            raise ValueError(f"{world}: the object-reaching {what} is not reachable ({reason})")
+            raise RobotError(f"{world}: the object-reaching {what} is not reachable ({reason})")
         return goals[0]
 
     def trials(self, world: str, n: int, seed: int = 0, start: int = 0) -> list[Trial]:
@@ -320,12 +323,12 @@ PROTOCOLS = {"pose-reaching": PoseReaching, "object-reaching": ObjectReaching}
 def make_protocol(name: str, **options) -> PoseReaching | ObjectReaching:
     """The protocol ``name`` (``pose-reaching`` or ``object-reaching``) with ``options``."""
     if name not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {name!r}; protocols: {sorted(PROTOCOLS)}")
+        raise ConfigError(f"unknown protocol {name!r}; protocols: {sorted(PROTOCOLS)}")
     cls = PROTOCOLS[name]
     known = {f for f in cls.__dataclass_fields__ if f != "name"}
     bad = set(options) - known
     if bad:
-        raise ValueError(f"{name} has no options {sorted(bad)}; its options: {sorted(known)}")
+        raise ConfigError(f"{name} has no options {sorted(bad)}; its options: {sorted(known)}")
     return cls(**{k: _tuples(v) for k, v in options.items()})
 
 

@@ -26,6 +26,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from exdof.errors import ConfigError, MissingFileError, UnknownKeyError
 from exdof.eval.metrics import SUCCESS_E_P
 
 __all__ = [
@@ -139,11 +140,12 @@ def load_trials(path: str | Path) -> dict[str, np.ndarray]:
     arrays ``(n, width)``. Units as written by the runner (m, rad, s).
 
     Raises:
-        FileNotFoundError: no ``trials.parquet`` there (the evaluation has not been run into it).
+        MissingFileError: (a ``FileNotFoundError``) no ``trials.parquet`` there (the evaluation has
+            not been run into it).
     """
     file = _trials_path(path)
     if not file.is_file():
-        raise FileNotFoundError(
+        raise MissingFileError(
             f"no trials at {file}: run the evaluation into that folder first "
             f"(`exdof eval pose-reaching|object-reaching ... --out {file.parent}` writes {TRIALS_FILE}), "
             "then make the report"
@@ -161,9 +163,9 @@ def bootstrap_ci(success: np.ndarray, level: float = 0.95, resamples: int = 2000
     succeeded and ``(0, 0)`` when none did.
     """
     if not 0.0 < level < 1.0:
-        raise ValueError(f"level must be in (0, 1), got {level}")
+        raise ConfigError(f"level must be in (0, 1), got {level}")
     if resamples < 1:
-        raise ValueError(f"resamples must be >= 1, got {resamples}")
+        raise ConfigError(f"resamples must be >= 1, got {resamples}")
     s = np.asarray(success, dtype=bool).ravel()
     n = s.size
     if n == 0:
@@ -210,7 +212,7 @@ def summarize(
     """
     missing = [b for b in by if b not in cols]
     if missing:
-        raise KeyError(f"cannot group by {missing}: the trials have columns {sorted(cols)}")
+        raise UnknownKeyError(f"cannot group by {missing}: the trials have columns {sorted(cols)}")
     n_rows = len(cols["success"])
     keys = list(zip(*(cols[b].tolist() for b in by), strict=True)) if by else [()] * n_rows
     groups: dict[tuple, list[int]] = {}

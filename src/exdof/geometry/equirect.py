@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from exdof.errors import ShapeError
+from exdof.errors import ConfigError, ShapeError
 from exdof.geometry.dualfisheye import DualFisheye
 from exdof.geometry.se3 import check_rotation
 
@@ -94,7 +94,7 @@ def dualfisheye_to_equirect(
     x, dtype = _as_float(images, "images")
     height = cam.size if height is None else int(height)
     if height < 1:
-        raise ValueError(f"height must be a positive number of pixels, got {height}")
+        raise ConfigError(f"height must be a positive number of pixels, got {height}")
     rays = equirect_rays(height, 2 * height, x.dtype, x.device)[None]  # in the equirect frame
     R = _batched_R(R_equi_from_body, x.dtype, x.device, x.shape[0])
     if R is not None:  # body = R^T equi

@@ -22,7 +22,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from exdof.errors import RotationError, ShapeError
+from exdof.errors import ConfigError, RotationError, ShapeError
 
 __all__ = [
     "action_to_pose",
@@ -222,12 +222,12 @@ def random_rotation(
     """
     shape = (shape,) if isinstance(shape, int) else tuple(shape)
     if max_angle is not None and rpy_range is not None:
-        raise ValueError("give max_angle or rpy_range, not both")
+        raise ConfigError(f"give max_angle or rpy_range, not both (got {max_angle} and {rpy_range})")
     kw = dict(generator=generator, dtype=torch.float64, device=device)
     if rpy_range is not None:
         ranges = torch.as_tensor(rpy_range, dtype=torch.float64, device=device)
         if ranges.shape != (3, 2) or not bool(torch.isfinite(ranges).all() and (ranges[:, 1] >= ranges[:, 0]).all()):
-            raise ValueError(f"rpy_range must be three finite (low, high) pairs with low <= high, got {rpy_range}")
+            raise ConfigError(f"rpy_range must be three finite (low, high) pairs with low <= high, got {rpy_range}")
         u = torch.rand(*shape, 3, **kw)
         return rpy_to_matrix(ranges[:, 0] + u * (ranges[:, 1] - ranges[:, 0])).to(dtype)
     if max_angle is None:
@@ -245,7 +245,7 @@ def random_rotation(
         )
         return R.to(dtype)
     if not (0.0 < max_angle <= math.pi):
-        raise ValueError(f"max_angle must be in (0, pi] radians, got {max_angle}")
+        raise ConfigError(f"max_angle must be in (0, pi] radians, got {max_angle}")
     axis = torch.randn(*shape, 3, **kw)
     axis = axis / torch.linalg.vector_norm(axis, dim=-1, keepdim=True)
     # Inverse CDF of the Haar angle density restricted to [0, max_angle]:

@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from exdof.errors import ShapeError
+from exdof.errors import ConfigError, LensModelError, ShapeError
 
 __all__ = ["ThetaLayout", "THETA_S_1280x720", "crop_dual_fisheye"]
 
@@ -49,16 +49,21 @@ class ThetaLayout:
     def __post_init__(self) -> None:
         w, h = self.frame_size
         if self.radius <= 0:
-            raise ValueError(f"radius must be positive, got {self.radius}")
+            raise LensModelError(f"ThetaLayout radius must be positive (pixels), got {self.radius}")
         for cx, cy in self.centers:
             if not (0 <= cx < w and 0 <= cy < h):
-                raise ValueError(f"circle centre ({cx}, {cy}) lies outside the {w}x{h} frame")
+                raise LensModelError(
+                    f"ThetaLayout circle centre ({cx}, {cy}) lies outside the {w}x{h} frame: check frame_size"
+                )
 
     def scaled(self, width: int, height: int) -> ThetaLayout:
         """The same layout for a frame resized to ``width x height`` (e.g. 1920x1080 video)."""
         sx, sy = width / self.frame_size[0], height / self.frame_size[1]
         if not math.isclose(sx, sy, rel_tol=1e-3):
-            raise ValueError(f"a {width}x{height} frame does not have the aspect ratio of {self.frame_size}")
+            raise ShapeError(
+                f"a {width}x{height} frame does not have the aspect ratio of the layout's {self.frame_size}: "
+                "give a ThetaLayout measured on this camera"
+            )
         centers = tuple(((cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5) for cx, cy in self.centers)
         return replace(self, frame_size=(width, height), centers=centers, radius=self.radius * sx)  # type: ignore[arg-type]
 
@@ -75,7 +80,7 @@ def crop_dual_fisheye(frames: Tensor, size: int, layout: ThetaLayout = THETA_S_1
             ``layout.scaled(width, height)`` for a resized stream).
     """
     if not isinstance(size, int) or isinstance(size, bool) or size < 2:
-        raise ValueError(f"size must be an int >= 2 (pixels per lens), got {size!r}")
+        raise ConfigError(f"size must be an int >= 2 (pixels per lens), got {size!r}")
     if not isinstance(frames, Tensor) or frames.dim() not in (3, 4):
         raise ShapeError(f"frames must be (B, C, H, W) or (C, H, W), got {getattr(frames, 'shape', type(frames))}")
     squeeze = frames.dim() == 3

@@ -18,6 +18,8 @@ from __future__ import annotations
 import torch.nn.functional as F
 from torch import Tensor
 
+from exdof.errors import ConfigError
+
 __all__ = ["masked_l1", "pooled_l1", "image_loss", "action_regulariser", "policy_pool_scales"]
 
 
@@ -56,7 +58,7 @@ def pooled_l1(pred: Tensor, target: Tensor, mask: Tensor, scales: tuple[int, ...
     total = pred.new_zeros(p.shape[0])
     for k in scales:
         if H % k:
-            raise ValueError(f"pool scale {k} does not divide the lens size {H}")
+            raise ConfigError(f"pool scale {k} does not divide the lens size {H}: choose pool scales that divide it")
         mp = F.avg_pool2d(m, k)
         total = total + masked_l1(F.avg_pool2d(p, k), F.avg_pool2d(t, k), mp[:, 0] > 0)
     return total.view(lead)

@@ -13,6 +13,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from exdof.errors import ConfigError
+
 __all__ = ["Encoder", "lenses_to_channels", "channels_to_lenses", "check_widths", "model_camera"]
 
 
@@ -42,9 +44,9 @@ def check_widths(size: int, widths: tuple[int, ...], extra: int = 0) -> int:
     clear error when ``size`` is not a power of two or ``widths`` has the wrong length."""
     n = round(math.log2(size)) if size > 0 else 0
     if size < 4 or 2**n != size:
-        raise ValueError(f"image size must be a power of two >= 4 pixels per lens, got {size}")
+        raise ConfigError(f"image size must be a power of two >= 4 pixels per lens, got {size}")
     if len(widths) != n + 1 + extra:
-        raise ValueError(
+        raise ConfigError(
             f"widths must have {n + 1 + extra} entries for {size} px per lens (the first conv and "
             f"{n + extra} stride-2 blocks), got {len(widths)}: {widths}"
         )

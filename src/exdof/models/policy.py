@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor, nn
 
-from exdof.errors import ShapeError
+from exdof.errors import ConfigError, ShapeError
 from exdof.models.nets import Encoder, check_widths, lenses_to_channels, model_camera
 
 __all__ = ["KINDS", "PolicyConfig", "Policy"]
@@ -49,11 +49,14 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
-            raise ValueError(f"kind must be one of {KINDS}, got {self.kind!r}")
+            raise ConfigError(f"PolicyConfig kind must be one of {KINDS}, got {self.kind!r}")
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
         check_widths(self.size, self.widths, extra=-1)
         if self.max_translation <= 0 or self.max_rotation <= 0:
-            raise ValueError("max_translation and max_rotation must be > 0")
+            raise ConfigError(
+                "PolicyConfig max_translation and max_rotation must be > 0, "
+                f"got {self.max_translation}, {self.max_rotation}"
+            )
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -71,8 +71,7 @@ def collect_arm(world, frames: int, seed: int = 0, rate_hz: float = 3.0, speed: 
     Args:
         speed: fraction of the UR3e's joint speed limits used on the way.
     """
-    if not world.has_arm:
-        raise ValueError(f"world {world.name!r} has no arm (arm/ and heldout/ worlds do)")
+    world.check_arm()
     m = world.model
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)

@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from exdof.errors import ConfigError, ShapeError
 from exdof.geometry import DualFisheye
 
 __all__ = ["FACES", "CubemapLookup"]
@@ -59,7 +60,7 @@ class CubemapLookup:
         self.cam = cam
         S = face_size or default_face_size(cam)
         if S <= 2 * MARGIN + 2:
-            raise ValueError(f"face_size must exceed {2 * MARGIN + 2} pixels, got {S}")
+            raise ConfigError(f"face_size must exceed {2 * MARGIN + 2} pixels, got {S}")
         self.face_size = S
         self.tan_half = S / (S - 2.0 * MARGIN)
         axes = []
@@ -83,7 +84,7 @@ class CubemapLookup:
         -> dual-fisheye ``(C, H, 2H)`` float32, zero outside the image circles."""
         f = torch.as_tensor(np.ascontiguousarray(strip) if isinstance(strip, np.ndarray) else strip)
         if f.shape[:2] != (self.face_size, 6 * self.face_size):
-            raise ValueError(f"strip must be ({self.face_size}, {6 * self.face_size}, C), got {tuple(f.shape)}")
+            raise ShapeError(f"strip must be ({self.face_size}, {6 * self.face_size}, C), got {tuple(f.shape)}")
         x = f.permute(2, 0, 1)[None].float()
         out = F.grid_sample(x, self.grid, mode=mode, padding_mode="border", align_corners=False)[0]
         return out * self.mask.to(out.dtype)

@@ -12,6 +12,7 @@ import numpy as np
 from tqdm import tqdm
 
 from exdof.data.store import DatasetWriter, camera_meta
+from exdof.errors import ConfigError, WorldError
 from exdof.geometry import DualFisheye
 from exdof.provenance import provenance
 
@@ -91,7 +92,7 @@ def collect_world(
             ep.append(images=world.render(T, cam), t=run.t[k], camera_pose=T, joints=run.joints[k])
             bar.update()
     else:
-        raise ValueError(f"robot must be 'wheeled' or 'arm', got {robot!r}")
+        raise ConfigError(f"robot must be 'wheeled' or 'arm', got {robot!r}")
     bar.close()
     ep.commit(mask=mask)
     return "written"
@@ -116,13 +117,13 @@ def collect(
     for w in worlds:
         family, _ = parse_world_name(w)
         if robot == "arm" and family == "wheeled":
-            raise ValueError(f"{w} has no arm: collect arm data in arm/ or heldout/ worlds")
+            raise WorldError(f"{w} has no arm: collect arm data in arm/ or heldout/ worlds")
     if frames < 1:
-        raise ValueError(f"frames must be positive, got {frames}")
+        raise ConfigError(f"frames must be positive, got {frames}")
     if not rate_hz > 0:
-        raise ValueError(f"rate_hz must be positive, got {rate_hz}")
+        raise ConfigError(f"rate_hz must be positive, got {rate_hz}")
     if T_c is not None and robot != "wheeled":
-        raise ValueError("a camera mount T_c is for the wheeled robot (the arm's camera is on its flange)")
+        raise ConfigError("a camera mount T_c is for the wheeled robot (the arm's camera is on its flange)")
     DatasetWriter(out, _meta(robot, size, " ".join(sys.argv), rate_hz, T_c))  # create (or check) the dataset first
     results: dict[str, str] = {}
     if workers <= 1:

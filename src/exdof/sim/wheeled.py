@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from exdof.errors import ConfigError, WorldError
 from exdof.geometry import integrate_unicycle, planar_to_pose
 from exdof.sim.worlds import Layout
 
@@ -54,9 +55,9 @@ def camera_mount(height: float = CAMERA_HEIGHT, pitch: float = 0.0) -> np.ndarra
     data from several mounts covers the arm's views better (the mast is rebuilt to the height;
     see :meth:`exdof.sim.World.set_wheeled_pose`)."""
     if not MIN_CAMERA_HEIGHT <= height <= 2.0:
-        raise ValueError(f"camera height must be in [{MIN_CAMERA_HEIGHT}, 2.0] m, got {height}")
+        raise ConfigError(f"camera height must be in [{MIN_CAMERA_HEIGHT}, 2.0] m, got {height}")
     if not abs(pitch) <= MAX_CAMERA_PITCH:
-        raise ValueError(f"camera pitch must be within +-{MAX_CAMERA_PITCH} rad, got {pitch}")
+        raise ConfigError(f"camera pitch must be within +-{MAX_CAMERA_PITCH} rad, got {pitch}")
     c, s = math.cos(pitch), math.sin(pitch)
     T = np.eye(4)
     T[:3, :3] = [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]  # Ry(pitch)
@@ -230,7 +231,7 @@ def explore(
     rng = np.random.default_rng(seed)
     cells = np.argwhere(free.grid)
     if len(cells) == 0:
-        raise ValueError(f"world {layout.name!r} has no free floor for a robot of radius {free.radius} m")
+        raise WorldError(f"world {layout.name!r} has no free floor for a robot of radius {free.radius} m")
     dt = 1.0 / cfg.rate_hz
     start = free.center_of(tuple(cells[rng.integers(len(cells))]))
     pose = np.array([start[0], start[1], rng.uniform(-math.pi, math.pi)])

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from exdof.errors import WorldError
 from exdof.sim import textures as tex
 from exdof.sim.objects import add_objects
 from exdof.sim.ur3e import HOME, add_ur3e
@@ -91,10 +92,10 @@ def parse_world_name(name: str) -> tuple[str, int]:
     """``"wheeled/12"`` -> ``("wheeled", 12)``, with a clear error for anything else."""
     family, sep, num = name.partition("/")
     if not sep or family not in FAMILIES or not num.isdigit():
-        raise ValueError(f"unknown world {name!r}: use wheeled/<seed>, arm/0, arm/1, arm/2 or heldout/<seed>")
+        raise WorldError(f"unknown world {name!r}: use wheeled/<seed>, arm/0, arm/1, arm/2 or heldout/<seed>")
     index = int(num)
     if family == "arm" and index > 2:
-        raise ValueError(f"there are three arm worlds, arm/0..arm/2; got {name!r}")
+        raise WorldError(f"there are three arm worlds, arm/0..arm/2; got {name!r}")
     return family, index
 
 
