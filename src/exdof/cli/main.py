@@ -1,4 +1,10 @@
-"""``exdof`` console script: dispatches to one module per command group."""
+"""``exdof`` console script: dispatches to one module per command group.
+
+Errors are turned into messages here, once: an :class:`~exdof.errors.ExdofError` (every error
+exdof raises on purpose) or a ``FileNotFoundError`` (a path given that is not there) prints one
+line, ``exdof COMMAND: error: MESSAGE``, on stderr and exits with status 2, as argparse does for
+bad flags. Anything else is a bug and keeps its traceback.
+"""
 
 from __future__ import annotations
 
@@ -34,14 +40,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: The exit status of a command stopped by an error (argparse's for bad flags).
+ERROR_STATUS = 2
+
+
+def error_line(command: str, exc: BaseException) -> str:
+    """``exdof COMMAND: error: MESSAGE`` on one line (a multi-line message joined with spaces)."""
+    message = " ".join(line.strip() for line in str(exc).splitlines() if line.strip())
+    return f"exdof {command}: error: {message or type(exc).__name__}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``exdof`` command line ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except ExdofError as exc:
-        print(f"exdof {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    except (ExdofError, FileNotFoundError) as exc:
+        print(error_line(args.command, exc), file=sys.stderr)
+        return ERROR_STATUS
 
 
 if __name__ == "__main__":
