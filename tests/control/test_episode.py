@@ -47,7 +47,7 @@ def test_episode_with_a_policy_that_always_asks_for_the_goal(arm):
     each step, as an oracle would) ends at the goal: the loop, execution and errors agree."""
     G = arm.camera_pose_at(READY)
     q0 = sample_start(arm, READY, seed=1)
-    from exdof.control.controllers import PolicyController
+    from exdof.control.controllers import PolicyController, Proposal
 
     class Oracle(PolicyController):
         def propose(self, image, robot):
@@ -55,7 +55,7 @@ def test_episode_with_a_policy_that_always_asks_for_the_goal(arm):
 
             a = pose_to_action(torch.as_tensor(np.linalg.inv(robot.camera_pose) @ G)).float()
             seq = a.expand(self.horizon, 6)
-            return "envnet", seq, {"envnet": seq.double().numpy()}, []
+            return Proposal("envnet", seq, {"envnet": seq.double().numpy()}, [])
 
     pol = Policy(PolicyConfig(size=32, horizon=8, widths=(8,) * 5))
     base = make_controller("envnet", models={"envnet": pol})

@@ -13,7 +13,7 @@ from exdof import kinematics
 from exdof.control import MotionPlanner
 from exdof.control.controllers import Decision
 from exdof.control.episode import best_step, composed_error, pose_errors, run_episode
-from exdof.eval.methods import _Builtin
+from exdof.eval.methods import BuiltinController
 from exdof.geometry import action_to_pose, axis_angle_to_matrix
 
 READY = np.array(kinematics.READY)
@@ -55,7 +55,7 @@ def test_best_step_is_a_minimum(pairs):
     assert c[k] == c.min() and (c[:k] > c[k]).all()
 
 
-class _Scripted(_Builtin):
+class _Scripted(BuiltinController):
     """Moves the camera by the given relative poses, one per step (then holds)."""
 
     name = "scripted"

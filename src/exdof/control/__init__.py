@@ -8,12 +8,15 @@ from exdof.control.controllers import (
     ControllerConfig,
     ControllerError,
     Decision,
+    NetworkController,
+    Proposal,
     cem,
     make_controller,
     receding_horizon,
     refine,
     select,
 )
+from exdof.control.interface import PrivilegedController
 from exdof.control.planner import REASONS, MotionPlanner, Plan
 from exdof.control.robot import Execution, Robot, SimArm, Trajectory
 
@@ -26,7 +29,10 @@ __all__ = [
     "Decision",
     "Execution",
     "MotionPlanner",
+    "NetworkController",
     "Plan",
+    "PrivilegedController",
+    "Proposal",
     "Robot",
     "SimArm",
     "Trajectory",

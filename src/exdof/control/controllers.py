@@ -7,6 +7,11 @@ the receding horizon picks what to execute: the motion planner tries step 1, the
 in order when planning fails; when every step fails the system is stuck. ``act`` decides and
 never moves the arm: the caller executes ``decision.plan.trajectory``.
 
+They implement :class:`~exdof.control.interface.Controller` beneath one base,
+:class:`NetworkController`, which owns the :class:`ControllerConfig`, the models, the
+preprocessing, the planner and the refinement; a subclass's ``propose`` returns the step's
+:class:`Proposal`, which ``act`` plans.
+
 - ``envnet``: EnvNet's sequence;
 - ``full``: EnvNet and ObjNet, with the paper's selector: ObjNet's sequence only when every
   |element| of EnvNet's is under ``eta_p`` (m, positions) and ``eta_r`` (rad, rotations), i.e.
@@ -35,7 +40,7 @@ show the end-effector (``robot.static_mask()``), with the pooled terms of policy
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +48,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from exdof.control.interface import Controller, Decision
 from exdof.control.planner import MotionPlanner, Plan
 from exdof.control.robot import Robot
 from exdof.errors import ExdofError
@@ -56,6 +62,9 @@ __all__ = [
     "ControllerError",
     "Decision",
     "GoalCost",
+    "NetworkController",
+    "Planners",
+    "Proposal",
     "cem",
     "make_controller",
     "receding_horizon",
@@ -147,39 +156,6 @@ class ControllerConfig:
             raise ControllerError(
                 f"refine_iters must be >= 0 and refine_lr > 0, got {self.refine_iters} and {self.refine_lr}"
             )
-
-
-@dataclass
-class Decision:
-    """One control step's decision.
-
-    Attributes:
-        actions: ``(N, 6)`` the chosen sequence (x, y, z, roll, pitch, yaw per step).
-        index: the step i (1..N) whose pose the plan reaches; ``None`` when stuck.
-        policy: who proposed the sequence: ``envnet``, ``objnet``, ``il`` or ``ro``.
-        plan: the successful plan (``None`` when stuck).
-        stuck: every step of the sequence failed to plan.
-        attempts: ``(i, reason)`` of every planning attempt, in order (with
-            ``other_before_stuck``, the other policy's attempts follow the selected one's).
-        switched: the selected policy's sequence did not plan and the other's did
-            (``other_before_stuck``); ``policy`` and ``actions`` are then the other's.
-        proposals: each policy's sequence ``(N, 6)`` this step (both for ``full``).
-        costs: for ``ro``, the best cost J_i after each CEM round (the mean over the N steps);
-            with ``refine_iters``, then J_i of the chosen first action alone (a one-step
-            sequence) before and after its refinement.
-        seconds: wall time of ``policy`` (networks, CEM), ``plan`` (planner) and ``total``.
-    """
-
-    actions: np.ndarray
-    index: int | None
-    policy: str
-    plan: Plan | None
-    stuck: bool
-    attempts: list[tuple[int, str]] = field(default_factory=list)
-    proposals: dict[str, np.ndarray] = field(default_factory=dict)
-    costs: list[float] = field(default_factory=list)
-    seconds: dict[str, float] = field(default_factory=dict)
-    switched: bool = False
 
 
 # ---------------------------------------------------------------------- the parts, testable alone
@@ -334,8 +310,47 @@ class GoalCost:
 
 
 # ---------------------------------------------------------------------- controllers
-class Controller:
-    """The shared loop: ``reset(goal_image)``, then ``act(image, robot) -> Decision``.
+class Planners:
+    """The motion planner of each robot a controller drives, built on first use with
+    ``options`` (keyword arguments of :class:`~exdof.control.MotionPlanner`) and kept: call it
+    with the robot, ``planners(robot) -> MotionPlanner``."""
+
+    def __init__(self, options: dict | None = None) -> None:
+        self.options = dict(options or {})
+        self._by_robot: dict[int, MotionPlanner] = {}
+
+    def __call__(self, robot: Robot) -> MotionPlanner:
+        key = id(robot)
+        if key not in self._by_robot:
+            self._by_robot[key] = MotionPlanner(robot, **self.options)
+        return self._by_robot[key]
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """What a network controller proposes for one step, before the receding horizon plans it.
+
+    Attributes:
+        policy: who proposed ``actions``: ``envnet``, ``objnet``, ``il`` or ``ro``.
+        actions: ``(N, 6)`` the chosen sequence (refined where ``refine_iters`` is on), before
+            the gain.
+        proposals: each policy's sequence ``(N, 6)`` as proposed (for the decision's record).
+        costs: the costs of the step (see :attr:`Decision.costs`).
+        other: ``full`` only: the policy the selector passed over and its sequence ``(N, 6)``
+            (EnvNet's as refined, ObjNet's as proposed), planned when ``actions`` is stuck and
+            ``other_before_stuck`` is on; ``None`` for the single-policy controllers.
+    """
+
+    policy: str
+    actions: Tensor
+    proposals: dict[str, np.ndarray]
+    costs: list[float]
+    other: tuple[str, Tensor] | None = None
+
+
+class NetworkController(Controller):
+    """The controllers behind trained networks: their models, the preprocessing of training,
+    the planner and the refinement, under one :meth:`act` that plans what :meth:`propose` returns.
 
     Built by :func:`make_controller`. ``camera`` is the camera model the networks were trained
     for (render or capture with it; other pixel counts of the same lens are resized).
@@ -351,8 +366,7 @@ class Controller:
         self.camera: DualFisheye = first.camera
         self.horizon = _horizon(models)
         self._goal: Tensor | None = None
-        self._planners: dict[int, MotionPlanner] = {}
-        self.planner_options = dict(planner_options or {})
+        self.planner = Planners(planner_options)
         self.generator = torch.Generator().manual_seed(config.seed)
         self.vunet = models.get("vunet")
         if config.refine_iters and self.vunet is None:
@@ -366,6 +380,11 @@ class Controller:
             )
         self.scales = config.pool_scales or policy_pool_scales(self.size)
         self._mask_key = None
+
+    @property
+    def needs_goal_mask(self) -> bool:
+        """With ``mask_robot``, the goal's self-mask is needed at :meth:`reset`."""
+        return self.config.mask_robot
 
     # -------------------------------------------------------------- images
     def preprocess(self, image: np.ndarray | Tensor) -> Tensor:
@@ -386,10 +405,6 @@ class Controller:
         self._goal = self.preprocess(goal_image)
         self._goal_mask = None if goal_mask is None else self._mask_tensor(goal_mask)
         self.generator.manual_seed(self.config.seed if seed is None else seed)
-
-    def set_target(self, T_world_camera: np.ndarray) -> None:
-        """The true target camera pose ``(4, 4)`` of the episode. Controllers that see only
-        images ignore it; privileged baselines (the evaluation's ``oracle``) use it."""
 
     def _mask_tensor(self, mask: np.ndarray) -> Tensor:
         m = torch.as_tensor(np.asarray(mask), dtype=torch.float32, device=self.device)[None, None]
@@ -442,15 +457,9 @@ class Controller:
         first, j = refine(cost, actions[0], c.refine_iters, c.refine_lr, c.refine_radius)
         return torch.cat([first[None].to(actions.dtype), actions[1:]]), [float(v) for v in j]
 
-    def planner(self, robot: Robot) -> MotionPlanner:
-        key = id(robot)
-        if key not in self._planners:
-            self._planners[key] = MotionPlanner(robot, **self.planner_options)
-        return self._planners[key]
-
     # -------------------------------------------------------------- the loop
-    def propose(self, image: Tensor, robot: Robot) -> tuple[str, Tensor, dict[str, np.ndarray], list[float]]:
-        """``(policy, actions (N, 6), proposals, costs)`` for the preprocessed image."""
+    def propose(self, image: Tensor, robot: Robot) -> Proposal:
+        """This step's :class:`Proposal` for the preprocessed image ``(1, 3, S, 2S)``."""
         raise NotImplementedError
 
     def act(self, image: np.ndarray, robot: Robot) -> Decision:
@@ -459,17 +468,16 @@ class Controller:
         if self._goal is None:
             raise ControllerError("call reset(goal_image) before act")
         t0 = time.perf_counter()
-        self._other = None  # the other policy's (name, sequence), set by propose (full)
         x = self._without_robot(self.preprocess(image), robot)
         with torch.no_grad():  # not inference mode: the refinement takes gradients inside
-            policy, actions, proposals, costs = self.propose(x, robot)
+            p = self.propose(x, robot)
         gain = np.repeat(np.asarray(self.config.gain, dtype=np.float64), 3)
-        seq = actions.detach().double().cpu().numpy() * gain
+        policy, seq = p.policy, p.actions.detach().double().cpu().numpy() * gain
         t1 = time.perf_counter()
         index, plan, attempts = receding_horizon(seq, self.planner(robot))
         switched = False
-        if index is None and self._other is not None:  # other_before_stuck (full)
-            other_policy, other = self._other
+        if index is None and p.other is not None and self.config.other_before_stuck:
+            other_policy, other = p.other
             other = other.detach().double().cpu().numpy() * gain
             index, plan, more = receding_horizon(other, self.planner(robot))
             attempts += more
@@ -483,8 +491,8 @@ class Controller:
             plan=plan,
             stuck=index is None,
             attempts=attempts,
-            proposals=proposals,
-            costs=costs,
+            proposals=p.proposals,
+            costs=p.costs,
             seconds={"policy": t1 - t0, "plan": t2 - t1, "total": t2 - t0},
             switched=switched,
         )
@@ -501,25 +509,25 @@ class Controller:
         return (pred.clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).cpu().numpy()
 
 
-class PolicyController(Controller):
+class PolicyController(NetworkController):
     """``envnet`` or ``il``: one policy's sequence."""
 
     def __init__(self, name: str, models, config, planner_options=None) -> None:
         super().__init__(models, config, planner_options)
         self.name = name
 
-    def propose(self, image, robot):
+    def propose(self, image: Tensor, robot: Robot) -> Proposal:
         a = self.models[self.name].act(image, self._goal)[0]
         refined, costs = self.refined(a, image, robot)
-        return self.name, refined, {self.name: a.double().cpu().numpy()}, costs
+        return Proposal(self.name, refined, {self.name: a.double().cpu().numpy()}, costs)
 
 
-class FullController(Controller):
+class FullController(NetworkController):
     """``full``: EnvNet and ObjNet with the selector."""
 
     name = "full"
 
-    def propose(self, image, robot):
+    def propose(self, image: Tensor, robot: Robot) -> Proposal:
         env = self.models["envnet"].act(image, self._goal)[0]
         obj = self.models["objnet"].act(image, self._goal)[0]
         proposals = {"envnet": env.double().cpu().numpy(), "objnet": obj.double().cpu().numpy()}
@@ -528,21 +536,17 @@ class FullController(Controller):
         env, costs = self.refined(env, image, robot, cost)  # the selector sees the refined first action
         who = select(env.double().cpu().numpy(), proposals["objnet"], self.config.eta_p, self.config.eta_r)
         if who == "objnet":
-            if self.config.other_before_stuck:
-                self._other = ("envnet", env)
             obj, costs = self.refined(obj, image, robot, cost)
-            return who, obj, proposals, costs
-        if self.config.other_before_stuck:
-            self._other = ("objnet", obj)
-        return who, env, proposals, costs
+            return Proposal(who, obj, proposals, costs, other=("envnet", env))
+        return Proposal(who, env, proposals, costs, other=("objnet", obj))
 
 
-class ROController(Controller):
+class ROController(NetworkController):
     """``ro``: CEM through the frozen VUNet, cost J_i against the goal image."""
 
     name = "ro"
 
-    def propose(self, image, robot):
+    def propose(self, image: Tensor, robot: Robot) -> Proposal:
         c = self.config
         best, history = cem(
             self.cost_fn(image, robot),
@@ -555,7 +559,7 @@ class ROController(Controller):
             generator=self.generator,
         )
         refined, j = self.refined(best, image, robot)
-        return "ro", refined, {"ro": best.double().numpy()}, history + j
+        return Proposal("ro", refined, {"ro": best.double().numpy()}, history + j)
 
 
 # ---------------------------------------------------------------------- construction
@@ -591,7 +595,7 @@ def make_controller(
     models: dict[str, torch.nn.Module] | None = None,
     planner: dict | None = None,
     **overrides,
-) -> Controller:
+) -> NetworkController:
     """The controller ``name`` (``envnet``, ``full``, ``il``, ``ro``) from trained runs.
 
     Args:

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from exdof.control.controllers import Controller, Decision
+from exdof.control.interface import Controller, Decision, PrivilegedController
 from exdof.control.robot import Robot
 from exdof.geometry import action_to_pose, random_rotation
 
@@ -169,14 +169,15 @@ def run_episode(
 
     robot.reset(np.asarray(goal_joints, dtype=np.float64))
     goal_image, goal_pose = robot.image(), robot.camera_pose
-    goal_mask = robot.self_mask() if controller.config.mask_robot else None
+    goal_mask = robot.self_mask() if controller.needs_goal_mask else None
     if after_goal is not None:
         after_goal()
     if target_pose is not None:
         goal_pose = np.asarray(target_pose, dtype=np.float64)
     robot.reset(np.asarray(start_joints, dtype=np.float64))
     controller.reset(goal_image, goal_mask, seed=seed)
-    controller.set_target(goal_pose)
+    if isinstance(controller, PrivilegedController):
+        controller.set_target(goal_pose)
     ep = Episode(records=[], frames=[], goal_image=goal_image, goal_pose=goal_pose)
 
     def arm_points() -> np.ndarray:

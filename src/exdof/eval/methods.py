@@ -34,13 +34,22 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from exdof.control import CONTROLLERS, Controller, ControllerConfig, ControllerError, Decision, Plan, Trajectory
-from exdof.control.controllers import NEEDS, OPTIONAL, receding_horizon
+from exdof.control import (
+    CONTROLLERS,
+    Controller,
+    ControllerError,
+    Decision,
+    Plan,
+    PrivilegedController,
+    Trajectory,
+)
+from exdof.control.controllers import NEEDS, OPTIONAL, Planners, receding_horizon
 from exdof.geometry import pose_to_action
 
 __all__ = [
     "BUILTIN",
     "METHODS",
+    "BuiltinController",
     "MethodSpec",
     "OracleController",
     "StillController",
@@ -161,33 +170,38 @@ def resolve(methods: list[str], manifest: dict | None = None, runs: dict[str, st
     return out
 
 
-class _Builtin(Controller):
-    """A controller without networks: the loop's interface (``reset``, ``set_target``, ``act``,
-    ``predict``) over the planner alone."""
+class BuiltinController(Controller):
+    """A controller without networks, over the planner alone (the evaluation's bounds).
 
-    def __init__(self, horizon: int = 8, planner_options: dict | None = None) -> None:  # no models
-        self.models, self.config = {}, ControllerConfig()
+    Args:
+        horizon: N, the steps of every decision's sequence.
+        planner_options: keyword arguments of :class:`~exdof.control.MotionPlanner`.
+    """
+
+    def __init__(self, horizon: int = 8, planner_options: dict | None = None) -> None:
         self.horizon = horizon
-        self._planners = {}
-        self.planner_options = dict(planner_options or {})
-        self._goal, self._target = None, None
+        self.planner = Planners(planner_options)
+        self._goal: np.ndarray | None = None
 
     def reset(self, goal_image: np.ndarray, goal_mask: np.ndarray | None = None, seed: int | None = None) -> None:
+        """Keep the goal view (unused by the bounds, which see no images); no random state."""
         self._goal = goal_image
+
+
+class OracleController(BuiltinController, PrivilegedController):
+    """Every step: the true relative pose to the target ``T_camera^-1 T_target`` as each of the
+    N steps of the sequence, through the receding horizon (so the planner gets the whole move;
+    RRTConnect where the straight joint path collides). Privileged: the loop gives it the
+    target pose (:meth:`set_target`)."""
+
+    name = "oracle"
+
+    def __init__(self, horizon: int = 8, planner_options: dict | None = None) -> None:
+        super().__init__(horizon, planner_options)
+        self._target: np.ndarray | None = None
 
     def set_target(self, T_world_camera: np.ndarray) -> None:
         self._target = np.asarray(T_world_camera, dtype=np.float64)
-
-    def predict(self, image: np.ndarray, actions: np.ndarray) -> None:
-        return None
-
-
-class OracleController(_Builtin):
-    """Every step: the true relative pose to the target ``T_camera^-1 T_target`` as each of the
-    N steps of the sequence, through the receding horizon (so the planner gets the whole move;
-    RRTConnect where the straight joint path collides)."""
-
-    name = "oracle"
 
     def act(self, image: np.ndarray, robot) -> Decision:
         if self._target is None:
@@ -211,7 +225,7 @@ class OracleController(_Builtin):
         )
 
 
-class StillController(_Builtin):
+class StillController(BuiltinController):
     """Never moves: every step holds the current joints (and is never stuck)."""
 
     name = "still"
