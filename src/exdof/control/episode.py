@@ -137,6 +137,88 @@ def _record(k: int, robot: Robot, goal_pose: np.ndarray, decision: Decision | No
     return rec
 
 
+def _arm_points(robot: Robot) -> np.ndarray:
+    """``(8, 3)``: the origins of the DH frames {0}..{6} and the camera, in the world (m)."""
+    from exdof.kinematics import dh_frames
+
+    F = robot.T_world_base @ dh_frames(robot.joints)
+    return np.concatenate([F[:, :3, 3], (robot.camera_pose[:3, 3])[None]])
+
+
+def _start(
+    robot: Robot,
+    controller: Controller,
+    goal_joints: np.ndarray,
+    start_joints: np.ndarray,
+    target_pose: np.ndarray | None,
+    after_goal: Callable[[], None] | None,
+    seed: int | None,
+) -> Episode:
+    """Set-up: take the goal view at ``goal_joints``, call ``after_goal``, move to
+    ``start_joints`` and start the controller (the target pose only to a privileged one)."""
+    robot.reset(np.asarray(goal_joints, dtype=np.float64))
+    goal_image, goal_pose = robot.image(), robot.camera_pose
+    goal_mask = robot.self_mask() if controller.needs_goal_mask else None
+    if after_goal is not None:
+        after_goal()
+    if target_pose is not None:
+        goal_pose = np.asarray(target_pose, dtype=np.float64)
+    robot.reset(np.asarray(start_joints, dtype=np.float64))
+    controller.reset(goal_image, goal_mask, seed=seed)
+    if isinstance(controller, PrivilegedController):
+        controller.set_target(goal_pose)
+    return Episode(records=[], frames=[], goal_image=goal_image, goal_pose=goal_pose)
+
+
+def _step(ep: Episode, robot: Robot, controller: Controller, k: int, t_sim: float, period: float, predict: bool):
+    """One control step ``k`` at sim time ``t_sim`` (s): decide from the current view, record it,
+    and (unless stuck) execute the plan and let the rest of the ``period`` pass. Returns the
+    decision and the sim time after the step."""
+    view = robot.image()
+    decision = controller.act(view, robot)
+    ep.records.append(_record(k, robot, ep.goal_pose, decision, t_sim))
+    ep.frames.append(view)
+    ep.arm.append(_arm_points(robot))
+    ep.predictions.append(controller.predict(view, decision.actions) if predict else None)
+    if decision.stuck:
+        return decision, t_sim
+    ex = robot.execute(decision.plan.trajectory)
+    if period > ex.duration:
+        robot.wait(period - ex.duration)
+    t_sim += max(period, ex.duration)
+    ep.records[-1].update(executed=ex.duration, tracking_error=ex.tracking_error, contact=ex.contact)
+    return decision, t_sim
+
+
+def _finish(ep: Episode, robot: Robot, name: str, t_sim: float, stuck: bool, t0: float) -> None:
+    """The final record and view after the last step, and the episode's summary (``t0``: the
+    ``perf_counter`` at the loop's start)."""
+    final = _record(len(ep.records), robot, ep.goal_pose, None, t_sim)
+    final["final"] = True
+    ep.records.append(final)
+    ep.frames.append(robot.image())
+    ep.arm.append(_arm_points(robot))
+    ep.predictions.append(None)
+    act_s = [r["seconds"].get("total", 0.0) for r in ep.records if "seconds" in r]
+    k_best = best_step(np.array([r["e_p"] for r in ep.records]), np.array([r["e_r"] for r in ep.records]))
+    best = ep.records[k_best]
+    ep.summary = {
+        "controller": name,
+        "steps": len(ep.records) - 1,
+        "stuck": stuck,
+        "start_e_p": ep.records[0]["e_p"],
+        "start_e_r": ep.records[0]["e_r"],
+        "final_e_p": final["e_p"],
+        "final_e_r": final["e_r"],
+        "best_step": k_best,
+        "best_e_p": best["e_p"],
+        "best_e_r": best["e_r"],
+        "sim_seconds": t_sim,
+        "wall_seconds": time.perf_counter() - t0,
+        "act_ms_median": 1e3 * float(np.median(act_s or [0.0])),
+    }
+
+
 def run_episode(
     robot: Robot,
     controller: Controller,
@@ -156,7 +238,8 @@ def run_episode(
     Args:
         target_pose: the camera pose ``T_world_camera`` ``(4, 4)`` the errors are measured to;
             default: the pose where the goal image is taken. Object reaching moves the object
-            after the goal image is taken, and the target with it.
+            after the goal image is taken, and the target with it. A
+            :class:`~exdof.control.PrivilegedController` is given it (``set_target``).
         after_goal: called once the goal image is taken, before the start (e.g. to displace
             the object).
         seed: the controller's random seed for this episode (default: its config's).
@@ -165,25 +248,7 @@ def run_episode(
     The episode's ``summary`` has ``final_e_p``, ``final_e_r``, the best step by ``e_p + 0.1 e_r``
     (``best_step``, ``best_e_p``, ``best_e_r``), ``steps`` taken, ``stuck`` and wall times.
     """
-    from exdof.kinematics import dh_frames
-
-    robot.reset(np.asarray(goal_joints, dtype=np.float64))
-    goal_image, goal_pose = robot.image(), robot.camera_pose
-    goal_mask = robot.self_mask() if controller.needs_goal_mask else None
-    if after_goal is not None:
-        after_goal()
-    if target_pose is not None:
-        goal_pose = np.asarray(target_pose, dtype=np.float64)
-    robot.reset(np.asarray(start_joints, dtype=np.float64))
-    controller.reset(goal_image, goal_mask, seed=seed)
-    if isinstance(controller, PrivilegedController):
-        controller.set_target(goal_pose)
-    ep = Episode(records=[], frames=[], goal_image=goal_image, goal_pose=goal_pose)
-
-    def arm_points() -> np.ndarray:
-        F = robot.T_world_base @ dh_frames(robot.joints)
-        return np.concatenate([F[:, :3, 3], (robot.camera_pose[:3, 3])[None]])
-
+    ep = _start(robot, controller, goal_joints, start_joints, target_pose, after_goal, seed)
     t_sim, stuck, t0 = 0.0, False, time.perf_counter()
     bar = range(steps)
     if progress:
@@ -191,44 +256,11 @@ def run_episode(
 
         bar = tqdm(bar, desc=f"episode ({controller.name})", unit="step")
     for k in bar:
-        view = robot.image()
-        decision = controller.act(view, robot)
-        ep.records.append(_record(k, robot, goal_pose, decision, t_sim))
-        ep.frames.append(view)
-        ep.arm.append(arm_points())
-        ep.predictions.append(controller.predict(view, decision.actions) if predict else None)
+        decision, t_sim = _step(ep, robot, controller, k, t_sim, period, predict)
         if decision.stuck:
             stuck = True
             break
-        ex = robot.execute(decision.plan.trajectory)
-        if period > ex.duration:
-            robot.wait(period - ex.duration)
-        t_sim += max(period, ex.duration)
-        ep.records[-1].update(executed=ex.duration, tracking_error=ex.tracking_error, contact=ex.contact)
-    final = _record(len(ep.records), robot, goal_pose, None, t_sim)
-    final["final"] = True
-    ep.records.append(final)
-    ep.frames.append(robot.image())
-    ep.arm.append(arm_points())
-    ep.predictions.append(None)
-    act_s = [r["seconds"].get("total", 0.0) for r in ep.records if "seconds" in r]
-    k_best = best_step(np.array([r["e_p"] for r in ep.records]), np.array([r["e_r"] for r in ep.records]))
-    best = ep.records[k_best]
-    ep.summary = {
-        "controller": controller.name,
-        "steps": len(ep.records) - 1,
-        "stuck": stuck,
-        "start_e_p": ep.records[0]["e_p"],
-        "start_e_r": ep.records[0]["e_r"],
-        "final_e_p": final["e_p"],
-        "final_e_r": final["e_r"],
-        "best_step": k_best,
-        "best_e_p": best["e_p"],
-        "best_e_r": best["e_r"],
-        "sim_seconds": t_sim,
-        "wall_seconds": time.perf_counter() - t0,
-        "act_ms_median": 1e3 * float(np.median(act_s or [0.0])),
-    }
+    _finish(ep, robot, controller.name, t_sim, stuck, t0)
     return ep
 
 
