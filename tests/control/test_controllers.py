@@ -12,9 +12,13 @@ import torch
 
 from exdof import kinematics
 from exdof.control import (
+    Controller,
     ControllerConfig,
     ControllerError,
     MotionPlanner,
+    NetworkController,
+    PrivilegedController,
+    Proposal,
     cem,
     make_controller,
     receding_horizon,
@@ -165,6 +169,41 @@ def test_full_tries_the_other_policy_before_it_is_stuck(arm):
     d = decide(small, far, other_before_stuck=True)
     assert d.policy == "envnet" and d.switched and d.index == 1
     np.testing.assert_allclose(d.actions, small, atol=1e-6)
+
+
+def test_full_proposes_a_value_with_the_other_policy(arm):
+    """``propose`` returns the step's :class:`Proposal` (the chosen policy, its sequence, both
+    proposals and the one passed over); the controller keeps no per-step state of it."""
+    near = np.tile([0.0, 0.0, 0.02, 0.0, 0.0, 0.0], (8, 1))
+    far = np.tile([0.02, 0.0, 0.0, 0.0, 0.0, 0.25], (8, 1))
+    obj = np.tile([0.0, 0.03, 0.0, 0.0, 0.0, 0.0], (8, 1))
+    arm.reset(READY)
+    view = arm.image()
+    for env, who, other in ((near, "objnet", "envnet"), (far, "envnet", "objnet")):
+        models = {"envnet": constant_policy("envnet", env), "objnet": constant_policy("objnet", obj)}
+        ctrl = make_controller("full", models=models)
+        ctrl.reset(view)
+        p = ctrl.propose(ctrl.preprocess(view), arm)
+        assert isinstance(p, Proposal) and p.policy == who and p.costs == []
+        np.testing.assert_allclose(p.actions.numpy(), obj if who == "objnet" else env, atol=1e-6)
+        assert sorted(p.proposals) == ["envnet", "objnet"] and p.other[0] == other
+        np.testing.assert_allclose(p.other[1].numpy(), env if other == "envnet" else obj, atol=1e-6)
+        assert not hasattr(ctrl, "_other")
+    single = make_controller("envnet", models={"envnet": constant_policy("envnet", near)})
+    single.reset(view)
+    p = single.propose(single.preprocess(view), arm)
+    assert p.policy == "envnet" and p.other is None
+
+
+def test_network_controllers_implement_the_loop_interface():
+    ctrl = make_controller("envnet", models={"envnet": constant_policy("envnet", np.zeros((8, 6)))})
+    assert isinstance(ctrl, Controller) and isinstance(ctrl, NetworkController)
+    assert not isinstance(ctrl, PrivilegedController)  # sees images only: never given the target
+    assert not ctrl.needs_goal_mask and ctrl.horizon == 8 and ctrl.camera.size == SIZE
+    masked = make_controller("envnet", models=ctrl.models, mask_robot=True)
+    assert masked.needs_goal_mask
+    with pytest.raises(TypeError):
+        Controller()  # the interface alone is abstract
 
 
 # ---------------------------------------------------------------------- CEM

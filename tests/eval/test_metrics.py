@@ -94,3 +94,26 @@ def test_the_trial_error_is_where_the_trajectory_passed_closest(arm):
     assert e[2, 0] < 2e-3 and e[3, 0] == pytest.approx(0.08, abs=2e-3)
     s = ep.summary
     assert s["best_step"] == 2 and s["best_e_p"] == e[2, 0] and s["final_e_p"] == e[-1, 0]
+
+
+def test_the_bounds_implement_the_interface_without_a_network_base(arm):
+    """``oracle`` and ``still`` are loop controllers with no network base and no controller
+    config; only the oracle is privileged, and the loop gives the target to it alone."""
+    from exdof.control import Controller, ControllerError, NetworkController, PrivilegedController
+    from exdof.eval.methods import MethodSpec, OracleController, StillController
+
+    oracle, still = MethodSpec("oracle").build(horizon=4), MethodSpec("still").build(horizon=4)
+    assert isinstance(oracle, OracleController) and isinstance(still, StillController)
+    for c in (oracle, still):
+        assert isinstance(c, Controller) and not isinstance(c, NetworkController)
+        assert not hasattr(c, "config") and c.camera is None and not c.needs_goal_mask and c.horizon == 4
+    assert isinstance(oracle, PrivilegedController) and not isinstance(still, PrivilegedController)
+    G = arm.camera_pose_at(READY)
+    q0 = MotionPlanner(arm).ik_goals(G @ _rel(-0.05, 0.0, 0.0), READY)[0][0]
+    arm.reset(q0)
+    with pytest.raises(ControllerError, match="set_target"):
+        oracle.act(arm.image(), arm)  # no target yet
+    ep = run_episode(arm, oracle, READY, q0, steps=2)  # the loop gives it the target
+    assert ep.summary["final_e_p"] < 2e-3 and ep.records[0]["policy"] == "oracle"
+    ep = run_episode(arm, still, READY, q0, steps=2)
+    assert ep.summary["final_e_p"] == pytest.approx(0.05, abs=1e-3)
