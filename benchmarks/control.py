@@ -29,11 +29,10 @@ import numpy as np
 import torch
 
 import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
-from exdof import kinematics
 from exdof.control import MotionPlanner, SimArm, make_controller
 from exdof.control.controllers import ROController
 from exdof.control.episode import sample_start
-from exdof.geometry import DualFisheye, action_to_pose
+from exdof.geometry import DualFisheye, action_to_pose, kinematics
 from exdof.models import Policy, PolicyConfig, VUNetConfig, make_vunet
 from exdof.models.losses import image_loss
 from exdof.sim import make_world

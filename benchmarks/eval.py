@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 
 import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
-from exdof.cli.control import _runs
+from exdof.cli.common import parse_runs
 from exdof.eval.methods import MethodSpec
 from exdof.eval.runner import EvalConfig, read_rows, run_evaluation
 
@@ -49,7 +49,7 @@ def main(argv=None) -> int:
     ap.add_argument("--world", default="arm/0")
     ap.add_argument("--out", type=Path, help="keep the evaluation folders here (default: a temporary folder)")
     args = ap.parse_args(argv)
-    runs = {role: str(path) for role, path in _runs(args.runs).items()}
+    runs = {role: str(path) for role, path in parse_runs(args.runs).items()}
     root = args.out or Path(tempfile.mkdtemp(prefix="exdof_bench_eval_"))
     table = []
     try:

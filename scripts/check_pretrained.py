@@ -21,7 +21,7 @@ from pathlib import Path
 def main() -> None:
     from exdof.bundle import finished_step
     from exdof.models.io import cast_weights, checkpoint_dir
-    from exdof.pretrained import pretrained_provenance, pretrained_runs
+    from exdof.models.pretrained import pretrained_provenance, pretrained_runs
     from exdof.provenance import sha256_file
     from exdof.train.configs import TrainConfig
     from exdof.train.run import train

@@ -22,11 +22,10 @@ import numpy as np
 import torch
 
 import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
-from exdof import kinematics
-from exdof.cli.control import _runs
-from exdof.cli.eval import _settings
+from exdof.cli.common import parse_runs, parse_settings
 from exdof.control import SimArm, make_controller
 from exdof.control.episode import run_episode, sample_start, write_episode
+from exdof.geometry import kinematics
 from exdof.provenance import provenance
 from exdof.sim import make_world
 from exdof.viz import episode_strip
@@ -47,8 +46,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    runs = _runs(args.runs)
-    settings = {"mask_robot": args.mask_robot, "gain": tuple(args.gain), **_settings(args.set)}
+    runs = parse_runs(args.runs)
+    settings = {"mask_robot": args.mask_robot, "gain": tuple(args.gain), **parse_settings(args.set)}
     ctrl = make_controller(args.controller, runs=runs, **settings)
     robot = SimArm(make_world(args.world), camera=ctrl.camera)
     goal = np.array(kinematics.READY)

@@ -12,11 +12,12 @@ import pytest
 import torch
 
 import exdof
-import exdof.pretrained as pretrained
+import exdof.models.pretrained as pretrained
+from exdof.cli.pretrained import export_runs
 from exdof.errors import ExdofError
 from exdof.models import Policy, PolicyConfig, VUNetConfig, load, make_vunet
 from exdof.models.io import save_checkpoint
-from exdof.pretrained import PRETRAINED, export_runs, pretrained_provenance, pretrained_settings
+from exdof.models.pretrained import PRETRAINED, pretrained_provenance, pretrained_settings
 
 
 @pytest.fixture(scope="module")
@@ -112,8 +113,8 @@ def test_the_recorded_train_command_rebuilds_the_config():
     import shlex
 
     from exdof.cli.main import build_parser
+    from exdof.cli.pretrained import train_command as _train_command
     from exdof.cli.train import config_from_args
-    from exdof.pretrained import _train_command
     from exdof.train.configs import resolve
 
     cfg = resolve(

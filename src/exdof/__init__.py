@@ -9,6 +9,7 @@ The public geometry API lives at the top level::
     T_a = exdof.expand_action(T_ad, R, T_c)
 """
 
+from exdof._version import __version__
 from exdof.errors import ExdofError, ImageFileError, LensModelError, RotationError, ShapeError
 from exdof.geometry import (
     DualFisheye,
@@ -26,9 +27,7 @@ from exdof.geometry import (
     rotation_angle,
     rpy_to_matrix,
 )
-from exdof.pretrained import pretrained_runs
-
-__version__ = "0.1.0"
+from exdof.models.pretrained import pretrained_runs
 
 __all__ = [
     "DualFisheye",

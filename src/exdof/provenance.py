@@ -7,7 +7,7 @@ import platform
 import subprocess
 from pathlib import Path
 
-from exdof import __version__
+from exdof._version import __version__
 
 __all__ = ["git_revision", "provenance", "sha256_file"]
 

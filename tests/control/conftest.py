@@ -7,9 +7,8 @@ import numpy as np
 import pytest
 
 import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
-from exdof import kinematics
 from exdof.control import SimArm
-from exdof.geometry import DualFisheye
+from exdof.geometry import DualFisheye, kinematics
 from exdof.sim import make_world
 
 READY = np.array(kinematics.READY)

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 import torch
 
-from exdof import kinematics
 from exdof.control import (
     ControllerConfig,
     ControllerError,
@@ -22,7 +21,7 @@ from exdof.control import (
     select,
 )
 from exdof.control.controllers import GoalCost
-from exdof.geometry import DualFisheye
+from exdof.geometry import DualFisheye, kinematics
 from exdof.models import Policy, PolicyConfig, VUNetConfig, make_vunet
 from exdof.models.io import save_checkpoint
 from exdof.models.losses import masked_l1, pooled_l1

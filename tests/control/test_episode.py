@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import torch
 
-from exdof import kinematics
 from exdof.cli.main import main
 from exdof.control import make_controller
 from exdof.control.episode import pose_errors, run_episode, sample_start
+from exdof.geometry import kinematics
 from exdof.models import Policy, PolicyConfig, VUNetConfig, make_vunet
 from exdof.models.io import save_checkpoint
 

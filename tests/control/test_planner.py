@@ -11,11 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from exdof import kinematics
 from exdof.control import REASONS, MotionPlanner, Trajectory
 from exdof.control.episode import pose_errors
-from exdof.geometry import action_to_pose
-from exdof.kinematics import dh_forward
+from exdof.geometry import action_to_pose, kinematics
+from exdof.geometry.kinematics import dh_forward
 
 READY = np.array(kinematics.READY)
 

@@ -8,9 +8,8 @@ import pytest
 import torch
 
 import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
-from exdof import kinematics
 from exdof.control import SimArm
-from exdof.geometry import DualFisheye
+from exdof.geometry import DualFisheye, kinematics
 from exdof.models import Policy, PolicyConfig, VUNetConfig, make_vunet
 from exdof.models.io import save_checkpoint
 from exdof.sim import make_world

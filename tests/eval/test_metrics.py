@@ -9,12 +9,11 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from exdof import kinematics
 from exdof.control import MotionPlanner
 from exdof.control.controllers import Decision
 from exdof.control.episode import best_step, composed_error, pose_errors, run_episode
 from exdof.eval.methods import _Builtin
-from exdof.geometry import action_to_pose, axis_angle_to_matrix
+from exdof.geometry import action_to_pose, axis_angle_to_matrix, kinematics
 
 READY = np.array(kinematics.READY)
 

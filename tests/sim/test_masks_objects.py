@@ -65,7 +65,7 @@ def test_the_gripper_shows_where_it_projects():
     import torch
 
     from exdof.control.robot import SimArm
-    from exdof.kinematics import READY
+    from exdof.geometry.kinematics import READY
 
     arm = SimArm(make_world("arm/0"), camera=DualFisheye(64))
     arm.reset(np.array(READY))

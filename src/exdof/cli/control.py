@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from exdof.cli.common import parse_runs
 from exdof.errors import ExdofError
 
 
@@ -21,22 +22,6 @@ def _joints(text: str | None, name: str) -> np.ndarray | None:
     if q.shape != (6,):
         raise ExdofError(f"--{name} must be 6 comma-separated angles in radians, got {len(q)}")
     return q
-
-
-def _runs(items: list[str]) -> dict[str, Path]:
-    """``ROLE=DIR`` or plain ``DIR`` (the role read from the run: ``vunet`` or the policy's kind)."""
-    from exdof.models.io import read_model_json, role_of
-
-    runs: dict[str, Path] = {}
-    for item in items:
-        role, sep, path = item.partition("=")
-        if not sep:
-            # CheckpointError names a missing or foreign folder
-            role, path = role_of(read_model_json(item), item), item
-        if role in runs:
-            raise ExdofError(f"two {role} runs given: {runs[role]} and {path}")
-        runs[role] = Path(path)
-    return runs
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -61,7 +46,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="trained runs, e.g. vunet=RUN envnet=RUN objnet=RUN",
     )
     p.add_argument(
-        "--goal-joints", default=None, help="6 comma-separated joint angles, rad (default: exdof.kinematics.READY)"
+        "--goal-joints",
+        default=None,
+        help="6 comma-separated joint angles, rad (default: exdof.geometry.kinematics.READY)",
     )
     p.add_argument(
         "--start-joints",
@@ -98,7 +85,7 @@ def run_control(args: argparse.Namespace) -> int:
     import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
     from exdof.control import SimArm, make_controller
     from exdof.control.episode import run_episode, sample_start, write_episode
-    from exdof.kinematics import READY
+    from exdof.geometry.kinematics import READY
     from exdof.provenance import provenance
     from exdof.sim import make_world
 
@@ -111,7 +98,7 @@ def run_control(args: argparse.Namespace) -> int:
         overrides["mask_robot"] = True
     if args.gain is not None:
         overrides["gain"] = tuple(args.gain)
-    ctrl = make_controller(args.controller, runs=_runs(args.runs), seed=args.seed, device=args.device, **overrides)
+    ctrl = make_controller(args.controller, runs=parse_runs(args.runs), seed=args.seed, device=args.device, **overrides)
     world = make_world(args.world)
     robot = SimArm(world, camera=ctrl.camera)
     goal = _joints(args.goal_joints, "goal-joints")
@@ -121,7 +108,7 @@ def run_control(args: argparse.Namespace) -> int:
     for name, q in (("goal", goal), ("start", start)):
         if not robot.within_limits(q) or robot.in_collision(q):
             raise ExdofError(f"the {name} joints {np.round(q, 3).tolist()} are outside the limits or in collision")
-    runs = _runs(args.runs)
+    runs = parse_runs(args.runs)
     ep = run_episode(robot, ctrl, goal, start, steps=args.steps, period=args.period, predict=True, progress=True)
     meta = provenance(
         command="exdof control",

@@ -23,7 +23,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="run the full controller (EnvNet + ObjNet, shipped weights) on the simulated UR3e",
         description=(
             "Build the arm/0 world, put an object on the desk, take the goal view at the grasp pose over it "
-            "(object reaching's, or --scene ready: exdof.kinematics.READY), start the arm 15-25 cm and "
+            "(object reaching's, or --scene ready: exdof.geometry.kinematics.READY), start the arm 15-25 cm and "
             "<= 0.3 rad away, and drive it back with the full controller (EnvNet far, ObjNet near, receding "
             "horizon, motion planner) at 2 Hz, on the weights shipped in the package. Writes episode.mp4, "
             "strip.png (start, goal, final view, error curve), metrics.json and the episode's records."
@@ -93,13 +93,13 @@ def _demo(args: argparse.Namespace) -> int:
     import torch
 
     import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
-    from exdof.cli.eval import _settings
+    from exdof.cli.common import parse_settings as _settings
     from exdof.control import SimArm, make_controller
     from exdof.control.episode import run_episode, sample_start, write_episode
     from exdof.eval.metrics import SUCCESS_E_P
     from exdof.eval.protocols import ObjectReaching, shared_world
-    from exdof.kinematics import READY
-    from exdof.pretrained import pretrained_runs, pretrained_settings
+    from exdof.geometry.kinematics import READY
+    from exdof.models.pretrained import pretrained_runs, pretrained_settings
     from exdof.provenance import provenance
     from exdof.sim.objects import OBJECTS
     from exdof.viz import episode_strip
@@ -180,7 +180,7 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def run_list(args: argparse.Namespace) -> int:
-    from exdof.pretrained import pretrained_provenance, pretrained_runs
+    from exdof.models.pretrained import pretrained_provenance, pretrained_runs
 
     runs, doc = pretrained_runs(args.preset), pretrained_provenance(args.preset)
     print(f"preset {args.preset!r}: {doc['bytes'] / 1e6:.1f} MB ({doc['dtype']}), made by: {doc['command']}")
@@ -192,13 +192,12 @@ def run_list(args: argparse.Namespace) -> int:
 
 
 def run_export(args: argparse.Namespace) -> int:
-    from exdof.cli.control import _runs
-    from exdof.cli.eval import _settings
-    from exdof.pretrained import export_runs
+    from exdof.cli.common import parse_runs, parse_settings
+    from exdof.cli.pretrained import export_runs
 
-    runs = _runs(args.runs)
+    runs = parse_runs(args.runs)
     extra = json.loads(args.extra.read_text()) if args.extra else None
-    controller = _settings(args.set)
+    controller = parse_settings(args.set)
     out = export_runs(runs, args.out, command=args.made_by, dtype=args.dtype, extra=extra, controller=controller)
     print(f"wrote {out}")
     return 0

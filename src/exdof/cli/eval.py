@@ -157,29 +157,16 @@ def _open_loop(args: argparse.Namespace) -> int:
     return 0
 
 
-def _settings(items: list[str]) -> dict:
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ExdofError(f"--set takes KEY=VALUE, got {item!r}")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
-
-
 def _run(args: argparse.Namespace) -> int:
-    from exdof.cli.control import _runs
+    from exdof.cli.common import parse_runs, parse_settings
     from exdof.eval.methods import load_manifest, resolve
     from exdof.eval.runner import EvalConfig, run_evaluation
 
     try:
         manifest = load_manifest(args.manifest) if args.manifest else None
-        runs = {k: str(v) for k, v in _runs(args.runs).items()} if args.runs else None
+        runs = {k: str(v) for k, v in parse_runs(args.runs).items()} if args.runs else None
         methods = resolve(args.methods, manifest, runs)
-        extra = _settings(args.set)
+        extra = parse_settings(args.set)
         if extra:
             from dataclasses import replace
 

@@ -6,7 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from exdof import __version__
+from exdof._version import __version__
 from exdof.cli import control, data, demo, eval, reproduce, sim, train, vcr
 from exdof.errors import ExdofError
 

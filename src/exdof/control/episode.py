@@ -165,7 +165,7 @@ def run_episode(
     The episode's ``summary`` has ``final_e_p``, ``final_e_r``, the best step by ``e_p + 0.1 e_r``
     (``best_step``, ``best_e_p``, ``best_e_r``), ``steps`` taken, ``stuck`` and wall times.
     """
-    from exdof.kinematics import dh_frames
+    from exdof.geometry.kinematics import dh_frames
 
     robot.reset(np.asarray(goal_joints, dtype=np.float64))
     goal_image, goal_pose = robot.image(), robot.camera_pose

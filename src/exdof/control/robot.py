@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from exdof import kinematics as ur3e
 from exdof.geometry import DualFisheye
+from exdof.geometry import kinematics as ur3e
 
 __all__ = ["Execution", "Robot", "SimArm", "Trajectory"]
 
@@ -85,7 +85,7 @@ class Robot(abc.ABC):
     Subclasses set ``camera`` (the :class:`~exdof.geometry.DualFisheye` model of the camera),
     ``T_world_base`` ``(4, 4)``, ``T_flange_camera`` ``(4, 4)``, ``joint_limits`` ``(6, 2)`` rad,
     ``velocity_limits`` and ``acceleration_limits`` ``(6,)`` (rad/s, rad/s^2), and implement the
-    abstract methods. The kinematics default to the UR3e's (:mod:`exdof.kinematics`).
+    abstract methods. The kinematics default to the UR3e's (:mod:`exdof.geometry.kinematics`).
     """
 
     camera: DualFisheye

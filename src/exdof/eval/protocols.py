@@ -33,8 +33,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from exdof import kinematics
-from exdof.geometry import action_to_pose
+from exdof.geometry import action_to_pose, kinematics
 
 __all__ = ["PROTOCOLS", "ObjectReaching", "PoseReaching", "Trial", "make_protocol", "protocol_from_dict"]
 

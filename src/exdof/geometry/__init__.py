@@ -1,6 +1,9 @@
 """Geometry core: lens models, the dual-fisheye camera and VCR, SE(3) tools, conversions.
 
 Pure, batched torch code with no I/O; it imports nothing of exdof but :mod:`exdof.errors`.
+:mod:`exdof.geometry.kinematics` (not re-exported here) holds the UR3e's kinematics in numpy: the
+DH table, limits, camera mount, forward and analytic inverse kinematics, shared by the simulator
+and the controller.
 """
 
 from exdof.geometry.dualfisheye import R_BODY_FROM_FRONT, DualFisheye, Warp

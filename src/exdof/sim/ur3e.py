@@ -19,7 +19,7 @@ import math
 import mujoco
 import numpy as np
 
-from exdof.kinematics import (  # re-exported: the model is built from them
+from exdof.geometry.kinematics import (  # re-exported: the model is built from them
     DH_A,
     DH_ALPHA,
     DH_D,
@@ -28,8 +28,8 @@ from exdof.kinematics import (  # re-exported: the model is built from them
     JOINT_NAMES,
     JOINT_VELOCITY_LIMITS,
     T_FLANGE_CAMERA,
-    _dh,
     dh_forward,
+    dh_transform,
 )
 
 __all__ = [
@@ -86,7 +86,7 @@ def add_ur3e(spec: mujoco.MjSpec, parent, pos, yaw: float, prefix: str = "ur3e_"
             link.add_geom(type=cap, fromto=[0, 0, z0, 0, 0, d], size=[r * 0.85], rgba=grey, mass=0.5)
         if abs(a) > 1e-9:
             link.add_geom(type=cap, fromto=[0, 0, d, a, 0, d], size=[r * 0.85], rgba=grey, mass=0.5)
-        offset = _dh(np.float64(0.0), d, a, DH_ALPHA[i])
+        offset = dh_transform(np.float64(0.0), d, a, DH_ALPHA[i])
         body = link
     flange = body.add_body(name=f"{prefix}flange", pos=offset[:3, 3].tolist(), quat=_mat_to_quat(offset[:3, :3]))
     flange.gravcomp = 1.0

@@ -12,21 +12,33 @@ Layout (``exdof/assets/pretrained/<preset>/``)::
 Each role folder is a checkpoint folder, so :func:`exdof.models.load` and
 ``make_controller(..., runs=pretrained_runs("cpu"))`` take it as they take a training run; float16
 weights are cast to the model's float32 on load. Nothing is downloaded: the files are part of the
-wheel. ``exdof pretrained export`` writes them from trained runs (``exdof reproduce`` makes those).
+wheel. ``exdof pretrained export`` writes them from trained runs (``exdof reproduce`` makes those):
+:func:`exdof.cli.pretrained.export_runs` checks the controller settings and the runs' training
+commands (it needs :mod:`exdof.control` and :mod:`exdof.train`, which sit above the models) and
+writes with :func:`write_pretrained`, which owns the layout.
 """
 
 from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 from exdof.errors import ExdofError
 
-__all__ = ["PRETRAINED", "ROLES", "export_runs", "pretrained_provenance", "pretrained_runs", "pretrained_settings"]
+__all__ = [
+    "PRETRAINED",
+    "ROLES",
+    "TrainCommand",
+    "pretrained_provenance",
+    "pretrained_runs",
+    "pretrained_settings",
+    "write_pretrained",
+]
 
-#: Where the shipped weights live.
-PRETRAINED = Path(__file__).resolve().parent / "assets" / "pretrained"
+#: Where the shipped weights live (``exdof/assets/pretrained``).
+PRETRAINED = Path(__file__).resolve().parents[1] / "assets" / "pretrained"
 #: The roles shipped, in :func:`~exdof.control.make_controller`'s names.
 ROLES = ("vunet", "envnet", "objnet")
 
@@ -63,7 +75,12 @@ def pretrained_settings(preset: str = "cpu") -> dict:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in doc.items()}
 
 
-def export_runs(
+#: ``train_command(resolved_config) -> (line, misses)``: the ``exdof train`` line that retrains a
+#: run of that resolved training config, and the fields the line cannot express.
+TrainCommand = Callable[[dict], tuple[str, list[str]]]
+
+
+def write_pretrained(
     runs: dict[str, str | Path],
     out: str | Path,
     command: str,
@@ -71,6 +88,7 @@ def export_runs(
     max_mb: float = 25.0,
     extra: dict | None = None,
     controller: dict | None = None,
+    train_command: TrainCommand | None = None,
 ) -> Path:
     """Write the latest checkpoints of ``runs`` (role -> training run folder) to ``out`` as
     shipped weights (``dtype`` ``float16`` or ``float32``), with ``provenance.json``.
@@ -81,8 +99,11 @@ def export_runs(
             package's size budget).
         extra: more provenance (e.g. the reproduction's data sizes), stored under ``"extra"``.
         controller: :class:`~exdof.control.ControllerConfig` settings the weights are meant to
-            run with (e.g. ``{"gain": [0.5, 1.0], "mask_robot": True}``), stored under
-            ``"controller"`` and given back by :func:`pretrained_settings`.
+            run with (e.g. ``{"gain": [0.5, 1.0], "mask_robot": True}``), already checked and
+            JSON-ready, stored under ``"controller"`` and given back by
+            :func:`pretrained_settings`.
+        train_command: gives each run's ``train_command`` and ``train_command_misses`` from its
+            resolved config (``None``: recorded as ``""`` and ``[]``).
 
     Returns ``out``. The folder is written beside as ``out.partial`` and renamed when complete;
     an existing ``out`` is replaced only if it is an export itself (never a run or a preset root).
@@ -95,13 +116,12 @@ def export_runs(
         raise ExdofError(f"unknown roles {bad}; roles: {ROLES}" if bad else "no runs to export")
     if out.exists() and not _is_export(out):
         raise ExdofError(f"{out} exists and is not an exdof export (no provenance.json of one): not replacing it")
-    controller = _check_settings(controller or {})
     tmp = out.with_name(out.name + ".partial")
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     try:
-        doc = _export_into(tmp, runs, command, dtype, extra, controller)
+        doc = _export_into(tmp, runs, command, dtype, extra, controller or {}, train_command)
         if doc["bytes"] > max_mb * 1e6:
             raise ExdofError(f"the shipped weights would take {doc['bytes'] / 1e6:.1f} MB, more than {max_mb} MB")
     except BaseException:
@@ -120,21 +140,16 @@ def _is_export(folder: Path) -> bool:
         return False
 
 
-def _check_settings(settings: dict) -> dict:
-    """``settings`` if they build a :class:`~exdof.control.ControllerConfig`, JSON-ready."""
-    from exdof.control.controllers import controller_config
-
-    try:
-        controller_config(**settings)
-    except TypeError as exc:
-        raise ExdofError(f"controller settings {settings}: {exc}") from exc
-    return json.loads(json.dumps(settings))
-
-
 def _export_into(
-    tmp: Path, runs: dict[str, str | Path], command: str, dtype: str, extra: dict | None, controller: dict
+    tmp: Path,
+    runs: dict[str, str | Path],
+    command: str,
+    dtype: str,
+    extra: dict | None,
+    controller: dict,
+    train_command: TrainCommand | None,
 ) -> dict:
-    from exdof.models.io import _read_json, cast_weights, checkpoint_dir, role_of
+    from exdof.models.io import cast_weights, checkpoint_dir, read_model_json, role_of
     from exdof.provenance import provenance, sha256_file
 
     doc: dict = {
@@ -151,7 +166,7 @@ def _export_into(
     for role, run in runs.items():
         run = Path(run)
         ckpt = checkpoint_dir(run)
-        desc = _read_json(ckpt / "model.json")
+        desc = read_model_json(ckpt)
         kind = role_of(desc, run)
         if kind != role:
             raise ExdofError(f"{run} is a {kind} run, given as the {role} run")
@@ -162,7 +177,7 @@ def _export_into(
         cfg_path, met_path = run / "config.json", run / "metrics.json"
         cfg = json.loads(cfg_path.read_text()) if cfg_path.exists() else {}
         cfg_t = cfg.get("config", {})
-        command_line, unexpressed = _train_command(cfg_t)
+        command_line, unexpressed = train_command(cfg_t) if train_command else ("", [])
         files = {}
         for f in sorted(d.iterdir()):
             files[f.name] = {"bytes": f.stat().st_size, "sha256": sha256_file(f)}
@@ -186,58 +201,3 @@ def _export_into(
     doc["bytes"] = total + len(text.encode()) + 20
     (tmp / "provenance.json").write_text(json.dumps(doc, indent=1))
     return doc
-
-
-#: ``exdof train`` flags of TrainConfig fields (cli/train.py); other fields have no flag.
-_FLAGS = {
-    "vunet": "--vunet",
-    "arch": "--arch",
-    "mode": "--mode",
-    "max_angle": "--max-angle",
-    "goal_curriculum": "--goal-curriculum",
-    "reverse_goals": "--reverse-goals",
-    "goal_min_index": "--goal-min-index",
-    "goal_max_index": "--goal-max-index",
-    "init": "--init",
-    "steps": "--steps",
-    "batch": "--batch",
-    "lr": "--lr",
-    "seed": "--seed",
-    "size": "--size",
-    "widths": "--widths",
-    "pool_scales": "--pool-scales",
-    "workers": "--workers",
-    "checkpoint_every": "--checkpoint-every",
-    "val_every": "--val-every",
-}
-
-
-def _train_command(cfg: dict) -> tuple[str, list[str]]:
-    """``(line, misses)``: the ``exdof train`` line that retrains a run of resolved config ``cfg``
-    (its data, preset, and every setting with a flag that differs from the preset's default, plus
-    steps, seed, mode and vunet always), and the fields that differ from the defaults but have no
-    flag (the line alone does not reproduce those; the recorded config does)."""
-    import shlex
-
-    if not cfg or "model" not in cfg or "preset" not in cfg or not cfg.get("data"):
-        return "", []
-    from exdof.train.configs import resolve
-
-    try:
-        base = resolve(
-            cfg["model"], cfg["preset"], data=tuple(cfg["data"]), out=cfg.get("out", "RUN"), vunet=cfg.get("vunet")
-        ).to_dict()
-    except ValueError:
-        return "", []
-    parts = ["exdof", "train", cfg["model"], "--preset", cfg["preset"], "--data", *map(str, cfg["data"])]
-    if cfg.get("val_data"):
-        parts += ["--val-data", *map(str, cfg["val_data"])]
-    parts += ["--out", str(cfg.get("out", "RUN"))]
-    for key, flag in _FLAGS.items():
-        value = cfg.get(key)
-        if value is None or (value == base.get(key) and key not in ("steps", "seed", "mode", "vunet")):
-            continue
-        parts += [flag, *map(str, value)] if isinstance(value, list | tuple) else [flag, str(value)]
-    skip = {"model", "preset", "data", "val_data", "out", "extra", *_FLAGS}
-    misses = sorted(k for k, v in cfg.items() if k not in skip and v != base.get(k))
-    return shlex.join(parts), misses

@@ -27,6 +27,7 @@ __all__ = [
     "T_FLANGE_CAMERA",
     "dh_forward",
     "dh_frames",
+    "dh_transform",
     "inverse_kinematics",
 ]
 
@@ -60,8 +61,9 @@ T_FLANGE_CAMERA = np.array(
 )
 
 
-def _dh(theta: np.ndarray, d: float, a: float, alpha: float) -> np.ndarray:
-    """Rz(theta) Tz(d) Tx(a) Rx(alpha), batched over theta ``(...)`` -> ``(..., 4, 4)``."""
+def dh_transform(theta: np.ndarray, d: float, a: float, alpha: float) -> np.ndarray:
+    """One standard DH link transform Rz(theta) Tz(d) Tx(a) Rx(alpha) (m, rad), batched over
+    ``theta`` ``(...)`` -> ``(..., 4, 4)``."""
     ct, st = np.cos(theta), np.sin(theta)
     ca, sa = math.cos(alpha), math.sin(alpha)
     T = np.zeros((*np.shape(theta), 4, 4))
@@ -79,7 +81,7 @@ def dh_forward(q: np.ndarray) -> np.ndarray:
         raise ValueError(f"q must have shape (..., 6), got {q.shape}")
     T = np.broadcast_to(np.eye(4), (*q.shape[:-1], 4, 4)).copy()
     for i in range(6):
-        T = T @ _dh(q[..., i], DH_D[i], DH_A[i], DH_ALPHA[i])
+        T = T @ dh_transform(q[..., i], DH_D[i], DH_A[i], DH_ALPHA[i])
     return T
 
 
@@ -89,7 +91,7 @@ def dh_frames(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
     out = [np.eye(4)]
     for i in range(6):
-        out.append(out[-1] @ _dh(q[i], DH_D[i], DH_A[i], DH_ALPHA[i]))
+        out.append(out[-1] @ dh_transform(q[i], DH_D[i], DH_A[i], DH_ALPHA[i]))
     return np.stack(out)
 
 

@@ -1,0 +1,108 @@
+"""The writing side of ``exdof pretrained export``: the shipped weights from trained runs, with
+the controller settings checked against :class:`~exdof.control.ControllerConfig` and each run's
+``exdof train`` line recorded.
+
+It sits in the CLI layer because it needs both :mod:`exdof.control` (the settings) and
+:mod:`exdof.train` plus ``exdof train``'s flags (the training command); the layout of the
+shipped weights and their reading belong to :mod:`exdof.models.pretrained`.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+from pathlib import Path
+
+from exdof.control.controllers import controller_config
+from exdof.errors import ExdofError
+from exdof.models.pretrained import write_pretrained
+from exdof.train.configs import resolve
+
+__all__ = ["export_runs", "train_command"]
+
+
+def export_runs(
+    runs: dict[str, str | Path],
+    out: str | Path,
+    command: str,
+    dtype: str = "float16",
+    max_mb: float = 25.0,
+    extra: dict | None = None,
+    controller: dict | None = None,
+) -> Path:
+    """Write the latest checkpoints of ``runs`` (role -> training run folder) to ``out`` as
+    shipped weights (``dtype`` ``float16`` or ``float32``), with ``provenance.json``.
+
+    Args:
+        command: the command that made the runs (recorded; e.g. the ``exdof reproduce`` line).
+        max_mb: refuse to write more than this in all, ``provenance.json`` included (the
+            package's size budget).
+        extra: more provenance (e.g. the reproduction's data sizes), stored under ``"extra"``.
+        controller: :class:`~exdof.control.ControllerConfig` settings the weights are meant to
+            run with (e.g. ``{"gain": [0.5, 1.0], "mask_robot": True}``), stored under
+            ``"controller"`` and given back by :func:`~exdof.models.pretrained.pretrained_settings`.
+
+    Returns ``out``, as :func:`~exdof.models.pretrained.write_pretrained` writes it.
+    """
+    settings = _check_settings(controller or {})
+    return write_pretrained(runs, out, command, dtype, max_mb, extra, settings, train_command=train_command)
+
+
+def _check_settings(settings: dict) -> dict:
+    """``settings`` if they build a :class:`~exdof.control.ControllerConfig`, JSON-ready."""
+    try:
+        controller_config(**settings)
+    except TypeError as exc:
+        raise ExdofError(f"controller settings {settings}: {exc}") from exc
+    return json.loads(json.dumps(settings))
+
+
+#: ``exdof train`` flags of TrainConfig fields (cli/train.py); other fields have no flag.
+_FLAGS = {
+    "vunet": "--vunet",
+    "arch": "--arch",
+    "mode": "--mode",
+    "max_angle": "--max-angle",
+    "goal_curriculum": "--goal-curriculum",
+    "reverse_goals": "--reverse-goals",
+    "goal_min_index": "--goal-min-index",
+    "goal_max_index": "--goal-max-index",
+    "init": "--init",
+    "steps": "--steps",
+    "batch": "--batch",
+    "lr": "--lr",
+    "seed": "--seed",
+    "size": "--size",
+    "widths": "--widths",
+    "pool_scales": "--pool-scales",
+    "workers": "--workers",
+    "checkpoint_every": "--checkpoint-every",
+    "val_every": "--val-every",
+}
+
+
+def train_command(cfg: dict) -> tuple[str, list[str]]:
+    """``(line, misses)``: the ``exdof train`` line that retrains a run of resolved config ``cfg``
+    (its data, preset, and every setting with a flag that differs from the preset's default, plus
+    steps, seed, mode and vunet always), and the fields that differ from the defaults but have no
+    flag (the line alone does not reproduce those; the recorded config does)."""
+    if not cfg or "model" not in cfg or "preset" not in cfg or not cfg.get("data"):
+        return "", []
+    try:
+        base = resolve(
+            cfg["model"], cfg["preset"], data=tuple(cfg["data"]), out=cfg.get("out", "RUN"), vunet=cfg.get("vunet")
+        ).to_dict()
+    except ValueError:
+        return "", []
+    parts = ["exdof", "train", cfg["model"], "--preset", cfg["preset"], "--data", *map(str, cfg["data"])]
+    if cfg.get("val_data"):
+        parts += ["--val-data", *map(str, cfg["val_data"])]
+    parts += ["--out", str(cfg.get("out", "RUN"))]
+    for key, flag in _FLAGS.items():
+        value = cfg.get(key)
+        if value is None or (value == base.get(key) and key not in ("steps", "seed", "mode", "vunet")):
+            continue
+        parts += [flag, *map(str, value)] if isinstance(value, list | tuple) else [flag, str(value)]
+    skip = {"model", "preset", "data", "val_data", "out", "extra", *_FLAGS}
+    misses = sorted(k for k, v in cfg.items() if k not in skip and v != base.get(k))
+    return shlex.join(parts), misses
