@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from exdof.geometry import integrate_unicycle, planar_to_pose
-from exdof.sim.worlds import Layout
+from exdof.sim.layout import Layout
 
 __all__ = [
     "BASE_RADIUS",

@@ -18,9 +18,11 @@ from exdof.errors import ExdofError
 from exdof.geometry import DualFisheye, planar_to_pose
 from exdof.sim import _gl
 from exdof.sim.camera import FACES, MARGIN, CubemapLookup
+from exdof.sim.layout import Layout
 from exdof.sim.objects import OBJECTS, PARK
 from exdof.sim.ur3e import JOINT_NAMES
-from exdof.sim.worlds import WHEELED_BODY, Layout, build_layout, build_spec
+from exdof.sim.wheeled import default_T_c, mast_geometry
+from exdof.sim.worlds import WHEELED_BODY, build_layout, build_spec
 
 __all__ = ["RenderError", "RenderOptions", "World", "make_world"]
 
@@ -253,8 +255,6 @@ class World:
         """Place the wheeled robot's body at planar pose (x, y, yaw) (m, rad) and return its
         camera pose ``T_world_camera`` (4x4). ``T_c``: the camera mount ``T_base_from_camera``
         (default :func:`~exdof.sim.wheeled.default_T_c`); the mast is cut to end below it."""
-        from exdof.sim.wheeled import default_T_c
-
         T_c = default_T_c() if T_c is None else np.asarray(T_c, dtype=np.float64)
         self._set_mast(float(T_c[2, 3]))
         self._set_mocap(WHEELED_BODY, (x, y, 0.0), yaw)
@@ -263,8 +263,6 @@ class World:
 
     def _set_mast(self, height: float) -> None:
         """The mast from the base to just below a camera ``height`` m above the floor."""
-        from exdof.sim.wheeled import mast_geometry
-
         m = self.model
         mast, holder = m.geom("wheeled_mast").id, m.geom("wheeled_holder").id
         m.geom_size[mast, 1], m.geom_pos[holder, 2] = mast_geometry(height)

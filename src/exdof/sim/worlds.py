@@ -22,69 +22,22 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
 
 from exdof.sim import textures as tex
+from exdof.sim.layout import Layout, Rect
 from exdof.sim.objects import add_objects
 from exdof.sim.ur3e import HOME, add_ur3e
+from exdof.sim.wheeled import BASE_RADIUS, CAMERA_HEIGHT, default_T_c, mast_geometry
 
-__all__ = ["Rect", "Layout", "FAMILIES", "parse_world_name", "build_layout", "build_spec"]
+__all__ = ["FAMILIES", "parse_world_name", "build_layout", "build_spec"]
 
 FAMILIES = ("wheeled", "arm", "heldout")
 WALL = 0.1  # wall thickness, m
 DOOR_WIDTH = 1.0
 DOOR_HEIGHT = 2.1
-
-
-@dataclass(frozen=True)
-class Rect:
-    """An axis-aligned rectangle on the floor, metres."""
-
-    x0: float
-    y0: float
-    x1: float
-    y1: float
-
-    @property
-    def center(self) -> tuple[float, float]:
-        return (0.5 * (self.x0 + self.x1), 0.5 * (self.y0 + self.y1))
-
-    def grow(self, d: float) -> Rect:
-        return Rect(self.x0 - d, self.y0 - d, self.x1 + d, self.y1 + d)
-
-    def overlaps(self, other: Rect) -> bool:
-        return self.x0 < other.x1 and other.x0 < self.x1 and self.y0 < other.y1 and other.y0 < self.y1
-
-    def contains(self, x: float, y: float) -> bool:
-        return self.x0 <= x <= self.x1 and self.y0 <= y <= self.y1
-
-
-@dataclass
-class Layout:
-    """What a world is made of, before it becomes an MjSpec; also what robots plan against.
-
-    Attributes:
-        rooms: the rooms' interior floor rectangles.
-        height: ceiling height, m.
-        doorways: ``(x, y, axis)`` centres of the openings in shared walls (axis ``"x"``: the
-            wall runs along x).
-        obstacles: floor footprints of walls and furniture (for the wheeled robot and for free
-            space queries), metres.
-        desk: the desk's top rectangle and height in arm and heldout worlds, else ``None``.
-        arm_base: ``(x, y, z, yaw)`` of the arm's base on the desk, or ``None``.
-    """
-
-    name: str
-    rooms: list[Rect]
-    height: float
-    doorways: list[tuple[float, float, str]] = field(default_factory=list)
-    obstacles: list[Rect] = field(default_factory=list)
-    desk: tuple[Rect, float] | None = None
-    arm_base: tuple[float, float, float, float] | None = None
-    furniture: list[tuple[str, Rect, float]] = field(default_factory=list)
 
 
 def parse_world_name(name: str) -> tuple[str, int]:
@@ -170,6 +123,11 @@ def build_layout(name: str) -> Layout:
                 break
     # Footprints grown by 3 cm: handles and side boards stand out of the nominal rectangles.
     layout.obstacles = [f.grow(0.03) for _, f, _ in layout.furniture]
+    for room in rooms:  # then the walls' footprints, room by room, as build_spec builds them
+        for axis, fixed, segments, _ in _wall_sides(layout, room):
+            for a, c in segments:
+                (x, y), (hx, hy) = _wall_box(axis, fixed, a, c)
+                layout.obstacles.append(Rect(x - hx, y - hy, x + hx, y + hy))
     return layout
 
 
@@ -327,8 +285,6 @@ WHEELED_BODY = "wheeled_base"
 def _add_wheeled_robot(spec: mujoco.MjSpec) -> None:
     """The wheeled robot's visible body (a mocap body, parked below the floor until placed): a
     Turtlebot2-like disc base with two plates and a mast carrying the camera at 0.9 m."""
-    from exdof.sim.wheeled import BASE_RADIUS, CAMERA_HEIGHT, default_T_c, mast_geometry
-
     body = spec.worldbody.add_body(name=WHEELED_BODY, pos=[0.0, 0.0, -20.0], mocap=True)
     cyl, box = mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_BOX
     dark, grey = (0.12, 0.12, 0.13, 1.0), (0.6, 0.6, 0.62, 1.0)
@@ -347,8 +303,13 @@ def _add_wheeled_robot(spec: mujoco.MjSpec) -> None:
     mast.contype = mast.conaffinity = holder.contype = holder.conaffinity = 0
 
 
-def _room_walls(b: _Builder, layout: Layout, room: Rect, material: str, H: float) -> None:
-    world = b.spec.worldbody
+def _wall_sides(
+    layout: Layout, room: Rect
+) -> list[tuple[str, float, list[tuple[float, float]], list[tuple[float, float]]]]:
+    """The four walls of ``room`` as ``(axis, fixed, segments, openings)``: the wall runs along
+    ``axis`` at ``fixed`` (m), built as ``segments`` ``(lo, hi)`` around the doorway
+    ``openings`` ``(lo, hi)`` (m along the axis)."""
+    sides = []
     for axis, fixed, lo, hi in (
         ("x", room.y0 - WALL / 2, room.x0 - WALL, room.x1 + WALL),
         ("x", room.y1 + WALL / 2, room.x0 - WALL, room.x1 + WALL),
@@ -361,13 +322,25 @@ def _room_walls(b: _Builder, layout: Layout, room: Rect, material: str, H: float
             if dax == axis and abs((dy if axis == "x" else dx) - fixed) < 1e-6
             for c in [(dx if axis == "x" else dy)]
         ]
-        for a, c in _wall_segments(lo, hi, openings):
-            mid, half = 0.5 * (a + c), 0.5 * (c - a)
-            center = (mid, fixed, H / 2) if axis == "x" else (fixed, mid, H / 2)
-            size = (half, WALL / 2, H / 2) if axis == "x" else (WALL / 2, half, H / 2)
-            b.box(world, center, size, material)
-            seg = Rect(center[0] - size[0], center[1] - size[1], center[0] + size[0], center[1] + size[1])
-            layout.obstacles.append(seg)
+        sides.append((axis, fixed, _wall_segments(lo, hi, openings), openings))
+    return sides
+
+
+def _wall_box(axis: str, fixed: float, a: float, c: float) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The floor centre ``(x, y)`` and half sizes ``(hx, hy)`` (m) of the wall segment ``(a, c)``
+    along ``axis`` at ``fixed``."""
+    mid, half = 0.5 * (a + c), 0.5 * (c - a)
+    return ((mid, fixed), (half, WALL / 2)) if axis == "x" else ((fixed, mid), (WALL / 2, half))
+
+
+def _room_walls(b: _Builder, layout: Layout, room: Rect, material: str, H: float) -> None:
+    """The walls of ``room`` (their footprints are already in ``layout.obstacles``), ``H`` m high,
+    with lintels above the doorways."""
+    world = b.spec.worldbody
+    for axis, fixed, segments, openings in _wall_sides(layout, room):
+        for a, c in segments:
+            (x, y), (hx, hy) = _wall_box(axis, fixed, a, c)
+            b.box(world, (x, y, H / 2), (hx, hy, H / 2), material)
         for a, c in openings:  # lintels above the doorways
             mid = 0.5 * (a + c)
             h = (H - DOOR_HEIGHT) / 2
