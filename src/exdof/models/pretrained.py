@@ -1,4 +1,5 @@
-"""Trained weights shipped inside the package, and the tool that makes them.
+"""Trained weights shipped inside the package: where they lie, how they are read, their layout
+and its writer.
 
 Layout (``exdof/assets/pretrained/<preset>/``)::
 
