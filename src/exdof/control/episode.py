@@ -139,7 +139,7 @@ def _record(k: int, robot: Robot, goal_pose: np.ndarray, decision: Decision | No
 
 def _arm_points(robot: Robot) -> np.ndarray:
     """``(8, 3)``: the origins of the DH frames {0}..{6} and the camera, in the world (m)."""
-    from exdof.kinematics import dh_frames
+    from exdof.geometry.kinematics import dh_frames
 
     F = robot.T_world_base @ dh_frames(robot.joints)
     return np.concatenate([F[:, :3, 3], (robot.camera_pose[:3, 3])[None]])

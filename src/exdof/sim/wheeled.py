@@ -21,7 +21,7 @@ import torch
 
 from exdof.errors import ConfigError, WorldError
 from exdof.geometry import integrate_unicycle, planar_to_pose
-from exdof.sim.worlds import Layout
+from exdof.sim.layout import Layout
 
 __all__ = [
     "BASE_RADIUS",
