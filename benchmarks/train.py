@@ -21,7 +21,8 @@ import torch
 
 from exdof.data.samples import SampleConfig, augment
 from exdof.train import resolve
-from exdof.train.run import _generator, build_model, step_loss
+from exdof.train.run import build_model, step_loss
+from exdof.train.validation import step_generator
 
 
 def _batch(size: int, B: int, N: int = 8) -> dict:
@@ -63,18 +64,18 @@ def bench(model_kind: str, preset: str, device: torch.device, steps: int, arch: 
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     batch = _batch(cfg.size, cfg.batch)
     scfg = SampleConfig(mode="gs+")
-    sample = augment(batch, scfg, None, _generator(0, 0), device=device, camera=cam)
+    sample = augment(batch, scfg, None, step_generator(0, 0), device=device, camera=cam)
     times, aug = [], []
     for s in range(steps + 2):
         _sync(device)
         t0 = time.perf_counter()
-        loss, _ = step_loss(cfg, model, vunet, sample, _generator(0, s))
+        loss, _ = step_loss(cfg, model, vunet, sample, step_generator(0, s))
         opt.zero_grad()
         loss.backward()
         opt.step()
         _sync(device)
         t1 = time.perf_counter()
-        augment(batch, scfg, None, _generator(0, s), device=device, camera=cam)
+        augment(batch, scfg, None, step_generator(0, s), device=device, camera=cam)
         _sync(device)
         t2 = time.perf_counter()
         if s >= 2:

@@ -24,7 +24,8 @@ import torch
 
 from exdof.data.samples import SampleConfig, Windows
 from exdof.models import load
-from exdof.train.run import DOF, evaluate_vunet, fixed_batches, policy_correlations, policy_figure, vunet_baselines
+from exdof.train.validation import DOF, evaluate_vunet, fixed_batches, policy_correlations, vunet_baselines
+from exdof.viz import policy_figure
 
 
 def batches(val: list[str], samples: int, batch: int, seed: int = 0, horizon: int = 8, max_angle: float | None = None):

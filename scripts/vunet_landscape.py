@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     from exdof.models.losses import masked_l1, policy_pool_scales, pooled_l1
     from exdof.models.vunet import DepthVUNet
     from exdof.provenance import provenance
-    from exdof.train.run import fixed_batches
+    from exdof.train.validation import fixed_batches
 
     model = load(args.vunet, expect="vunet").eval()
     if not isinstance(model, DepthVUNet):

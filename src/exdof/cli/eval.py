@@ -124,7 +124,7 @@ def _open_loop(args: argparse.Namespace) -> int:
                 m = r.metrics[name]
                 print(f"  {name:6s} {m['corr']:5.2f} {m['slope']:6.2f} {m['rmse']:6.3f}  {m['std_truth']:.3f}")
     if args.out:
-        from exdof.train.run import policy_figure
+        from exdof.viz import policy_figure
 
         args.out.mkdir(parents=True, exist_ok=True)
         doc = {

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from exdof.errors import ExdofError
-from exdof.train.run import DOF
+from exdof.train.validation import DOF
 
 __all__ = ["DOF", "OpenLoop", "open_loop", "transfer_metrics"]
 
@@ -115,7 +115,7 @@ def open_loop(
     """
     from exdof.data.samples import SampleConfig, Windows
     from exdof.models import Policy, load
-    from exdof.train.run import fixed_batches, policy_correlations
+    from exdof.train.validation import fixed_batches, policy_correlations
 
     if pairs < 2:
         raise ExdofError(f"pairs must be >= 2, got {pairs}")

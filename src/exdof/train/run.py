@@ -18,6 +18,9 @@ goal indices). A killed run resumed from its last checkpoint therefore continues
 it had not stopped. Multi-GPU / multi-node: launched by ``torchrun``, each rank takes its slice of
 every global batch, gradients are averaged by DDP (``nccl`` on CUDA, ``gloo`` on CPU), and rank 0
 writes everything.
+
+The validation helpers (fixed batches, per-step J_v, the policies' correlations) are shared with
+evaluation in :mod:`exdof.train.validation`; the validation figures are drawn by :mod:`exdof.viz`.
 """
 
 from __future__ import annotations
@@ -44,19 +47,15 @@ from exdof.models import Policy, PolicyConfig, VUNetConfig, make_vunet
 from exdof.models.io import checkpoint_dir, load, load_optimizer, load_weights, save_checkpoint
 from exdof.models.losses import action_regulariser, image_loss
 from exdof.train.configs import TrainConfig
+from exdof.train.validation import (
+    evaluate_vunet,
+    fixed_batches,
+    policy_correlations,
+    step_generator,
+    vunet_baselines,
+)
 
-__all__ = [
-    "TrainError",
-    "train",
-    "StepBatches",
-    "fixed_batches",
-    "evaluate_vunet",
-    "vunet_baselines",
-    "policy_correlations",
-    "policy_figure",
-]
-
-DOF = ("x", "y", "z", "roll", "pitch", "yaw")
+__all__ = ["StepBatches", "TrainError", "build_model", "goal_limit", "step_loss", "train", "validate"]
 
 
 class TrainError(ExdofError, RuntimeError):
@@ -100,10 +99,6 @@ class StepBatches(torch.utils.data.Sampler):
 
     def __len__(self) -> int:
         return max(0, self.stop - self.start)
-
-
-def _generator(seed: int, step: int, rank: int = 0, salt: int = 0) -> torch.Generator:
-    return torch.Generator().manual_seed(int(np.random.default_rng([seed, step, rank, salt]).integers(2**62)))
 
 
 def _windows(dirs: tuple[str, ...], config: TrainConfig, split: str | None) -> torch.utils.data.Dataset:
@@ -212,136 +207,6 @@ def step_loss(
     return loss, {"loss": loss.item(), "J_i": J_i.item(), "J_r": J_r.item()}
 
 
-# ----------------------------------------------------------------------------- validation
-def fixed_batches(
-    ds, sample_config: SampleConfig, camera, batch: int, count: int, seed: int, salts=(99, 7), device=None
-) -> list[tuple[dict, torch.Generator]]:
-    """``count`` windows of ``ds`` drawn once from ``seed`` (and ``salts``: the window draw, the
-    augmentation draws), augmented in batches: the same windows and draws at every evaluation.
-    Returns ``(sample, generator)`` pairs; the generator continues the batch's draws (goal pairs)."""
-    rng = np.random.default_rng([seed, salts[0]])
-    idx = rng.choice(len(ds), size=min(len(ds), count), replace=False)
-    out = []
-    for b in range(0, len(idx), batch):
-        items = torch.utils.data.default_collate([ds[int(k)] for k in idx[b : b + batch]])
-        gen = _generator(seed, b, salt=salts[1])
-        out.append((augment(items, sample_config, None, gen, device=device, camera=camera), gen))
-    return out
-
-
-@torch.no_grad()
-def evaluate_vunet(model: nn.Module, batches) -> np.ndarray:
-    """Mean J_v per step ``(N,)`` of ``model`` over augmented batches."""
-    total, count = None, 0
-    for sample, _ in batches:
-        images = sample["images"]
-        pred = model(images[:, 0], sample["actions"])
-        _, per_step = image_loss(pred, images[:, 1:], sample["mask"][:, 1:])
-        total = per_step if total is None else total + per_step
-        count += 1
-    return (total / max(count, 1)).cpu().numpy()
-
-
-@torch.no_grad()
-def vunet_baselines(camera, batches) -> dict[str, np.ndarray]:
-    """J_v per step of copying I(0) and of the exact rotation-only VCR of I(0) by each step's
-    rotation (geometry without depth)."""
-    from exdof.geometry import action_to_pose
-
-    copy, rot, count = None, None, 0
-    for sample, _ in batches:
-        images, actions, mask = sample["images"], sample["actions"], sample["mask"][:, 1:]
-        B, N = actions.shape[:2]
-        I0 = images[:, 0]
-        _, c = image_loss(I0[:, None].expand(B, N, *I0.shape[1:]), images[:, 1:], mask)
-        R = action_to_pose(actions.double())[..., :3, :3].float().reshape(B * N, 3, 3)
-        r_img = camera.rotate(I0.repeat_interleave(N, 0), R).view(B, N, *I0.shape[1:])
-        _, r = image_loss(r_img, images[:, 1:], mask)
-        copy = c if copy is None else copy + c
-        rot = r if rot is None else rot + r
-        count += 1
-    return {"copy": (copy / count).cpu().numpy(), "rotation_only": (rot / count).cpu().numpy()}
-
-
-@torch.no_grad()
-def policy_correlations(model: nn.Module, batches) -> dict[str, Any]:
-    """Per-DoF Pearson correlation of the first action with the true relative pose of the goal
-    (a(i) of the goal I(i)), and the first actions and truths themselves."""
-    preds, truths = [], []
-    for sample, gen in batches:
-        I0, IG, i, *_ = goal_pairs(sample, gen)
-        ar = torch.arange(I0.shape[0])
-        preds.append(model(I0, IG)[:, 0].cpu())
-        truths.append(sample["actions"][ar, i - 1].cpu())
-    p, t = torch.cat(preds).numpy(), torch.cat(truths).numpy()
-    corr = {}
-    for k, name in enumerate(DOF):
-        sp, st = p[:, k].std(), t[:, k].std()
-        corr[name] = float(np.corrcoef(p[:, k], t[:, k])[0, 1]) if sp > 1e-9 and st > 1e-9 else 0.0
-    return {"corr": corr, "pred": p, "truth": t}
-
-
-def _vunet_figure(model, sample, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from exdof.viz import save_figure
-
-    with torch.no_grad():
-        images = sample["images"][:2]
-        pred = model(images[:, 0], sample["actions"][:2])
-    N = pred.shape[1]
-    steps = sorted({1, (N + 1) // 2, N})
-    fig, axes = plt.subplots(
-        2 * images.shape[0], len(steps) + 1, figsize=(3.2 * (len(steps) + 1), 3.4 * images.shape[0])
-    )
-    for b in range(images.shape[0]):
-        axes[2 * b, 0].imshow(images[b, 0].permute(1, 2, 0).clamp(0, 1).cpu().numpy())
-        axes[2 * b, 0].set_title("I(0)")
-        axes[2 * b + 1, 0].axis("off")
-        for c, i in enumerate(steps, start=1):
-            axes[2 * b, c].imshow(images[b, i].permute(1, 2, 0).clamp(0, 1).cpu().numpy())
-            axes[2 * b, c].set_title(f"truth I({i})")
-            axes[2 * b + 1, c].imshow(pred[b, i - 1].permute(1, 2, 0).clamp(0, 1).cpu().numpy())
-            axes[2 * b + 1, c].set_title(f"predicted I({i})")
-    for ax in axes.flat:
-        ax.set_xticks([])
-        ax.set_yticks([])
-    fig.tight_layout()
-    save_figure(fig, path)
-    plt.close(fig)
-
-
-def policy_figure(results: dict[str, dict], path: Path) -> None:
-    """First action against the true relative pose of the goal, per DoF: one row per labelled
-    :func:`policy_correlations` result (optionally with a per-DoF ``"slope"``); the dashed line
-    is a perfect reading."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from exdof.viz import save_figure
-
-    fig, axes = plt.subplots(len(results), 6, figsize=(17, 2.8 * len(results)), squeeze=False)
-    for r, (label, out) in enumerate(results.items()):
-        for k, name in enumerate(DOF):
-            ax = axes[r, k]
-            ax.scatter(out["truth"][:, k], out["pred"][:, k], s=3, alpha=0.4)
-            ax.axline((0.0, 0.0), slope=1.0, ls="--", lw=0.8, color="0.5")  # a perfect reading
-            slope = out.get("slope", {}).get(name)
-            extra = f", slope {slope:.2f}" if slope is not None else ""
-            ax.set_title(f"{label}: {name}, r = {out['corr'][name]:.2f}{extra}", fontsize=8)
-            if k == 0:
-                ax.set_ylabel("first action")
-            if r == len(results) - 1:
-                ax.set_xlabel("true relative pose")
-    fig.tight_layout()
-    save_figure(fig, path)
-
-
 # ----------------------------------------------------------------------------- the run
 def _dist() -> tuple[int, int]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -405,18 +270,41 @@ def _check_resumable(run: Path, config: TrainConfig) -> None:
         raise TrainError(f"{run} holds a run with another configuration ({changes}); use a new --out folder")
 
 
-def train(config: TrainConfig, device: str | torch.device | None = None, progress: bool = True) -> Path:
-    """Train (or resume) the run ``config.out``; returns the run folder. See the module docstring."""
-    from exdof.provenance import provenance
+@dataclasses.dataclass
+class _Session:
+    """One segment of a run, set up and restored: what the loop trains with.
 
-    try:
-        config.validate()
-    except ValueError as exc:
-        raise TrainError(str(exc)) from exc
-    rank, world = _dist()
-    distributed = world > 1
-    if config.model == "vunet" and config.batch // world < 2:
-        raise TrainError(f"BatchNorm needs >= 2 samples per rank: batch {config.batch} over {world} ranks")
+    ``model`` is the module trained and checkpointed; ``net`` runs the forward pass (``model``
+    itself, or its DDP wrapper); ``start``: the step the segment starts at (0, or the restored
+    checkpoint's); ``camera``: the data's camera model (its VCR augments every batch).
+    """
+
+    config: TrainConfig
+    run: Path
+    device: torch.device
+    rank: int
+    world: int
+    train_ds: torch.utils.data.Dataset
+    val_ds: torch.utils.data.Dataset
+    camera: Any
+    model: nn.Module
+    net: nn.Module
+    opt: torch.optim.Optimizer
+    vunet: nn.Module | None
+    start: int
+
+    @property
+    def lead(self) -> bool:
+        """Rank 0: the process that writes the run folder."""
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world > 1
+
+
+def _device(device: str | torch.device | None, distributed: bool) -> torch.device:
+    """The device of this rank (one GPU per rank on CUDA), with the process group started."""
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     device = torch.device(device)
@@ -426,94 +314,143 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
         torch.cuda.set_device(device)
     if distributed and not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    run = Path(config.out)
-    lead = rank == 0
-    _check_resumable(run, config)  # every rank (it only reads), so none waits on a failed one
-    if lead:
-        run.mkdir(parents=True, exist_ok=True)
+    return device
+
+
+def _datasets(config: TrainConfig) -> tuple[torch.utils.data.Dataset, torch.utils.data.Dataset, Any]:
+    """The training and validation windows and their camera model: ``val_data`` if given, else
+    the validation split of ``data``."""
     train_ds = _windows(tuple(config.data), config, None if config.val_data else "train")
     val_ds = (
         _windows(tuple(config.val_data), config, None)
         if config.val_data
         else _windows(tuple(config.data), config, "val")
     )
-    camera = _camera_of(train_ds)
+    return train_ds, val_ds, _camera_of(train_ds)
 
+
+def _pinned_vunet(config: TrainConfig, device, camera, before: dict) -> tuple[Path | None, nn.Module | None]:
+    """The frozen VUNet of an EnvNet or ObjNet run and its checkpoint (``None, None`` for the
+    others). The checkpoint is pinned in config.json (``before``: the trained run's), so that a
+    resumed policy run trains through the same predictor even if the VUNet run went on meanwhile."""
+    if config.model not in ("envnet", "objnet"):
+        return None, None
+    ckpt = Path(before["vunet_checkpoint"]) if "vunet_checkpoint" in before else checkpoint_dir(config.vunet)
+    vunet = _frozen_vunet(config, device, ckpt)
+    if camera_meta(vunet.camera) != camera_meta(camera):
+        raise TrainError(f"the VUNet {config.vunet} was trained for another camera model than the data's")
+    return ckpt, vunet
+
+
+def _restore(config: TrainConfig, run: Path, model: nn.Module, opt: torch.optim.Optimizer, trained: bool) -> int:
+    """Load the last checkpoint of a trained run (weights and optimizer), or ``config.init``'s
+    weights into a fresh run (fine-tuning); returns the step to start at."""
+    if trained:
+        ckpt = checkpoint_dir(run)
+        load_weights(model, ckpt / "model.safetensors")
+        return int(load_optimizer(ckpt, opt)["step"])
+    if config.init:  # a fresh run starting from another run's weights (fine-tuning)
+        load_weights(model, checkpoint_dir(config.init) / "model.safetensors")
+    return 0
+
+
+def _write_config(
+    run: Path, config: TrainConfig, world: int, before: dict, start: int, vunet_ckpt: Path | None
+) -> None:
+    """``RUN/config.json``. ``provenance`` is the run's first segment's; each resume that trains
+    appends its own (step it resumed from, revision, versions), so a run made across revisions
+    says so."""
+    from exdof.provenance import provenance
+
+    now = provenance()
+    resumed = list(before.get("resumed", []))
+    if start and start < config.steps:
+        resumed.append({"step": start, **now})
+    (run / "config.json").write_text(
+        json.dumps(
+            {
+                "config": config.to_dict(),
+                "world_size": world,
+                "provenance": before.get("provenance") or now,
+                **({"resumed": resumed} if resumed else {}),
+                **({"vunet_checkpoint": str(vunet_ckpt.resolve())} if vunet_ckpt is not None else {}),
+            },
+            indent=2,
+        )
+    )
+
+
+def _setup(config: TrainConfig, device: torch.device, rank: int, world: int) -> _Session:
+    """Check, load the data, build the seeded model, restore what a killed segment left and write
+    ``config.json`` (rank 0)."""
+    run = Path(config.out)
+    _check_resumable(run, config)  # every rank (it only reads), so none waits on a failed one
+    if rank == 0:
+        run.mkdir(parents=True, exist_ok=True)
+    train_ds, val_ds, camera = _datasets(config)
     torch.manual_seed(config.seed)
     model = build_model(config, camera).to(device)
-    # The frozen VUNet is pinned to one checkpoint, recorded in config.json, so that a resumed
-    # policy run trains through the same predictor even if the VUNet run went on meanwhile.
-    vunet_ckpt = vunet = None
     # A folder whose run was stopped before its first checkpoint holds a config.json but nothing
     # trained: that run starts afresh, with this segment's provenance and VUNet checkpoint.
     trained = (run / "latest.json").exists()
     before = json.loads((run / "config.json").read_text()) if trained else {}
-    if config.model in ("envnet", "objnet"):
-        vunet_ckpt = Path(before["vunet_checkpoint"]) if "vunet_checkpoint" in before else checkpoint_dir(config.vunet)
-        vunet = _frozen_vunet(config, device, vunet_ckpt)
-    if vunet is not None and camera_meta(vunet.camera) != camera_meta(camera):
-        raise TrainError(f"the VUNet {config.vunet} was trained for another camera model than the data's")
+    vunet_ckpt, vunet = _pinned_vunet(config, device, camera, before)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
-    start = 0
-    if trained:
-        ckpt = checkpoint_dir(run)
-        load_weights(model, ckpt / "model.safetensors")
-        start = int(load_optimizer(ckpt, opt)["step"])
-    elif config.init:  # a fresh run starting from another run's weights (fine-tuning)
-        load_weights(model, checkpoint_dir(config.init) / "model.safetensors")
-    if lead:
-        # ``provenance`` is the run's first segment's; each resume that trains appends its own
-        # (step it resumed from, revision, versions), so a run made across revisions says so.
-        now = provenance()
-        resumed = list(before.get("resumed", []))
-        if start and start < config.steps:
-            resumed.append({"step": start, **now})
-        (run / "config.json").write_text(
-            json.dumps(
-                {
-                    "config": config.to_dict(),
-                    "world_size": world,
-                    "provenance": before.get("provenance") or now,
-                    **({"resumed": resumed} if resumed else {}),
-                    **({"vunet_checkpoint": str(vunet_ckpt.resolve())} if vunet_ckpt is not None else {}),
-                },
-                indent=2,
-            )
-        )
+    start = _restore(config, run, model, opt, trained)
+    if rank == 0:
+        _write_config(run, config, world, before, start, vunet_ckpt)
     net = model
-    if distributed:
+    if world > 1:
         net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    return _Session(config, run, device, rank, world, train_ds, val_ds, camera, model, net, opt, vunet, start)
 
-    metrics = _Metrics(run, start, lead)
-    scfg = _sample_config(config)
-    sampler = StepBatches(len(train_ds), config.batch, config.seed, start, config.steps, rank, world)
-    loader = torch.utils.data.DataLoader(
-        train_ds,
+
+def _loader(s: _Session) -> torch.utils.data.DataLoader:
+    """The batches of steps ``s.start .. steps - 1`` (this rank's slice of each)."""
+    c = s.config
+    sampler = StepBatches(len(s.train_ds), c.batch, c.seed, s.start, c.steps, s.rank, s.world)
+    return torch.utils.data.DataLoader(
+        s.train_ds,
         batch_sampler=sampler,
-        num_workers=config.workers,
+        num_workers=c.workers,
         persistent_workers=False,
-        prefetch_factor=4 if config.workers else None,
+        prefetch_factor=4 if c.workers else None,
     )
-    bar = tqdm(total=config.steps, initial=start, desc=f"train {config.model}", disable=not (lead and progress))
-    step = start
+
+
+def _step(s: _Session, batch: dict, step: int, scfg: SampleConfig, metrics: _Metrics) -> dict[str, float]:
+    """One optimizer step on the batch of ``step``; returns the logged terms. Stops the run (on
+    every rank together, rather than one waiting in an all-reduce) when the loss is not finite."""
+    gen = step_generator(s.config.seed, step, s.rank)
+    sample = augment(batch, scfg, None, gen, device=s.device, camera=s.camera)
+    loss, logged = step_loss(s.config, s.net, s.vunet, sample, gen, step)
+    finite = math.isfinite(logged["loss"])
+    if s.distributed:
+        flag = torch.tensor([1.0 if finite else 0.0], device=s.device)
+        torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MIN)
+        finite = bool(flag.item() > 0)
+    if not finite:
+        metrics.close()
+        raise TrainError(f"the loss became {logged['loss']} at step {step}; lower --lr or check the data")
+    s.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    s.opt.step()
+    return logged
+
+
+def _loop(s: _Session, metrics: _Metrics, progress: bool) -> None:
+    """Steps ``s.start .. steps``: log every ``log_every``, validate every ``val_every`` and
+    checkpoint every ``checkpoint_every`` steps, and at the last step (rank 0 writes)."""
+    config = s.config
+    scfg = _sample_config(config)
+    loader = _loader(s)
+    bar = tqdm(total=config.steps, initial=s.start, desc=f"train {config.model}", disable=not (s.lead and progress))
+    step = s.start
     t_last, n_last = time.perf_counter(), 0
     last_val: dict[str, Any] = {}
-    model.train()
+    s.model.train()
     for batch in loader:
-        gen = _generator(config.seed, step, rank)
-        sample = augment(batch, scfg, None, gen, device=device, camera=camera)
-        loss, logged = step_loss(config, net, vunet, sample, gen, step)
-        finite = math.isfinite(logged["loss"])
-        if distributed:  # every rank stops together rather than waiting in an all-reduce
-            flag = torch.tensor([1.0 if finite else 0.0], device=device)
-            torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MIN)
-            finite = bool(flag.item() > 0)
-        if not finite:
-            metrics.close()
-            raise TrainError(f"the loss became {logged['loss']} at step {step}; lower --lr or check the data")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        logged = _step(s, batch, step, scfg, metrics)
         step += 1
         n_last += config.batch
         bar.update(1)
@@ -523,26 +460,43 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
             t_last, n_last = now, 0
             metrics.log(step, "train", logged)
             bar.set_postfix({k: f"{v:.4f}" for k, v in logged.items() if k != "samples_per_s"})
-        if lead and (step % config.val_every == 0 or step == config.steps):
-            last_val = validate(config, model, vunet, val_ds, camera, device, run, step)
+        if s.lead and (step % config.val_every == 0 or step == config.steps):
+            last_val = validate(config, s.model, s.vunet, s.val_ds, s.camera, s.device, s.run, step)
             metrics.log(step, "val", {k: v for k, v in last_val.items() if isinstance(v, float)})
-            model.train()
-        if lead and (step % config.checkpoint_every == 0 or step == config.steps):
-            _checkpoint(run, model, opt, step, config.keep, last_val)
+            s.model.train()
+        if s.lead and (step % config.checkpoint_every == 0 or step == config.steps):
+            _checkpoint(s.run, s.model, s.opt, step, config.keep, last_val)
     bar.close()
-    if distributed:
-        _check_in_sync(model, run if lead else None)
+
+
+def train(config: TrainConfig, device: str | torch.device | None = None, progress: bool = True) -> Path:
+    """Train (or resume) the run ``config.out``; returns the run folder. See the module docstring."""
+    try:
+        config.validate()
+    except ValueError as exc:
+        raise TrainError(str(exc)) from exc
+    rank, world = _dist()
+    if config.model == "vunet" and config.batch // world < 2:
+        raise TrainError(f"BatchNorm needs >= 2 samples per rank: batch {config.batch} over {world} ranks")
+    s = _setup(config, _device(device, world > 1), rank, world)
+    metrics = _Metrics(s.run, s.start, s.lead)
+    _loop(s, metrics, progress)
+    if s.distributed:
+        _check_in_sync(s.model, s.run if s.lead else None)
         torch.distributed.barrier()
     metrics.close()
-    return run
+    return s.run
 
 
 def validate(config, model, vunet, val_ds, camera, device, run: Path, step: int) -> dict[str, Any]:
     """Validation metrics at ``step`` (and a figure under ``RUN/val``)."""
+    from exdof.viz import policy_figure, vunet_figure
+
     model.eval()
     n = config.val_batches * config.batch
     batches = fixed_batches(val_ds, _sample_config(config), camera, config.batch, n, config.seed, device=device)
     out: dict[str, Any] = {"step": step}
+    figure = run / "val" / f"step_{step:07d}.png"
     if config.model == "vunet":
         per_step = evaluate_vunet(model, batches)
         out["J_v"] = float(per_step.mean())
@@ -552,23 +506,32 @@ def validate(config, model, vunet, val_ds, camera, device, run: Path, step: int)
         if not base_path.exists():
             base = vunet_baselines(camera, batches)
             base_path.write_text(json.dumps({k: v.tolist() for k, v in base.items()}, indent=2))
-        _vunet_figure(model, batches[0][0], run / "val" / f"step_{step:07d}.png")
+        sample = batches[0][0]
+        with torch.no_grad():
+            pred = model(sample["images"][:2, 0], sample["actions"][:2])
+        vunet_figure(sample["images"][:2], pred, figure)
     else:
         res = policy_correlations(model, batches)
         for k, v in res["corr"].items():
             out[f"corr_{k}"] = v
         if vunet is not None:
-            tot = 0.0
-            with torch.no_grad():
-                for sample, gen in batches:
-                    I0, IG, i, mask, *_ = goal_pairs(sample, gen)
-                    if config.model == "objnet":
-                        mask = sample["roi"][torch.arange(I0.shape[0]), i]
-                    tot += float(image_loss(vunet(I0, model(I0, IG)), IG[:, None], mask[:, None])[0])
-            out["J_i"] = tot / len(batches)
-        policy_figure({config.model: res}, run / "val" / f"step_{step:07d}.png")
+            out["J_i"] = _policy_J_i(config, model, vunet, batches)
+        policy_figure({config.model: res}, figure)
     (run / "metrics.json").write_text(json.dumps(out, indent=2))
     return out
+
+
+@torch.no_grad()
+def _policy_J_i(config: TrainConfig, model: nn.Module, vunet: nn.Module, batches) -> float:
+    """Mean ``J_i`` of the policy's actions through the frozen VUNet over ``batches`` (ObjNet:
+    within the goal's region of interest)."""
+    tot = 0.0
+    for sample, gen in batches:
+        I0, IG, i, mask, *_ = goal_pairs(sample, gen)
+        if config.model == "objnet":
+            mask = sample["roi"][torch.arange(I0.shape[0]), i]
+        tot += float(image_loss(vunet(I0, model(I0, IG)), IG[:, None], mask[:, None])[0])
+    return tot / len(batches)
 
 
 def _checkpoint(run: Path, model, opt, step: int, keep: int, metrics: dict) -> None:
