@@ -120,7 +120,7 @@ def main(argv=None) -> int:
             continue
         models = _models(runs, device)
         env, full = {"envnet": models["envnet"]}, {"envnet": models["envnet"], "objnet": models["objnet"]}
-        from exdof.reproduce import _REFINE  # the evaluated (and shipped) refined variants' settings
+        from exdof.reproduce.pipeline import _REFINE  # the evaluated (and shipped) refined variants' settings
 
         combos = {
             "envnet": ("envnet", env, {}),

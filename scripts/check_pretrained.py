@@ -19,10 +19,10 @@ from pathlib import Path
 
 
 def main() -> None:
-    from exdof.bundle import finished_step
     from exdof.models.io import cast_weights, checkpoint_dir
     from exdof.pretrained import pretrained_provenance, pretrained_runs
     from exdof.provenance import sha256_file
+    from exdof.reproduce.bundle import finished_step
     from exdof.train.configs import TrainConfig
     from exdof.train.run import train
 

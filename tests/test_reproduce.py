@@ -115,7 +115,7 @@ def _check_bundle(out: Path, bundle: Path, report: str, fresh: Path) -> None:
 
 
 def test_bundle_merges_rows_and_records(tmp_path):
-    from exdof.bundle import _merge_record, _merge_rows, finished_step
+    from exdof.reproduce.bundle import _merge_record, _merge_rows, finished_step
 
     row = {"method": "envnet", "data": "gs+", "key": "arm/0/0", "e_p": 0.1}
     src, dst = tmp_path / "a" / "trials.jsonl", tmp_path / "b" / "trials.jsonl"
@@ -170,8 +170,8 @@ def test_periodic_bundle_write_while_a_job_runs(tmp_path):
     import threading
     import time
 
-    from exdof.bundle import pack, restore
-    from exdof.reproduce import _every
+    from exdof.reproduce.bundle import pack, restore
+    from exdof.reproduce.pipeline import _every
 
     calls, done = [], threading.Event()
 

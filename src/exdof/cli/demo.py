@@ -89,20 +89,12 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    import numpy as np
     import torch
 
     import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
     from exdof.cli.eval import _settings
-    from exdof.control import SimArm, make_controller
-    from exdof.control.episode import run_episode, sample_start, write_episode
-    from exdof.eval.metrics import SUCCESS_E_P
-    from exdof.eval.protocols import ObjectReaching, shared_world
-    from exdof.kinematics import READY
+    from exdof.control.episode import run_episode
     from exdof.pretrained import pretrained_runs, pretrained_settings
-    from exdof.provenance import provenance
-    from exdof.sim.objects import OBJECTS
-    from exdof.viz import episode_strip
 
     if args.steps < 1:
         raise ExdofError("--steps must be >= 1")
@@ -111,15 +103,50 @@ def _demo(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     runs = pretrained_runs(args.preset)
     settings = {**pretrained_settings(args.preset), **_settings(args.set), "seed": args.seed}
-    # The VUNet serves the refinement (refine_iters) when the shipped settings ask for it.
+    ctrl = _full_controller(runs, settings)
+    robot, goal, start = _scene(args, ctrl.camera)
+    _announce(args, settings, ctrl.config.refine_iters)
+    ep = run_episode(robot, ctrl, goal, start, steps=args.steps, progress=True, seed=args.seed)
+    paths, metrics = _write(args, ep, runs, settings, goal, start, t0)
+    verdict = "reached" if metrics["success"] else "did not reach"
+    s = ep.summary
+    print(
+        f"{verdict} the goal: e_p {100 * metrics['initial_e_p']:.1f} cm -> {100 * s['final_e_p']:.1f} cm, "
+        f"e_r {s['final_e_r']:.3f} rad, {s['steps']} steps, {metrics['seconds']:.0f} s"
+    )
+    for kind in ("mp4", "strip", "metrics", "json"):
+        if kind in paths:
+            print(f"{kind}: {paths[kind]}")
+    return 0
+
+
+def _full_controller(runs: dict, settings: dict):
+    """The full controller on the shipped ``runs`` with ``settings``; the VUNet serves the
+    refinement (``refine_iters``) when the settings ask for it."""
+    from exdof.control import make_controller
+
     roles = ("envnet", "objnet", "vunet") if settings.get("refine_iters") else ("envnet", "objnet")
-    ctrl = make_controller("full", runs={k: runs.get(k) for k in roles}, **settings)
+    return make_controller("full", runs={k: runs.get(k) for k in roles}, **settings)
+
+
+def _scene(args: argparse.Namespace, camera):
+    """The simulated arm in ``args.world`` (seeing through ``camera``), the goal joints (the grasp
+    pose over ``args.object``, placed on the desk with the other objects parked, or READY) and
+    the start joints drawn from ``args.seed``: ``(robot, goal (6,), start (6,))``, rad."""
+    import numpy as np
+
+    from exdof.control import SimArm
+    from exdof.control.episode import sample_start
+    from exdof.eval.protocols import ObjectReaching, shared_world
+    from exdof.kinematics import READY
+    from exdof.sim.objects import OBJECTS
+
     if args.scene == "grasp" and args.object not in OBJECTS:
         raise ExdofError(f"unknown object {args.object!r}; the objects are {OBJECTS}")
     world = shared_world(args.world)  # the one the protocol's grasp pose is planned in
     if not world.has_arm:
         raise ExdofError(f"world {args.world!r} has no arm: use arm/0..2 or heldout/<seed>")
-    robot = SimArm(world, camera=ctrl.camera)
+    robot = SimArm(world, camera=camera)
     if args.scene == "grasp":
         try:
             origin, _, goal = ObjectReaching().grasp(args.world)
@@ -130,19 +157,31 @@ def _demo(args: argparse.Namespace) -> int:
         world.place_object(args.object, float(origin[0]), float(origin[1]))
     else:
         goal = np.array(READY)
-    start = sample_start(robot, goal, seed=args.seed)
+    return robot, goal, sample_start(robot, goal, seed=args.seed)
+
+
+def _announce(args: argparse.Namespace, settings: dict, refine_iters: int) -> None:
+    """Print what the demo runs: world, goal, weights, seed and the settings over the defaults."""
     where = f"over the {args.object}" if args.scene == "grasp" else "at READY"
     shown = {k: v for k, v in settings.items() if k != "seed"}
     print(
         f"exdof demo: {args.world}, goal {where}, full controller on the shipped {args.preset!r} weights, "
         f"seed {args.seed}" + (f"; settings {shown}" if shown else "")
     )
-    if ctrl.config.refine_iters:
+    if refine_iters:
         print("  (refine_iters: each proposal refined through the VUNet, beyond the paper; docs/control.md)")
-    ep = run_episode(robot, ctrl, goal, start, steps=args.steps, progress=True, seed=args.seed)
+
+
+def _write(args: argparse.Namespace, ep, runs: dict, settings: dict, goal, start, t0: float) -> tuple[dict, dict]:
+    """Write the episode (records, video), ``strip.png`` and ``metrics.json`` to ``args.out``;
+    returns the paths written (by kind) and the metrics (``seconds`` since ``t0``)."""
+    from exdof.control.episode import write_episode
+    from exdof.eval.metrics import SUCCESS_E_P
+    from exdof.provenance import provenance
+    from exdof.viz import episode_strip
+
     out = Path(args.out)
     s = ep.summary
-    initial = ep.records[0]["e_p"] if ep.records else float("nan")
     meta = provenance(
         command="exdof demo",
         world=args.world,
@@ -160,7 +199,7 @@ def _demo(args: argparse.Namespace) -> int:
     metrics = {
         "final_e_p": s["final_e_p"],
         "final_e_r": s["final_e_r"],
-        "initial_e_p": initial,
+        "initial_e_p": ep.records[0]["e_p"] if ep.records else float("nan"),
         "steps": s["steps"],
         "success": bool(s["final_e_p"] < SUCCESS_E_P),
         "stuck": s.get("stuck"),
@@ -168,15 +207,7 @@ def _demo(args: argparse.Namespace) -> int:
     }
     paths["metrics"] = out / "metrics.json"
     paths["metrics"].write_text(json.dumps(metrics, indent=1))
-    verdict = "reached" if metrics["success"] else "did not reach"
-    print(
-        f"{verdict} the goal: e_p {100 * initial:.1f} cm -> {100 * s['final_e_p']:.1f} cm, "
-        f"e_r {s['final_e_r']:.3f} rad, {s['steps']} steps, {metrics['seconds']:.0f} s"
-    )
-    for kind in ("mp4", "strip", "metrics", "json"):
-        if kind in paths:
-            print(f"{kind}: {paths[kind]}")
-    return 0
+    return paths, metrics
 
 
 def run_list(args: argparse.Namespace) -> int:

@@ -32,7 +32,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--bundle",
         type=Path,
         help="carry the finished work in this folder (e.g. in a git checkout) when DIR does not persist: "
-        "restored into DIR first, written after each training run and evaluation job (exdof.bundle)",
+        "restored into DIR first, written after each training run and evaluation job (exdof.reproduce.bundle)",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", help="training device (default: cuda if available)")

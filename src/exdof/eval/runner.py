@@ -47,9 +47,11 @@ from exdof.eval.protocols import Trial, protocol_from_dict, shared_world
 __all__ = [
     "COLUMNS",
     "EvalConfig",
+    "RowAppender",
     "SUCCESS_E_P",
     "combine",
     "read_rows",
+    "row_id",
     "run_evaluation",
     "run_job",
     "write_parquet",
@@ -199,9 +201,6 @@ def run_job(job: dict) -> dict:
     "steps", "period", "threads", "record": folder to write the episode to or None}``. Worlds,
     arms and controllers are cached per process.
     """
-    import torch
-
-    from exdof.control.episode import run_episode, write_episode
     from exdof.geometry import DualFisheye
 
     t0 = time.perf_counter()
@@ -211,17 +210,28 @@ def run_job(job: dict) -> dict:
     ctrl = _controller(spec)
     camera = getattr(ctrl, "camera", None) or DualFisheye(64)
     robot = _robot(trial.world, camera)
+    protocol.setup(trial, robot.world)
+    ep = _episode(job, trial, protocol, robot, ctrl)
+    rec = _record(job, ep, trial, spec) if job.get("record") else ""
+    return _trial_row(trial, spec, ep, rec, time.perf_counter() - t0)
+
+
+def _episode(job: dict, trial: Trial, protocol, robot, ctrl):
+    """The closed-loop episode of ``trial`` (set up in ``robot.world``), with the trial's torch
+    thread count and global seed, both restored afterwards: a trial run in the caller's process
+    (workers=0) leaves its torch settings as they were. An object trial's object is parked after."""
+    import torch
+
+    from exdof.control.episode import run_episode
+
     world = robot.world
-    protocol.setup(trial, world)
     after = (lambda: protocol.displace(trial, world)) if trial.object else None
-    # The trial's thread count and global seed, restored afterwards: a trial run in the caller's
-    # process (workers=0) leaves its torch settings as they were.
     threads = torch.get_num_threads()
     torch.set_num_threads(int(job["threads"]))
     try:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(trial.seed % 2**63)
-            ep = run_episode(
+            return run_episode(
                 robot,
                 ctrl,
                 np.asarray(trial.goal_joints),
@@ -237,17 +247,27 @@ def run_job(job: dict) -> dict:
         torch.set_num_threads(threads)
         if trial.object:
             world.park_object(trial.object)
+
+
+def _record(job: dict, ep, trial: Trial, spec: MethodSpec) -> str:
+    """Write the episode and its strip figure to ``job["record"]``; returns the recording folder
+    relative to the evaluation folder."""
+    from exdof.control.episode import write_episode
+    from exdof.viz import episode_strip
+
+    out = Path(job["record"])
+    write_episode(ep, out, meta={"trial": trial.to_dict(), "method": spec.to_dict()})
+    episode_strip(ep, out / "strip.png", title=f"{spec.label}  {trial.key}")
+    return job["record_rel"]
+
+
+def _trial_row(trial: Trial, spec: MethodSpec, ep, recording: str, seconds: float) -> dict:
+    """The row (:data:`COLUMNS`) of ``trial`` run by ``spec`` as the episode ``ep``: errors at
+    the best step (the paper's rule) and at the last, initial errors, ``seconds`` of wall time,
+    and the ``recording`` folder (``""``: none)."""
     s = ep.summary
     start_pose = np.asarray(ep.records[0]["camera_pose"])
     init_e_p, init_e_r = pose_errors(start_pose, trial.target)
-    rec = ""
-    if job.get("record"):
-        out = Path(job["record"])
-        write_episode(ep, out, meta={"trial": trial.to_dict(), "method": spec.to_dict()})
-        from exdof.viz import episode_strip
-
-        episode_strip(ep, out / "strip.png", title=f"{spec.label}  {trial.key}")
-        rec = job["record_rel"]
     return {
         "key": trial.key,
         "protocol": trial.protocol,
@@ -271,12 +291,12 @@ def run_job(job: dict) -> dict:
         "success": bool(s["best_e_p"] < SUCCESS_E_P),
         "steps": s["steps"],
         "stuck": bool(s["stuck"]),
-        "time": time.perf_counter() - t0,
+        "time": seconds,
         "sim_time": s["sim_seconds"],
         "object": trial.object,
         "dx": trial.displacement[0],
         "dy": trial.displacement[1],
-        "recording": rec,
+        "recording": recording,
     }
 
 
@@ -293,7 +313,7 @@ def read_rows(out: str | Path) -> list[dict]:
             row = json.loads(line)
         except json.JSONDecodeError:
             continue  # the last line of a killed run
-        rows.setdefault(_row_id(row), row)
+        rows.setdefault(row_id(row), row)
     return list(rows.values())
 
 
@@ -327,12 +347,14 @@ def combine(dirs: Iterable[str | Path], out: str | Path) -> Path:
     return out
 
 
-def _row_id(row: dict) -> tuple[str, str]:
+def row_id(row: dict) -> tuple[str, str]:
+    """The identity of a row: ``(method label, trial key)``; one row per identity is kept."""
     return (f"{row['method']}:{row['data']}" if row["data"] else row["method"], row["key"])
 
 
-class _Appender:
-    """Appends rows to ``trials.jsonl``, each flushed and fsynced; repairs a cut-off last line."""
+class RowAppender:
+    """Appends rows to ``trials.jsonl``, each flushed and fsynced; repairs a cut-off last line
+    (a kill mid-write) when it opens the file."""
 
     def __init__(self, path: Path) -> None:
         if path.exists():
@@ -467,7 +489,28 @@ def run_evaluation(
     _check_config(out, config)
     trials = plan_trials(config)
     (out / "plan.json").write_text(json.dumps([t.to_dict() for t in trials]))
-    done = {_row_id(r) for r in read_rows(out)}
+    jobs = _pending_jobs(config, trials, out)
+    skipped = len(trials) * len(config.methods) - len(jobs)
+    t0 = time.perf_counter()
+    results = _backend(jobs, workers, ray)
+    bar = None
+    if progress and jobs:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), desc=f"{config.protocol['name']} trials", unit="trial")
+    ran, rows = _store(results, out, bar, parquet_every)
+    return {
+        "rows": rows,
+        "ran": ran,
+        "skipped": skipped,
+        "seconds": time.perf_counter() - t0,
+        "parquet": str(out / "trials.parquet"),
+    }
+
+
+def _pending_jobs(config: EvalConfig, trials: list[Trial], out: Path) -> list[dict]:
+    """The jobs (:func:`run_job`) of the (trial, method) pairs without a row in ``out``."""
+    done = {row_id(r) for r in read_rows(out)}
     jobs = []
     for t in trials:  # world-major order: workers reuse their world and controllers
         for m in config.methods:
@@ -486,22 +529,25 @@ def run_evaluation(
                 rel = recording_dir(m.label, t)
                 job.update(record=str(out / rel), record_rel=rel)
             jobs.append(job)
-    skipped = len(trials) * len(config.methods) - len(jobs)
-    t0 = time.perf_counter()
+    return jobs
+
+
+def _backend(jobs: list[dict], workers: int | None, ray: str | None) -> Iterator[dict]:
+    """The rows of ``jobs`` as they finish: on Ray, in worker processes, or in this process."""
     if workers is None:
         workers = min(os.cpu_count() or 1, max(1, len(jobs)))
     if ray:
-        results = _ray(jobs, ray)
-    elif workers == 0 or len(jobs) <= 1:
-        results = _serial(jobs)
-    else:
-        results = _processes(jobs, workers)
-    appender = _Appender(out / "trials.jsonl")
-    bar = None
-    if progress and jobs:
-        from tqdm import tqdm
+        return _ray(jobs, ray)
+    if workers == 0 or len(jobs) <= 1:
+        return _serial(jobs)
+    return _processes(jobs, workers)
 
-        bar = tqdm(total=len(jobs), desc=f"{config.protocol['name']} trials", unit="trial")
+
+def _store(results: Iterator[dict], out: Path, bar, parquet_every: int) -> tuple[int, int]:
+    """Append each row of ``results`` to ``out/trials.jsonl`` as it arrives, rewrite
+    ``trials.parquet`` every ``parquet_every`` rows and at the end (also on an error or Ctrl-C);
+    returns the rows appended and the rows ``out`` then holds."""
+    appender = RowAppender(out / "trials.jsonl")
     n = 0
     try:
         for row in results:
@@ -520,10 +566,4 @@ def run_evaluation(
         rows = read_rows(out)
         if rows:
             write_parquet(rows, out / "trials.parquet")
-    return {
-        "rows": len(rows),
-        "ran": n,
-        "skipped": skipped,
-        "seconds": time.perf_counter() - t0,
-        "parquet": str(out / "trials.parquet"),
-    }
+    return n, len(rows)

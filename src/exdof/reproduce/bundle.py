@@ -194,14 +194,14 @@ def restore(bundle: str | Path, out: str | Path) -> dict:
 def _merge_rows(src: Path, dst: Path) -> int:
     """Append to ``dst`` the rows of ``src`` it lacks (a row is keyed by method, data and trial
     key, as the runner keys them); returns the rows ``dst`` then holds."""
-    from exdof.eval.runner import _Appender, _row_id, read_rows
+    from exdof.eval.runner import RowAppender, read_rows, row_id
 
     have = read_rows(dst.parent) if dst.exists() else []
-    seen = {_row_id(r) for r in have}
-    extra = [r for r in read_rows(src.parent) if _row_id(r) not in seen]
+    seen = {row_id(r) for r in have}
+    extra = [r for r in read_rows(src.parent) if row_id(r) not in seen]
     if extra:
         dst.parent.mkdir(parents=True, exist_ok=True)
-        rows = _Appender(dst)  # the runner's own appender: repairs a line cut off by a kill
+        rows = RowAppender(dst)  # the runner's own appender: repairs a line cut off by a kill
         for r in extra:
             rows.add(r)
         rows.close()

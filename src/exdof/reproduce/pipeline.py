@@ -12,7 +12,8 @@ Stages, each resumable (rerunning skips finished work) and recorded in ``DIR/rep
 3. ``eval``: random pose reaching with MPC (``envnet``), IL and RO on each cell, plus the
    ``oracle`` and ``still`` bounds; object reaching with EnvNet and Full on ``gs+``; in the Sim
    worlds ``arm/0..2`` and held-out worlds. The manifest of runs is ``DIR/manifest.json``.
-4. ``report``: ``DIR/report.md`` (Tables I and II beside the paper's numbers, with figures).
+4. ``report``: ``DIR/report.md`` (Tables I and II beside the paper's numbers, with figures;
+   the reproduction's own part, :mod:`exdof.reproduce.summary`).
 
 Layout of ``DIR``: ``data/{gs_0,gs_1,...,gs_val,arm}`` (one GS set per camera mount),
 ``runs/<model>_<cell>``, ``eval/{pose,pose_ro,object}``, ``manifest.json``, ``report.md``,
@@ -34,6 +35,9 @@ import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+
+from exdof.reproduce.bundle import finished_step, pack, restore, stage_history
+from exdof.reproduce.summary import summary_lines
 
 __all__ = ["CELLS", "MODELS", "PRESETS", "ReproducePreset", "STAGES", "reproduce"]
 
@@ -184,8 +188,6 @@ class _Record:
         self.save()
 
     def stage(self, name: str, fn: Callable[[], dict]) -> dict:
-        from exdof.bundle import stage_history
-
         t0 = time.perf_counter()
         made = fn()
         entry = {"made": made, "seconds": round(time.perf_counter() - t0, 1), "finished": _now()}
@@ -257,7 +259,6 @@ def _train(
     models: tuple[str, ...],
     saved: Callable[[], object],
 ) -> dict:
-    from exdof.bundle import finished_step
     from exdof.eval.methods import slug
     from exdof.train.configs import resolve
     from exdof.train.run import train
@@ -334,7 +335,6 @@ def _manifest(out: Path, p: ReproducePreset) -> Path:
 def _eval(
     p: ReproducePreset, out: Path, seed: int, saved: Callable[[], object], only: tuple[str, ...] = EVAL_JOBS
 ) -> dict:
-    from exdof.bundle import finished_step
     from exdof.eval.methods import load_manifest, resolve
     from exdof.eval.runner import EvalConfig, run_evaluation
 
@@ -397,125 +397,8 @@ def _report(out: Path) -> dict:
         combined = combine(dirs, out / "eval" / "all")
     except ValueError:
         raise ValueError(f"no evaluation rows under {out / 'eval'}: run the eval stage first") from None
-    path = write_report(combined, out / "report.md", preamble=_summary(out))
+    path = write_report(combined, out / "report.md", preamble=summary_lines(out, STAGES))
     return {"report": str(path), "trials": pq.read_metadata(combined / "trials.parquet").num_rows}
-
-
-def _train_log(run: Path) -> dict:
-    """From a run's ``metrics.csv``: the validation curves ``{metric: (steps, values)}``, the
-    training minutes implied by the logged throughput, and the batch."""
-    import csv
-
-    cfg = json.loads((run / "config.json").read_text())["config"]
-    curves: dict[str, tuple[list, list]] = {}
-    seconds, last = 0.0, 0
-    with open(run / "metrics.csv", newline="") as f:
-        for row in csv.DictReader(f):
-            step, value = int(row["step"]), float(row["value"])
-            if row["split"] == "val":
-                curves.setdefault(row["metric"], ([], []))
-                curves[row["metric"]][0].append(step)
-                curves[row["metric"]][1].append(value)
-            elif row["metric"] == "samples_per_s" and value > 0:
-                seconds += (step - last) * cfg["batch"] / value
-                last = step
-    return {"curves": curves, "minutes": seconds / 60, "steps": cfg["steps"], "batch": cfg["batch"]}
-
-
-def _summary(out: Path) -> list[str]:
-    """The reproduction's part of ``report.md``: preset and revision, data sizes, the trained runs
-    with their validation metrics and minutes, training curves, and the stages' wall times."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    doc = json.loads((out / "reproduce.json").read_text())
-    prov, stages = doc.get("provenance", {}), doc.get("stages", {})
-    lines = [
-        f"# Reproduction report (preset `{doc['preset']}`)",
-        "",
-        f"Made by `exdof reproduce --preset {doc['preset']} --seed {doc.get('seed', 0)}` "
-        f"(exdof {prov.get('exdof')}, git {prov.get('git')}, "
-        f"torch {prov.get('torch')}, on {prov.get('host')}). Stage wall times: the last run of "
-        "each, and all its runs together (a stage resumed after a stop, or run in pieces on several machines):",
-        "",
-        "| stage | minutes (last run) | minutes (all runs) | runs | last finished |",
-        "|---|---|---|---|---|",
-    ]
-    for name in STAGES:
-        if name in stages:
-            e = stages[name]
-            total = sum(h["seconds"] for h in e.get("history", [])) or e["seconds"]
-            runs = len(e.get("history", [])) or e["runs"]
-            lines.append(f"| {name} | {e['seconds'] / 60:.1f} | {total / 60:.1f} | {runs} | {e['finished']} |")
-    data = stages.get("data", {}).get("made", {})
-    if data:
-        # Each run of the data stage (one per session of a reproduction made in pieces) recorded
-        # a digest per set: one digest means every model of the report trained on the same data.
-        seen: dict[str, set] = {}
-        for h in stages["data"].get("history", []) or [stages["data"]]:
-            for name, d in (h.get("made") or {}).items():
-                if d.get("digest"):
-                    seen.setdefault(name, set()).add(d["digest"])
-        lines += [
-            "",
-            "## Data",
-            "",
-            "| set | worlds | frames | digest (SHA-256) | runs of the data stage that made other data |",
-            "|---|---|---|---|---|",
-        ]
-        for name, d in data.items():
-            other = len(seen.get(name, set()) - {d.get("digest")})
-            lines.append(
-                f"| {name} | {d['worlds']} | {d['frames']:,} | {(d.get('digest') or '-')[:12]} | {other or 'none'} |"
-            )
-    runs = sorted(p.parent for p in (out / "runs").glob("*/metrics.csv"))
-    if runs:
-        lines += [
-            "",
-            "## Training",
-            "",
-            "Validation metrics at the last step (VUNet: J_v, the masked L1 of predicted views over the "
-            "horizon; policies: J_i through the frozen VUNet and the correlation of predicted with true "
-            "actions, mean of the 6 axes). Minutes: the training time implied by the logged throughput.",
-            "",
-            "| run | steps | batch | minutes | J_v | J_i | action corr. |",
-            "|---|---|---|---|---|---|---|",
-        ]
-        logs = {r.name: _train_log(r) for r in runs}
-        for name, log in logs.items():
-            c = log["curves"]
-
-            def last(key: str, c=c) -> str:
-                return f"{c[key][1][-1]:.4f}" if key in c else ""
-
-            corr = [c[k][1][-1] for k in c if k.startswith("corr_")]
-            corr_s = f"{sum(corr) / len(corr):.3f}" if corr else ""
-            lines.append(
-                f"| {name} | {log['steps']} | {log['batch']} | {log['minutes']:.0f} | "
-                f"{last('J_v')} | {last('J_i')} | {corr_s} |"
-            )
-        fig_dir = out / "report_figures"
-        fig_dir.mkdir(exist_ok=True)
-        fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
-        for name, log in logs.items():
-            c = log["curves"]
-            if "J_v" in c:
-                axes[0].plot(*c["J_v"], label=name)
-            if "J_i" in c:
-                axes[1].plot(*c["J_i"], label=name)
-        axes[0].set(title="VUNet-6DoF: validation J_v", xlabel="step")
-        axes[1].set(title="EnvNet / ObjNet: validation J_i", xlabel="step")
-        for ax in axes:
-            ax.legend(fontsize=7)
-            ax.grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(fig_dir / "training_curves.png", dpi=110)
-        plt.close(fig)
-        lines += ["", "![training curves](report_figures/training_curves.png)"]
-    lines += ["", "# Evaluation"]
-    return lines
 
 
 @contextlib.contextmanager
@@ -562,7 +445,7 @@ def reproduce(
     ObjNet its EnvNet) trained before.
     ``jobs``: run only these of the eval stage's :data:`EVAL_JOBS` (default: all), e.g. the jobs
     whose runs are trained while another cell still trains; each job needs all of its runs.
-    ``bundle``: a folder that carries the finished work across machines (:mod:`exdof.bundle`):
+    ``bundle``: a folder that carries the finished work across machines (:mod:`exdof.reproduce.bundle`):
     restored into ``out`` first, written after each run and evaluation job, every
     :data:`PACK_EVERY_S` while an evaluation job runs, and at the end."""
     if preset not in PRESETS:
@@ -583,8 +466,6 @@ def reproduce(
     p, out = PRESETS[preset], Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if bundle is not None:
-        from exdof.bundle import pack, restore
-
         got = restore(bundle, out)
         if got["runs"] or got["eval"]:
             print(f"exdof reproduce: restored from {bundle}: runs {got['runs']}, evaluation rows {got['eval']}")
