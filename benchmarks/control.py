@@ -3,7 +3,7 @@ controller, and the motion planner's success rate and time.
 
     python benchmarks/control.py [--runs ROLE=DIR ...] [--devices cpu cuda] [--threads 2] [--calls 20]
 
-Networks are the ``cpu`` preset's (64 px, the widths of ``exdof.train.configs.PRESETS``),
+Networks are the ``cpu`` preset's (64 px, the widths of ``exdof.train.configs.TRAIN_PRESETS``),
 random-initialised unless ``--runs`` gives trained ones (latency does not depend on the weights;
 what the planner is asked does). Views are rendered beforehand in ``arm/0`` from starts 15-25 cm
 from the goal, so the numbers exclude rendering. Beside the controllers, in the same run:
@@ -37,13 +37,13 @@ from exdof.geometry import DualFisheye, action_to_pose
 from exdof.models import Policy, PolicyConfig, VUNetConfig, make_vunet
 from exdof.models.losses import image_loss
 from exdof.sim import make_world
-from exdof.train.configs import PRESETS
+from exdof.train.configs import TRAIN_PRESETS
 
 
 def _models(runs: dict[str, str], device: str) -> dict[str, torch.nn.Module]:
     from exdof.models import load
 
-    p = PRESETS["cpu"]
+    p = TRAIN_PRESETS["cpu"]
     torch.manual_seed(0)
     out = {
         "vunet": make_vunet(VUNetConfig(size=p["size"], widths=p["vunet_widths"])),
@@ -100,7 +100,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     runs = dict(r.split("=", 1) for r in args.runs)
-    size = PRESETS["cpu"]["size"]
+    size = TRAIN_PRESETS["cpu"]["size"]
     robot = SimArm(make_world("arm/0"), camera=DualFisheye(size))
     ready = np.array(kinematics.READY)
     robot.reset(ready)

@@ -51,7 +51,7 @@ def bench(model_kind: str, preset: str, device: torch.device, steps: int, arch: 
     cfg = resolve(model_kind, preset, data=("-",), out="-", arch=arch, vunet="-" if model_kind == "envnet" else None)
     from exdof import DualFisheye
 
-    cam = DualFisheye(cfg.size)
+    cam = DualFisheye(cfg.net.size)
     torch.manual_seed(0)
     model = build_model(cfg, cam).to(device).train()
     vunet = None
@@ -60,8 +60,8 @@ def bench(model_kind: str, preset: str, device: torch.device, steps: int, arch: 
         vunet = build_model(vcfg, cam).to(device).eval()
         for p in vunet.parameters():
             p.requires_grad_(False)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    batch = _batch(cfg.size, cfg.batch)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr)
+    batch = _batch(cfg.net.size, cfg.optim.batch)
     scfg = SampleConfig(mode="gs+")
     sample = augment(batch, scfg, None, _generator(0, 0), device=device, camera=cam)
     times, aug = [], []
@@ -80,7 +80,7 @@ def bench(model_kind: str, preset: str, device: torch.device, steps: int, arch: 
         if s >= 2:
             times.append(t1 - t0)
             aug.append(t2 - t1)
-    return cfg.batch / statistics.median(times), cfg.batch / statistics.median(aug)
+    return cfg.optim.batch / statistics.median(times), cfg.optim.batch / statistics.median(aug)
 
 
 def main(argv: list[str] | None = None) -> int:

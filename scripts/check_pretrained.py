@@ -48,19 +48,16 @@ def main() -> None:
             cfg["vunet"] = str(runs["vunet"])
         elif rec.get("vunet_checkpoint"):  # the very VUNet checkpoint the run trained through
             cfg["vunet"] = rec["vunet_checkpoint"]
-        for key in ("data", "val_data", "widths", "pool_scales", "roi"):
-            if cfg.get(key) is not None:
-                cfg[key] = tuple(cfg[key])
-        tc = TrainConfig(**cfg)
-        tc.validate()
-        if finished_step(Path(tc.out)) == tc.steps:  # e.g. a link to a reproduction's finished run
-            print(f"{role}: {tc.out} is trained ({tc.steps} steps); comparing", flush=True)
+        tc = TrainConfig.from_dict(cfg)  # either layout
+        steps = tc.optim.steps
+        if finished_step(Path(tc.out)) == steps:  # e.g. a link to a reproduction's finished run
+            print(f"{role}: {tc.out} is trained ({steps} steps); comparing", flush=True)
         else:
-            print(f"{role}: retraining {tc.steps} steps into {tc.out}", flush=True)
+            print(f"{role}: retraining {steps} steps into {tc.out}", flush=True)
             train(tc, device=args.device, progress=True)
         new = json.loads((Path(tc.out) / "metrics.json").read_text())
         old = rec["metrics"] or {}
-        sd = _late_sd(Path(tc.out) / "metrics.csv", tc.steps)
+        sd = _late_sd(Path(tc.out) / "metrics.csv", steps)
         # The retrained weights exported as the shipped ones were: the same bytes means the same
         # weights (every metric then matches, not only the validation ones).
         export = args.out / f"{role}.export.safetensors"

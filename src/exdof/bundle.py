@@ -60,10 +60,12 @@ def _copy(src: Path, dst: Path) -> None:
 def finished_step(run: str | Path) -> int | None:
     """The step of ``run``'s last checkpoint if the run reached its configured steps, else
     ``None`` (no run, a run stopped mid-way, or one without ``config.json``)."""
+    from exdof.train.configs import run_config
+
     run = Path(run)
     try:
         latest = json.loads((run / "latest.json").read_text())
-        steps = json.loads((run / "config.json").read_text())["config"]["steps"]
+        steps = run_config(run).optim.steps
     except (OSError, ValueError, KeyError):
         return None
     step = int(latest.get("step", -1))

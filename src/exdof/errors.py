@@ -8,11 +8,15 @@ This module is the leaf of the package: it imports nothing of exdof.
 
 from __future__ import annotations
 
-__all__ = ["ExdofError", "ImageFileError", "LensModelError", "RotationError", "ShapeError"]
+__all__ = ["ConfigError", "ExdofError", "ImageFileError", "LensModelError", "RotationError", "ShapeError"]
 
 
 class ExdofError(Exception):
     """Base class of every error exdof raises on purpose."""
+
+
+class ConfigError(ExdofError, ValueError):
+    """A configuration field holds a value it cannot take; the message names the field and value."""
 
 
 class ShapeError(ExdofError, ValueError):

@@ -221,12 +221,13 @@ def _train_command(cfg: dict) -> tuple[str, list[str]]:
 
     if not cfg or "model" not in cfg or "preset" not in cfg or not cfg.get("data"):
         return "", []
-    from exdof.train.configs import resolve
+    from exdof.train.configs import flat_config, resolve
 
+    cfg = flat_config(cfg)  # either layout of config.json, by flat name (the flags' names)
     try:
         base = resolve(
             cfg["model"], cfg["preset"], data=tuple(cfg["data"]), out=cfg.get("out", "RUN"), vunet=cfg.get("vunet")
-        ).to_dict()
+        ).flat()
     except ValueError:
         return "", []
     parts = ["exdof", "train", cfg["model"], "--preset", cfg["preset"], "--data", *map(str, cfg["data"])]
@@ -238,6 +239,6 @@ def _train_command(cfg: dict) -> tuple[str, list[str]]:
         if value is None or (value == base.get(key) and key not in ("steps", "seed", "mode", "vunet")):
             continue
         parts += [flag, *map(str, value)] if isinstance(value, list | tuple) else [flag, str(value)]
-    skip = {"model", "preset", "data", "val_data", "out", "extra", *_FLAGS}
+    skip = {"model", "preset", "data", "val_data", "out", *_FLAGS}
     misses = sorted(k for k, v in cfg.items() if k not in skip and v != base.get(k))
     return shlex.join(parts), misses

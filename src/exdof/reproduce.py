@@ -406,7 +406,9 @@ def _train_log(run: Path) -> dict:
     training minutes implied by the logged throughput, and the batch."""
     import csv
 
-    cfg = json.loads((run / "config.json").read_text())["config"]
+    from exdof.train.configs import run_config
+
+    cfg = run_config(run).flat()  # either layout of config.json
     curves: dict[str, tuple[list, list]] = {}
     seconds, last = 0.0, 0
     with open(run / "metrics.csv", newline="") as f:

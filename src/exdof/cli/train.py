@@ -10,7 +10,7 @@ from exdof.errors import ExdofError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from exdof.train.configs import MODELS, PRESETS
+    from exdof.train.configs import MODELS, TRAIN_PRESETS
 
     p = sub.add_parser(
         "train",
@@ -21,7 +21,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("model", choices=MODELS)
-    p.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="sizes and widths (default cpu)")
+    p.add_argument("--preset", choices=sorted(TRAIN_PRESETS), default="cpu", help="sizes and widths (default cpu)")
     p.add_argument("--data", type=Path, nargs="+", required=True, help="dataset folders")
     p.add_argument("--val-data", type=Path, nargs="+", default=None, help="held-out dataset folders for validation")
     p.add_argument("--out", type=Path, required=True, help="run folder")
@@ -104,7 +104,7 @@ def run_train(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     run = train(config, device=args.device)
     if int(os.environ.get("RANK", "0")) == 0:
-        print(f"{run}: trained to step {config.steps} (metrics.csv, metrics.json, val/, checkpoints/)")
+        print(f"{run}: trained to step {config.optim.steps} (metrics.csv, metrics.json, val/, checkpoints/)")
     return 0
 
 

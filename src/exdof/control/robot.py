@@ -20,6 +20,7 @@ import numpy as np
 
 from exdof import kinematics as ur3e
 from exdof.geometry import DualFisheye
+from exdof.models.nets import LENS_SIZE
 
 __all__ = ["Execution", "Robot", "SimArm", "Trajectory"]
 
@@ -170,8 +171,8 @@ class SimArm(Robot):
 
     Args:
         world: a :class:`~exdof.sim.World` with an arm.
-        camera: the camera model to render with (default: equidistant 180 deg, 64 px per lens,
-            the ``cpu`` preset's).
+        camera: the camera model to render with (default: equidistant 180 deg,
+            :data:`~exdof.models.nets.LENS_SIZE` px per lens: 64, the ``cpu`` preset's).
         clearance: the minimum distance (m) between the arm and anything a query accepts.
     """
 
@@ -189,7 +190,7 @@ class SimArm(Robot):
             raise ValueError(f"world {world.name!r} has no arm (arm/ and heldout/ worlds do)")
         self._mj = mujoco
         self.world = world
-        self.camera = camera if camera is not None else DualFisheye(64)
+        self.camera = camera if camera is not None else DualFisheye(LENS_SIZE)
         self.T_world_base = world.arm_base_pose()
         self.clearance, self.settle_tol, self.settle_max = clearance, settle_tol, settle_max
         m = world.model

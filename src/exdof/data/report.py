@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from exdof.data.samples import SampleConfig, Windows, augment
+from exdof.data.samples import HORIZON, SampleConfig, Windows, augment
 from exdof.data.store import Dataset
 from exdof.images import check_image_suffix
 from exdof.viz import FIGURE_SUFFIXES, save_figure
@@ -87,7 +87,7 @@ def _draw_actions(ax, actions: np.ndarray, title: str) -> None:
     ax.legend(fontsize=6, ncol=3)
 
 
-def preview_figure(root: str | Path, path: str | Path, index: int = 0, seed: int = 0, horizon: int = 8) -> Path:
+def preview_figure(root: str | Path, path: str | Path, index: int = 0, seed: int = 0, horizon: int = HORIZON) -> Path:
     """One sample before and after VCR: I(0) and I(N), and its 3-DoF and expanded 6-DoF actions
     (rad for angles)."""
     check_image_suffix(path, FIGURE_SUFFIXES)

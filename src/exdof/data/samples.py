@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import collections
 import functools
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -33,6 +34,7 @@ import torch
 from torch import Tensor
 
 from exdof.data.store import ChunkReader, Dataset, DatasetError, camera_from_meta
+from exdof.errors import ConfigError
 from exdof.geometry import (
     DualFisheye,
     action_to_pose,
@@ -43,16 +45,32 @@ from exdof.geometry import (
     random_rotation,
 )
 
-__all__ = ["MODES", "GoalPairs", "SampleConfig", "Windows", "augment", "goal_pairs", "roi_mask"]
+__all__ = [
+    "HORIZON",
+    "MODES",
+    "VAL_FRACTION",
+    "GoalPairs",
+    "SampleConfig",
+    "Windows",
+    "augment",
+    "goal_pairs",
+    "roi_mask",
+]
 
 MODES = ("gs-", "gs+", "arm")
+#: N, the future steps of a sample, and so of every network and controller by default (the
+#: paper's N = 8).
+HORIZON = 8
+#: The share of each episode held out for validation when a run has no validation data.
+VAL_FRACTION = 0.1
 #: Episodes a worker keeps open (least recently used are closed first).
 OPEN_EPISODES = 64
 
 
 @dataclass(frozen=True)
 class SampleConfig:
-    """How samples are made.
+    """How samples are made: the windows, the VCR and DoF expansion (:func:`augment`) and the
+    goal pairs of policy training (:func:`goal_pairs`).
 
     Attributes:
         horizon: N, the future steps per sample (the paper's N = 8).
@@ -61,19 +79,46 @@ class SampleConfig:
         max_angle: bound on the VCR rotation angle (radians); ``None``: uniform on SO(3).
         roi: ObjNet's RoI in the front lens, ``(u0, v0, u1, v1)`` in normalised lens coordinates
             ([-1, 1], x right, y down), or ``None``.
+        goal_curriculum: over that many first training steps the farthest goal index grows from
+            1 to N (0: off).
+        reverse_goals: the probability that a goal pair is played backwards (current I(i),
+            goal I(0)).
+        goal_min_index: 0 lets the current view be its own goal (learning to stop there), else 1.
+        goal_max_index: caps the goal's step (near goals only, for fine positioning); ``None``: N.
     """
 
-    horizon: int = 8
+    horizon: int = HORIZON
     stride: int = 1
     mode: str = "gs+"
     max_angle: float | None = None
     roi: tuple[float, float, float, float] | None = None
+    goal_curriculum: int = 0
+    reverse_goals: float = 0.0
+    goal_min_index: int = 1
+    goal_max_index: int | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.horizon < 1 or self.stride < 1:
-            raise ValueError(f"horizon and stride must be >= 1, got {self.horizon}, {self.stride}")
+            raise ConfigError(f"mode must be one of {MODES}, got {self.mode!r}")
+        for name in ("horizon", "stride"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.roi is not None:
+            object.__setattr__(self, "roi", tuple(self.roi))
+            if len(self.roi) != 4:
+                raise ConfigError(f"roi is (u0, v0, u1, v1), got {self.roi}")
+        if self.max_angle is not None and not 0 < self.max_angle <= math.pi:
+            raise ConfigError(f"max_angle must be in (0, pi] radians, got {self.max_angle}")
+        if self.goal_curriculum < 0:
+            raise ConfigError(f"goal_curriculum must be >= 0, got {self.goal_curriculum}")
+        if self.goal_max_index is not None and not 1 <= self.goal_max_index <= self.horizon:
+            raise ConfigError(f"goal_max_index must be in 1..{self.horizon}, got {self.goal_max_index}")
+        if self.goal_min_index not in (0, 1):
+            raise ConfigError(
+                f"goal_min_index must be 0 (the current view may be the goal) or 1, got {self.goal_min_index}"
+            )
+        if not 0.0 <= self.reverse_goals <= 1.0:
+            raise ConfigError(f"reverse_goals is a probability in [0, 1], got {self.reverse_goals}")
 
 
 class Windows(torch.utils.data.Dataset):
@@ -85,7 +130,12 @@ class Windows(torch.utils.data.Dataset):
     """
 
     def __init__(
-        self, root, horizon: int = 8, stride: int = 1, split: str | None = None, val_fraction: float = 0.1
+        self,
+        root,
+        horizon: int = HORIZON,
+        stride: int = SampleConfig.stride,
+        split: str | None = None,
+        val_fraction: float = VAL_FRACTION,
     ) -> None:
         if split not in (None, "train", "val"):
             raise ValueError(f"split must be None, 'train' or 'val', got {split!r}")
@@ -275,7 +325,11 @@ class GoalPairs(NamedTuple):
 
 
 def goal_pairs(
-    sample: dict, generator: torch.Generator, max_index: int | None = None, reverse: float = 0.0, min_index: int = 1
+    sample: dict,
+    generator: torch.Generator,
+    max_index: int | None = SampleConfig.goal_max_index,
+    reverse: float = SampleConfig.reverse_goals,
+    min_index: int = SampleConfig.goal_min_index,
 ) -> GoalPairs:
     """Policy-training pairs from augmented samples: ``(I(0), I_G = I(i))`` with i uniform in
     ``min_index``..N per sample (..``max_index`` if given: near goals first in a curriculum).

@@ -24,7 +24,6 @@ predictor adds to the policy's reading.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -115,6 +114,7 @@ def open_loop(
     """
     from exdof.data.samples import SampleConfig, Windows
     from exdof.models import Policy, load
+    from exdof.train.configs import run_config
     from exdof.train.run import fixed_batches, policy_correlations
 
     if pairs < 2:
@@ -125,7 +125,7 @@ def open_loop(
         raise ExdofError(f"{run} is not a policy run (EnvNet, ObjNet or IL): got {type(model).__name__}")
     cfg_path = run / "config.json"
     if stride is None:
-        stride = json.loads(cfg_path.read_text()).get("config", {}).get("stride", 1) if cfg_path.exists() else 1
+        stride = run_config(run).sample.stride if cfg_path.exists() else SampleConfig.stride
     windows = Windows(data, horizon=model.config.horizon, stride=stride)
     if windows.camera.size != model.config.size:
         raise ExdofError(f"{data} has {windows.camera.size} px per lens; the policy takes {model.config.size}")

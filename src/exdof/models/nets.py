@@ -13,7 +13,11 @@ import math
 import torch
 from torch import Tensor, nn
 
-__all__ = ["Encoder", "lenses_to_channels", "channels_to_lenses", "check_widths", "model_camera"]
+__all__ = ["LENS_SIZE", "Encoder", "lenses_to_channels", "channels_to_lenses", "check_widths", "model_camera"]
+
+#: The default pixels per lens H of the networks (the ``cpu`` training preset's) and of the
+#: simulated arm's camera that feeds them.
+LENS_SIZE = 64
 
 
 def lenses_to_channels(image: Tensor) -> Tensor:

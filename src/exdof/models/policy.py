@@ -16,8 +16,9 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor, nn
 
+from exdof.data.samples import HORIZON
 from exdof.errors import ShapeError
-from exdof.models.nets import Encoder, check_widths, lenses_to_channels, model_camera
+from exdof.models.nets import LENS_SIZE, Encoder, check_widths, lenses_to_channels, model_camera
 
 __all__ = ["KINDS", "PolicyConfig", "Policy"]
 
@@ -40,8 +41,8 @@ class PolicyConfig:
     """
 
     kind: str = "envnet"
-    size: int = 64
-    horizon: int = 8
+    size: int = LENS_SIZE
+    horizon: int = HORIZON
     widths: tuple[int, ...] = (32, 64, 128, 128, 128, 128)
     max_translation: float = 1.0
     max_rotation: float = 1.0

@@ -35,9 +35,18 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from exdof.data.samples import HORIZON
 from exdof.errors import ShapeError
 from exdof.geometry import action_to_pose
-from exdof.models.nets import Encoder, channels_to_lenses, check_widths, lenses_to_channels, model_camera, up_block
+from exdof.models.nets import (
+    LENS_SIZE,
+    Encoder,
+    channels_to_lenses,
+    check_widths,
+    lenses_to_channels,
+    model_camera,
+    up_block,
+)
 
 __all__ = ["ARCHS", "VUNetConfig", "VUNet", "FlowVUNet", "DepthVUNet", "make_vunet"]
 
@@ -64,8 +73,8 @@ class VUNetConfig:
     """
 
     arch: str = "depth"
-    size: int = 64
-    horizon: int = 8
+    size: int = LENS_SIZE
+    horizon: int = HORIZON
     widths: tuple[int, ...] = (32, 64, 128, 128, 128, 128, 128)
     camera: dict | None = None
     action_scale: tuple[float, float] = (0.5, 1.0)

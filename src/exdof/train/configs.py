@@ -1,5 +1,23 @@
 """Training configurations and presets.
 
+A :class:`TrainConfig` is composed of parts, each a frozen dataclass validated when it is made
+(an invalid value raises :class:`~exdof.errors.ConfigError` naming the field and the value):
+
+- ``sample`` (:class:`~exdof.data.samples.SampleConfig`): the windows, the VCR and the goal pairs;
+- ``net`` (:class:`NetConfig`): the network's architecture and size;
+- ``optim`` (:class:`OptimConfig`): the objective and the optimiser;
+
+beside the run's own fields: the model kind (``model``), its data, output folder and seed, and
+how often it logs, validates and saves. Checks that join parts (the widths of the model kind at
+the lens size, the pooled loss terms that must divide it) run in :meth:`TrainConfig.validate`.
+
+Every field has one flat name (no two parts share one): its :func:`resolve` override, its
+``exdof train`` flag (``--flat-name``) and its key in the flat ``RUN/config.json`` of the runs
+written before the parts. :meth:`TrainConfig.to_dict` writes the parts nested;
+:meth:`TrainConfig.from_dict` reads either layout with the same meaning.
+
+Presets (:data:`TRAIN_PRESETS`):
+
 ``cpu``: 64 px per lens, reduced widths, batch 16: trainable on 2 CPU cores within an hour.
 ``paper``: 128 px per lens, the predecessor's full widths (the eight-layer encoder), for GPUs.
 ``tiny``: 16 px, a few channels: for tests and wiring checks only.
@@ -9,20 +27,35 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
-from exdof.data.samples import MODES
+from exdof.data.samples import VAL_FRACTION, SampleConfig
+from exdof.errors import ConfigError
 from exdof.models.losses import policy_pool_scales
+from exdof.models.nets import LENS_SIZE
+from exdof.models.policy import PolicyConfig
+from exdof.models.vunet import ARCHS, VUNetConfig
 
-__all__ = ["MODELS", "PRESETS", "TrainConfig", "resolve"]
+__all__ = [
+    "MODELS",
+    "TRAIN_PRESETS",
+    "NetConfig",
+    "OptimConfig",
+    "TrainConfig",
+    "flat_config",
+    "resolve",
+    "run_config",
+]
 
+#: The model kinds a run trains.
 MODELS = ("vunet", "envnet", "objnet", "il")
 
-PRESETS: dict[str, dict[str, Any]] = {
+TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {
-        "size": 64,
+        "size": LENS_SIZE,
         "vunet_widths": (32, 64, 128, 128, 128, 128, 128),
         "policy_widths": (32, 64, 128, 128, 128, 128),
         "batch": 16,
@@ -58,18 +91,94 @@ PRESETS: dict[str, dict[str, Any]] = {
 DEFAULT_ROI = (-0.45, -0.05, 0.45, 0.75)
 
 
-@dataclass
-class TrainConfig:
-    """Everything a training run needs; saved resolved as ``RUN/config.json``.
+@dataclass(frozen=True)
+class NetConfig:
+    """The network of a run; the defaults are :class:`~exdof.models.VUNetConfig`'s and
+    :class:`~exdof.models.PolicyConfig`'s.
 
-    ``batch`` is the global batch (split over DDP ranks). ``steps`` is the total optimizer steps;
-    raising it and rerunning continues a finished run. ``goal_curriculum`` (policies): over that
-    many first steps the farthest goal index grows from 1 to N (0: off); ``reverse_goals``
-    (policies): the probability that a goal pair is played backwards (current I(i), goal I(0));
-    ``goal_min_index`` 0 lets the current view be its own goal (learning to stop there);
-    ``goal_max_index`` caps the goal's step (near goals only, for fine positioning). ``init``: a
-    run (or checkpoint) whose weights a fresh run starts from (fine-tuning; same architecture). ``max_angle`` bounds
-    the VCR rotation (radians; ``None``: uniform on SO(3)).
+    Attributes:
+        arch: the VUNet's architecture, ``flow`` or ``depth`` (VUNet runs only).
+        size: pixels per lens H (the data's; a power of two).
+        widths: channels of the first conv and of each stride-2 block (the presets give them).
+        max_translation, max_rotation: policies: the bound on each action element (m, rad).
+        action_scale, depth_downsample, max_inverse_depth, refine: VUNet: see
+            :class:`~exdof.models.VUNetConfig`.
+    """
+
+    arch: str = VUNetConfig.arch
+    size: int = LENS_SIZE
+    widths: tuple[int, ...] = ()
+    max_translation: float = PolicyConfig.max_translation
+    max_rotation: float = PolicyConfig.max_rotation
+    action_scale: tuple[float, float] = VUNetConfig.action_scale
+    depth_downsample: int = VUNetConfig.depth_downsample
+    max_inverse_depth: float = VUNetConfig.max_inverse_depth
+    refine: int = VUNetConfig.refine
+
+    def __post_init__(self) -> None:
+        if self.arch not in ARCHS:
+            raise ConfigError(f"arch must be one of {ARCHS}, got {self.arch!r}")
+        object.__setattr__(self, "widths", tuple(self.widths))
+        object.__setattr__(self, "action_scale", tuple(self.action_scale))
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """The objective and the optimiser.
+
+    Attributes:
+        batch: the global batch (split over DDP ranks).
+        steps: the total optimizer steps; raising it and rerunning continues a finished run.
+        lr: Adam's step size.
+        k_r: the weight of the action regulariser in the policies' loss ``J_i + k_r J_r``.
+        pool_scales: the pooled L1 terms of the image losses (each >= 2, dividing the lens size;
+            :func:`resolve` gives policies coarser ones).
+    """
+
+    batch: int = 16
+    steps: int = 3000
+    lr: float = 1e-3
+    k_r: float = 0.1
+    pool_scales: tuple[int, ...] = (2, 4, 8)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "pool_scales", tuple(self.pool_scales))
+        for name in ("batch", "steps"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ConfigError(f"lr must be > 0, got {self.lr}")
+        if self.k_r < 0:
+            raise ConfigError(f"k_r must be >= 0, got {self.k_r}")
+
+
+#: The parts of a :class:`TrainConfig`: field name -> dataclass.
+PARTS: dict[str, type] = {"sample": SampleConfig, "net": NetConfig, "optim": OptimConfig}
+#: Fields of the runs written before the parts that no longer exist (they were never used).
+DROPPED = ("extra",)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run needs; saved resolved as ``RUN/config.json`` (see the module
+    docstring for the parts and the flat names).
+
+    Attributes:
+        model: the model kind, one of :data:`MODELS`.
+        data: the training dataset folders.
+        out: the run folder.
+        preset: the :data:`TRAIN_PRESETS` entry the sizes came from (a label once resolved).
+        val_data: held-out dataset folders; ``()``: the last ``val_fraction`` of each episode.
+        val_fraction: the share of each episode held out when there is no ``val_data``.
+        vunet: envnet/objnet: the frozen VUNet run they train through.
+        init: a run (or checkpoint) whose weights a fresh run starts from (fine-tuning; same
+            architecture).
+        seed: the seed of the initial weights, of every step's windows and of every random draw.
+        sample, net, optim: the parts.
+        checkpoint_every, val_every, log_every: steps between checkpoints, validations, logs.
+        val_batches: batches of each validation.
+        workers: data-loader processes.
+        keep: the checkpoints kept.
     """
 
     model: str
@@ -77,83 +186,150 @@ class TrainConfig:
     out: str
     preset: str = "cpu"
     val_data: tuple[str, ...] = ()
-    val_fraction: float = 0.1
-    arch: str = "depth"
-    mode: str = "gs+"
-    size: int = 64
-    horizon: int = 8
-    stride: int = 1
-    widths: tuple[int, ...] = ()
-    batch: int = 16
-    steps: int = 3000
-    lr: float = 1e-3
-    seed: int = 0
-    k_r: float = 0.1
-    pool_scales: tuple[int, ...] = (2, 4, 8)
-    max_angle: float | None = None
-    roi: tuple[float, float, float, float] | None = None
+    val_fraction: float = VAL_FRACTION
     vunet: str | None = None
-    goal_curriculum: int = 0
-    reverse_goals: float = 0.0
-    goal_min_index: int = 1
-    goal_max_index: int | None = None
     init: str | None = None
-    max_translation: float = 1.0
-    max_rotation: float = 1.0
+    seed: int = 0
+    sample: SampleConfig = field(default_factory=SampleConfig)
+    net: NetConfig = field(default_factory=NetConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
     checkpoint_every: int = 250
     val_every: int = 250
     val_batches: int = 8
     log_every: int = 10
     workers: int = 2
     keep: int = 3
-    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "data", tuple(self.data))
+        object.__setattr__(self, "val_data", tuple(self.val_data))
+        self.validate()
 
     def validate(self) -> None:
+        """The checks of the run's own fields and of those that join parts (each part checks
+        its own when made); :class:`~exdof.errors.ConfigError` names the field and value."""
         if self.model not in MODELS:
-            raise ValueError(f"model must be one of {MODELS}, got {self.model!r}")
-        if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+            raise ConfigError(f"model must be one of {MODELS}, got {self.model!r}")
         if not self.data:
-            raise ValueError("no training data: pass --data DIR [DIR ...]")
+            raise ConfigError("no training data: pass --data DIR [DIR ...]")
         if self.model in ("envnet", "objnet") and not self.vunet:
-            raise ValueError(f"{self.model} trains through a frozen VUNet: pass --vunet RUN")
-        if self.steps < 1 or self.batch < 1:
-            raise ValueError("steps and batch must be >= 1")
-        for name in ("checkpoint_every", "val_every", "log_every", "val_batches", "keep", "horizon", "stride"):
+            raise ConfigError(f"{self.model} trains through a frozen VUNet: pass --vunet RUN")
+        if self.model == "objnet" and self.sample.roi is None:
+            raise ConfigError("objnet needs an RoI (roi)")
+        for name in ("checkpoint_every", "val_every", "log_every", "val_batches", "keep"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.workers < 0 or self.seed < 0 or self.goal_curriculum < 0:
-            raise ValueError("workers, seed and goal_curriculum must be >= 0")
-        if not self.lr > 0 or self.k_r < 0:
-            raise ValueError(f"lr must be > 0 and k_r >= 0, got {self.lr}, {self.k_r}")
-        if self.max_angle is not None and not 0 < self.max_angle <= math.pi:
-            raise ValueError(f"max_angle must be in (0, pi] radians, got {self.max_angle}")
-        if self.goal_max_index is not None and not 1 <= self.goal_max_index <= self.horizon:
-            raise ValueError(f"goal_max_index must be in 1..{self.horizon}, got {self.goal_max_index}")
-        if self.goal_min_index not in (0, 1):
-            raise ValueError(
-                f"goal_min_index must be 0 (the current view may be the goal) or 1, got {self.goal_min_index}"
-            )
-        if not 0.0 <= self.reverse_goals <= 1.0:
-            raise ValueError(f"reverse_goals is a probability in [0, 1], got {self.reverse_goals}")
-        if self.model == "objnet" and self.roi is None:
-            raise ValueError("objnet needs an RoI")
-        from exdof.models.nets import check_widths
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("workers", "seed"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ConfigError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
+        try:
+            self.model_config()  # the widths of this model kind at this size, and the rest
+        except ValueError as exc:  # the model configs' checks
+            raise ConfigError(str(exc)) from exc
+        for k in self.optim.pool_scales:
+            if k < 2 or self.net.size % k:
+                raise ConfigError(f"pool scale {k} must be >= 2 and divide the lens size {self.net.size}")
 
-        check_widths(self.size, tuple(self.widths), extra=0 if self.model == "vunet" else -1)
-        for k in self.pool_scales:
-            if k < 2 or self.size % k:
-                raise ValueError(f"pool scale {k} must be >= 2 and divide the lens size {self.size}")
+    def model_config(self, camera: dict | None = None) -> VUNetConfig | PolicyConfig:
+        """The network's config: a :class:`~exdof.models.VUNetConfig` for a VUNet run, else a
+        :class:`~exdof.models.PolicyConfig`; ``camera``: the data's camera entry
+        (:func:`~exdof.data.store.camera_meta`)."""
+        n, horizon = self.net, self.sample.horizon
+        if self.model == "vunet":
+            return VUNetConfig(
+                arch=n.arch,
+                size=n.size,
+                horizon=horizon,
+                widths=n.widths,
+                camera=camera,
+                action_scale=n.action_scale,
+                depth_downsample=n.depth_downsample,
+                max_inverse_depth=n.max_inverse_depth,
+                refine=n.refine,
+            )
+        return PolicyConfig(
+            kind=self.model,
+            size=n.size,
+            horizon=horizon,
+            widths=n.widths,
+            max_translation=n.max_translation,
+            max_rotation=n.max_rotation,
+            camera=camera,
+        )
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready, the parts nested (``{"model": ..., "sample": {...}, "net": {...}, ...}``)."""
         return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    def flat(self) -> dict[str, Any]:
+        """JSON-ready, every field under its flat name (the layout of the runs written before
+        the parts, without their unused ``extra``)."""
+        return flat_config(self.to_dict())
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
+        """The config of :meth:`to_dict`'s layout, of the flat one (``RUN/config.json`` of the
+        runs written before the parts) or of a mix (see :func:`flat_config`). A field a dict
+        lacks takes its default, as a setting added after a run was made reads there."""
+        flat = flat_config(d)
+        unknown = sorted(set(flat) - set(FLAT_NAMES))
+        if unknown:
+            raise ConfigError(f"unknown TrainConfig fields {unknown}; the fields: {sorted(FLAT_NAMES)}")
+        required = [f.name for f in dataclasses.fields(cls) if _required(f)]
+        missing = [k for k in required if k not in flat]
+        if missing:
+            raise ConfigError(f"a TrainConfig needs {missing}")
+        top: dict[str, Any] = {}
+        parts: dict[str, dict[str, Any]] = {p: {} for p in PARTS}
+        for k, v in flat.items():
+            v = tuple(v) if isinstance(v, list) else v  # JSON lists: the config's tuples
+            part = FLAT_NAMES[k]
+            (parts[part] if part else top)[k] = v
+        return cls(**top, **{p: PARTS[p](**kw) for p, kw in parts.items()})
+
+
+def _required(f: dataclasses.Field) -> bool:
+    return f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+
+
+def _flat_names() -> dict[str, str | None]:
+    out: dict[str, str | None] = {f.name: None for f in dataclasses.fields(TrainConfig) if f.name not in PARTS}
+    for part, cls in PARTS.items():
+        for f in dataclasses.fields(cls):
+            if f.name in out:
+                raise TypeError(f"the flat name {f.name!r} is in two places: {out[f.name]} and {part}")
+            out[f.name] = part
+    return out
+
+
+#: Flat name -> the part holding the field (``None``: a field of the run itself).
+FLAT_NAMES = _flat_names()
+
+
+def flat_config(d: Mapping[str, Any]) -> dict[str, Any]:
+    """A TrainConfig dict of any layout as the flat one: each part's fields lifted to the top
+    (a key given at the top as well wins, as an override does); the unused ``extra`` of the
+    runs written before the parts dropped."""
+    out: dict[str, Any] = {}
+    for part in PARTS:
+        out.update(d.get(part) or {})
+    out.update({k: v for k, v in d.items() if k not in PARTS and k not in DROPPED})
+    return out
+
+
+def run_config(run: str | Path) -> TrainConfig:
+    """The :class:`TrainConfig` recorded in ``RUN/config.json`` (either layout)."""
+    return TrainConfig.from_dict(json.loads((Path(run) / "config.json").read_text())["config"])
 
 
 def resolve(model: str, preset: str = "cpu", **overrides: Any) -> TrainConfig:
-    """A :class:`TrainConfig` from a preset plus overrides (``None`` values are ignored)."""
-    if preset not in PRESETS:
-        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
-    p = PRESETS[preset]
+    """A :class:`TrainConfig` from a preset plus overrides by flat name (``None`` values are
+    ignored): ``resolve("envnet", "cpu", data=("d",), out="r", vunet="v", lr=1e-4)``."""
+    if preset not in TRAIN_PRESETS:
+        raise ConfigError(f"preset must be one of {sorted(TRAIN_PRESETS)}, got {preset!r}")
+    p = TRAIN_PRESETS[preset]
     base: dict[str, Any] = {
         "size": p["size"],
         "widths": p["vunet_widths"] if model == "vunet" else p["policy_widths"],
@@ -169,9 +345,4 @@ def resolve(model: str, preset: str = "cpu", **overrides: Any) -> TrainConfig:
     if model in ("envnet", "objnet") and overrides.get("pool_scales") is None:
         # Coarser image terms for policies: their gradients reach farther (REFERENCE.md, sec. 6).
         base["pool_scales"] = policy_pool_scales(base["size"])
-    for key in ("data", "val_data", "widths", "pool_scales", "roi"):
-        if base.get(key) is not None:
-            base[key] = tuple(base[key])
-    cfg = TrainConfig(model=model, preset=preset, **base)
-    cfg.validate()
-    return cfg
+    return TrainConfig.from_dict({**base, "model": model, "preset": preset})

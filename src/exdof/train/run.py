@@ -23,7 +23,6 @@ writes everything.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 import math
 import os
@@ -40,7 +39,7 @@ from tqdm import tqdm
 from exdof.data.samples import SampleConfig, Windows, augment, goal_pairs
 from exdof.data.store import camera_meta
 from exdof.errors import ExdofError
-from exdof.models import Policy, PolicyConfig, VUNetConfig, make_vunet
+from exdof.models import Policy, make_vunet
 from exdof.models.io import checkpoint_dir, load, load_optimizer, load_weights, save_checkpoint
 from exdof.models.losses import action_regulariser, image_loss
 from exdof.train.configs import TrainConfig
@@ -110,17 +109,23 @@ def _windows(dirs: tuple[str, ...], config: TrainConfig, split: str | None) -> t
     parts = []
     for d in dirs:
         try:
-            w = Windows(d, horizon=config.horizon, stride=config.stride, split=split, val_fraction=config.val_fraction)
+            w = Windows(
+                d,
+                horizon=config.sample.horizon,
+                stride=config.sample.stride,
+                split=split,
+                val_fraction=config.val_fraction,
+            )
         except ExdofError as exc:
             raise TrainError(str(exc)) from exc
-        if w.camera.size != config.size:
+        if w.camera.size != config.net.size:
             raise TrainError(
-                f"{d} has {w.camera.size} px per lens, this run expects {config.size} "
-                f"(collect or import at {config.size} px, or pass --size {w.camera.size})"
+                f"{d} has {w.camera.size} px per lens, this run expects {config.net.size} "
+                f"(collect or import at {config.net.size} px, or pass --size {w.camera.size})"
             )
         if parts and camera_meta(w.camera) != camera_meta(parts[0].camera):
             raise TrainError(f"{d} has another camera model than {dirs[0]}: train on one camera model per run")
-        if config.mode in ("gs-", "gs+") and w.T_c is None:
+        if config.sample.mode in ("gs-", "gs+") and w.T_c is None:
             raise TrainError(f"{d} has no camera mount T_c (not wheeled data): use --mode arm")
         parts.append(w)
     return parts[0] if len(parts) == 1 else torch.utils.data.ConcatDataset(parts)
@@ -130,39 +135,21 @@ def _camera_of(ds) -> Any:
     return (ds.datasets[0] if isinstance(ds, torch.utils.data.ConcatDataset) else ds).camera
 
 
-def _sample_config(config: TrainConfig) -> SampleConfig:
-    return SampleConfig(
-        horizon=config.horizon, stride=config.stride, mode=config.mode, max_angle=config.max_angle, roi=config.roi
-    )
-
-
 # ----------------------------------------------------------------------------- models
 def build_model(config: TrainConfig, camera) -> nn.Module:
     """The untrained model of ``config`` (seeded by the caller)."""
-    cam = camera_meta(camera)
-    if config.model == "vunet":
-        return make_vunet(
-            VUNetConfig(arch=config.arch, size=config.size, horizon=config.horizon, widths=config.widths, camera=cam)
-        )
-    return Policy(
-        PolicyConfig(
-            kind=config.model,
-            size=config.size,
-            horizon=config.horizon,
-            widths=config.widths,
-            max_translation=config.max_translation,
-            max_rotation=config.max_rotation,
-            camera=cam,
-        )
-    )
+    net = config.model_config(camera_meta(camera))
+    return make_vunet(net) if config.model == "vunet" else Policy(net)
 
 
 def _frozen_vunet(config: TrainConfig, device, checkpoint: Path) -> nn.Module:
     vunet = load(checkpoint, expect="vunet", device=device)
-    if vunet.image_size != config.size:
-        raise TrainError(f"the VUNet {config.vunet} works at {vunet.image_size} px, this run at {config.size}")
-    if vunet.config.arch == "flow" and vunet.config.horizon != config.horizon:
-        raise TrainError(f"the flow VUNet {config.vunet} predicts {vunet.config.horizon} steps, not {config.horizon}")
+    if vunet.image_size != config.net.size:
+        raise TrainError(f"the VUNet {config.vunet} works at {vunet.image_size} px, this run at {config.net.size}")
+    if vunet.config.arch == "flow" and vunet.config.horizon != config.sample.horizon:
+        raise TrainError(
+            f"the flow VUNet {config.vunet} predicts {vunet.config.horizon} steps, not {config.sample.horizon}"
+        )
     for p in vunet.parameters():
         p.requires_grad_(False)
     return vunet
@@ -172,10 +159,10 @@ def _frozen_vunet(config: TrainConfig, device, checkpoint: Path) -> nn.Module:
 def goal_limit(config: TrainConfig, step: int | None) -> int | None:
     """The farthest goal index at ``step``: ``goal_max_index`` and the curriculum's (``None``:
     all of 1..N)."""
-    top = config.goal_max_index
-    if step is None or config.goal_curriculum <= 0 or step >= config.goal_curriculum:
+    top = config.sample.goal_max_index
+    if step is None or config.sample.goal_curriculum <= 0 or step >= config.sample.goal_curriculum:
         return top
-    cur = 1 + (config.horizon - 1) * step // config.goal_curriculum
+    cur = 1 + (config.sample.horizon - 1) * step // config.sample.goal_curriculum
     return cur if top is None else min(cur, top)
 
 
@@ -188,14 +175,18 @@ def step_loss(
     step: int | None = None,
 ) -> tuple[Tensor, dict[str, float]]:
     """The loss of one augmented batch and its logged terms."""
-    scales = tuple(config.pool_scales)
+    scales = tuple(config.optim.pool_scales)
     if config.model == "vunet":
         images = sample["images"]
         pred = model(images[:, 0], sample["actions"])
         loss, per_step = image_loss(pred, images[:, 1:], sample["mask"][:, 1:], scales)
         return loss, {"loss": loss.item(), "J_v": float(per_step.mean())}
     pairs = goal_pairs(
-        sample, gen, goal_limit(config, step), reverse=config.reverse_goals, min_index=config.goal_min_index
+        sample,
+        gen,
+        goal_limit(config, step),
+        reverse=config.sample.reverse_goals,
+        min_index=config.sample.goal_min_index,
     )
     I0, IG, mask = pairs.current, pairs.goal, pairs.mask
     ar = torch.arange(I0.shape[0], device=I0.device)
@@ -208,7 +199,7 @@ def step_loss(
     pred = vunet(I0, actions)
     J_i, _ = image_loss(pred, IG[:, None], mask[:, None], scales)
     J_r = action_regulariser(actions)
-    loss = J_i + config.k_r * J_r
+    loss = J_i + config.optim.k_r * J_r
     return loss, {"loss": loss.item(), "J_i": J_i.item(), "J_r": J_r.item()}
 
 
@@ -394,14 +385,13 @@ def _check_resumable(run: Path, config: TrainConfig) -> None:
     path = run / "config.json"
     if not path.exists():
         return
-    old = json.loads(path.read_text())["config"]
-    new = config.to_dict()
+    # Either layout; a setting added after the run was made reads as its default there.
+    old = TrainConfig.from_dict(json.loads(path.read_text())["config"]).flat()
+    new = config.flat()
     free = {"steps", "out", "workers", "val_every", "log_every", "keep", "checkpoint_every", "val_batches"}
-    # A setting added after the run was made reads as its default there.
-    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
-    diff = sorted(k for k in new if k not in free and old.get(k, defaults.get(k)) != new.get(k))
+    diff = sorted(k for k in new if k not in free and old[k] != new[k])
     if diff:
-        changes = ", ".join(f"{k}: {old.get(k)!r} -> {new[k]!r}" for k in diff)
+        changes = ", ".join(f"{k}: {old[k]!r} -> {new[k]!r}" for k in diff)
         raise TrainError(f"{run} holds a run with another configuration ({changes}); use a new --out folder")
 
 
@@ -415,8 +405,8 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
         raise TrainError(str(exc)) from exc
     rank, world = _dist()
     distributed = world > 1
-    if config.model == "vunet" and config.batch // world < 2:
-        raise TrainError(f"BatchNorm needs >= 2 samples per rank: batch {config.batch} over {world} ranks")
+    if config.model == "vunet" and config.optim.batch // world < 2:
+        raise TrainError(f"BatchNorm needs >= 2 samples per rank: batch {config.optim.batch} over {world} ranks")
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     device = torch.device(device)
@@ -453,7 +443,7 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
         vunet = _frozen_vunet(config, device, vunet_ckpt)
     if vunet is not None and camera_meta(vunet.camera) != camera_meta(camera):
         raise TrainError(f"the VUNet {config.vunet} was trained for another camera model than the data's")
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    opt = torch.optim.Adam(model.parameters(), lr=config.optim.lr)
     start = 0
     if trained:
         ckpt = checkpoint_dir(run)
@@ -466,7 +456,7 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
         # (step it resumed from, revision, versions), so a run made across revisions says so.
         now = provenance()
         resumed = list(before.get("resumed", []))
-        if start and start < config.steps:
+        if start and start < config.optim.steps:
             resumed.append({"step": start, **now})
         (run / "config.json").write_text(
             json.dumps(
@@ -485,8 +475,8 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
         net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
 
     metrics = _Metrics(run, start, lead)
-    scfg = _sample_config(config)
-    sampler = StepBatches(len(train_ds), config.batch, config.seed, start, config.steps, rank, world)
+    scfg = config.sample
+    sampler = StepBatches(len(train_ds), config.optim.batch, config.seed, start, config.optim.steps, rank, world)
     loader = torch.utils.data.DataLoader(
         train_ds,
         batch_sampler=sampler,
@@ -494,7 +484,7 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
         persistent_workers=False,
         prefetch_factor=4 if config.workers else None,
     )
-    bar = tqdm(total=config.steps, initial=start, desc=f"train {config.model}", disable=not (lead and progress))
+    bar = tqdm(total=config.optim.steps, initial=start, desc=f"train {config.model}", disable=not (lead and progress))
     step = start
     t_last, n_last = time.perf_counter(), 0
     last_val: dict[str, Any] = {}
@@ -515,19 +505,19 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
         loss.backward()
         opt.step()
         step += 1
-        n_last += config.batch
+        n_last += config.optim.batch
         bar.update(1)
-        if step % config.log_every == 0 or step == config.steps:
+        if step % config.log_every == 0 or step == config.optim.steps:
             now = time.perf_counter()
             logged["samples_per_s"] = n_last / max(now - t_last, 1e-9)
             t_last, n_last = now, 0
             metrics.log(step, "train", logged)
             bar.set_postfix({k: f"{v:.4f}" for k, v in logged.items() if k != "samples_per_s"})
-        if lead and (step % config.val_every == 0 or step == config.steps):
+        if lead and (step % config.val_every == 0 or step == config.optim.steps):
             last_val = validate(config, model, vunet, val_ds, camera, device, run, step)
             metrics.log(step, "val", {k: v for k, v in last_val.items() if isinstance(v, float)})
             model.train()
-        if lead and (step % config.checkpoint_every == 0 or step == config.steps):
+        if lead and (step % config.checkpoint_every == 0 or step == config.optim.steps):
             _checkpoint(run, model, opt, step, config.keep, last_val)
     bar.close()
     if distributed:
@@ -540,8 +530,8 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
 def validate(config, model, vunet, val_ds, camera, device, run: Path, step: int) -> dict[str, Any]:
     """Validation metrics at ``step`` (and a figure under ``RUN/val``)."""
     model.eval()
-    n = config.val_batches * config.batch
-    batches = fixed_batches(val_ds, _sample_config(config), camera, config.batch, n, config.seed, device=device)
+    n = config.val_batches * config.optim.batch
+    batches = fixed_batches(val_ds, config.sample, camera, config.optim.batch, n, config.seed, device=device)
     out: dict[str, Any] = {"step": step}
     if config.model == "vunet":
         per_step = evaluate_vunet(model, batches)

@@ -1,0 +1,105 @@
+"""TrainConfig: its parts, their validation, and both layouts of ``config.json`` (the nested one
+written now, the flat one of every run written before), read with the same meaning."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+import exdof
+from exdof.errors import ConfigError
+from exdof.models.io import read_model_json
+from exdof.train.configs import FLAT_NAMES, PARTS, TrainConfig, flat_config, resolve, run_config
+
+ROOT = Path(exdof.__file__).resolve().parents[2]
+PACKAGE = Path(exdof.__file__).resolve().parent
+
+
+def _recorded() -> list[tuple[str, dict]]:
+    """Every TrainConfig written so far: the results bundle's runs and the shipped weights'."""
+    out = [
+        (str(p.relative_to(ROOT)), json.loads(p.read_text())["config"])
+        for p in ROOT.glob("results/*/runs/*/config.json")
+    ]
+    for prov in sorted((PACKAGE / "assets" / "pretrained").glob("*/provenance.json")):
+        for role, rec in json.loads(prov.read_text())["roles"].items():
+            out.append((f"{prov.parent.name}/{role}", rec["config"]))
+    return out
+
+
+RECORDED = _recorded()
+
+
+def test_there_are_recorded_configs():
+    assert len(RECORDED) >= 3  # the shipped weights at least (results/ is not in every checkout)
+
+
+@pytest.mark.parametrize(("name", "raw"), RECORDED, ids=[n for n, _ in RECORDED])
+def test_a_flat_config_reads_the_same_and_round_trips(name, raw):
+    cfg = TrainConfig.from_dict(raw)
+    flat = cfg.flat()
+    assert {k: v for k, v in raw.items() if k != "extra"} == {k: flat[k] for k in raw if k != "extra"}
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg == TrainConfig.from_dict(flat)
+    assert json.loads(json.dumps(cfg.to_dict())) == cfg.to_dict()
+
+
+def test_the_shipped_model_configs_follow_from_the_train_configs():
+    for prov in sorted((PACKAGE / "assets" / "pretrained").glob("*/provenance.json")):
+        for role, rec in json.loads(prov.read_text())["roles"].items():
+            model = read_model_json(prov.parent / role)["config"]
+            made = TrainConfig.from_dict(rec["config"]).model_config(model["camera"]).to_dict()
+            assert json.loads(json.dumps(made)) == model, role
+
+
+def test_run_config_reads_a_run_folder(tmp_path):
+    cfg = resolve("vunet", "tiny", data=("d",), out=str(tmp_path))
+    (tmp_path / "config.json").write_text(json.dumps({"config": cfg.to_dict()}))
+    assert run_config(tmp_path) == cfg
+    (tmp_path / "config.json").write_text(json.dumps({"config": {**cfg.flat(), "extra": {}}}))
+    assert run_config(tmp_path) == cfg
+
+
+def test_the_parts_and_flat_names():
+    cfg = resolve(
+        "envnet", "tiny", data=("d",), out="o", vunet="v", lr=1e-4, horizon=4, goal_max_index=2, max_rotation=0.5
+    )
+    assert cfg.optim.lr == 1e-4 and cfg.sample.horizon == 4 and cfg.sample.goal_max_index == 2
+    assert cfg.net.max_rotation == 0.5 and cfg.model_config().horizon == 4 and cfg.model_config().max_rotation == 0.5
+    assert set(cfg.to_dict()) >= set(PARTS) and set(cfg.flat()) == set(FLAT_NAMES)
+    # The VUNet's settings are set through the config too.
+    v = resolve("vunet", "tiny", data=("d",), out="o", depth_downsample=2, refine=3, max_inverse_depth=5.0)
+    m = v.model_config()
+    assert (m.depth_downsample, m.refine, m.max_inverse_depth) == (2, 3, 5.0)
+    assert flat_config({"optim": {"lr": 0.1}, "lr": 0.2})["lr"] == 0.2  # a flat key overrides
+
+
+@pytest.mark.parametrize(
+    ("overrides", "match"),
+    [
+        ({"mode": "gs"}, "mode must be one of"),
+        ({"stride": 0}, "stride must be >= 1, got 0"),
+        ({"max_angle": 4.0}, "max_angle must be in"),
+        ({"arch": "unet"}, "arch must be one of"),
+        ({"lr": 0.0}, "lr must be > 0, got 0.0"),
+        ({"batch": 0}, "batch must be >= 1, got 0"),
+        ({"keep": 0}, "keep must be >= 1, got 0"),
+        ({"val_fraction": 1.5}, "val_fraction must be in"),
+        ({"widths": (4, 4)}, "widths must have 5 entries for 16 px"),
+        ({"pool_scales": (3,)}, "pool scale 3 must be >= 2 and divide the lens size 16"),
+        ({"depth_downsample": 3}, "depth_downsample must be a power of two"),
+    ],
+)
+def test_errors_name_the_field_and_value(overrides, match):
+    with pytest.raises(ConfigError, match=match):
+        resolve("vunet", "tiny", data=("d",), out="o", **overrides)
+
+
+def test_from_dict_errors():
+    with pytest.raises(ConfigError, match=r"unknown TrainConfig fields \['learning_rate'\]"):
+        TrainConfig.from_dict({"model": "vunet", "data": ["d"], "out": "o", "widths": [4] * 5, "learning_rate": 1})
+    with pytest.raises(ConfigError, match=r"needs \['out'\]"):
+        TrainConfig.from_dict({"model": "vunet", "data": ["d"]})
+    with pytest.raises(ConfigError, match="preset must be one of"):
+        resolve("vunet", "huge", data=("d",), out="o")
