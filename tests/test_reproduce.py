@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 from exdof.cli.main import main
-from exdof.reproduce import PRESETS, reproduce
+from exdof.reproduce import REPRODUCE_PRESETS as PRESETS  # the tests read it as PRESETS
+from exdof.reproduce import reproduce
 
 
 def test_smoke_reproduction_end_to_end(tmp_path, capsys):

@@ -35,11 +35,13 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-__all__ = ["CELLS", "MODELS", "PRESETS", "ReproducePreset", "STAGES", "reproduce"]
+from exdof.control.controllers import REFINE_ITERS
+from exdof.models.nets import LENS_SIZE
+from exdof.train.configs import MODELS  # the train stage trains each per cell (ObjNet on gs+ only)
+
+__all__ = ["CELLS", "REPRODUCE_PRESETS", "ReproducePreset", "STAGES", "reproduce"]
 
 STAGES = ("data", "train", "eval", "report")
-#: The models the train stage trains per cell (ObjNet on gs+ only).
-MODELS = ("vunet", "envnet", "objnet", "il")
 #: The training-data cells: (label, data set, sample mode).
 CELLS = (("gs-", "gs", "gs-"), ("gs+", "gs", "gs+"), ("arm", "arm", "arm"))
 #: The eval stage's jobs, in order: pose reaching (MPC, IL and the baselines), pose reaching by
@@ -106,13 +108,13 @@ _POLICY = {"reverse_goals": 0.5, "max_angle": 0.9, "goal_min_index": 0}
 #: The refined variants of the evaluation (docs/control.md, "Refinement through the predictor"):
 #: the shipped weights' settings.
 _REFINE = {
-    "envnet+refine": {"refine_iters": 40},
-    "full+refine": {"refine_iters": 40, "eta_p": 0.08, "eta_r": 0.1, "other_before_stuck": True},
+    "envnet+refine": {"refine_iters": REFINE_ITERS},
+    "full+refine": {"refine_iters": REFINE_ITERS, "eta_p": 0.08, "eta_r": 0.1, "other_before_stuck": True},
 }
 #: GS4's mast (0.9 m, level) and a lower camera pitched down, as the arm's is over a desk.
 _MOUNTS = ((0.9, 0.0), (0.6, 0.4))
 
-PRESETS: dict[str, ReproducePreset] = {
+REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
     "smoke": ReproducePreset(
         size=16,
         train_preset="tiny",
@@ -134,7 +136,7 @@ PRESETS: dict[str, ReproducePreset] = {
         workers=0,
     ),
     "cpu": ReproducePreset(
-        size=64,
+        size=LENS_SIZE,
         train_preset="cpu",
         gs_worlds=tuple(f"wheeled/{i}" for i in range(50)),
         gs_frames=800,
@@ -179,7 +181,9 @@ class _Record:
         self.doc = json.loads(self.path.read_text()) if self.path.exists() else {}
         if self.doc and self.doc.get("preset") != preset:
             raise ValueError(f"{out} holds a {self.doc.get('preset')!r} reproduction; use another --out for {preset!r}")
-        self.doc.update(preset=preset, seed=seed, settings=_jsonable(asdict(PRESETS[preset])), provenance=provenance())
+        self.doc.update(
+            preset=preset, seed=seed, settings=_jsonable(asdict(REPRODUCE_PRESETS[preset])), provenance=provenance()
+        )
         self.doc.setdefault("stages", {})
         self.save()
 
@@ -567,8 +571,8 @@ def reproduce(
     ``bundle``: a folder that carries the finished work across machines (:mod:`exdof.bundle`):
     restored into ``out`` first, written after each run and evaluation job, every
     :data:`PACK_EVERY_S` while an evaluation job runs, and at the end."""
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; presets: {sorted(PRESETS)}")
+    if preset not in REPRODUCE_PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; presets: {sorted(REPRODUCE_PRESETS)}")
     bad = [s for s in stages if s not in STAGES]
     if bad:
         raise ValueError(f"unknown stages {bad}; stages: {STAGES}")
@@ -582,7 +586,7 @@ def reproduce(
     jobs = EVAL_JOBS if jobs is None else tuple(jobs)
     if not jobs or set(jobs) - set(EVAL_JOBS):
         raise ValueError(f"jobs must be some of {EVAL_JOBS}, got {jobs}")
-    p, out = PRESETS[preset], Path(out)
+    p, out = REPRODUCE_PRESETS[preset], Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if bundle is not None:
         from exdof.bundle import pack, restore

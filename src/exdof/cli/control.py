@@ -40,7 +40,8 @@ def _runs(items: list[str]) -> dict[str, Path]:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from exdof.control.controllers import CONTROLLERS
+    from exdof.control.controllers import CONTROLLERS, ETA_P, ETA_R
+    from exdof.control.episode import CONTROL_PERIOD, EPISODE_STEPS
 
     p = sub.add_parser(
         "control",
@@ -68,11 +69,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="6 joint angles, rad (default: a random start 15-25 cm and <= 0.3 rad away)",
     )
-    p.add_argument("--steps", type=int, default=30, help="control periods (default 30: 15 s at 2 Hz)")
-    p.add_argument("--period", type=float, default=0.5, help="control period, s (default 0.5)")
+    p.add_argument("--steps", type=int, default=EPISODE_STEPS, help=f"control periods (default {EPISODE_STEPS})")
+    p.add_argument("--period", type=float, default=CONTROL_PERIOD, help=f"control period, s (default {CONTROL_PERIOD})")
     p.add_argument("--seed", type=int, default=0, help="seed of the random start and of CEM")
-    p.add_argument("--eta-p", type=float, default=None, help="selector position threshold, m (default 0.22)")
-    p.add_argument("--eta-r", type=float, default=None, help="selector rotation threshold, rad (default 0.17)")
+    p.add_argument("--eta-p", type=float, default=None, help=f"selector position threshold, m (default {ETA_P})")
+    p.add_argument("--eta-r", type=float, default=None, help=f"selector rotation threshold, rad (default {ETA_R})")
     p.add_argument(
         "--mask-robot", action="store_true", help="hide the arm's own links from the policies (see ControllerConfig)"
     )

@@ -96,7 +96,7 @@ def _demo(args: argparse.Namespace) -> int:
     from exdof.cli.eval import _settings
     from exdof.control import SimArm, make_controller
     from exdof.control.episode import run_episode, sample_start, write_episode
-    from exdof.eval.metrics import SUCCESS_E_P
+    from exdof.eval.metrics import final_success
     from exdof.eval.protocols import ObjectReaching, shared_world
     from exdof.kinematics import READY
     from exdof.pretrained import pretrained_runs, pretrained_settings
@@ -162,7 +162,7 @@ def _demo(args: argparse.Namespace) -> int:
         "final_e_r": s["final_e_r"],
         "initial_e_p": initial,
         "steps": s["steps"],
-        "success": bool(s["final_e_p"] < SUCCESS_E_P),
+        "success": final_success(s),
         "stuck": s.get("stuck"),
         "seconds": round(time.perf_counter() - t0, 1),
     }

@@ -23,6 +23,10 @@ Rerunning a command with the same --out resumes: finished trials are skipped.
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from exdof.control.controllers import REFINE_ITERS, REFINE_LR
+    from exdof.control.episode import CONTROL_PERIOD, EPISODE_STEPS
+    from exdof.eval.protocols import SIM_WORLDS, TRIALS, ObjectReaching, PoseReaching
+
     p = sub.add_parser(
         "eval",
         help="run the evaluation protocols (pose reaching, object reaching) and write their report",
@@ -40,21 +44,24 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         q.add_argument("--methods", nargs="+", required=True, metavar="METHOD[:DATA]")
         q.add_argument("--manifest", type=Path, help="JSON: controller -> data -> {role: run folder}")
         q.add_argument("--runs", nargs="+", default=[], metavar="ROLE=DIR", help="runs for methods given without :DATA")
-        q.add_argument("--worlds", nargs="+", default=["arm/0", "arm/1", "arm/2"], help="default: arm/0..2 (Sim)")
-        q.add_argument("--trials", type=int, default=10, help="trials per world (default 10)")
-        q.add_argument("--seed", type=int, default=0)
-        q.add_argument("--steps", type=int, default=30, help="control steps per trial (default 30: 15 s at 2 Hz)")
-        q.add_argument("--period", type=float, default=0.5, help="control period, s (default 0.5)")
-        q.add_argument("--threads", type=int, default=1, help="torch threads per trial (default 1)")
+        # Unset options take EvalConfig's defaults (and the protocol's).
+        q.add_argument("--worlds", nargs="+", help=f"default: {' '.join(SIM_WORLDS)} (Sim)")
+        q.add_argument("--trials", type=int, help=f"trials per world (default {TRIALS})")
+        q.add_argument("--seed", type=int, help="the evaluation seed (default 0)")
+        q.add_argument("--steps", type=int, help=f"control steps per trial (default {EPISODE_STEPS})")
+        q.add_argument("--period", type=float, help=f"control period, s (default {CONTROL_PERIOD})")
+        q.add_argument("--threads", type=int, help="torch threads per trial (default 1)")
         q.add_argument("--workers", type=int, help="local worker processes (default: one per core; 0: this process)")
         q.add_argument("--ray", metavar="ADDRESS", help="run trials as Ray tasks: 'auto', ray://HOST:PORT or 'local'")
         q.add_argument("--record", type=int, default=1, help="record N trials per method and world")
         q.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="e.g. mask_robot=true")
         if name == "pose-reaching":
-            q.add_argument("--distance", type=float, nargs=2, default=(0.05, 0.40), metavar=("MIN", "MAX"), help="m")
-            q.add_argument("--max-angle", type=float, default=0.8, help="rad (default 0.8)")
+            lo, hi = PoseReaching.distance
+            q.add_argument("--distance", type=float, nargs=2, metavar=("MIN", "MAX"), help=f"m (default {lo} {hi})")
+            q.add_argument("--max-angle", type=float, help=f"rad (default {PoseReaching.max_angle})")
         else:
-            q.add_argument("--range", type=float, nargs=2, default=(0.35, 0.20), metavar=("X", "Y"), help="m")
+            x, y = ObjectReaching.range_x, ObjectReaching.range_y
+            q.add_argument("--range", type=float, nargs=2, metavar=("X", "Y"), help=f"m (default {x} {y})")
         q.add_argument("--out", type=Path, required=True)
         q.add_argument("--no-progress", action="store_true")
         q.set_defaults(func=_run, protocol=name)
@@ -76,9 +83,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     o.add_argument("--seed", type=int, default=0)
     o.add_argument("--vunet", type=Path, help="a depth VUNet run: also score each first action refined through it")
     o.add_argument(
-        "--refine-iters", type=int, default=None, help="Adam steps of the refinement (with --vunet; default 40)"
+        "--refine-iters",
+        type=int,
+        default=None,
+        help=f"Adam steps of the refinement (with --vunet; default {REFINE_ITERS})",
     )
-    o.add_argument("--refine-lr", type=float, default=0.01)
+    o.add_argument("--refine-lr", type=float, default=REFINE_LR)
     o.add_argument("--out", type=Path, help="write open_loop.json and open_loop.png here")
     o.set_defaults(func=_open_loop)
     r = esub.add_parser("report", help="write the report (tables, intervals, figures) of an evaluation folder")
@@ -90,13 +100,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def _open_loop(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from exdof.control.controllers import REFINE_ITERS
     from exdof.eval.offline import DOF, open_loop
     from exdof.provenance import provenance
 
     if args.refine_iters is not None and args.vunet is None:
         raise ExdofError("--refine-iters refines through a VUNet: pass --vunet RUN")
     if args.vunet is not None and args.refine_iters is None:
-        args.refine_iters = 40
+        args.refine_iters = REFINE_ITERS
     results = {}
     for item in args.runs:
         label, sep, path = item.partition("=")
@@ -170,6 +181,19 @@ def _settings(items: list[str]) -> dict:
     return out
 
 
+def _protocol(args: argparse.Namespace) -> dict:
+    """The protocol of ``exdof eval pose-reaching|object-reaching``: its name and its options
+    with a flag, unset ones at the protocol's defaults."""
+    from exdof.eval.protocols import ObjectReaching, PoseReaching
+
+    if args.protocol == "pose-reaching":
+        distance = PoseReaching.distance if args.distance is None else args.distance
+        max_angle = PoseReaching.max_angle if args.max_angle is None else args.max_angle
+        return {"name": args.protocol, "distance": list(distance), "max_angle": max_angle}
+    x, y = (ObjectReaching.range_x, ObjectReaching.range_y) if args.range is None else args.range
+    return {"name": args.protocol, "range_x": x, "range_y": y}
+
+
 def _run(args: argparse.Namespace) -> int:
     from exdof.cli.control import _runs
     from exdof.eval.methods import load_manifest, resolve
@@ -184,20 +208,12 @@ def _run(args: argparse.Namespace) -> int:
             from dataclasses import replace
 
             methods = [m if not m.runs else replace(m, settings={**m.settings, **extra}) for m in methods]
-        if args.protocol == "pose-reaching":
-            protocol = {"name": args.protocol, "distance": list(args.distance), "max_angle": args.max_angle}
-        else:
-            protocol = {"name": args.protocol, "range_x": args.range[0], "range_y": args.range[1]}
+        given = {k: getattr(args, k) for k in ("worlds", "trials", "seed", "steps", "period", "threads")}
         config = EvalConfig(
-            protocol=protocol,
+            protocol=_protocol(args),
             methods=methods,
-            worlds=args.worlds,
-            trials=args.trials,
-            seed=args.seed,
-            steps=args.steps,
-            period=args.period,
-            threads=args.threads,
             record=args.record,
+            **{k: v for k, v in given.items() if v is not None},
         )
         result = run_evaluation(config, args.out, workers=args.workers, ray=args.ray, progress=not args.no_progress)
     except (ValueError, FileNotFoundError) as exc:

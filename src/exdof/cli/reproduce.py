@@ -9,7 +9,8 @@ from exdof.errors import ExdofError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from exdof.reproduce import CELLS, EVAL_JOBS, MODELS, PRESETS, STAGES
+    from exdof.reproduce import CELLS, EVAL_JOBS, REPRODUCE_PRESETS, STAGES
+    from exdof.train.configs import MODELS
 
     p = sub.add_parser(
         "reproduce",
@@ -20,7 +21,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
             "rerun the same command after a stop. DIR/reproduce.json records what each stage made."
         ),
     )
-    p.add_argument("--preset", choices=sorted(PRESETS), default="smoke", help="smoke, cpu or paper")
+    p.add_argument("--preset", choices=sorted(REPRODUCE_PRESETS), default="smoke", help="smoke, cpu or paper")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--stage", nargs="+", choices=STAGES, help="run only these stages (default: all, in order)")
     p.add_argument("--cells", nargs="+", choices=[c for c, _, _ in CELLS], help="train only these cells (default: all)")

@@ -73,6 +73,20 @@ class ControllerError(ExdofError, ValueError):
     """A controller cannot be built or used as asked (missing runs, mismatched models, images)."""
 
 
+# The defaults of ControllerConfig, which the functions it configures (select, cem, refine) share.
+#: The selector's thresholds (m, rad).
+ETA_P, ETA_R = 0.22, 0.17
+#: M, K and the rounds of the cross-entropy method.
+CEM_SAMPLES, CEM_ELITES, CEM_ITERATIONS = 20, 10, 6
+#: CEM's initial standard deviation of each per-step increment and its bound on every element (m, rad).
+CEM_STD, CEM_BOUND = (0.03, 0.05), (0.5, 1.0)
+#: The refinement's Adam step size and trust region (m, rad).
+REFINE_LR, REFINE_RADIUS = 0.01, (0.1, 0.2)
+#: The refinement's Adam steps where it is asked for without a count (``exdof eval open-loop
+#: --vunet``, a reproduction's ``+refine`` variants); ``ControllerConfig``'s default is 0 (off).
+REFINE_ITERS = 40
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     """Settings of the controllers.
@@ -102,19 +116,19 @@ class ControllerConfig:
         device: torch device of the networks.
     """
 
-    eta_p: float = 0.22
-    eta_r: float = 0.17
-    cem_samples: int = 20
-    cem_elites: int = 10
-    cem_iterations: int = 6
-    cem_std: tuple[float, float] = (0.03, 0.05)
-    cem_bound: tuple[float, float] = (0.5, 1.0)
+    eta_p: float = ETA_P
+    eta_r: float = ETA_R
+    cem_samples: int = CEM_SAMPLES
+    cem_elites: int = CEM_ELITES
+    cem_iterations: int = CEM_ITERATIONS
+    cem_std: tuple[float, float] = CEM_STD
+    cem_bound: tuple[float, float] = CEM_BOUND
     pool_scales: tuple[int, ...] | None = None
     mask_robot: bool = False
     gain: tuple[float, float] = (1.0, 1.0)
     refine_iters: int = 0
-    refine_lr: float = 0.01
-    refine_radius: tuple[float, float] = (0.1, 0.2)
+    refine_lr: float = REFINE_LR
+    refine_radius: tuple[float, float] = REFINE_RADIUS
     other_before_stuck: bool = False
     seed: int = 0
     device: str = "cpu"
@@ -183,7 +197,7 @@ class Decision:
 
 
 # ---------------------------------------------------------------------- the parts, testable alone
-def select(envnet: np.ndarray, objnet: np.ndarray, eta_p: float = 0.22, eta_r: float = 0.17) -> str:
+def select(envnet: np.ndarray, objnet: np.ndarray, eta_p: float = ETA_P, eta_r: float = ETA_R) -> str:
     """The paper's selector: ``"objnet"`` when every |position element| of EnvNet's sequence
     ``(N, 6)`` is under ``eta_p`` (m) and every |rotation element| under ``eta_r`` (rad), else
     ``"envnet"``. (``objnet`` is its sequence, unused by the rule; passed for symmetry.)"""
@@ -213,11 +227,11 @@ def receding_horizon(actions: np.ndarray, planner: MotionPlanner) -> tuple[int |
 def cem(
     cost,
     horizon: int,
-    samples: int = 20,
-    elites: int = 10,
-    iterations: int = 6,
-    std: tuple[float, float] = (0.03, 0.05),
-    bound: tuple[float, float] = (0.5, 1.0),
+    samples: int = CEM_SAMPLES,
+    elites: int = CEM_ELITES,
+    iterations: int = CEM_ITERATIONS,
+    std: tuple[float, float] = CEM_STD,
+    bound: tuple[float, float] = CEM_BOUND,
     generator: torch.Generator | None = None,
 ) -> tuple[Tensor, list[float]]:
     """The cross-entropy method over N-step action sequences.
@@ -250,7 +264,7 @@ def cem(
 
 
 def refine(
-    cost, action: Tensor, iterations: int, lr: float = 0.01, radius: tuple[float, float] = (0.1, 0.2)
+    cost, action: Tensor, iterations: int, lr: float = REFINE_LR, radius: tuple[float, float] = REFINE_RADIUS
 ) -> tuple[Tensor, Tensor]:
     """Gradient descent (Adam) on a predictor's cost from ``action`` ``(6,)`` or ``(B, 6)``,
     each element kept within ``radius`` (m, rad) of its start (a trust region: far from the

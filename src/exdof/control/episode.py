@@ -27,6 +27,8 @@ from exdof.geometry import action_to_pose, random_rotation
 
 __all__ = [
     "COMPOSED_WEIGHT",
+    "CONTROL_PERIOD",
+    "EPISODE_STEPS",
     "Episode",
     "best_step",
     "composed_error",
@@ -38,6 +40,8 @@ __all__ = [
 
 #: The weight of the rotation error in the paper's composed error ``e_p + 0.1 e_r`` (m + rad).
 COMPOSED_WEIGHT = 0.1
+#: The control system's period (s, 2 Hz) and an episode's control steps (30: 15 s, a trial's).
+CONTROL_PERIOD, EPISODE_STEPS = 0.5, 30
 
 
 def pose_errors(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
@@ -142,8 +146,8 @@ def run_episode(
     controller: Controller,
     goal_joints: np.ndarray,
     start_joints: np.ndarray,
-    steps: int = 30,
-    period: float = 0.5,
+    steps: int = EPISODE_STEPS,
+    period: float = CONTROL_PERIOD,
     predict: bool = False,
     progress: bool = False,
     target_pose: np.ndarray | None = None,

@@ -36,6 +36,7 @@ import torch
 
 from exdof.control import CONTROLLERS, Controller, ControllerConfig, ControllerError, Decision, Plan, Trajectory
 from exdof.control.controllers import NEEDS, OPTIONAL, receding_horizon
+from exdof.data.samples import HORIZON
 from exdof.geometry import pose_to_action
 
 __all__ = [
@@ -89,7 +90,7 @@ class MethodSpec:
             "variant": self.variant,
         }
 
-    def build(self, horizon: int = 8, device: str = "cpu") -> Controller:
+    def build(self, horizon: int = HORIZON, device: str = "cpu") -> Controller:
         """The controller (models loaded from the runs)."""
         if self.name == "oracle":
             return OracleController(horizon=horizon)

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from exdof.control.controllers import REFINE_LR, REFINE_RADIUS
 from exdof.errors import ExdofError
 from exdof.train.run import DOF
 
@@ -95,8 +96,8 @@ def open_loop(
     device: str = "cpu",
     vunet: str | Path | None = None,
     refine_iters: int = 0,
-    refine_lr: float = 0.01,
-    refine_radius: tuple[float, float] = (0.1, 0.2),
+    refine_lr: float = REFINE_LR,
+    refine_radius: tuple[float, float] = REFINE_RADIUS,
 ) -> OpenLoop:
     """Feed the policy of ``run`` (a run or checkpoint folder) goal pairs from ``data``.
 

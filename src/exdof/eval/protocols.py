@@ -36,10 +36,23 @@ import torch
 from exdof import kinematics
 from exdof.geometry import action_to_pose
 
-__all__ = ["PROTOCOLS", "ObjectReaching", "PoseReaching", "Trial", "make_protocol", "protocol_from_dict"]
+__all__ = [
+    "PROTOCOLS",
+    "SIM_WORLDS",
+    "TRIALS",
+    "ObjectReaching",
+    "PoseReaching",
+    "Trial",
+    "make_protocol",
+    "protocol_from_dict",
+]
 
 #: Seeds of evaluation sequences start here; training collections use smaller seeds.
 EVAL_SEED_BASE = 10_000
+#: The Sim test worlds (the arm's, as in the paper): an evaluation's worlds by default.
+SIM_WORLDS = ("arm/0", "arm/1", "arm/2")
+#: Trials per world of an evaluation by default.
+TRIALS = 10
 
 
 @dataclass(frozen=True)

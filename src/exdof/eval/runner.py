@@ -21,7 +21,7 @@ Layout of ``out``::
     config.json      the resolved evaluation config, seed, git revision, start times
     plan.json        every trial (start and goal joints, target pose, object and displacement)
     trials.jsonl     one JSON row per finished trial (the source of truth while running)
-    trials.parquet   the same rows as a table (see SCHEMA)
+    trials.parquet   the same rows as a table (see TRIAL_FIELDS)
     recordings/<method>/<world>/<index>/   episode.json, steps.csv, episode.mp4, episode.rrd, strip.png
 """
 
@@ -39,15 +39,16 @@ from pathlib import Path
 import numpy as np
 
 import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
-from exdof.control.episode import pose_errors
+from exdof.control.episode import CONTROL_PERIOD, EPISODE_STEPS, pose_errors
 from exdof.eval.methods import MethodSpec, slug
-from exdof.eval.metrics import SUCCESS_E_P
-from exdof.eval.protocols import Trial, protocol_from_dict, shared_world
+from exdof.eval.metrics import SUCCESS_E_P, trial_success
+from exdof.eval.protocols import SIM_WORLDS, TRIALS, Trial, protocol_from_dict, shared_world
 
 __all__ = [
     "COLUMNS",
     "EvalConfig",
     "SUCCESS_E_P",
+    "TRIAL_FIELDS",
     "combine",
     "read_rows",
     "run_evaluation",
@@ -59,49 +60,49 @@ __all__ = [
 _FIXED = ("protocol", "seed", "steps", "period", "threads")
 
 
+#: The columns of ``trials.parquet`` in order, with their types (units: m, rad, s): the one
+#: definition of a trial row (:func:`run_job`'s keys). ``floats``: a list of float64.
+TRIAL_FIELDS: tuple[tuple[str, str], ...] = (
+    ("key", "str"),
+    ("protocol", "str"),
+    ("method", "str"),
+    ("data", "str"),
+    ("world", "str"),
+    ("family", "str"),
+    ("trial", "int"),
+    ("seed", "int"),
+    ("start_joints", "floats"),
+    ("goal_joints", "floats"),
+    ("start_pose", "floats"),
+    ("target_pose", "floats"),
+    ("init_e_p", "float"),
+    ("init_e_r", "float"),
+    ("e_p", "float"),
+    ("e_r", "float"),
+    ("best_step", "int"),
+    ("final_e_p", "float"),
+    ("final_e_r", "float"),
+    ("success", "bool"),
+    ("steps", "int"),
+    ("stuck", "bool"),
+    ("time", "float"),
+    ("sim_time", "float"),
+    ("object", "str"),
+    ("dx", "float"),
+    ("dy", "float"),
+    ("recording", "str"),
+)
+#: The columns of ``trials.parquet``, in order.
+COLUMNS = [name for name, _ in TRIAL_FIELDS]
+
+
 def _schema():
+    """The Arrow schema of :data:`TRIAL_FIELDS`."""
     import pyarrow as pa
 
-    f64, i64, s, b = pa.float64(), pa.int64(), pa.string(), pa.bool_()
-    return pa.schema(
-        [
-            ("key", s),
-            ("protocol", s),
-            ("method", s),
-            ("data", s),
-            ("world", s),
-            ("family", s),
-            ("trial", i64),
-            ("seed", i64),
-            ("start_joints", pa.list_(f64)),
-            ("goal_joints", pa.list_(f64)),
-            ("start_pose", pa.list_(f64)),
-            ("target_pose", pa.list_(f64)),
-            ("init_e_p", f64),
-            ("init_e_r", f64),
-            ("e_p", f64),
-            ("e_r", f64),
-            ("best_step", i64),
-            ("final_e_p", f64),
-            ("final_e_r", f64),
-            ("success", b),
-            ("steps", i64),
-            ("stuck", b),
-            ("time", f64),
-            ("sim_time", f64),
-            ("object", s),
-            ("dx", f64),
-            ("dy", f64),
-            ("recording", s),
-        ]
-    )
-
-
-#: The columns of ``trials.parquet``, in order (units: m, rad, s).
-COLUMNS = (
-    "key protocol method data world family trial seed start_joints goal_joints start_pose target_pose init_e_p "
-    "init_e_r e_p e_r best_step final_e_p final_e_r success steps stuck time sim_time object dx dy recording"
-).split()
+    types = {"str": pa.string(), "int": pa.int64(), "float": pa.float64(), "bool": pa.bool_()}
+    types["floats"] = pa.list_(pa.float64())
+    return pa.schema([(name, types[kind]) for name, kind in TRIAL_FIELDS])
 
 
 @dataclass
@@ -122,11 +123,11 @@ class EvalConfig:
 
     protocol: dict = field(default_factory=lambda: {"name": "pose-reaching"})
     methods: list[MethodSpec] = field(default_factory=list)
-    worlds: list[str] = field(default_factory=lambda: ["arm/0", "arm/1", "arm/2"])
-    trials: int = 10
+    worlds: list[str] = field(default_factory=lambda: list(SIM_WORLDS))
+    trials: int = TRIALS
     seed: int = 0
-    steps: int = 30
-    period: float = 0.5
+    steps: int = EPISODE_STEPS
+    period: float = CONTROL_PERIOD
     threads: int = 1
     record: int = 0
 
@@ -203,13 +204,14 @@ def run_job(job: dict) -> dict:
 
     from exdof.control.episode import run_episode, write_episode
     from exdof.geometry import DualFisheye
+    from exdof.models.nets import LENS_SIZE
 
     t0 = time.perf_counter()
     trial = Trial.from_dict(job["trial"])
     spec = MethodSpec(**job["method"])
     protocol = protocol_from_dict(job["protocol"])
     ctrl = _controller(spec)
-    camera = getattr(ctrl, "camera", None) or DualFisheye(64)
+    camera = getattr(ctrl, "camera", None) or DualFisheye(LENS_SIZE)
     robot = _robot(trial.world, camera)
     world = robot.world
     protocol.setup(trial, world)
@@ -268,7 +270,7 @@ def run_job(job: dict) -> dict:
         "best_step": s["best_step"],
         "final_e_p": s["final_e_p"],
         "final_e_r": s["final_e_r"],
-        "success": bool(s["best_e_p"] < SUCCESS_E_P),
+        "success": trial_success(s),
         "steps": s["steps"],
         "stuck": bool(s["stuck"]),
         "time": time.perf_counter() - t0,
