@@ -94,3 +94,13 @@ def test_the_trial_error_is_where_the_trajectory_passed_closest(arm):
     assert e[2, 0] < 2e-3 and e[3, 0] == pytest.approx(0.08, abs=2e-3)
     s = ep.summary
     assert s["best_step"] == 2 and s["best_e_p"] == e[2, 0] and s["final_e_p"] == e[-1, 0]
+
+
+def test_success_is_judged_in_one_place():
+    """A trial succeeds by its best step's e_p (the runner); ``final_success`` reads the last
+    step's (the demo's verdict); both under SUCCESS_E_P, strictly."""
+    from exdof.eval.metrics import SUCCESS_E_P, final_success, is_success, trial_success
+
+    assert is_success(SUCCESS_E_P - 1e-9) and not is_success(SUCCESS_E_P)
+    passed_and_left = {"best_e_p": 0.01, "final_e_p": 0.20}
+    assert trial_success(passed_and_left) and not final_success(passed_and_left)

@@ -18,11 +18,9 @@ PACKAGE = Path(exdof.__file__).resolve().parent
 
 
 def _recorded() -> list[tuple[str, dict]]:
-    """Every TrainConfig written so far: the results bundle's runs and the shipped weights'."""
-    out = [
-        (str(p.relative_to(ROOT)), json.loads(p.read_text())["config"])
-        for p in ROOT.glob("results/*/runs/*/config.json")
-    ]
+    """Every TrainConfig written so far: the results bundle's and the docs' runs, the shipped weights'."""
+    found = sorted([*ROOT.glob("results/*/runs/*/config.json"), *ROOT.glob("docs/runs/*/config.json")])
+    out = [(str(p.relative_to(ROOT)), json.loads(p.read_text())["config"]) for p in found]
     for prov in sorted((PACKAGE / "assets" / "pretrained").glob("*/provenance.json")):
         for role, rec in json.loads(prov.read_text())["roles"].items():
             out.append((f"{prov.parent.name}/{role}", rec["config"]))
@@ -103,3 +101,20 @@ def test_from_dict_errors():
         TrainConfig.from_dict({"model": "vunet", "data": ["d"]})
     with pytest.raises(ConfigError, match="preset must be one of"):
         resolve("vunet", "huge", data=("d",), out="o")
+
+
+def test_a_run_with_a_flat_config_resumes_with_the_same_settings(tmp_path):
+    """The resume check reads a flat config.json as the nested one: same settings pass, another
+    lr does not, and a setting the old file lacks reads as its default."""
+    from exdof.train.run import TrainError, _check_resumable
+
+    cfg = resolve("envnet", "tiny", data=("d",), out=str(tmp_path), vunet="v", reverse_goals=0.5)
+    flat = {**cfg.flat(), "extra": {}}
+    del flat["depth_downsample"]  # written before the setting existed
+    (tmp_path / "config.json").write_text(json.dumps({"config": flat}))
+    _check_resumable(tmp_path, cfg)
+    _check_resumable(tmp_path, resolve("envnet", "tiny", data=("d",), out="o", vunet="v", reverse_goals=0.5, steps=9))
+    with pytest.raises(TrainError, match=r"another configuration \(lr: 0.001 -> 0.5\)"):
+        _check_resumable(
+            tmp_path, resolve("envnet", "tiny", data=("d",), out="o", vunet="v", reverse_goals=0.5, lr=0.5)
+        )

@@ -10,7 +10,9 @@ from exdof.errors import ExdofError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from exdof.train.configs import MODELS, TRAIN_PRESETS
+    from exdof.data.samples import MODES, SampleConfig
+    from exdof.models.vunet import ARCHS
+    from exdof.train.configs import DEFAULT_PRESET, MODELS, TRAIN_PRESETS, NetConfig
 
     p = sub.add_parser(
         "train",
@@ -21,13 +23,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("model", choices=MODELS)
-    p.add_argument("--preset", choices=sorted(TRAIN_PRESETS), default="cpu", help="sizes and widths (default cpu)")
+    p.add_argument(
+        "--preset",
+        choices=sorted(TRAIN_PRESETS),
+        default=DEFAULT_PRESET,
+        help=f"sizes and widths (default {DEFAULT_PRESET})",
+    )
     p.add_argument("--data", type=Path, nargs="+", required=True, help="dataset folders")
     p.add_argument("--val-data", type=Path, nargs="+", default=None, help="held-out dataset folders for validation")
     p.add_argument("--out", type=Path, required=True, help="run folder")
     p.add_argument("--vunet", type=Path, default=None, help="envnet/objnet: the frozen VUNet run")
-    p.add_argument("--arch", choices=("flow", "depth"), default=None, help="vunet architecture (default depth)")
-    p.add_argument("--mode", choices=("gs-", "gs+", "arm"), default=None, help="data mode (default gs+)")
+    p.add_argument("--arch", choices=ARCHS, default=None, help=f"vunet architecture (default {NetConfig.arch})")
+    p.add_argument("--mode", choices=MODES, default=None, help=f"data mode (default {SampleConfig.mode})")
     p.add_argument("--max-angle", type=float, default=None, help="bound on the VCR angle, rad (default: uniform SO(3))")
     p.add_argument("--goal-curriculum", type=int, default=None, help="policies: steps over which goals grow to N")
     p.add_argument(

@@ -40,6 +40,7 @@ from exdof.models.policy import PolicyConfig
 from exdof.models.vunet import ARCHS, VUNetConfig
 
 __all__ = [
+    "DEFAULT_PRESET",
     "MODELS",
     "TRAIN_PRESETS",
     "NetConfig",
@@ -52,6 +53,8 @@ __all__ = [
 
 #: The model kinds a run trains.
 MODELS = ("vunet", "envnet", "objnet", "il")
+#: The preset of :func:`resolve` and ``exdof train`` when none is named.
+DEFAULT_PRESET = "cpu"
 
 TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {
@@ -184,7 +187,7 @@ class TrainConfig:
     model: str
     data: tuple[str, ...]
     out: str
-    preset: str = "cpu"
+    preset: str = DEFAULT_PRESET
     val_data: tuple[str, ...] = ()
     val_fraction: float = VAL_FRACTION
     vunet: str | None = None
@@ -324,7 +327,7 @@ def run_config(run: str | Path) -> TrainConfig:
     return TrainConfig.from_dict(json.loads((Path(run) / "config.json").read_text())["config"])
 
 
-def resolve(model: str, preset: str = "cpu", **overrides: Any) -> TrainConfig:
+def resolve(model: str, preset: str = DEFAULT_PRESET, **overrides: Any) -> TrainConfig:
     """A :class:`TrainConfig` from a preset plus overrides by flat name (``None`` values are
     ignored): ``resolve("envnet", "cpu", data=("d",), out="r", vunet="v", lr=1e-4)``."""
     if preset not in TRAIN_PRESETS:

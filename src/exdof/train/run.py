@@ -42,7 +42,7 @@ from exdof.errors import ExdofError
 from exdof.models import Policy, make_vunet
 from exdof.models.io import checkpoint_dir, load, load_optimizer, load_weights, save_checkpoint
 from exdof.models.losses import action_regulariser, image_loss
-from exdof.train.configs import TrainConfig
+from exdof.train.configs import TrainConfig, run_config
 
 __all__ = [
     "TrainError",
@@ -386,7 +386,7 @@ def _check_resumable(run: Path, config: TrainConfig) -> None:
     if not path.exists():
         return
     # Either layout; a setting added after the run was made reads as its default there.
-    old = TrainConfig.from_dict(json.loads(path.read_text())["config"]).flat()
+    old = run_config(run).flat()
     new = config.flat()
     free = {"steps", "out", "workers", "val_every", "log_every", "keep", "checkpoint_every", "val_batches"}
     diff = sorted(k for k in new if k not in free and old[k] != new[k])
