@@ -43,6 +43,7 @@ from exdof.control.episode import CONTROL_PERIOD, EPISODE_STEPS, pose_errors
 from exdof.eval.methods import MethodSpec, slug
 from exdof.eval.metrics import SUCCESS_E_P, trial_success
 from exdof.eval.protocols import SIM_WORLDS, TRIALS, Trial, protocol_from_dict, shared_world
+from exdof.models.nets import LENS_SIZE
 
 __all__ = [
     "COLUMNS",
@@ -204,7 +205,6 @@ def run_job(job: dict) -> dict:
 
     from exdof.control.episode import run_episode, write_episode
     from exdof.geometry import DualFisheye
-    from exdof.models.nets import LENS_SIZE
 
     t0 = time.perf_counter()
     trial = Trial.from_dict(job["trial"])
