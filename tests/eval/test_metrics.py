@@ -116,3 +116,13 @@ def test_the_bounds_implement_the_interface_without_a_network_base(arm):
     assert ep.summary["final_e_p"] < 2e-3 and ep.records[0]["policy"] == "oracle"
     ep = run_episode(arm, still, READY, q0, steps=2)
     assert ep.summary["final_e_p"] == pytest.approx(0.05, abs=1e-3)
+
+
+def test_success_is_judged_in_one_place():
+    """A trial succeeds by its best step's e_p (the runner); ``final_success`` reads the last
+    step's (the demo's verdict); both under SUCCESS_E_P, strictly."""
+    from exdof.eval.metrics import SUCCESS_E_P, final_success, is_success, trial_success
+
+    assert is_success(SUCCESS_E_P - 1e-9) and not is_success(SUCCESS_E_P)
+    passed_and_left = {"best_e_p": 0.01, "final_e_p": 0.20}
+    assert trial_success(passed_and_left) and not final_success(passed_and_left)

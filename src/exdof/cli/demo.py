@@ -176,7 +176,7 @@ def _write(args: argparse.Namespace, ep, runs: dict, settings: dict, goal, start
     """Write the episode (records, video), ``strip.png`` and ``metrics.json`` to ``args.out``;
     returns the paths written (by kind) and the metrics (``seconds`` since ``t0``)."""
     from exdof.control.episode import write_episode
-    from exdof.eval.metrics import SUCCESS_E_P
+    from exdof.eval.metrics import final_success
     from exdof.provenance import provenance
     from exdof.viz import episode_strip
 
@@ -201,7 +201,7 @@ def _write(args: argparse.Namespace, ep, runs: dict, settings: dict, goal, start
         "final_e_r": s["final_e_r"],
         "initial_e_p": ep.records[0]["e_p"] if ep.records else float("nan"),
         "steps": s["steps"],
-        "success": bool(s["final_e_p"] < SUCCESS_E_P),
+        "success": final_success(s),
         "stuck": s.get("stuck"),
         "seconds": round(time.perf_counter() - t0, 1),
     }

@@ -44,6 +44,7 @@ from exdof.control import (
     Trajectory,
 )
 from exdof.control.controllers import NEEDS, OPTIONAL, Planners, receding_horizon
+from exdof.data.samples import HORIZON
 from exdof.geometry import pose_to_action
 
 __all__ = [
@@ -98,7 +99,7 @@ class MethodSpec:
             "variant": self.variant,
         }
 
-    def build(self, horizon: int = 8, device: str = "cpu") -> Controller:
+    def build(self, horizon: int = HORIZON, device: str = "cpu") -> Controller:
         """The controller (models loaded from the runs)."""
         if self.name == "oracle":
             return OracleController(horizon=horizon)

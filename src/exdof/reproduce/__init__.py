@@ -13,10 +13,19 @@ from exdof.reproduce.pipeline import (
     EVAL_JOBS,
     MODELS,
     PACK_EVERY_S,
-    PRESETS,
+    REPRODUCE_PRESETS,
     STAGES,
     ReproducePreset,
     reproduce,
 )
 
-__all__ = ["CELLS", "EVAL_JOBS", "MODELS", "PACK_EVERY_S", "PRESETS", "STAGES", "ReproducePreset", "reproduce"]
+__all__ = [
+    "CELLS",
+    "EVAL_JOBS",
+    "MODELS",
+    "PACK_EVERY_S",
+    "REPRODUCE_PRESETS",
+    "STAGES",
+    "ReproducePreset",
+    "reproduce",
+]

@@ -18,7 +18,9 @@ __all__ = ["summary_lines", "train_log"]
 def train_log(run: Path) -> dict:
     """From a run's ``metrics.csv``: the validation curves ``{metric: (steps, values)}``, the
     training minutes implied by the logged throughput, and the batch."""
-    cfg = json.loads((run / "config.json").read_text())["config"]
+    from exdof.train.configs import run_config
+
+    cfg = run_config(run).flat()  # either layout of config.json
     curves: dict[str, tuple[list, list]] = {}
     seconds, last = 0.0, 0
     with open(run / "metrics.csv", newline="") as f:
