@@ -104,9 +104,9 @@ def test_planner_property_over_random_targets(arm):
         T = here.copy()
         if k < 25:
             u = rng.normal(size=3)
-            T[:3, 3] = arm.T_world_base[:3, 3] + (0.9 + rng.uniform(0, 1)) * u / np.linalg.norm(u)
+            T[:3, 3] = arm.T_world_from_base[:3, 3] + (0.9 + rng.uniform(0, 1)) * u / np.linalg.norm(u)
         else:
-            T[:3, 3] = arm.T_world_base[:3, 3] + np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.4, -0.2), -0.1])
+            T[:3, 3] = arm.T_world_from_base[:3, 3] + np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.4, -0.2), -0.1])
         plan = planner.plan_to_pose(T)
         assert not plan.ok and plan.trajectory is None
         assert plan.reason in REASONS

@@ -36,7 +36,7 @@ def test_object_reaching_targets_move_with_the_object():
     robot = _robot("arm/1")
     planner = MotionPlanner(robot)
     np.testing.assert_allclose(robot.camera_pose_at(np.array(trials[0].goal_joints)), G, atol=1e-9)
-    Tb = robot.T_world_base
+    Tb = robot.T_world_from_base
     for t in trials:
         T = t.target
         shift = T[:3, 3] - G[:3, 3]

@@ -8,7 +8,7 @@ import pytest
 
 from exdof.sim import make_world
 from exdof.sim.arm_explorer import _collides, collect_arm
-from exdof.sim.ur3e import HOME, JOINT_NAMES, JOINT_VELOCITY_LIMITS, T_FLANGE_CAMERA, dh_forward
+from exdof.sim.ur3e import HOME, JOINT_NAMES, JOINT_VELOCITY_LIMITS, T_FLANGE_FROM_CAMERA, dh_forward
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +26,7 @@ def test_reaches_at_least_95_percent_of_reachable_targets(run_and_world):
 
 def test_recorded_camera_poses_follow_the_joints_and_speed_limits(run_and_world):
     run, world = run_and_world
-    expected = world.arm_base_pose() @ dh_forward(run.joints) @ T_FLANGE_CAMERA
+    expected = world.arm_base_pose() @ dh_forward(run.joints) @ T_FLANGE_FROM_CAMERA
     np.testing.assert_allclose(run.camera, expected, atol=1e-6)
     dq = np.abs(np.diff(run.joints, axis=0)) * 3.0  # rad/s between frames at 3 Hz
     assert (dq <= np.array(JOINT_VELOCITY_LIMITS) + 1e-6).all()

@@ -11,7 +11,7 @@ import pytest
 import ur_analytic_ik
 
 from exdof.sim import make_world
-from exdof.sim.ur3e import HOME, JOINT_LIMITS, JOINT_NAMES, T_FLANGE_CAMERA, dh_forward
+from exdof.sim.ur3e import HOME, JOINT_LIMITS, JOINT_NAMES, T_FLANGE_FROM_CAMERA, dh_forward
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +43,7 @@ def test_mujoco_flange_and_camera_follow_the_joints(arm):
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = flange.xmat.reshape(3, 3), flange.xpos
         np.testing.assert_allclose(T, base @ dh_forward(q), atol=1e-6)  # within 1e-6 m (and rad)
-        np.testing.assert_allclose(arm.arm_camera_pose(), base @ dh_forward(q) @ T_FLANGE_CAMERA, atol=1e-6)
+        np.testing.assert_allclose(arm.arm_camera_pose(), base @ dh_forward(q) @ T_FLANGE_FROM_CAMERA, atol=1e-6)
     arm.set_arm_joints(HOME)
 
 

@@ -145,7 +145,7 @@ def _arm_points(robot: Robot) -> np.ndarray:
     """``(8, 3)``: the origins of the DH frames {0}..{6} and the camera, in the world (m)."""
     from exdof.geometry.kinematics import dh_frames
 
-    F = robot.T_world_base @ dh_frames(robot.joints)
+    F = robot.T_world_from_base @ dh_frames(robot.joints)
     return np.concatenate([F[:, :3, 3], (robot.camera_pose[:3, 3])[None]])
 
 
@@ -240,7 +240,7 @@ def run_episode(
     ``start_joints`` toward the view at ``goal_joints`` for at most ``steps`` control periods.
 
     Args:
-        target_pose: the camera pose ``T_world_camera`` ``(4, 4)`` the errors are measured to;
+        target_pose: the camera pose ``T_world_from_camera`` ``(4, 4)`` the errors are measured to;
             default: the pose where the goal image is taken. Object reaching moves the object
             after the goal image is taken, and the target with it. A
             :class:`~exdof.control.PrivilegedController` is given it (``set_target``).

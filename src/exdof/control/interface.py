@@ -105,5 +105,5 @@ class PrivilegedController(Controller):
     Controllers that see only images are not privileged and never get the target."""
 
     @abstractmethod
-    def set_target(self, T_world_camera: np.ndarray) -> None:
+    def set_target(self, T_world_from_camera: np.ndarray) -> None:
         """The target camera pose ``(4, 4)`` of the episode (world frame, metres)."""

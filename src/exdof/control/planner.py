@@ -3,8 +3,8 @@
 ``MotionPlanner(robot).plan(T_rel)``:
 
 1. ``T_rel`` (4x4, the target camera body frame in the current one) -> the target camera pose
-   ``T_world_camera @ T_rel`` -> the flange pose ``T_base_flange = T_world_base^-1 T_world_camera'
-   T_flange_camera^-1``;
+   ``T_world_from_camera @ T_rel`` -> the flange pose ``T_base_from_flange = T_world_from_base^-1 T_world_from_camera'
+   T_flange_from_camera^-1``;
 2. inverse kinematics: every analytic solution (``ur_analytic_ik``) and, per joint, its 2 pi
    equivalent nearest the current angle among those within the joint limits, kept if
    collision-free,
@@ -57,7 +57,7 @@ def _problem_seed(seed: int, q0: np.ndarray, q_goal: np.ndarray) -> int:
 class Plan:
     """A planning result: ``ok``, a ``reason`` when not, the ``trajectory`` (``t`` ``(K,)`` s,
     ``q`` ``(K, 6)`` rad; ``None`` on failure), the joint ``goal`` ``(6,)``, the ``method``
-    (``"straight"`` or ``"rrtconnect"``), the target camera pose ``T_world_camera`` and the time
+    (``"straight"`` or ``"rrtconnect"``), the target camera pose ``T_world_from_camera`` and the time
     planning took (``seconds``)."""
 
     ok: bool
@@ -131,12 +131,12 @@ class MotionPlanner:
         target = self.robot.camera_pose_at(q0) @ T_rel
         return self.plan_to_pose(target, q0)
 
-    def plan_to_pose(self, T_world_camera: np.ndarray, q_start: np.ndarray | None = None) -> Plan:
-        """Plan to the absolute camera pose ``T_world_camera`` ``(4, 4)``."""
+    def plan_to_pose(self, T_world_from_camera: np.ndarray, q_start: np.ndarray | None = None) -> Plan:
+        """Plan to the absolute camera pose ``T_world_from_camera`` ``(4, 4)``."""
         t0 = time.perf_counter()
         q0 = self.robot.joints if q_start is None else np.asarray(q_start, dtype=np.float64)
-        plan = self._plan(np.asarray(T_world_camera, dtype=np.float64), q0)
-        plan.target = np.asarray(T_world_camera, dtype=np.float64)
+        plan = self._plan(np.asarray(T_world_from_camera, dtype=np.float64), q0)
+        plan.target = np.asarray(T_world_from_camera, dtype=np.float64)
         plan.seconds = time.perf_counter() - t0
         return plan
 
@@ -161,14 +161,16 @@ class MotionPlanner:
         return not any(self.robot.in_collision(qa + (qb - qa) * (k / n)) for k in range(1, n + 1))
 
     # ------------------------------------------------------------------ steps
-    def ik_goals(self, T_world_camera: np.ndarray, q0: np.ndarray) -> tuple[list[np.ndarray], str | None]:
-        """The joint configurations that put the camera at ``T_world_camera``, within the limits
+    def ik_goals(self, T_world_from_camera: np.ndarray, q0: np.ndarray) -> tuple[list[np.ndarray], str | None]:
+        """The joint configurations that put the camera at ``T_world_from_camera``, within the limits
         and collision-free, nearest ``q0`` first (each joint's 2 pi equivalent within the limits
         nearest ``q0``);
         or ``([], reason)`` when there are none."""
         r = self.robot
-        T_base_flange = np.linalg.inv(r.T_world_base) @ T_world_camera @ np.linalg.inv(r.T_flange_camera)
-        sols = r.inverse_kinematics(T_base_flange)
+        T_base_from_flange = (
+            np.linalg.inv(r.T_world_from_base) @ T_world_from_camera @ np.linalg.inv(r.T_flange_from_camera)
+        )
+        sols = r.inverse_kinematics(T_base_from_flange)
         if len(sols) == 0:
             return [], "unreachable"
         near = [_wrap_within(q, q0, r.joint_limits) for q in sols]
@@ -181,8 +183,8 @@ class MotionPlanner:
         free.sort(key=lambda q: float(np.abs(q - q0).max()))
         return free, None
 
-    def _plan(self, T_world_camera: np.ndarray, q0: np.ndarray) -> Plan:
-        goals, reason = self.ik_goals(T_world_camera, q0)
+    def _plan(self, T_world_from_camera: np.ndarray, q0: np.ndarray) -> Plan:
+        goals, reason = self.ik_goals(T_world_from_camera, q0)
         if reason is not None:
             return Plan(False, reason)
         return self._connect(q0, goals)

@@ -5,8 +5,8 @@ Everything above this module (planner, controllers, evaluation) sees only :class
 angles and limits, the camera's pose and image, a collision query and ``execute(trajectory)``.
 A real arm (a UR3e over RTDE) implements the same methods; only :class:`SimArm` knows MuJoCo.
 
-Frames: ``T_world_base`` is the arm's DH frame {0} in the world, ``forward_kinematics(q)`` the
-flange {6} in the base frame, ``T_flange_camera`` the camera body frame (x forward along the
+Frames: ``T_world_from_base`` is the arm's DH frame {0} in the world, ``forward_kinematics(q)`` the
+flange {6} in the base frame, ``T_flange_from_camera`` the camera body frame (x forward along the
 tool axis, y left, z up) on the flange. Joint angles in radians, lengths in metres, time in s.
 """
 
@@ -88,14 +88,14 @@ class Robot(abc.ABC):
     """A 6-joint arm with a dual-fisheye camera at its end-effector.
 
     Subclasses set ``camera`` (the :class:`~exdof.geometry.DualFisheye` model of the camera),
-    ``T_world_base`` ``(4, 4)``, ``T_flange_camera`` ``(4, 4)``, ``joint_limits`` ``(6, 2)`` rad,
+    ``T_world_from_base`` ``(4, 4)``, ``T_flange_from_camera`` ``(4, 4)``, ``joint_limits`` ``(6, 2)`` rad,
     ``velocity_limits`` and ``acceleration_limits`` ``(6,)`` (rad/s, rad/s^2), and implement the
     abstract methods. The kinematics default to the UR3e's (:mod:`exdof.geometry.kinematics`).
     """
 
     camera: DualFisheye
-    T_world_base: np.ndarray
-    T_flange_camera: np.ndarray = ur3e.T_FLANGE_CAMERA
+    T_world_from_base: np.ndarray
+    T_flange_from_camera: np.ndarray = ur3e.T_FLANGE_FROM_CAMERA
     joint_limits: np.ndarray = np.array(ur3e.JOINT_LIMITS)
     velocity_limits: np.ndarray = np.array(ur3e.JOINT_VELOCITY_LIMITS)
     acceleration_limits: np.ndarray = np.array(ur3e.JOINT_ACCELERATION_LIMITS)
@@ -109,7 +109,7 @@ class Robot(abc.ABC):
     @property
     @abc.abstractmethod
     def camera_pose(self) -> np.ndarray:
-        """``T_world_camera`` ``(4, 4)``: the camera body frame in the world, as measured."""
+        """``T_world_from_camera`` ``(4, 4)``: the camera body frame in the world, as measured."""
 
     @abc.abstractmethod
     def reset(self, q: np.ndarray) -> None:
@@ -145,17 +145,17 @@ class Robot(abc.ABC):
 
     # ------------------------------------------------------------------ kinematics
     def forward_kinematics(self, q: np.ndarray) -> np.ndarray:
-        """``T_base_flange`` ``(..., 4, 4)`` of joints ``(..., 6)``."""
+        """``T_base_from_flange`` ``(..., 4, 4)`` of joints ``(..., 6)``."""
         return ur3e.dh_forward(q)
 
-    def inverse_kinematics(self, T_base_flange: np.ndarray) -> np.ndarray:
-        """Every analytic solution ``(n, 6)`` of flange pose ``T_base_flange`` (each joint in
+    def inverse_kinematics(self, T_base_from_flange: np.ndarray) -> np.ndarray:
+        """Every analytic solution ``(n, 6)`` of flange pose ``T_base_from_flange`` (each joint in
         (-pi, pi]; the planner chooses among their 2 pi equivalents)."""
-        return ur3e.inverse_kinematics(T_base_flange)
+        return ur3e.inverse_kinematics(T_base_from_flange)
 
     def camera_pose_at(self, q: np.ndarray) -> np.ndarray:
-        """``T_world_camera`` ``(..., 4, 4)`` that joints ``q`` ``(..., 6)`` put the camera at."""
-        return self.T_world_base @ self.forward_kinematics(q) @ self.T_flange_camera
+        """``T_world_from_camera`` ``(..., 4, 4)`` that joints ``q`` ``(..., 6)`` put the camera at."""
+        return self.T_world_from_base @ self.forward_kinematics(q) @ self.T_flange_from_camera
 
     def within_limits(self, q: np.ndarray) -> bool:
         q = np.asarray(q)
@@ -194,7 +194,7 @@ class SimArm(Robot):
         self._mj = mujoco
         self.world = world
         self.camera = camera if camera is not None else DualFisheye(LENS_SIZE)
-        self.T_world_base = world.arm_base_pose()
+        self.T_world_from_base = world.arm_base_pose()
         self.clearance, self.settle_tol, self.settle_max = clearance, settle_tol, settle_max
         m = world.model
         self._qadr = np.array([m.joint(f"ur3e_{n}").qposadr[0] for n in ur3e.JOINT_NAMES])

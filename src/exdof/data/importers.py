@@ -113,7 +113,7 @@ def _to_dualfisheye(img: torch.Tensor, size: int, source: str, layout: ThetaLayo
 
 
 def _planar_camera_pose(base: np.ndarray, T_c: np.ndarray) -> np.ndarray:
-    """Planar base poses ``(T, 3)`` and the camera mount -> ``T_world_camera`` ``(T, 4, 4)``."""
+    """Planar base poses ``(T, 3)`` and the camera mount -> ``T_world_from_camera`` ``(T, 4, 4)``."""
     return planar_to_pose(torch.from_numpy(np.asarray(base, dtype=np.float64))).numpy() @ T_c
 
 

@@ -21,7 +21,7 @@ Layout::
         <name>.zarr/               one committed episode (a zarr v3 group)
           images      (T, H, 2H, 3) uint8   chunks of 8 frames, blosc-lz4 (no shuffle)
           t           (T,) float64          seconds from the episode start
-          camera_pose (T, 4, 4) float64     T_world_camera (camera body frame in the world)
+          camera_pose (T, 4, 4) float64     T_world_from_camera (camera body frame in the world)
           commands    (T, 2) float32        wheeled: (v, omega) applied after each frame
           base_pose   (T, 3) float64        wheeled: planar (x, y, yaw) of the base
           joints      (T, 6) float64        arm: joint angles, rad

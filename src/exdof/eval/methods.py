@@ -201,8 +201,8 @@ class OracleController(BuiltinController, PrivilegedController):
         super().__init__(horizon, planner_options)
         self._target: np.ndarray | None = None
 
-    def set_target(self, T_world_camera: np.ndarray) -> None:
-        self._target = np.asarray(T_world_camera, dtype=np.float64)
+    def set_target(self, T_world_from_camera: np.ndarray) -> None:
+        self._target = np.asarray(T_world_from_camera, dtype=np.float64)
 
     def act(self, image: np.ndarray, robot) -> Decision:
         if self._target is None:

@@ -19,7 +19,7 @@ the target pose moves with it; the arm starts from one of several predetermined 
 turns. The origin is placed so that the whole displacement range is reachable.
 
 Each trial's numbers come from its own random generator (seeded by ``(seed, world, index)``), so
-trial ``k`` is the same whatever the number of trials asked for. Poses are ``T_world_camera``
+trial ``k`` is the same whatever the number of trials asked for. Poses are ``T_world_from_camera``
 ``(4, 4)`` (the camera body frame: x forward, y left, z up), joints ``(6,)`` rad.
 """
 
@@ -65,7 +65,7 @@ class Trial:
         index: the trial's number within the world.
         seed: the trial's own seed (the controller's random seed too).
         start_joints, goal_joints: ``(6,)`` rad; the goal image is the view at ``goal_joints``.
-        target_pose: ``(16,)`` row-major ``T_world_camera`` to reach (for pose reaching the
+        target_pose: ``(16,)`` row-major ``T_world_from_camera`` to reach (for pose reaching the
             camera pose at ``goal_joints``; for object reaching the grasp pose moved with the
             object).
         object: the object's name (object reaching), else ``""``.
@@ -258,10 +258,10 @@ class ObjectReaching:
         return {"name": self.name, **{k: v for k, v in asdict(self).items() if k != "name"}}
 
     def frames(self, world: str) -> tuple[np.ndarray, np.ndarray]:
-        """``(origin (3,), T_world_grasp (4, 4))``: the object origin on the desk (world m) and
+        """``(origin (3,), T_world_from_grasp (4, 4))``: the object origin on the desk (world m) and
         the grasp camera pose."""
         robot = _robot(world)
-        Tb = robot.T_world_base
+        Tb = robot.T_world_from_base
         origin = Tb @ np.array([-self.out, self.lateral, 0.0, 1.0])
         # The camera body frame looking along base -x (into the room), z up, then pitched down.
         toward_room = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -270,7 +270,7 @@ class ObjectReaching:
         return origin[:3], G
 
     def grasp(self, world: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(origin (3,), T_world_grasp (4, 4), q_grasp (6,))``: :meth:`frames` and the joints of
+        """``(origin (3,), T_world_from_grasp (4, 4), q_grasp (6,))``: :meth:`frames` and the joints of
         the grasp pose (:class:`~exdof.errors.RobotError` if it is out of reach)."""
         origin, G = self.frames(world)
         return origin, G, self._ik(world, G, "grasp pose")
@@ -288,7 +288,7 @@ class ObjectReaching:
         ``(k div 5) mod len(starts)``, a uniform displacement."""
         origin, G, q_goal = self.grasp(world)
         q_starts = [self._ik(world, G @ _pose(*s), f"start pose {s}") for s in self.starts]
-        Tb = _robot(world).T_world_base
+        Tb = _robot(world).T_world_from_base
         along, across = Tb[:3, 1], -Tb[:3, 0]  # base +y runs along the desk; base -x into the room
         out = []
         for k in range(start, start + n):

@@ -5,7 +5,7 @@ The simulator (:mod:`exdof.sim.ur3e`) builds its model from these numbers, and t
 system (:mod:`exdof.control`) plans with them, so a real UR3e and the simulated one share one
 definition. Frames: ``base`` is the DH frame {0} (z up, on the mounting surface), ``flange`` is
 frame {6} (z along the tool axis); the camera body frame (x forward along the tool axis, y left,
-z up) sits at :data:`T_FLANGE_CAMERA` in the flange frame.
+z up) sits at :data:`T_FLANGE_FROM_CAMERA` in the flange frame.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ __all__ = [
     "JOINT_NAMES",
     "JOINT_VELOCITY_LIMITS",
     "READY",
-    "T_FLANGE_CAMERA",
+    "T_FLANGE_FROM_CAMERA",
     "dh_forward",
     "dh_frames",
     "dh_transform",
@@ -56,7 +56,7 @@ READY = (0.0, -1.25, 2.25, -math.pi - 1.0, -math.pi / 2, 0.0)
 
 #: The camera body frame in the flange frame: 4 cm out along the tool axis and 6 cm to the side
 #: (flange -y), camera x = flange z (the tool axis), camera z (up) = flange -y.
-T_FLANGE_CAMERA = np.array(
+T_FLANGE_FROM_CAMERA = np.array(
     [[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, -0.06], [1.0, 0.0, 0.0, 0.04], [0.0, 0.0, 0.0, 1.0]]
 )
 
@@ -95,14 +95,14 @@ def dh_frames(q: np.ndarray) -> np.ndarray:
     return np.stack(out)
 
 
-def inverse_kinematics(T_base_flange: np.ndarray) -> np.ndarray:
+def inverse_kinematics(T_base_from_flange: np.ndarray) -> np.ndarray:
     """All analytic inverse solutions ``(n, 6)`` (rad, each joint in (-pi, pi]; ``n`` <= 8, 0 when
     the flange pose ``(4, 4)`` in the base frame is out of reach)."""
     import ur_analytic_ik
 
-    T = np.asarray(T_base_flange, dtype=np.float64)
+    T = np.asarray(T_base_from_flange, dtype=np.float64)
     if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise ValueError(f"T_base_flange must be a finite 4x4 pose, got shape {T.shape}")
+        raise ValueError(f"T_base_from_flange must be a finite 4x4 pose, got shape {T.shape}")
     sols = [np.asarray(q, dtype=np.float64) for q in ur_analytic_ik.ur3e.inverse_kinematics(T)]
     sols = [q for q in sols if np.isfinite(q).all()]
     return np.stack(sols) if sols else np.zeros((0, 6))

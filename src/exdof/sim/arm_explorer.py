@@ -21,7 +21,7 @@ import torch
 import ur_analytic_ik
 
 from exdof.geometry import random_rotation, rotation_angle
-from exdof.sim.ur3e import JOINT_LIMITS, JOINT_NAMES, JOINT_VELOCITY_LIMITS, T_FLANGE_CAMERA
+from exdof.sim.ur3e import JOINT_LIMITS, JOINT_NAMES, JOINT_VELOCITY_LIMITS, T_FLANGE_FROM_CAMERA
 
 __all__ = ["ArmRun", "collect_arm"]
 
@@ -29,7 +29,7 @@ __all__ = ["ArmRun", "collect_arm"]
 @dataclass
 class ArmRun:
     """A recorded arm run: ``T`` frames at ``rate_hz``: joints ``(T, 6)`` rad, camera poses
-    ``T_world_camera`` ``(T, 4, 4)``; and how the targets went."""
+    ``T_world_from_camera`` ``(T, 4, 4)``; and how the targets went."""
 
     t: np.ndarray
     joints: np.ndarray
@@ -82,7 +82,7 @@ def collect_arm(world, frames: int, seed: int = 0, rate_hz: float = 3.0, speed: 
     idx = np.array([m.joint(f"ur3e_{n}").qposadr[0] for n in JOINT_NAMES])
     site = m.site("ur3e_camera").id
     T_base = world.arm_base_pose()
-    T_flange_cam_inv = np.linalg.inv(T_FLANGE_CAMERA)
+    T_camera_from_flange = np.linalg.inv(T_FLANGE_FROM_CAMERA)
     vmax = speed * np.array(JOINT_VELOCITY_LIMITS)
     steps_per_frame = max(1, round(1.0 / (rate_hz * m.opt.timestep)))
     joints, cams = np.zeros((frames, 6)), np.zeros((frames, 4, 4))
@@ -94,7 +94,7 @@ def collect_arm(world, frames: int, seed: int = 0, rate_hz: float = 3.0, speed: 
         if not plan:
             tried += 1
             target_cam = _sample_target(rng, gen, T_base)
-            T_flange = np.linalg.inv(T_base) @ target_cam @ T_flange_cam_inv
+            T_flange = np.linalg.inv(T_base) @ target_cam @ T_camera_from_flange
             q_now = d.qpos[idx].copy()
             candidates = (_wrap_near(np.asarray(q), q_now) for q in ur_analytic_ik.ur3e.inverse_kinematics(T_flange))
             sols = [s for s in candidates if s is not None]

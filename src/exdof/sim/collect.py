@@ -22,7 +22,7 @@ RATE_HZ = 3.0
 
 
 def _meta(robot: str, size: int, command: str, rate_hz: float = RATE_HZ, T_c: np.ndarray | None = None) -> dict:
-    from exdof.sim.ur3e import T_FLANGE_CAMERA
+    from exdof.sim.ur3e import T_FLANGE_FROM_CAMERA
     from exdof.sim.wheeled import default_T_c
 
     T_c = default_T_c() if T_c is None else np.asarray(T_c, dtype=np.float64)
@@ -30,7 +30,7 @@ def _meta(robot: str, size: int, command: str, rate_hz: float = RATE_HZ, T_c: np
         "robot": robot,
         "camera": camera_meta(DualFisheye(size)),
         "T_c": T_c.tolist() if robot == "wheeled" else None,
-        "T_flange_camera": T_FLANGE_CAMERA.tolist() if robot == "arm" else None,
+        "T_flange_camera": T_FLANGE_FROM_CAMERA.tolist() if robot == "arm" else None,
         "rate_hz": rate_hz,
         "provenance": provenance(command=command, source="exdof sim collect"),
     }

@@ -8,7 +8,7 @@ pose equals the standard DH product (and ``ur_analytic_ik``'s forward kinematics
 
 Frames: ``base`` is the arm's DH frame {0} (z up, on the mounting surface); ``flange`` is
 frame {6} (z along the tool axis). The camera's body frame (x forward along the tool axis, y
-left, z up) sits at :data:`T_FLANGE_CAMERA` in the flange frame, offset so the gripper lies in
+left, z up) sits at :data:`T_FLANGE_FROM_CAMERA` in the flange frame, offset so the gripper lies in
 the lower part of the front lens image.
 """
 
@@ -27,7 +27,7 @@ from exdof.geometry.kinematics import (  # re-exported: the model is built from 
     JOINT_LIMITS,
     JOINT_NAMES,
     JOINT_VELOCITY_LIMITS,
-    T_FLANGE_CAMERA,
+    T_FLANGE_FROM_CAMERA,
     dh_forward,
     dh_transform,
 )
@@ -40,7 +40,7 @@ __all__ = [
     "JOINT_LIMITS",
     "JOINT_NAMES",
     "JOINT_VELOCITY_LIMITS",
-    "T_FLANGE_CAMERA",
+    "T_FLANGE_FROM_CAMERA",
     "add_ur3e",
     "dh_forward",
 ]
@@ -102,7 +102,7 @@ def add_ur3e(spec: mujoco.MjSpec, parent, pos, yaw: float, prefix: str = "ur3e_"
         s.damping = [5.0, 0.0, 0.0]
         finger.add_geom(type=box, size=[0.006, 0.012, 0.03], rgba=(0.3, 0.3, 0.3, 1.0), mass=0.05)
     # The camera: a small body at the camera frame, and a site marking that frame exactly.
-    Rc, pc = T_FLANGE_CAMERA[:3, :3], T_FLANGE_CAMERA[:3, 3]
+    Rc, pc = T_FLANGE_FROM_CAMERA[:3, :3], T_FLANGE_FROM_CAMERA[:3, 3]
     # Its holder hangs below the lenses (like a 360 camera's body), where both image circles
     # see it only at their bottom edge, and reaches to the flange.
     flange.add_geom(

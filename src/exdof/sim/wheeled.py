@@ -204,7 +204,7 @@ class Trajectory:
     info: dict = field(default_factory=dict)
 
     def camera_poses(self) -> np.ndarray:
-        """``(T, 4, 4)`` ``T_world_camera`` of every frame."""
+        """``(T, 4, 4)`` ``T_world_from_camera`` of every frame."""
         return planar_to_pose(torch.from_numpy(self.base)).numpy() @ self.T_c
 
 

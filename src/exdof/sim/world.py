@@ -97,7 +97,7 @@ class FaceRenderer:
         self._tiles = [mujoco.MjrRect(i * S, 0, S, S) for i in range(6)]
 
     def render(
-        self, data: mujoco.MjData, R_world_body: np.ndarray, p_world: np.ndarray, segmentation: bool = False
+        self, data: mujoco.MjData, R_world_from_body: np.ndarray, p_world: np.ndarray, segmentation: bool = False
     ) -> np.ndarray:
         """The strip ``(S, 6 S, 3)`` uint8, face i in columns ``[i S, (i + 1) S)``, rows top-down;
         with ``segmentation``, ``(S, 6 S)`` int32 model geom ids instead (-1: nothing)."""
@@ -115,8 +115,8 @@ class FaceRenderer:
         for i, (fwd, up) in enumerate(FACES):
             for gl in self.scene.camera:  # both eyes of the (mono) scene
                 gl.pos[:] = p_world
-                gl.forward[:] = R_world_body @ np.asarray(fwd)
-                gl.up[:] = R_world_body @ np.asarray(up)
+                gl.forward[:] = R_world_from_body @ np.asarray(fwd)
+                gl.up[:] = R_world_from_body @ np.asarray(up)
                 gl.frustum_near, gl.frustum_far = near, 50.0
                 gl.frustum_top, gl.frustum_bottom = near * tan_half, -near * tan_half
                 gl.frustum_center, gl.frustum_width, gl.orthographic = 0.0, 0.0, 0
@@ -194,30 +194,34 @@ class World:
             self._lookups[key] = CubemapLookup(camera, face_size)
         return self._lookups[key]
 
-    def render_faces(self, T_world_camera: np.ndarray, face_size: int) -> np.ndarray:
+    def render_faces(self, T_world_from_camera: np.ndarray, face_size: int) -> np.ndarray:
         """The six cube faces as one strip ``(S, 6 S, 3)`` uint8 at the camera centre, aligned
         with the camera body frame (face order :data:`exdof.sim.camera.FACES`)."""
-        T = np.asarray(T_world_camera, dtype=np.float64)
+        T = np.asarray(T_world_from_camera, dtype=np.float64)
         if T.shape != (4, 4) or not np.isfinite(T).all():
-            raise ShapeError(f"T_world_camera must be a finite 4x4 pose, got shape {T.shape}")
+            raise ShapeError(f"T_world_from_camera must be a finite 4x4 pose, got shape {T.shape}")
         return self._renderer(face_size).render(self.data, T[:3, :3], T[:3, 3])
 
-    def render(self, T_world_camera: np.ndarray, camera: DualFisheye, face_size: int | None = None) -> np.ndarray:
+    def render(self, T_world_from_camera: np.ndarray, camera: DualFisheye, face_size: int | None = None) -> np.ndarray:
         """A dual-fisheye image ``(H, 2H, 3)`` uint8 of the world from camera pose
-        ``T_world_camera`` (4x4: the camera body frame in the world), black outside the circles."""
+        ``T_world_from_camera`` (4x4: the camera body frame in the world), black outside the circles."""
         lk = self.lookup(camera, face_size)
-        faces = self.render_faces(T_world_camera, lk.face_size)
+        faces = self.render_faces(T_world_from_camera, lk.face_size)
         img = lk.sample(faces)
         return img.round().clamp(0, 255).to(torch.uint8).permute(1, 2, 0).numpy()
 
     def robot_mask(
-        self, T_world_camera: np.ndarray, camera: DualFisheye, face_size: int | None = None, end_effector: bool = False
+        self,
+        T_world_from_camera: np.ndarray,
+        camera: DualFisheye,
+        face_size: int | None = None,
+        end_effector: bool = False,
     ) -> np.ndarray:
         """``(H, 2H)`` bool: pixels that show the robot itself (the arm with its gripper, or the
         wheeled robot's base and mast), from segmentation rendering. With ``end_effector``, only
         the parts rigid with the arm's camera (flange, gripper, camera housing): a static mask."""
         lk = self.lookup(camera, face_size)
-        T = np.asarray(T_world_camera, dtype=np.float64)
+        T = np.asarray(T_world_from_camera, dtype=np.float64)
         ids = self._renderer(lk.face_size).render(self.data, T[:3, :3], T[:3, 3], segmentation=True)
         robot = np.zeros(self.model.ngeom + 1, dtype=np.float32)
         robot[self._end_effector_geoms if end_effector else self._robot_geoms] = 1.0
@@ -251,7 +255,7 @@ class World:
     # ------------------------------------------------------------------ the wheeled robot, objects
     def set_wheeled_pose(self, x: float, y: float, yaw: float, T_c: np.ndarray | None = None) -> np.ndarray:
         """Place the wheeled robot's body at planar pose (x, y, yaw) (m, rad) and return its
-        camera pose ``T_world_camera`` (4x4). ``T_c``: the camera mount ``T_base_from_camera``
+        camera pose ``T_world_from_camera`` (4x4). ``T_c``: the camera mount ``T_base_from_camera``
         (default :func:`~exdof.sim.wheeled.default_T_c`); the mast is cut to end below it."""
         T_c = default_T_c() if T_c is None else np.asarray(T_c, dtype=np.float64)
         self._set_mast(float(T_c[2, 3]))
@@ -299,7 +303,7 @@ class World:
         mujoco.mj_kinematics(self.model, self.data)
 
     def arm_base_pose(self) -> np.ndarray:
-        """``T_world_base`` ``(4, 4)``: the arm's DH base frame {0} on the desk."""
+        """``T_world_from_base`` ``(4, 4)``: the arm's DH base frame {0} on the desk."""
         self.check_arm()
         x, y, z, yaw = self.layout.arm_base
         c, s = np.cos(yaw), np.sin(yaw)
@@ -310,7 +314,7 @@ class World:
         return self.data.qpos[self._arm_qpos].copy()
 
     def arm_camera_pose(self) -> np.ndarray:
-        """``T_world_camera`` ``(4, 4)``: the end-effector camera's body frame in the world."""
+        """``T_world_from_camera`` ``(4, 4)``: the end-effector camera's body frame in the world."""
         self.check_arm()
         site = self.data.site("ur3e_camera")
         T = np.eye(4)
