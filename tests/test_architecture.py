@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ast
 import importlib.util
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -262,6 +263,33 @@ def _functions(node: ast.AST, prefix: str):
             yield from _functions(child, qual + ".")
 
 
+#: A transform or rotation between two frames: ``T_world_from_camera`` (STYLE.md), never
+#: ``T_world_camera``. One-frame names (``T_c``, ``T_l``, ``T_ad``) are not frame pairs.
+_FRAME_PAIR = re.compile(r"^[TR]_[A-Za-z0-9]+_[A-Za-z0-9_]+$")
+
+
+def frame_names(modules: dict[str, Path]) -> list[str]:
+    """Names of a frame pair (variables, arguments, attributes, functions) not spelled
+    ``X_a_from_b``."""
+    bad = set()
+    for name, path in modules.items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            ident = (
+                node.id
+                if isinstance(node, ast.Name)
+                else node.arg
+                if isinstance(node, ast.arg)
+                else node.attr
+                if isinstance(node, ast.Attribute)
+                else node.name
+                if isinstance(node, ast.FunctionDef | ast.ClassDef)
+                else None
+            )
+            if ident and _FRAME_PAIR.match(ident) and "_from_" not in ident.lower():
+                bad.add(f"{name}:{node.lineno} {ident}")
+    return sorted(bad)
+
+
 # ---------------------------------------------------------------------- exdof
 def _exdof() -> tuple[dict[str, Path], list[Import]]:
     spec = importlib.util.find_spec("exdof")  # the exdof that tests import, without importing it
@@ -310,6 +338,11 @@ def test_no_long_functions(exdof_graph):
     _fail_on(long_functions(modules), "long functions")
 
 
+def test_frame_names_are_spelled_a_from_b(exdof_graph):
+    modules, _ = exdof_graph
+    _fail_on(frame_names(modules), "frame names not spelled X_a_from_b")
+
+
 # ---------------------------------------------------------------------- the checks can fail
 def test_the_checks_find_each_kind_of_offender(tmp_path):
     """A small package with one offender of each kind: each check names it, and only it."""
@@ -350,3 +383,10 @@ def test_the_checks_find_each_kind_of_offender(tmp_path):
         f"exdof.train.run:train (line 1) is {MAX_LINES + 1} lines, more than {MAX_LINES}"
     ]
     assert long_functions(modules, allowed={"exdof.train.run:train"}) == []
+    assert frame_names(modules) == []
+    bad = tmp_path / "exdof" / "geometry" / "frames.py"
+    bad.write_text("def f(T_world_camera, T_a_from_b, T_c):\n    R_world_body = T_c\n    return T_a_from_b\n")
+    assert frame_names(find_modules(tmp_path, "exdof")) == [
+        "exdof.geometry.frames:1 T_world_camera",
+        "exdof.geometry.frames:2 R_world_body",
+    ]
