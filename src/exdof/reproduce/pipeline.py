@@ -33,10 +33,11 @@ import threading
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from exdof.control.controllers import REFINE_ITERS
+from exdof.control.episode import EPISODE_STEPS
 from exdof.models.nets import LENS_SIZE
 from exdof.reproduce.bundle import finished_step, pack, restore, stage_history
 from exdof.reproduce.summary import summary_lines
@@ -100,7 +101,7 @@ class ReproducePreset:
     pose_trials: int = 50
     ro_trials: int = 15
     object_trials: int = 50
-    trial_steps: int = 30
+    trial_steps: int = EPISODE_STEPS
     workers: int | None = None
 
 
@@ -116,6 +117,24 @@ _REFINE = {
 }
 #: GS4's mast (0.9 m, level) and a lower camera pitched down, as the arm's is over a desk.
 _MOUNTS = ((0.9, 0.0), (0.6, 0.4))
+
+#: The CPU reproduction (the shipped weights' preset); ``paper`` is it at the paper's sizes.
+_CPU = ReproducePreset(
+    size=LENS_SIZE,
+    train_preset="cpu",
+    gs_worlds=tuple(f"wheeled/{i}" for i in range(50)),
+    gs_frames=800,
+    gs_mounts=_MOUNTS,
+    val_worlds=("wheeled/100", "wheeled/101"),
+    val_frames=500,
+    arm_worlds=("arm/0", "arm/1", "arm/2"),
+    arm_frames=4000,
+    rate_hz=9.0,
+    # EnvNet at 6,000 steps plateaus 5-12 cm from goals in closed loop (validation action
+    # correlation ~0.5); the longer run is what reached 3-4 cm before (docs/control.md).
+    steps={"vunet": 6000, "envnet": 12000, "objnet": 3000, "il": 3000},
+    policy=_POLICY,
+)
 
 REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
     "smoke": ReproducePreset(
@@ -138,35 +157,17 @@ REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
         trial_steps=2,
         workers=0,
     ),
-    "cpu": ReproducePreset(
-        size=LENS_SIZE,
-        train_preset="cpu",
-        gs_worlds=tuple(f"wheeled/{i}" for i in range(50)),
-        gs_frames=800,
-        gs_mounts=_MOUNTS,
-        val_worlds=("wheeled/100", "wheeled/101"),
-        val_frames=500,
-        arm_worlds=("arm/0", "arm/1", "arm/2"),
-        arm_frames=4000,
-        rate_hz=9.0,
-        # EnvNet at 6,000 steps plateaus 5-12 cm from goals in closed loop (validation action
-        # correlation ~0.5); the longer run is what reached 3-4 cm before (docs/control.md).
-        steps={"vunet": 6000, "envnet": 12000, "objnet": 3000, "il": 3000},
-        policy=_POLICY,
-    ),
-    "paper": ReproducePreset(
+    "cpu": _CPU,
+    "paper": replace(
+        _CPU,
         size=128,
         train_preset="paper",
         gs_worlds=tuple(f"wheeled/{i}" for i in range(60)),
         gs_frames=4000,
-        gs_mounts=_MOUNTS,
         val_worlds=("wheeled/100", "wheeled/101", "wheeled/102"),
         val_frames=2000,
-        arm_worlds=("arm/0", "arm/1", "arm/2"),
         arm_frames=70000,
-        rate_hz=9.0,
         steps={"vunet": 100_000, "envnet": 100_000, "objnet": 50_000, "il": 50_000},
-        policy=_POLICY,
         pose_trials=250,
         ro_trials=50,
         object_trials=500,
