@@ -97,6 +97,23 @@ class Trial:
         return asdict(self)
 
     @classmethod
+    def planned(
+        cls,
+        protocol: str,
+        world: str,
+        index: int,
+        seed: int,
+        start_joints: np.ndarray,
+        goal_joints: np.ndarray,
+        target: np.ndarray,
+        **extra,
+    ) -> Trial:
+        """A trial from arrays: ``(6,)`` start and goal joints in rad, the ``(4, 4)``
+        ``T_world_camera`` to reach; ``extra``: the object-reaching fields."""
+        start, goal = (tuple(float(v) for v in q) for q in (start_joints, goal_joints))
+        return cls(protocol, world, index, seed, start, goal, _flat(target), **extra)
+
+    @classmethod
     def from_dict(cls, d: dict) -> Trial:
         tup = ("start_joints", "goal_joints", "target_pose", "origin", "displacement")
         return cls(**{k: tuple(v) if k in tup else v for k, v in d.items()})
@@ -188,17 +205,7 @@ class PoseReaching:
         for k in range(start, start + n):
             s = _trial_seed(seed, world, k)
             i, j = pairs[np.random.default_rng(s).integers(len(pairs))]
-            out.append(
-                Trial(
-                    protocol=self.name,
-                    world=world,
-                    index=k,
-                    seed=s,
-                    start_joints=tuple(float(v) for v in joints[i]),
-                    goal_joints=tuple(float(v) for v in joints[j]),
-                    target_pose=_flat(cams[j]),
-                )
-            )
+            out.append(Trial.planned(self.name, world, k, s, joints[i], joints[j], cams[j]))
         return out
 
     def setup(self, trial: Trial, world) -> None:
@@ -298,15 +305,16 @@ class ObjectReaching:
             shift = dx * along + dy * across
             T = G.copy()
             T[:3, 3] += shift
+            q_start = q_starts[(k // len(self.objects)) % len(self.starts)]
             out.append(
-                Trial(
-                    protocol=self.name,
-                    world=world,
-                    index=k,
-                    seed=s,
-                    start_joints=tuple(float(v) for v in q_starts[(k // len(self.objects)) % len(self.starts)]),
-                    goal_joints=tuple(float(v) for v in q_goal),
-                    target_pose=_flat(T),
+                Trial.planned(
+                    self.name,
+                    world,
+                    k,
+                    s,
+                    q_start,
+                    q_goal,
+                    T,
                     object=self.objects[k % len(self.objects)],
                     origin=(float(origin[0]), float(origin[1])),
                     displacement=(float(shift[0]), float(shift[1])),

@@ -46,6 +46,8 @@ TRIALS_FILE = "trials.parquet"
 
 POSE = "pose-reaching"
 OBJECT = "object-reaching"
+#: The bootstrap intervals of success rates: their level and resamples.
+LEVEL, RESAMPLES = 0.95, 2000
 
 
 class PaperScores(NamedTuple):
@@ -154,7 +156,9 @@ def load_trials(path: str | Path) -> dict[str, np.ndarray]:
     return {name: _column_to_numpy(table.column(name)) for name in table.column_names}
 
 
-def bootstrap_ci(success: np.ndarray, level: float = 0.95, resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
+def bootstrap_ci(
+    success: np.ndarray, level: float = LEVEL, resamples: int = RESAMPLES, seed: int = 0
+) -> tuple[float, float]:
     """Percentile-bootstrap interval of a success rate (fractions 0..1).
 
     Resampling ``n`` trials with replacement from ``k`` successes gives a Binomial(n, k/n) count,
@@ -197,8 +201,8 @@ def summarize(
     cols: Mapping[str, np.ndarray],
     by: Sequence[str] = ("protocol", "method", "data", "family"),
     *,
-    level: float = 0.95,
-    resamples: int = 2000,
+    level: float = LEVEL,
+    resamples: int = RESAMPLES,
     seed: int = 0,
 ) -> list[dict]:
     """Per-group scores, one dict per distinct value of the ``by`` columns (sorted by them).
@@ -331,6 +335,19 @@ def _method_data(cols: Mapping[str, np.ndarray], mask: np.ndarray) -> list[tuple
     return sorted(pairs, key=lambda md: (_rank(md[0], _METHOD_ORDER), _rank(md[1], _DATA_ORDER)))
 
 
+def _row(
+    lead: list[str],
+    stats: dict[tuple, dict],
+    key: tuple[str, str, str],
+    families: Sequence[str],
+    paper: dict[str, PaperScores] | None,
+) -> list[str]:
+    """One row of Table I or II: the ``lead`` cells, ours per family (the statistics of
+    ``(*key, family)``, ``key`` = protocol, method, data), then the paper's."""
+    ours = [c for f in families for c in _our_cells(stats.get((*key, f)))]
+    return lead + ours + _paper_cells(paper)
+
+
 def _table_i(cols: Mapping[str, np.ndarray], stats: dict[tuple, dict]) -> list[str]:
     mask = cols["protocol"] == POSE
     families = _families(cols, mask)
@@ -340,16 +357,13 @@ def _table_i(cols: Mapping[str, np.ndarray], stats: dict[tuple, dict]) -> list[s
     for method, label in _TABLE_I_GROUPS:
         mine = [md for md in pairs if md[0] == method]
         for j, (m, d) in enumerate(mine):
-            cells = [label if j == 0 else "", _data_label(d)]
-            cells += [c for f in families for c in _our_cells(stats.get((POSE, m, d, f)))]
-            rows.append(cells + _paper_cells(PAPER_TABLE_I.get((m, d))))
+            lead = [label if j == 0 else "", _data_label(d)]
+            rows.append(_row(lead, stats, (POSE, m, d), families, PAPER_TABLE_I.get((m, d))))
             used.add((m, d))
     rest = [md for md in pairs if md not in used]
     rest.sort(key=lambda md: (0 if md[0] in _BOUNDS else 1, _rank(md[0], _METHOD_ORDER), _rank(md[1], _DATA_ORDER)))
     for m, d in rest:
-        cells = [m, _data_label(d)]
-        cells += [c for f in families for c in _our_cells(stats.get((POSE, m, d, f)))]
-        rows.append(cells + _paper_cells(None))
+        rows.append(_row([m, _data_label(d)], stats, (POSE, m, d), families, None))
     return [
         "## Table I: random pose reaching",
         "",
@@ -382,9 +396,7 @@ def _table_ii(cols: Mapping[str, np.ndarray], stats: dict[tuple, dict]) -> list[
         # The paper's "Ours" rows are trained on GS⁺: its numbers go beside the gs+ row, or beside
         # the method's only row.
         paper = PAPER_TABLE_II.get(m) if (d == "gs+" or len(datas) == 1) else None
-        cells = [label]
-        cells += [c for f in families for c in _our_cells(stats.get((OBJECT, m, d, f)))]
-        rows.append(cells + _paper_cells(paper))
+        rows.append(_row([label], stats, (OBJECT, m, d), families, paper))
     return [
         "## Table II: object reaching",
         "",
@@ -469,7 +481,7 @@ def _header(cols: Mapping[str, np.ndarray], run_dir: Path, protocols: Sequence[s
     lines += [
         "",
         "Errors are taken at the step where e_p + 0.1 e_r was smallest (the paper's rule); a trial succeeds "
-        "when that e_p is below 5 cm. Intervals: percentile bootstrap, 2000 resamples, 95%.",
+        f"when that e_p is below 5 cm. Intervals: percentile bootstrap, {RESAMPLES} resamples, {LEVEL:.0%}.",
         "",
     ]
     return lines
