@@ -39,13 +39,20 @@ def run_check(args: argparse.Namespace) -> int:
 
 
 def add_import_parser(dsub: argparse._SubParsersAction) -> None:
+    from exdof.data.importers import IMPORT_RATE_HZ, IMPORT_SIZE
+
     im = dsub.add_parser("import", help="import gnm folders, raw theta video/frames, or equirect images/video")
     im.add_argument("kind", choices=("gnm", "theta", "equirect"))
     im.add_argument("src", type=Path, help="source folder or video")
     im.add_argument("--out", type=Path, required=True, help="dataset folder")
     im.add_argument("--csv", type=Path, default=None, help="theta/equirect: 'timestamp, v, omega' per frame")
-    im.add_argument("--size", type=int, default=128, help="pixels per lens (default 128)")
-    im.add_argument("--rate", type=float, default=3.0, help="frame rate in Hz when the source has no times")
+    im.add_argument("--size", type=int, default=IMPORT_SIZE, help=f"pixels per lens (default {IMPORT_SIZE})")
+    im.add_argument(
+        "--rate",
+        type=float,
+        default=IMPORT_RATE_HZ,
+        help=f"frame rate in Hz when the source has no times (default {IMPORT_RATE_HZ:g})",
+    )
     im.add_argument(
         "--layout", default="dualfisheye", choices=("dualfisheye", "theta", "equirect"), help="gnm: the images' layout"
     )

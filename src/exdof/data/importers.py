@@ -37,6 +37,12 @@ from exdof.provenance import provenance
 
 __all__ = ["RestrictedUnpickler", "import_equirect", "import_gnm", "import_theta", "load_pickle"]
 
+#: The importers' defaults: pixels per lens, the frame rate in Hz when the source has no times,
+#: and the camera's height above the base in m (``T_c``).
+IMPORT_SIZE = 128
+IMPORT_RATE_HZ = 3.0
+CAMERA_HEIGHT = 0.9
+
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp")
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm")
 
@@ -191,10 +197,10 @@ def _default_T_c(height: float) -> np.ndarray:
 def import_gnm(
     src: str | Path,
     out: str | Path,
-    size: int = 128,
-    rate_hz: float = 3.0,
+    size: int = IMPORT_SIZE,
+    rate_hz: float = IMPORT_RATE_HZ,
     layout: str = "dualfisheye",
-    camera_height: float = 0.9,
+    camera_height: float = CAMERA_HEIGHT,
 ) -> list[str]:
     """Import GNM-style trajectory folders under ``src`` (``src`` itself may be one) into ``out``.
 
@@ -250,15 +256,16 @@ def import_gnm(
 
 def _import_video_like(
     src: Path,
-    csv_path: Path | None,
-    out,
-    size: int,
-    rate_hz: float,
-    layout: str,
-    camera_height: float,
-    theta_layout: ThetaLayout | None,
+    out: str | Path,
+    csv_path: str | Path | None,
     kind: str,
+    size: int = IMPORT_SIZE,
+    rate_hz: float = IMPORT_RATE_HZ,
+    camera_height: float = CAMERA_HEIGHT,
+    theta_layout: ThetaLayout | None = None,
 ) -> list[str]:
+    """Import one video or frame folder ``src`` of layout ``kind`` (``theta`` or ``equirect``)."""
+    csv_path = Path(csv_path) if csv_path else None
     T_c = _default_T_c(camera_height)
     writer = DatasetWriter(out, _meta(size, rate_hz, T_c, f"{kind}:{src}"))
     name = f"{kind}-" + re.sub(r"[^A-Za-z0-9_.-]+", "-", src.stem if src.is_file() else src.name)
@@ -281,7 +288,7 @@ def _import_video_like(
         extra = {"commands": commands[k], "base_pose": base[k]} if csv_path else {}
         pose = cams[k] if csv_path else T_c
         ep.append(
-            images=_to_dualfisheye(frame, size, layout, theta_layout),
+            images=_to_dualfisheye(frame, size, kind, theta_layout),
             t=t[k] if csv_path else k / rate_hz,
             camera_pose=pose,
             **extra,
@@ -297,34 +304,18 @@ def import_theta(
     src: str | Path,
     out: str | Path,
     csv_path: str | Path | None = None,
-    size: int = 128,
-    rate_hz: float = 3.0,
+    size: int = IMPORT_SIZE,
+    rate_hz: float = IMPORT_RATE_HZ,
     layout: ThetaLayout | None = None,
-    camera_height: float = 0.9,
+    camera_height: float = CAMERA_HEIGHT,
 ) -> list[str]:
     """Import a raw Theta-style video or frame folder ``src`` (+ a ``timestamp, v, omega`` CSV)."""
-    return _import_video_like(
-        Path(src), Path(csv_path) if csv_path else None, out, size, rate_hz, "theta", camera_height, layout, "theta"
-    )
+    return _import_video_like(Path(src), out, csv_path, "theta", size, rate_hz, camera_height, layout)
 
 
-def import_equirect(
-    src: str | Path,
-    out: str | Path,
-    csv_path: str | Path | None = None,
-    size: int = 128,
-    rate_hz: float = 3.0,
-    camera_height: float = 0.9,
-) -> list[str]:
-    """Import equirectangular 360 images or video ``src`` (+ an optional ``timestamp, v, omega`` CSV)."""
-    return _import_video_like(
-        Path(src),
-        Path(csv_path) if csv_path else None,
-        out,
-        size,
-        rate_hz,
-        "equirect",
-        camera_height,
-        None,
-        "equirect",
-    )
+def import_equirect(src: str | Path, out: str | Path, csv_path: str | Path | None = None, **options) -> list[str]:
+    """Import equirectangular 360 images or video ``src`` (+ an optional ``timestamp, v, omega`` CSV).
+
+    ``options``: ``size``, ``rate_hz`` and ``camera_height``, as for :func:`import_theta`.
+    """
+    return _import_video_like(Path(src), out, csv_path, "equirect", **options)
