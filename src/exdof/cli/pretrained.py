@@ -13,6 +13,7 @@ import json
 import shlex
 from pathlib import Path
 
+from exdof.cli.train import config_flags
 from exdof.control.controllers import controller_config
 from exdof.errors import ExdofError
 from exdof.models.pretrained import write_pretrained
@@ -22,30 +23,23 @@ __all__ = ["export_runs", "train_command"]
 
 
 def export_runs(
-    runs: dict[str, str | Path],
-    out: str | Path,
-    command: str,
-    dtype: str = "float16",
-    max_mb: float = 25.0,
-    extra: dict | None = None,
-    controller: dict | None = None,
+    runs: dict[str, str | Path], out: str | Path, command: str, controller: dict | None = None, **options
 ) -> Path:
-    """Write the latest checkpoints of ``runs`` (role -> training run folder) to ``out`` as
-    shipped weights (``dtype`` ``float16`` or ``float32``), with ``provenance.json``.
+    """:func:`~exdof.models.pretrained.write_pretrained` of ``runs`` (role -> training run folder)
+    to ``out``, with the ``controller`` settings checked against
+    :class:`~exdof.control.ControllerConfig` and each run's ``exdof train`` line recorded.
 
     Args:
         command: the command that made the runs (recorded; e.g. the ``exdof reproduce`` line).
-        max_mb: refuse to write more than this in all, ``provenance.json`` included (the
-            package's size budget).
-        extra: more provenance (e.g. the reproduction's data sizes), stored under ``"extra"``.
-        controller: :class:`~exdof.control.ControllerConfig` settings the weights are meant to
-            run with (e.g. ``{"gain": [0.5, 1.0], "mask_robot": True}``), stored under
-            ``"controller"`` and given back by :func:`~exdof.models.pretrained.pretrained_settings`.
+        controller: the settings the weights are meant to run with (e.g.
+            ``{"gain": [0.5, 1.0], "mask_robot": True}``).
+        options: ``dtype``, ``max_mb`` and ``extra``, as for
+            :func:`~exdof.models.pretrained.write_pretrained`.
 
     Returns ``out``, as :func:`~exdof.models.pretrained.write_pretrained` writes it.
     """
     settings = _check_settings(controller or {})
-    return write_pretrained(runs, out, command, dtype, max_mb, extra, settings, train_command=train_command)
+    return write_pretrained(runs, out, command, controller=settings, train_command=train_command, **options)
 
 
 def _check_settings(settings: dict) -> dict:
@@ -55,30 +49,6 @@ def _check_settings(settings: dict) -> dict:
     except TypeError as exc:
         raise ExdofError(f"controller settings {settings}: {exc}") from exc
     return json.loads(json.dumps(settings))
-
-
-#: ``exdof train`` flags of TrainConfig fields (cli/train.py); other fields have no flag.
-_FLAGS = {
-    "vunet": "--vunet",
-    "arch": "--arch",
-    "mode": "--mode",
-    "max_angle": "--max-angle",
-    "goal_curriculum": "--goal-curriculum",
-    "reverse_goals": "--reverse-goals",
-    "goal_min_index": "--goal-min-index",
-    "goal_max_index": "--goal-max-index",
-    "init": "--init",
-    "steps": "--steps",
-    "batch": "--batch",
-    "lr": "--lr",
-    "seed": "--seed",
-    "size": "--size",
-    "widths": "--widths",
-    "pool_scales": "--pool-scales",
-    "workers": "--workers",
-    "checkpoint_every": "--checkpoint-every",
-    "val_every": "--val-every",
-}
 
 
 def train_command(cfg: dict) -> tuple[str, list[str]]:
@@ -99,11 +69,12 @@ def train_command(cfg: dict) -> tuple[str, list[str]]:
     if cfg.get("val_data"):
         parts += ["--val-data", *map(str, cfg["val_data"])]
     parts += ["--out", str(cfg.get("out", "RUN"))]
-    for key, flag in _FLAGS.items():
+    flags = config_flags()
+    for key, flag in flags.items():
         value = cfg.get(key)
         if value is None or (value == base.get(key) and key not in ("steps", "seed", "mode", "vunet")):
             continue
         parts += [flag, *map(str, value)] if isinstance(value, list | tuple) else [flag, str(value)]
-    skip = {"model", "preset", "data", "val_data", "out", *_FLAGS}
+    skip = {"model", "preset", "data", "val_data", "out", *flags}
     misses = sorted(k for k, v in cfg.items() if k not in skip and v != base.get(k))
     return shlex.join(parts), misses

@@ -10,9 +10,7 @@ from exdof.errors import ExdofError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from exdof.data.samples import MODES, SampleConfig
-    from exdof.models.vunet import ARCHS
-    from exdof.train.configs import DEFAULT_PRESET, MODELS, TRAIN_PRESETS, NetConfig
+    from exdof.train.configs import DEFAULT_PRESET, MODELS, TRAIN_PRESETS
 
     p = sub.add_parser(
         "train",
@@ -32,29 +30,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", type=Path, nargs="+", required=True, help="dataset folders")
     p.add_argument("--val-data", type=Path, nargs="+", default=None, help="held-out dataset folders for validation")
     p.add_argument("--out", type=Path, required=True, help="run folder")
-    p.add_argument("--vunet", type=Path, default=None, help="envnet/objnet: the frozen VUNet run")
-    p.add_argument("--arch", choices=ARCHS, default=None, help=f"vunet architecture (default {NetConfig.arch})")
-    p.add_argument("--mode", choices=MODES, default=None, help=f"data mode (default {SampleConfig.mode})")
-    p.add_argument("--max-angle", type=float, default=None, help="bound on the VCR angle, rad (default: uniform SO(3))")
-    p.add_argument("--goal-curriculum", type=int, default=None, help="policies: steps over which goals grow to N")
-    p.add_argument(
-        "--reverse-goals", type=float, default=None, help="policies: probability of a goal pair played backwards"
-    )
-    p.add_argument(
-        "--goal-min-index", type=int, choices=(0, 1), default=None, help="policies: 0 lets the current view be the goal"
-    )
-    p.add_argument("--goal-max-index", type=int, default=None, help="policies: the farthest goal step (default N)")
-    p.add_argument("--init", default=None, help="start a fresh run from this run's weights (fine-tuning)")
-    p.add_argument("--steps", type=int, default=None, help="total optimizer steps")
-    p.add_argument("--batch", type=int, default=None, help="global batch")
-    p.add_argument("--lr", type=float, default=None)
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--size", type=int, default=None, help="pixels per lens (the data's)")
-    p.add_argument("--widths", type=int, nargs="+", default=None, help="network widths (first conv, then each block)")
-    p.add_argument("--pool-scales", type=int, nargs="*", default=None, help="pooled L1 terms of the image losses")
-    p.add_argument("--workers", type=int, default=None, help="data-loader processes")
-    p.add_argument("--checkpoint-every", type=int, default=None)
-    p.add_argument("--val-every", type=int, default=None)
+    for flag, options in _config_arguments():
+        p.add_argument(flag, default=None, **options)
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda when present)")
     p.set_defaults(func=run_train)
 
@@ -70,10 +47,56 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     q.set_defaults(func=run_predict)
 
 
+def _config_arguments() -> list[tuple[str, dict]]:
+    """``exdof train``'s flags of :class:`~exdof.train.TrainConfig` fields, in order: ``(flag,
+    add_argument options)``. Each defaults to ``None``: the preset's value."""
+    from exdof.data.samples import MODES, SampleConfig
+    from exdof.models.vunet import ARCHS
+    from exdof.train.configs import NetConfig
+
+    goal_min = "policies: 0 lets the current view be the goal"
+    return [
+        ("--vunet", {"type": Path, "help": "envnet/objnet: the frozen VUNet run"}),
+        ("--arch", {"choices": ARCHS, "help": f"vunet architecture (default {NetConfig.arch})"}),
+        ("--mode", {"choices": MODES, "help": f"data mode (default {SampleConfig.mode})"}),
+        ("--max-angle", {"type": float, "help": "bound on the VCR angle, rad (default: uniform SO(3))"}),
+        ("--goal-curriculum", {"type": int, "help": "policies: steps over which goals grow to N"}),
+        ("--reverse-goals", {"type": float, "help": "policies: probability of a goal pair played backwards"}),
+        ("--goal-min-index", {"type": int, "choices": (0, 1), "help": goal_min}),
+        ("--goal-max-index", {"type": int, "help": "policies: the farthest goal step (default N)"}),
+        ("--init", {"help": "start a fresh run from this run's weights (fine-tuning)"}),
+        ("--steps", {"type": int, "help": "total optimizer steps"}),
+        ("--batch", {"type": int, "help": "global batch"}),
+        ("--lr", {"type": float}),
+        ("--seed", {"type": int}),
+        ("--size", {"type": int, "help": "pixels per lens (the data's)"}),
+        ("--widths", {"type": int, "nargs": "+", "help": "network widths (first conv, then each block)"}),
+        ("--pool-scales", {"type": int, "nargs": "*", "help": "pooled L1 terms of the image losses"}),
+        ("--workers", {"type": int, "help": "data-loader processes"}),
+        ("--checkpoint-every", {"type": int}),
+        ("--val-every", {"type": int}),
+    ]
+
+
+def config_flags() -> dict[str, str]:
+    """The flat :class:`~exdof.train.TrainConfig` fields ``exdof train`` sets by a flag of their
+    own, with the flag (``{"max_angle": "--max-angle", ...}``), in the parser's order; the model,
+    ``--preset``, ``--data``, ``--val-data`` and ``--out`` aside."""
+    return {flag[2:].replace("-", "_"): flag for flag, _ in _config_arguments()}
+
+
+def _plain(value):
+    """A parsed flag's value as the config holds it: paths as strings, lists as tuples."""
+    if isinstance(value, Path):
+        return str(value)
+    return tuple(value) if isinstance(value, list) else value
+
+
 def config_from_args(args: argparse.Namespace):
     """The :class:`~exdof.train.TrainConfig` of parsed ``exdof train`` arguments."""
     from exdof.train import resolve
 
+    values = {name: _plain(getattr(args, name)) for name in config_flags()}
     try:
         return resolve(
             args.model,
@@ -81,25 +104,7 @@ def config_from_args(args: argparse.Namespace):
             data=tuple(str(d) for d in args.data),
             val_data=tuple(str(d) for d in args.val_data) if args.val_data else None,
             out=str(args.out),
-            vunet=str(args.vunet) if args.vunet else None,
-            arch=args.arch,
-            mode=args.mode,
-            max_angle=args.max_angle,
-            goal_curriculum=args.goal_curriculum,
-            reverse_goals=args.reverse_goals,
-            goal_min_index=args.goal_min_index,
-            goal_max_index=args.goal_max_index,
-            init=None if args.init is None else str(args.init),
-            steps=args.steps,
-            batch=args.batch,
-            lr=args.lr,
-            seed=args.seed,
-            size=args.size,
-            workers=args.workers,
-            widths=tuple(args.widths) if args.widths else None,
-            pool_scales=tuple(args.pool_scales) if args.pool_scales is not None else None,
-            checkpoint_every=args.checkpoint_every,
-            val_every=args.val_every,
+            **values,
         )
     except ValueError as exc:
         raise ExdofError(str(exc)) from exc
