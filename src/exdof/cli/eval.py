@@ -23,9 +23,10 @@ Rerunning a command with the same --out resumes: finished trials are skipped.
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from exdof.control.controllers import REFINE_ITERS, REFINE_LR
+    from exdof.control.controllers import REFINE_ITERS
     from exdof.control.episode import CONTROL_PERIOD, EPISODE_STEPS
     from exdof.eval.protocols import SIM_WORLDS, TRIALS, ObjectReaching, PoseReaching
+    from exdof.eval.runner import EvalConfig
 
     p = sub.add_parser(
         "eval",
@@ -47,10 +48,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         # Unset options take EvalConfig's defaults (and the protocol's).
         q.add_argument("--worlds", nargs="+", help=f"default: {' '.join(SIM_WORLDS)} (Sim)")
         q.add_argument("--trials", type=int, help=f"trials per world (default {TRIALS})")
-        q.add_argument("--seed", type=int, help="the evaluation seed (default 0)")
+        q.add_argument("--seed", type=int, help=f"the evaluation seed (default {EvalConfig.seed})")
         q.add_argument("--steps", type=int, help=f"control steps per trial (default {EPISODE_STEPS})")
         q.add_argument("--period", type=float, help=f"control period, s (default {CONTROL_PERIOD})")
-        q.add_argument("--threads", type=int, help="torch threads per trial (default 1)")
+        q.add_argument("--threads", type=int, help=f"torch threads per trial (default {EvalConfig.threads})")
         q.add_argument("--workers", type=int, help="local worker processes (default: one per core; 0: this process)")
         q.add_argument("--ray", metavar="ADDRESS", help="run trials as Ray tasks: 'auto', ray://HOST:PORT or 'local'")
         q.add_argument("--record", type=int, default=1, help="record N trials per method and world")
@@ -76,11 +77,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     o.add_argument("--runs", nargs="+", required=True, metavar="[LABEL=]RUN", help="policy run or checkpoint folders")
     o.add_argument("--data", type=Path, required=True, help="a dataset folder (exdof layout)")
-    o.add_argument("--mode", default="arm", choices=("arm", "gs+", "gs-"), help="pair sampling (default arm)")
-    o.add_argument("--pairs", type=int, default=1024, help="goal pairs drawn (default 1024)")
+    # Unset options take open_loop()'s defaults.
+    d = open_loop_defaults()
+    o.add_argument("--mode", choices=("arm", "gs+", "gs-"), help=f"pair sampling (default {d['mode']})")
+    o.add_argument("--pairs", type=int, help=f"goal pairs drawn (default {d['pairs']})")
     o.add_argument("--max-angle", type=float, default=None, help="keep pairs with every |rotation| below (rad)")
     o.add_argument("--max-distance", type=float, default=None, help="keep pairs with translation below (m)")
-    o.add_argument("--seed", type=int, default=0)
+    o.add_argument("--seed", type=int, help=f"the seed of the pair draws (default {d['seed']})")
     o.add_argument("--vunet", type=Path, help="a depth VUNet run: also score each first action refined through it")
     o.add_argument(
         "--refine-iters",
@@ -88,13 +91,24 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         help=f"Adam steps of the refinement (with --vunet; default {REFINE_ITERS})",
     )
-    o.add_argument("--refine-lr", type=float, default=REFINE_LR)
+    o.add_argument("--refine-lr", type=float, help=f"Adam step size of the refinement (default {d['refine_lr']})")
     o.add_argument("--out", type=Path, help="write open_loop.json and open_loop.png here")
     o.set_defaults(func=_open_loop)
     r = esub.add_parser("report", help="write the report (tables, intervals, figures) of an evaluation folder")
     r.add_argument("dirs", nargs="+", type=Path, help="evaluation folders (their trials.parquet are combined)")
     r.add_argument("-o", "--out", type=Path, help="the Markdown file (default: DIR/report.md)")
     r.set_defaults(func=_report)
+
+
+def open_loop_defaults() -> dict:
+    """The defaults of :func:`exdof.eval.offline.open_loop`'s keyword arguments, by name (what
+    ``exdof eval open-loop`` uses for an option not given)."""
+    import inspect
+
+    from exdof.eval.offline import open_loop
+
+    params = inspect.signature(open_loop).parameters.values()
+    return {p.name: p.default for p in params if p.default is not inspect.Parameter.empty}
 
 
 def _open_loop(args: argparse.Namespace) -> int:
@@ -108,22 +122,17 @@ def _open_loop(args: argparse.Namespace) -> int:
         raise ExdofError("--refine-iters refines through a VUNet: pass --vunet RUN")
     if args.vunet is not None and args.refine_iters is None:
         args.refine_iters = REFINE_ITERS
+    defaults = open_loop_defaults()
+    for key in ("mode", "pairs", "seed", "refine_lr"):
+        if getattr(args, key) is None:
+            setattr(args, key, defaults[key])
+    options = {k: getattr(args, k) for k in ("mode", "pairs", "max_angle", "max_distance", "seed")}
     results = {}
     for item in args.runs:
         label, sep, path = item.partition("=")
         label, path = (label, path) if sep else (Path(item).name, item)
-        res = open_loop(
-            path,
-            args.data,
-            mode=args.mode,
-            pairs=args.pairs,
-            max_angle=args.max_angle,
-            max_distance=args.max_distance,
-            seed=args.seed,
-            vunet=args.vunet,
-            refine_iters=args.refine_iters if args.vunet else 0,
-            refine_lr=args.refine_lr,
-        )
+        refine = {"vunet": args.vunet, "refine_iters": args.refine_iters if args.vunet else 0}
+        res = open_loop(path, args.data, **options, **refine, refine_lr=args.refine_lr)
         results[label] = res
         print(f"{label}: {len(res.truth)} of {res.drawn} pairs from {args.data}")
         shown = [(label, res)] + ([(f"{label}+refine", res.refined)] if res.refined is not None else [])
@@ -141,7 +150,7 @@ def _open_loop(args: argparse.Namespace) -> int:
         doc = {
             "data": str(args.data),
             "settings": {
-                **{k: getattr(args, k) for k in ("mode", "pairs", "max_angle", "max_distance", "seed")},
+                **options,
                 **(
                     {"vunet": str(args.vunet), "refine_iters": args.refine_iters, "refine_lr": args.refine_lr}
                     if args.vunet

@@ -44,17 +44,8 @@ def run(args: argparse.Namespace) -> int:
     from exdof.reproduce import STAGES, reproduce
 
     try:
-        doc = reproduce(
-            args.preset,
-            args.out,
-            tuple(args.stage or STAGES),
-            seed=args.seed,
-            device=args.device,
-            cells=args.cells,
-            models=args.models,
-            jobs=args.jobs,
-            bundle=args.bundle,
-        )
+        options = {k: getattr(args, k) for k in ("seed", "device", "cells", "models", "jobs", "bundle")}
+        doc = reproduce(args.preset, args.out, tuple(args.stage or STAGES), **options)
     except (ValueError, FileNotFoundError) as exc:
         raise ExdofError(str(exc)) from exc
     for name, st in doc["stages"].items():

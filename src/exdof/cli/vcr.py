@@ -14,23 +14,6 @@ from exdof.images import check_dual_fisheye_shape, read_image, write_image
 from exdof.viz import vcr_grid_figure
 
 
-def _degrees(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an angle in degrees: {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"angles must be finite, got {text!r}")
-    return value
-
-
-def _fov(text: str) -> float:
-    value = _degrees(text)
-    if not 90.0 <= value <= 360.0:
-        raise argparse.ArgumentTypeError(f"fov must be between 90 and 360 degrees, got {value:g}")
-    return value
-
-
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "vcr",
@@ -50,6 +33,23 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lens", default="equidistant", help="lens model: equidistant, equisolid, stereographic, ...")
     p.add_argument("-o", "--out", type=Path, required=True, help="output PNG")
     p.set_defaults(func=run)
+
+
+def _degrees(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an angle in degrees: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"angles must be finite, got {text!r}")
+    return value
+
+
+def _fov(text: str) -> float:
+    value = _degrees(text)
+    if not 90.0 <= value <= 360.0:
+        raise argparse.ArgumentTypeError(f"fov must be between 90 and 360 degrees, got {value:g}")
+    return value
 
 
 def run(args: argparse.Namespace) -> int:

@@ -138,6 +138,12 @@ class ControllerConfig:
     seed: int = 0
     device: str = "cpu"
 
+    @property
+    def cem_options(self) -> dict:
+        """The ``cem_*`` settings as keyword arguments of :func:`cem` (``samples``, ``elites``,
+        ``iterations``, ``std``, ``bound``)."""
+        return {k: getattr(self, f"cem_{k}") for k in ("samples", "elites", "iterations", "std", "bound")}
+
     def __post_init__(self) -> None:
         if self.eta_p < 0 or self.eta_r < 0:
             raise ControllerError("eta_p and eta_r must be >= 0")
@@ -557,17 +563,8 @@ class ROController(NetworkController):
     name = "ro"
 
     def propose(self, image: Tensor, robot: Robot) -> Proposal:
-        c = self.config
-        best, history = cem(
-            self.cost_fn(image, robot),
-            self.horizon,
-            samples=c.cem_samples,
-            elites=c.cem_elites,
-            iterations=c.cem_iterations,
-            std=c.cem_std,
-            bound=c.cem_bound,
-            generator=self.generator,
-        )
+        options = self.config.cem_options
+        best, history = cem(self.cost_fn(image, robot), self.horizon, **options, generator=self.generator)
         refined, j = self.refined(best, image, robot)
         return Proposal("ro", refined, {"ro": best.double().numpy()}, history + j)
 
