@@ -10,14 +10,17 @@ from pathlib import Path
 
 from exdof.errors import ExdofError
 
-#: The demo's defaults: a start 15-25 cm and <= 0.3 rad from the goal, 30 steps at 2 Hz.
-DEMO_WORLD, DEMO_SEED, DEMO_STEPS = "arm/0", 0, 30
+#: The demo's defaults: a start 15-25 cm and <= 0.3 rad from the goal in ``arm/0``; it runs an
+#: evaluation episode's length (:data:`~exdof.control.episode.EPISODE_STEPS` at 2 Hz).
+DEMO_WORLD, DEMO_SEED = "arm/0", 0
 #: Goals: ``grasp``, the object-reaching grasp pose over an object on the desk (the object in
 #: ObjNet's region of interest); ``ready``, the arm's READY pose (no object).
 SCENES = ("grasp", "ready")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from exdof.control.episode import EPISODE_STEPS
+
     p = sub.add_parser(
         "demo",
         help="run the full controller (EnvNet + ObjNet, shipped weights) on the simulated UR3e",
@@ -34,7 +37,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=DEMO_SEED, help=f"seed of the start pose (default {DEMO_SEED})")
     p.add_argument("--scene", choices=SCENES, default="grasp", help="goal: over an object on the desk (grasp) or READY")
     p.add_argument("--object", default="can", help="grasp: which object (exdof.sim.objects.OBJECTS)")
-    p.add_argument("--steps", type=int, default=DEMO_STEPS, help=f"control periods (default {DEMO_STEPS})")
+    p.add_argument("--steps", type=int, default=EPISODE_STEPS, help=f"control periods (default {EPISODE_STEPS})")
     p.add_argument("--preset", default="cpu", help="which shipped weights (default cpu)")
     p.add_argument(
         "--threads",

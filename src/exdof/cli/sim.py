@@ -7,6 +7,9 @@ from pathlib import Path
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from exdof.sim.collect import RATE_HZ, SIZE
+    from exdof.sim.wheeled import CAMERA_HEIGHT
+
     p = sub.add_parser("sim", help="the MuJoCo simulator: worlds, robots, data")
     ssub = p.add_subparsers(dest="sim_command", required=True, metavar="SIM_COMMAND")
     pv = ssub.add_parser(
@@ -15,7 +18,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Render dual-fisheye views of a world (wheeled/<seed>, arm/0..2, heldout/<seed>) and its map.",
     )
     pv.add_argument("--world", default="arm/0", help="world name (default arm/0)")
-    pv.add_argument("--size", type=int, default=128, help="pixels per lens (default 128)")
+    pv.add_argument("--size", type=int, default=SIZE, help=f"pixels per lens (default {SIZE})")
     pv.add_argument("-o", "--out", type=Path, required=True, help="output figure (.png)")
     pv.set_defaults(func=run_preview)
     co = ssub.add_parser(
@@ -28,11 +31,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     co.add_argument("--worlds", nargs="+", required=True, help="world names, e.g. wheeled/0 wheeled/1")
     co.add_argument("--frames", type=int, required=True, help="frames per world")
     co.add_argument("--out", type=Path, required=True, help="dataset folder")
-    co.add_argument("--size", type=int, default=128, help="pixels per lens (default 128)")
+    co.add_argument("--size", type=int, default=SIZE, help=f"pixels per lens (default {SIZE})")
     co.add_argument("--seed", type=int, default=0)
     co.add_argument("--workers", type=int, default=1, help="worker processes (one world each at a time)")
-    co.add_argument("--rate", type=float, default=3.0, help="recording rate, Hz (default 3, like GS4)")
-    co.add_argument("--camera-height", type=float, help="wheeled: camera above the floor, m (default 0.9)")
+    co.add_argument("--rate", type=float, default=RATE_HZ, help=f"recording rate, Hz (default {RATE_HZ:g}, like GS4)")
+    co.add_argument("--camera-height", type=float, help=f"wheeled: camera above the floor, m (default {CAMERA_HEIGHT})")
     co.add_argument("--camera-pitch", type=float, help="wheeled: camera pitched down, rad (default 0)")
     co.set_defaults(func=run_collect)
 

@@ -179,7 +179,7 @@ class BuiltinController(Controller):
         planner_options: keyword arguments of :class:`~exdof.control.MotionPlanner`.
     """
 
-    def __init__(self, horizon: int = 8, planner_options: dict | None = None) -> None:
+    def __init__(self, horizon: int = HORIZON, planner_options: dict | None = None) -> None:
         self.horizon = horizon
         self.planner = Planners(planner_options)
         self._goal: np.ndarray | None = None
@@ -197,7 +197,7 @@ class OracleController(BuiltinController, PrivilegedController):
 
     name = "oracle"
 
-    def __init__(self, horizon: int = 8, planner_options: dict | None = None) -> None:
+    def __init__(self, horizon: int = HORIZON, planner_options: dict | None = None) -> None:
         super().__init__(horizon, planner_options)
         self._target: np.ndarray | None = None
 

@@ -18,6 +18,8 @@ from exdof.provenance import provenance
 
 __all__ = ["collect", "collect_world", "episode_name"]
 
+#: The defaults of a collection: pixels per lens, and the recording rate in Hz (like GS4's).
+SIZE = 128
 RATE_HZ = 3.0
 
 
@@ -103,7 +105,7 @@ def collect(
     worlds: list[str],
     frames: int,
     out: str | Path,
-    size: int = 128,
+    size: int = SIZE,
     seed: int = 0,
     workers: int = 1,
     rate_hz: float = RATE_HZ,

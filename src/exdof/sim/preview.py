@@ -14,6 +14,7 @@ from matplotlib.patches import Rectangle
 
 from exdof.geometry import DualFisheye
 from exdof.images import check_image_suffix
+from exdof.sim.collect import SIZE
 from exdof.sim.world import World
 from exdof.viz import FIGURE_SUFFIXES, save_figure
 
@@ -36,7 +37,7 @@ def _views(world: World) -> list[tuple[str, np.ndarray]]:
     return out
 
 
-def preview_figure(world: World, path: str | Path, size: int = 128) -> Path:
+def preview_figure(world: World, path: str | Path, size: int = SIZE) -> Path:
     """Write the preview of ``world`` to ``path`` (PNG or PDF) and return the path."""
     check_image_suffix(path, FIGURE_SUFFIXES)  # before the rendering, not after
     cam = DualFisheye(size)
