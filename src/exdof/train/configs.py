@@ -57,10 +57,10 @@ MODELS = ("vunet", "envnet", "objnet", "il")
 DEFAULT_PRESET = "cpu"
 
 TRAIN_PRESETS: dict[str, dict[str, Any]] = {
-    "cpu": {
+    "cpu": {  # the networks' own defaults, at LENS_SIZE
         "size": LENS_SIZE,
-        "vunet_widths": (32, 64, 128, 128, 128, 128, 128),
-        "policy_widths": (32, 64, 128, 128, 128, 128),
+        "vunet_widths": VUNetConfig.widths,
+        "policy_widths": PolicyConfig.widths,
         "batch": 16,
         "steps": 3000,
         "checkpoint_every": 250,
