@@ -109,7 +109,7 @@ class Trial:
         **extra,
     ) -> Trial:
         """A trial from arrays: ``(6,)`` start and goal joints in rad, the ``(4, 4)``
-        ``T_world_camera`` to reach; ``extra``: the object-reaching fields."""
+        ``T_world_from_camera`` to reach; ``extra``: the object-reaching fields."""
         start, goal = (tuple(float(v) for v in q) for q in (start_joints, goal_joints))
         return cls(protocol, world, index, seed, start, goal, _flat(target), **extra)
 
