@@ -264,7 +264,7 @@ def _functions(node: ast.AST, prefix: str):
 
 
 #: A transform or rotation between two frames: ``T_world_from_camera`` (STYLE.md), never
-#: ``T_world_from_camera``. One-frame names (``T_c``, ``T_l``, ``T_ad``) are not frame pairs.
+#: ``T_world_camera``. One-frame names (``T_c``, ``T_l``, ``T_ad``) are not frame pairs.
 _FRAME_PAIR = re.compile(r"^[TR]_[A-Za-z0-9]+_[A-Za-z0-9_]+$")
 
 
@@ -385,8 +385,8 @@ def test_the_checks_find_each_kind_of_offender(tmp_path):
     assert long_functions(modules, allowed={"exdof.train.run:train"}) == []
     assert frame_names(modules) == []
     bad = tmp_path / "exdof" / "geometry" / "frames.py"
-    bad.write_text("def f(T_world_from_camera, T_a_from_b, T_c):\n    R_world_from_body = T_c\n    return T_a_from_b\n")
+    bad.write_text("def f(T_world_camera, T_a_from_b, T_c):\n    R_world_body = T_c\n    return T_a_from_b\n")
     assert frame_names(find_modules(tmp_path, "exdof")) == [
-        "exdof.geometry.frames:1 T_world_from_camera",
-        "exdof.geometry.frames:2 R_world_from_body",
+        "exdof.geometry.frames:1 T_world_camera",
+        "exdof.geometry.frames:2 R_world_body",
     ]
