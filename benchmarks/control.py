@@ -119,15 +119,15 @@ def main(argv=None) -> int:
             continue
         models = _models(runs, device)
         env, full = {"envnet": models["envnet"]}, {"envnet": models["envnet"], "objnet": models["objnet"]}
-        from exdof.reproduce.pipeline import _REFINE  # the evaluated (and shipped) refined variants' settings
+        from exdof.reproduce.pipeline import REFINED_VARIANTS  # the evaluated (and shipped) refined variants' settings
 
         combos = {
             "envnet": ("envnet", env, {}),
             "full": ("full", full, {}),
             "il": ("il", {"il": models["il"]}, {}),
             "ro": ("ro", {"vunet": models["vunet"]}, {}),
-            "envnet+refine": ("envnet", {**env, "vunet": models["vunet"]}, _REFINE["envnet+refine"]),
-            "full+refine": ("full", {**full, "vunet": models["vunet"]}, _REFINE["full+refine"]),
+            "envnet+refine": ("envnet", {**env, "vunet": models["vunet"]}, REFINED_VARIANTS["envnet+refine"]),
+            "full+refine": ("full", {**full, "vunet": models["vunet"]}, REFINED_VARIANTS["full+refine"]),
         }
         for name, (controller, ms, settings) in combos.items():
             ctrl = make_controller(controller, models=ms, device=device, **settings)

@@ -96,7 +96,7 @@ class ReproducePreset:
     gs_mounts: tuple[tuple[float, float], ...] = ((0.9, 0.0),)
     steps: dict = field(default_factory=dict)
     policy: dict = field(default_factory=dict)
-    controller: dict = field(default_factory=lambda: copy.deepcopy(_REFINE))
+    controller: dict = field(default_factory=lambda: copy.deepcopy(REFINED_VARIANTS))
     eval_worlds: tuple[str, ...] = ("arm/0", "arm/1", "arm/2", "heldout/0", "heldout/1", "heldout/2")
     pose_trials: int = 50
     ro_trials: int = 15
@@ -111,7 +111,7 @@ class ReproducePreset:
 _POLICY = {"reverse_goals": 0.5, "max_angle": 0.9, "goal_min_index": 0}
 #: The refined variants of the evaluation (docs/control.md, "Refinement through the predictor"):
 #: the shipped weights' settings.
-_REFINE = {
+REFINED_VARIANTS = {
     "envnet+refine": {"refine_iters": REFINE_ITERS},
     "full+refine": {"refine_iters": REFINE_ITERS, "eta_p": 0.08, "eta_r": 0.1, "other_before_stuck": True},
 }
