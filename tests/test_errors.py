@@ -81,6 +81,11 @@ def test_every_error_is_an_exdof_error_and_a_builtin():
         assert cls.__name__ in errors.__doc__, f"{cls.__name__} is missing from the table in exdof.errors"
 
 
+def test_the_package_exports_every_error():
+    for name in errors.__all__:
+        assert getattr(exdof, name) is getattr(errors, name) and name in exdof.__all__, name
+
+
 def test_errors_keep_their_names_where_they_were_defined():
     from exdof.control.controllers import ControllerError
     from exdof.data.store import DatasetError

@@ -7,10 +7,30 @@ The public geometry API lives at the top level::
     cam = exdof.DualFisheye(128)
     rotated = cam.rotate(images, R)
     T_a = exdof.expand_action(T_ad, R, T_c)
+
+So do the errors it raises (:mod:`exdof.errors`): ``except exdof.ExdofError`` catches every one,
+``except exdof.ConfigError`` a bad setting, and so on.
 """
 
 from exdof._version import __version__
-from exdof.errors import ExdofError, ImageFileError, LensModelError, RotationError, ShapeError
+from exdof.errors import (
+    CheckpointError,
+    ConfigError,
+    ControllerError,
+    DatasetError,
+    EvalError,
+    ExdofError,
+    ImageFileError,
+    LensModelError,
+    MissingFileError,
+    RenderError,
+    RobotError,
+    RotationError,
+    ShapeError,
+    TrainError,
+    UnknownKeyError,
+    WorldError,
+)
 from exdof.geometry import (
     DualFisheye,
     KannalaBrandt,
@@ -30,15 +50,26 @@ from exdof.geometry import (
 from exdof.models.pretrained import pretrained_runs
 
 __all__ = [
+    "CheckpointError",
+    "ConfigError",
+    "ControllerError",
+    "DatasetError",
     "DualFisheye",
+    "EvalError",
     "ExdofError",
     "ImageFileError",
     "KannalaBrandt",
     "LensModel",
     "LensModelError",
+    "MissingFileError",
+    "RenderError",
+    "RobotError",
     "RotationError",
     "ShapeError",
+    "TrainError",
+    "UnknownKeyError",
     "Warp",
+    "WorldError",
     "__version__",
     "action_to_pose",
     "expand_action",

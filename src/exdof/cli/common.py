@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from exdof.errors import ExdofError
+from exdof.errors import ConfigError
 
 __all__ = ["parse_runs", "parse_settings"]
 
@@ -22,7 +22,7 @@ def parse_runs(items: list[str]) -> dict[str, Path]:
             # CheckpointError names a missing or foreign folder
             role, path = role_of(read_model_json(item), item), item
         if role in runs:
-            raise ExdofError(f"two {role} runs given: {runs[role]} and {path}")
+            raise ConfigError(f"two {role} runs given: {runs[role]} and {path}; give one run per role")
         runs[role] = Path(path)
     return runs
 
@@ -33,7 +33,7 @@ def parse_settings(items: list[str]) -> dict:
     for item in items:
         key, sep, value = item.partition("=")
         if not sep:
-            raise ExdofError(f"--set takes KEY=VALUE, got {item!r}")
+            raise ConfigError(f"--set takes KEY=VALUE, got {item!r}")
         try:
             out[key] = json.loads(value)
         except json.JSONDecodeError:

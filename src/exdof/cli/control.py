@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from exdof.cli.common import parse_runs
-from exdof.errors import ExdofError
+from exdof.errors import ConfigError, RobotError
 
 
 def _joints(text: str | None, name: str) -> np.ndarray | None:
@@ -18,9 +18,9 @@ def _joints(text: str | None, name: str) -> np.ndarray | None:
     try:
         q = np.array([float(v) for v in text.replace(" ", "").split(",")], dtype=np.float64)
     except ValueError as exc:
-        raise ExdofError(f"--{name} must be 6 comma-separated angles in radians, got {text!r}") from exc
+        raise ConfigError(f"--{name} must be 6 comma-separated angles in radians, got {text!r}") from exc
     if q.shape != (6,):
-        raise ExdofError(f"--{name} must be 6 comma-separated angles in radians, got {len(q)}")
+        raise ConfigError(f"--{name} must be 6 comma-separated angles in radians, got {len(q)}: {text!r}")
     return q
 
 
@@ -91,7 +91,7 @@ def run_control(args: argparse.Namespace) -> int:
     from exdof.sim import make_world
 
     if args.steps < 1 or args.period <= 0:
-        raise ExdofError("--steps must be >= 1 and --period > 0")
+        raise ConfigError(f"--steps must be >= 1 and --period > 0, got --steps {args.steps} --period {args.period}")
     if args.threads:
         torch.set_num_threads(args.threads)
     overrides = {k: v for k, v in (("eta_p", args.eta_p), ("eta_r", args.eta_r)) if v is not None}
@@ -108,7 +108,10 @@ def run_control(args: argparse.Namespace) -> int:
     start = sample_start(robot, goal, seed=args.seed) if start is None else start
     for name, q in (("goal", goal), ("start", start)):
         if not robot.within_limits(q) or robot.in_collision(q):
-            raise ExdofError(f"the {name} joints {np.round(q, 3).tolist()} are outside the limits or in collision")
+            raise RobotError(
+                f"the {name} joints {np.round(q, 3).tolist()} are outside the limits or in collision in "
+                f"{args.world}: pick others (--{name}-joints)"
+            )
     runs = parse_runs(args.runs)
     ep = run_episode(robot, ctrl, goal, start, steps=args.steps, period=args.period, predict=True, progress=True)
     meta = provenance(

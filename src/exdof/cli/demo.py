@@ -8,7 +8,7 @@ import json
 import time
 from pathlib import Path
 
-from exdof.errors import ExdofError
+from exdof.errors import ConfigError, WorldError
 
 #: The demo's defaults: a start 15-25 cm and <= 0.3 rad from the goal, 30 steps at 2 Hz.
 DEMO_WORLD, DEMO_SEED, DEMO_STEPS = "arm/0", 0, 30
@@ -97,7 +97,7 @@ def _demo(args: argparse.Namespace) -> int:
     from exdof.models.pretrained import pretrained_runs, pretrained_settings
 
     if args.steps < 1:
-        raise ExdofError("--steps must be >= 1")
+        raise ConfigError(f"--steps must be >= 1, got {args.steps}")
     t0 = time.perf_counter()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -142,16 +142,13 @@ def _scene(args: argparse.Namespace, camera):
     from exdof.sim.objects import OBJECTS
 
     if args.scene == "grasp" and args.object not in OBJECTS:
-        raise ExdofError(f"unknown object {args.object!r}; the objects are {OBJECTS}")
+        raise ConfigError(f"unknown object {args.object!r}; the objects are {OBJECTS}")
     world = shared_world(args.world)  # the one the protocol's grasp pose is planned in
     if not world.has_arm:
-        raise ExdofError(f"world {args.world!r} has no arm: use arm/0..2 or heldout/<seed>")
+        raise WorldError(f"world {args.world!r} has no arm: use arm/0..2 or heldout/<seed>")
     robot = SimArm(world, camera=camera)
     if args.scene == "grasp":
-        try:
-            origin, _, goal = ObjectReaching().grasp(args.world)
-        except ValueError as exc:
-            raise ExdofError(str(exc)) from exc
+        origin, _, goal = ObjectReaching().grasp(args.world)  # a RobotError if out of reach
         for name in OBJECTS:
             world.park_object(name)
         world.place_object(args.object, float(origin[0]), float(origin[1]))
@@ -227,7 +224,10 @@ def run_export(args: argparse.Namespace) -> int:
     from exdof.cli.pretrained import export_runs
 
     runs = parse_runs(args.runs)
-    extra = json.loads(args.extra.read_text()) if args.extra else None
+    try:
+        extra = json.loads(args.extra.read_text()) if args.extra else None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"--extra {args.extra} is not valid JSON ({exc})") from exc
     controller = parse_settings(args.set)
     out = export_runs(runs, args.out, command=args.made_by, dtype=args.dtype, extra=extra, controller=controller)
     print(f"wrote {out}")

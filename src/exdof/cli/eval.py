@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from exdof.errors import ExdofError
+from exdof.errors import ConfigError
 
 _EPILOG = """\
 methods: envnet (the paper's MPC / "Ours (EnvNet)"), full (EnvNet + ObjNet), il, ro, each as
@@ -105,7 +105,7 @@ def _open_loop(args: argparse.Namespace) -> int:
     from exdof.provenance import provenance
 
     if args.refine_iters is not None and args.vunet is None:
-        raise ExdofError("--refine-iters refines through a VUNet: pass --vunet RUN")
+        raise ConfigError(f"--refine-iters {args.refine_iters} refines through a VUNet: pass --vunet RUN")
     if args.vunet is not None and args.refine_iters is None:
         args.refine_iters = REFINE_ITERS
     results = {}
@@ -186,25 +186,22 @@ def _run(args: argparse.Namespace) -> int:
     from exdof.eval.methods import load_manifest, resolve
     from exdof.eval.runner import EvalConfig, run_evaluation
 
-    try:
-        manifest = load_manifest(args.manifest) if args.manifest else None
-        runs = {k: str(v) for k, v in parse_runs(args.runs).items()} if args.runs else None
-        methods = resolve(args.methods, manifest, runs)
-        extra = parse_settings(args.set)
-        if extra:
-            from dataclasses import replace
+    manifest = load_manifest(args.manifest) if args.manifest else None
+    runs = {k: str(v) for k, v in parse_runs(args.runs).items()} if args.runs else None
+    methods = resolve(args.methods, manifest, runs)
+    extra = parse_settings(args.set)
+    if extra:
+        from dataclasses import replace
 
-            methods = [m if not m.runs else replace(m, settings={**m.settings, **extra}) for m in methods]
-        given = {k: getattr(args, k) for k in ("worlds", "trials", "seed", "steps", "period", "threads")}
-        config = EvalConfig(
-            protocol=_protocol(args),
-            methods=methods,
-            record=args.record,
-            **{k: v for k, v in given.items() if v is not None},
-        )
-        result = run_evaluation(config, args.out, workers=args.workers, ray=args.ray, progress=not args.no_progress)
-    except (ValueError, FileNotFoundError) as exc:
-        raise ExdofError(str(exc)) from exc
+        methods = [m if not m.runs else replace(m, settings={**m.settings, **extra}) for m in methods]
+    given = {k: getattr(args, k) for k in ("worlds", "trials", "seed", "steps", "period", "threads")}
+    config = EvalConfig(
+        protocol=_protocol(args),
+        methods=methods,
+        record=args.record,
+        **{k: v for k, v in given.items() if v is not None},
+    )
+    result = run_evaluation(config, args.out, workers=args.workers, ray=args.ray, progress=not args.no_progress)
     print(
         f"{result['ran']} trials run, {result['skipped']} already done, in {result['seconds']:.0f} s: "
         f"{result['parquet']}\nreport: exdof eval report {args.out}"
@@ -218,15 +215,9 @@ def _report(args: argparse.Namespace) -> int:
     if len(args.dirs) > 1:
         from exdof.eval.runner import combine
 
-        try:
-            run_dir = combine(args.dirs, args.out.parent if args.out else args.dirs[0].parent / "combined")
-        except ValueError as exc:
-            raise ExdofError(str(exc)) from exc
+        run_dir = combine(args.dirs, args.out.parent if args.out else args.dirs[0].parent / "combined")
     else:
         run_dir = args.dirs[0]
-    try:
-        path = write_report(run_dir, args.out)
-    except FileNotFoundError as exc:
-        raise ExdofError(str(exc)) from exc
+    path = write_report(run_dir, args.out)
     print(f"report: {path}")
     return 0

@@ -14,7 +14,7 @@ import shlex
 from pathlib import Path
 
 from exdof.control.controllers import controller_config
-from exdof.errors import ExdofError
+from exdof.errors import ConfigError, ControllerError
 from exdof.models.pretrained import write_pretrained
 from exdof.train.configs import flat_config, resolve
 
@@ -53,7 +53,7 @@ def _check_settings(settings: dict) -> dict:
     try:
         controller_config(**settings)
     except TypeError as exc:
-        raise ExdofError(f"controller settings {settings}: {exc}") from exc
+        raise ControllerError(f"controller settings {settings}: {exc}") from exc
     return json.loads(json.dumps(settings))
 
 
@@ -93,7 +93,7 @@ def train_command(cfg: dict) -> tuple[str, list[str]]:
         base = resolve(
             cfg["model"], cfg["preset"], data=tuple(cfg["data"]), out=cfg.get("out", "RUN"), vunet=cfg.get("vunet")
         ).flat()
-    except ValueError:
+    except ConfigError:
         return "", []
     parts = ["exdof", "train", cfg["model"], "--preset", cfg["preset"], "--data", *map(str, cfg["data"])]
     if cfg.get("val_data"):

@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from exdof.errors import ExdofError
-
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from exdof.reproduce import CELLS, EVAL_JOBS, REPRODUCE_PRESETS, STAGES
@@ -43,20 +41,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from exdof.reproduce import STAGES, reproduce
 
-    try:
-        doc = reproduce(
-            args.preset,
-            args.out,
-            tuple(args.stage or STAGES),
-            seed=args.seed,
-            device=args.device,
-            cells=args.cells,
-            models=args.models,
-            jobs=args.jobs,
-            bundle=args.bundle,
-        )
-    except (ValueError, FileNotFoundError) as exc:
-        raise ExdofError(str(exc)) from exc
+    doc = reproduce(
+        args.preset,
+        args.out,
+        tuple(args.stage or STAGES),
+        seed=args.seed,
+        device=args.device,
+        cells=args.cells,
+        models=args.models,
+        jobs=args.jobs,
+        bundle=args.bundle,
+    )
     for name, st in doc["stages"].items():
         print(f"{name}: {st['seconds']:.0f} s")
     if "report" in doc["stages"]:

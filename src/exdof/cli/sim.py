@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from exdof.errors import ConfigError
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sim", help="the MuJoCo simulator: worlds, robots, data")
@@ -44,13 +46,13 @@ def run_collect(args: argparse.Namespace) -> int:
     try:
         mount = args.camera_height is not None or args.camera_pitch is not None
         if mount and args.robot != "wheeled":
-            raise ValueError("--camera-height and --camera-pitch are for the wheeled robot")
+            raise ConfigError(f"--camera-height and --camera-pitch are for the wheeled robot, not --robot {args.robot}")
         height = CAMERA_HEIGHT if args.camera_height is None else args.camera_height
         T_c = camera_mount(height, args.camera_pitch or 0.0) if mount else None
         results = collect(
             args.robot, args.worlds, args.frames, args.out, args.size, args.seed, args.workers, args.rate, T_c
         )
-    except ValueError as exc:
+    except ValueError as exc:  # the ValueError-kind ExdofErrors (ConfigError, WorldError, ...); others reach main
         raise SystemExit(f"exdof sim collect: error: {exc}") from None
     for world, what in results.items():
         print(f"{world}: {what}")
@@ -66,7 +68,7 @@ def run_preview(args: argparse.Namespace) -> int:
         raise SystemExit("exdof sim preview: error: --size must be at least 8 pixels")
     try:
         world = make_world(args.world)
-    except ValueError as exc:
+    except ValueError as exc:  # the ValueError-kind ExdofErrors (ConfigError, WorldError, ...); others reach main
         raise SystemExit(f"exdof sim preview: error: {exc}") from None
     print(preview_figure(world, args.out, size=args.size))
     return 0

@@ -6,7 +6,7 @@ import argparse
 import os
 from pathlib import Path
 
-from exdof.errors import ExdofError
+from exdof.errors import ConfigError, ShapeError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -74,35 +74,32 @@ def config_from_args(args: argparse.Namespace):
     """The :class:`~exdof.train.TrainConfig` of parsed ``exdof train`` arguments."""
     from exdof.train import resolve
 
-    try:
-        return resolve(
-            args.model,
-            args.preset,
-            data=tuple(str(d) for d in args.data),
-            val_data=tuple(str(d) for d in args.val_data) if args.val_data else None,
-            out=str(args.out),
-            vunet=str(args.vunet) if args.vunet else None,
-            arch=args.arch,
-            mode=args.mode,
-            max_angle=args.max_angle,
-            goal_curriculum=args.goal_curriculum,
-            reverse_goals=args.reverse_goals,
-            goal_min_index=args.goal_min_index,
-            goal_max_index=args.goal_max_index,
-            init=None if args.init is None else str(args.init),
-            steps=args.steps,
-            batch=args.batch,
-            lr=args.lr,
-            seed=args.seed,
-            size=args.size,
-            workers=args.workers,
-            widths=tuple(args.widths) if args.widths else None,
-            pool_scales=tuple(args.pool_scales) if args.pool_scales is not None else None,
-            checkpoint_every=args.checkpoint_every,
-            val_every=args.val_every,
-        )
-    except ValueError as exc:
-        raise ExdofError(str(exc)) from exc
+    return resolve(
+        args.model,
+        args.preset,
+        data=tuple(str(d) for d in args.data),
+        val_data=tuple(str(d) for d in args.val_data) if args.val_data else None,
+        out=str(args.out),
+        vunet=str(args.vunet) if args.vunet else None,
+        arch=args.arch,
+        mode=args.mode,
+        max_angle=args.max_angle,
+        goal_curriculum=args.goal_curriculum,
+        reverse_goals=args.reverse_goals,
+        goal_min_index=args.goal_min_index,
+        goal_max_index=args.goal_max_index,
+        init=None if args.init is None else str(args.init),
+        steps=args.steps,
+        batch=args.batch,
+        lr=args.lr,
+        seed=args.seed,
+        size=args.size,
+        workers=args.workers,
+        widths=tuple(args.widths) if args.widths else None,
+        pool_scales=tuple(args.pool_scales) if args.pool_scales is not None else None,
+        checkpoint_every=args.checkpoint_every,
+        val_every=args.val_every,
+    )
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -116,7 +113,7 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def parse_actions(text: str):
-    """``'x,y,z,r,p,y;...'`` -> ``(N, 6)`` float tensor; :class:`ExdofError` on malformed input."""
+    """``'x,y,z,r,p,y;...'`` -> ``(N, 6)`` float tensor; :class:`~exdof.errors.ConfigError` on malformed input."""
     import torch
 
     rows = []
@@ -124,15 +121,17 @@ def parse_actions(text: str):
         try:
             vals = [float(v) for v in part.split(",")]
         except ValueError:
-            raise ExdofError(f"action {k + 1} ({part!r}) is not six comma-separated numbers") from None
+            raise ConfigError(f"--actions: action {k + 1} ({part!r}) is not six comma-separated numbers") from None
         if len(vals) != 6:
-            raise ExdofError(f"action {k + 1} has {len(vals)} values, expected 6 (x, y, z, roll, pitch, yaw)")
+            raise ConfigError(
+                f"--actions: action {k + 1} ({part!r}) has {len(vals)} values, expected 6 (x, y, z, roll, pitch, yaw)"
+            )
         rows.append(vals)
     if not rows:
-        raise ExdofError("no actions given")
+        raise ConfigError(f"--actions: no actions given in {text!r}")
     out = torch.tensor(rows, dtype=torch.float32)
     if not torch.isfinite(out).all():
-        raise ExdofError("actions must be finite")
+        raise ConfigError(f"--actions must be finite, got {text!r}")
     return out
 
 
@@ -152,7 +151,7 @@ def run_predict(args: argparse.Namespace) -> int:
     actions = parse_actions(args.actions)
     N = model.config.horizon
     if model.config.arch == "flow" and actions.shape[0] != N:
-        raise ExdofError(f"this flow VUNet predicts exactly {N} steps; give {N} actions")
+        raise ShapeError(f"this flow VUNet predicts exactly {N} steps; give {N} actions, not {actions.shape[0]}")
 
     img = read_image(args.image)  # (3, H, W) uint8
     check_dual_fisheye_shape(img, str(args.image))

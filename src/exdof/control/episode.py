@@ -23,6 +23,7 @@ import torch
 
 from exdof.control.interface import Controller, Decision, PrivilegedController
 from exdof.control.robot import Robot
+from exdof.errors import RobotError, ShapeError
 from exdof.geometry import action_to_pose, random_rotation
 
 __all__ = [
@@ -62,7 +63,7 @@ def best_step(e_p: np.ndarray, e_r: np.ndarray, weight: float = COMPOSED_WEIGHT)
     earliest on ties. A trial's error is taken there (paper Sec. V-D1)."""
     c = composed_error(e_p, e_r, weight)
     if c.ndim != 1 or c.size == 0:
-        raise ValueError(f"best_step needs a non-empty sequence of errors, got shape {c.shape}")
+        raise ShapeError(f"best_step needs a non-empty sequence (K,) of errors, got shape {c.shape}")
     return int(np.argmin(c))
 
 
@@ -109,7 +110,10 @@ def sample_start(
         goals, _ = planner.ik_goals(T, q_goal)
         if goals:
             return goals[0]
-    raise ValueError(f"no collision-free start {distance} m from the goal found in {tries} tries")
+    raise RobotError(
+        f"no collision-free start {distance} m and <= {max_angle} rad from the goal joints "
+        f"{np.round(q_goal, 3).tolist()} found in {tries} tries (seed {seed}): try another goal or seed"
+    )
 
 
 def _record(k: int, robot: Robot, goal_pose: np.ndarray, decision: Decision | None, t_sim: float) -> dict:

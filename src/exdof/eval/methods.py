@@ -45,6 +45,7 @@ from exdof.control import (
 )
 from exdof.control.controllers import NEEDS, OPTIONAL, Planners, receding_horizon
 from exdof.data.samples import HORIZON
+from exdof.errors import EvalError, MissingFileError
 from exdof.geometry import pose_to_action
 
 __all__ = [
@@ -114,8 +115,14 @@ def load_manifest(path: str | Path) -> dict:
     """Read a manifest (see the module docstring); run folders made absolute."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no manifest at {path}")
-    doc = json.loads(path.read_text())
+        raise MissingFileError(
+            f"no manifest at {path}: write one (controller -> data -> {{role: run}}, see exdof.eval.methods) "
+            "or name the runs with --runs"
+        )
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise EvalError(f"manifest {path} is not valid JSON ({exc})") from exc
     out: dict = {"settings": dict(doc.get("settings", {}))}
     for name, cells in doc.items():
         if name == "settings":

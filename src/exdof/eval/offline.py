@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from exdof.control.controllers import REFINE_LR, REFINE_RADIUS
-from exdof.errors import ExdofError
+from exdof.errors import CheckpointError, ConfigError, DatasetError, EvalError, ShapeError
 from exdof.train.validation import DOF
 
 __all__ = ["DOF", "OpenLoop", "open_loop", "transfer_metrics"]
@@ -65,7 +65,7 @@ def transfer_metrics(pred: np.ndarray, truth: np.ndarray) -> dict[str, dict[str,
     standard deviations of ``pred, truth (n, 6)``; corr and slope are 0 for a constant column."""
     pred, truth = np.asarray(pred, dtype=np.float64), np.asarray(truth, dtype=np.float64)
     if pred.shape != truth.shape or pred.ndim != 2 or pred.shape[1] != 6:
-        raise ValueError(f"pred and truth must both be (n, 6), got {pred.shape} and {truth.shape}")
+        raise ShapeError(f"pred and truth must both be (n, 6), got {pred.shape} and {truth.shape}")
     out = {}
     for k, name in enumerate(DOF):
         p, t = pred[:, k], truth[:, k]
@@ -119,19 +119,19 @@ def open_loop(
     from exdof.train.validation import fixed_batches, policy_correlations
 
     if pairs < 2:
-        raise ExdofError(f"pairs must be >= 2, got {pairs}")
+        raise ConfigError(f"pairs must be >= 2, got {pairs}")
     run = Path(run)
     model = load(run, device=device).eval()
     if not isinstance(model, Policy):
-        raise ExdofError(f"{run} is not a policy run (EnvNet, ObjNet or IL): got {type(model).__name__}")
+        raise CheckpointError(f"{run} is not a policy run (EnvNet, ObjNet or IL): got {type(model).__name__}")
     cfg_path = run / "config.json"
     if stride is None:
         stride = run_config(run).sample.stride if cfg_path.exists() else SampleConfig.stride
     windows = Windows(data, horizon=model.config.horizon, stride=stride)
     if windows.camera.size != model.config.size:
-        raise ExdofError(f"{data} has {windows.camera.size} px per lens; the policy takes {model.config.size}")
+        raise DatasetError(f"{data} has {windows.camera.size} px per lens; the policy {run} takes {model.config.size}")
     if len(windows) == 0:
-        raise ExdofError(f"{data} has no window of {model.config.horizon + 1} frames at stride {stride}")
+        raise DatasetError(f"{data} has no window of {model.config.horizon + 1} frames at stride {stride}")
     sample_config = SampleConfig(horizon=model.config.horizon, stride=stride, mode=mode)
     batches = fixed_batches(windows, sample_config, windows.camera, batch, pairs, seed, device=device)
     states = [gen.get_state() for _, gen in batches]  # the goal draws, replayed for the refinement
@@ -140,7 +140,7 @@ def open_loop(
     refined = None
     if refine_iters:
         if vunet is None:
-            raise ExdofError("refine_iters needs a VUNet run (vunet=...)")
+            raise ConfigError(f"refine_iters={refine_iters} needs a VUNet run (vunet=...)")
         net = load(vunet, expect="vunet", device=device).eval()
         refined = _refined(net, pred, batches, states, model.config.size, refine_iters, refine_lr, refine_radius)
     keep = np.ones(len(truth), dtype=bool)
@@ -149,7 +149,10 @@ def open_loop(
     if max_distance is not None:
         keep &= np.linalg.norm(truth[:, :3], axis=1) < max_distance
     if keep.sum() < 2:
-        raise ExdofError(f"only {int(keep.sum())} of {len(truth)} pairs are within max_angle/max_distance")
+        raise EvalError(
+            f"only {int(keep.sum())} of {len(truth)} pairs are within max_angle/max_distance "
+            f"({max_angle}, {max_distance}): loosen them or draw more pairs"
+        )
     out = OpenLoop(transfer_metrics(pred[keep], truth[keep]), pred[keep], truth[keep], len(truth))
     if refined is not None:
         r = refined[keep]
@@ -169,9 +172,11 @@ def _refined(vunet, pred: np.ndarray, batches, states, size: int, iters: int, lr
     from exdof.models.vunet import DepthVUNet
 
     if not isinstance(vunet, DepthVUNet):
-        raise ExdofError("refinement needs a depth VUNet (arch 'depth')")
+        raise CheckpointError(f"refinement needs a depth VUNet (arch 'depth'), got a {type(vunet).__name__}")
     if vunet.config.size != size:
-        raise ExdofError(f"the VUNet takes {vunet.config.size} px per lens, the policy {size}")
+        raise CheckpointError(
+            f"the VUNet takes {vunet.config.size} px per lens, the policy {size}: pass a VUNet of the same size"
+        )
     vunet.requires_grad_(False)
     scales = policy_pool_scales(size)
     out, k = [], 0

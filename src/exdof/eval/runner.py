@@ -40,6 +40,7 @@ import numpy as np
 
 import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
 from exdof.control.episode import CONTROL_PERIOD, EPISODE_STEPS, pose_errors
+from exdof.errors import ConfigError, EvalError, WorldError
 from exdof.eval.methods import MethodSpec, slug
 from exdof.eval.metrics import SUCCESS_E_P, trial_success
 from exdof.eval.protocols import SIM_WORLDS, TRIALS, Trial, protocol_from_dict, shared_world
@@ -138,13 +139,17 @@ class EvalConfig:
         from exdof.sim.worlds import parse_world_name
 
         if not self.methods:
-            raise ValueError("an evaluation needs at least one method")
+            raise ConfigError(f"an evaluation needs at least one method, got {self.methods!r}")
         for w in self.worlds:
             family, _ = parse_world_name(w)
             if family == "wheeled":
-                raise ValueError(f"{w} has no arm; evaluate in arm/* (Sim) or heldout/* worlds")
+                raise WorldError(f"{w} has no arm; evaluate in arm/* (Sim) or heldout/* worlds")
         if self.trials < 1 or self.steps < 1 or self.period <= 0 or self.threads < 1 or self.record < 0:
-            raise ValueError("trials, steps and threads must be >= 1, period > 0, record >= 0")
+            raise ConfigError(
+                "trials, steps and threads must be >= 1, period > 0, record >= 0; got "
+                f"trials={self.trials}, steps={self.steps}, threads={self.threads}, period={self.period}, "
+                f"record={self.record}"
+            )
         self.make_protocol()  # validates the options
 
     def make_protocol(self):
@@ -334,15 +339,15 @@ def write_parquet(rows: Iterable[dict], path: str | Path) -> Path:
 
 def combine(dirs: Iterable[str | Path], out: str | Path) -> Path:
     """The rows of several evaluation folders as one ``out/trials.parquet`` (recordings by
-    absolute path, so they stay where they are); returns ``out``. Raises ``ValueError`` if
-    none has rows."""
+    absolute path, so they stay where they are); returns ``out``. Raises
+    :class:`~exdof.errors.EvalError` if none has rows."""
     out = Path(out)
     rows, dirs = [], [Path(d) for d in dirs]
     for d in dirs:
         for r in read_rows(d):
             rows.append({**r, "recording": str((d / r["recording"]).resolve()) if r["recording"] else ""})
     if not rows:
-        raise ValueError(f"no trials in {[str(d) for d in dirs]}")
+        raise EvalError(f"no trials in {[str(d) for d in dirs]}: run the evaluation there first")
     out.mkdir(parents=True, exist_ok=True)
     write_parquet(rows, out / "trials.parquet")
     return out
@@ -446,11 +451,14 @@ def _check_config(out: Path, config: EvalConfig) -> None:
     path = out / "config.json"
     new = config.to_dict()
     if path.exists():
-        doc = json.loads(path.read_text())
+        try:
+            doc = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise EvalError(f"{path} is not valid JSON ({exc}): use a new --out folder") from exc
         old = doc["config"]
         diff = [k for k in _FIXED if old.get(k) != new.get(k)]
         if diff:
-            raise ValueError(
+            raise EvalError(
                 f"{out} holds an evaluation with other {diff} ({[old.get(k) for k in diff]} vs "
                 f"{[new.get(k) for k in diff]}); use a new --out folder"
             )

@@ -31,7 +31,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from exdof.errors import LensModelError, ShapeError
+from exdof.errors import LensModelError, RotationError, ShapeError
 from exdof.geometry.cache import ConstantCache
 from exdof.geometry.lenses import KannalaBrandt, LensModel, get_lens
 from exdof.geometry.se3 import check_rotation, rpy_to_matrix
@@ -94,7 +94,10 @@ class DualFisheye:
             raise ShapeError(f"size must be an int >= 2 (pixels per lens), got {size!r}")
         fov = float(fov)
         if not (math.radians(90.0) - 1e-9 <= fov <= 2 * math.pi):
-            raise ValueError(f"fov must be between 90 and 360 deg (in radians), got {math.degrees(fov):.2f} deg")
+            raise LensModelError(
+                f"fov must be between 90 and 360 deg (pi/2 to 2 pi, given in radians), "
+                f"got {fov:.4g} rad = {math.degrees(fov):.2f} deg"
+            )
         self.size = size
         self.fov = fov
         self.lens = get_lens(lens)
@@ -116,7 +119,7 @@ class DualFisheye:
         T_l = T_l if T_l.is_floating_point() else T_l.double()
         if T_l.shape == (3,):
             if not bool(torch.isfinite(T_l).all()):
-                raise ValueError(f"T_l angles must be finite, got {T_l.tolist()}")
+                raise RotationError(f"T_l angles (roll, pitch, yaw, rad) must be finite, got {T_l.tolist()}")
             return rpy_to_matrix(T_l.double())
         if T_l.shape == (4, 4):
             T_l = T_l[:3, :3]

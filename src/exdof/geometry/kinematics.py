@@ -14,6 +14,8 @@ import math
 
 import numpy as np
 
+from exdof.errors import ShapeError
+
 __all__ = [
     "DH_A",
     "DH_ALPHA",
@@ -78,7 +80,7 @@ def dh_forward(q: np.ndarray) -> np.ndarray:
     """Joint angles ``(..., 6)`` (rad) -> flange pose in the base frame ``(..., 4, 4)`` (m)."""
     q = np.asarray(q, dtype=np.float64)
     if q.shape[-1:] != (6,):
-        raise ValueError(f"q must have shape (..., 6), got {q.shape}")
+        raise ShapeError(f"q must have shape (..., 6) (six joint angles, rad), got {q.shape}")
     T = np.broadcast_to(np.eye(4), (*q.shape[:-1], 4, 4)).copy()
     for i in range(6):
         T = T @ dh_transform(q[..., i], DH_D[i], DH_A[i], DH_ALPHA[i])
@@ -102,7 +104,8 @@ def inverse_kinematics(T_base_flange: np.ndarray) -> np.ndarray:
 
     T = np.asarray(T_base_flange, dtype=np.float64)
     if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise ValueError(f"T_base_flange must be a finite 4x4 pose, got shape {T.shape}")
+        got = f"shape {T.shape}" if T.shape != (4, 4) else f"non-finite entries {T.tolist()}"
+        raise ShapeError(f"T_base_flange must be a finite 4x4 pose (m), got {got}")
     sols = [np.asarray(q, dtype=np.float64) for q in ur_analytic_ik.ur3e.inverse_kinematics(T)]
     sols = [q for q in sols if np.isfinite(q).all()]
     return np.stack(sols) if sols else np.zeros((0, 6))

@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from exdof.errors import ShapeError
+from exdof.errors import ConfigError, ShapeError
 from exdof.geometry.cache import ConstantCache, Scratch
 from exdof.geometry.se3 import check_rotation
 
@@ -211,7 +211,7 @@ class VCR:
         if warp.size != self.camera.size:
             raise ShapeError(f"the warp was made for size {warp.size}, the camera has size {self.camera.size}")
         if mode not in ("bilinear", "nearest"):
-            raise ValueError(f"mode must be 'bilinear' or 'nearest', got {mode!r}")
+            raise ConfigError(f"mode must be 'bilinear' or 'nearest', got {mode!r}")
         B, wb = images.shape[0], warp.grid.shape[0]
         if wb not in (1, B):
             raise ShapeError(f"warp batch {wb} does not match image batch {B}")
@@ -409,7 +409,8 @@ class VCR:
             hit = (src < 0) & inside[qy, qx]
             src = torch.where(hit, qy * 2 * side + qx, src)
         if not bool((src >= 0).all()):
-            raise RuntimeError("rim band without an in-circle neighbour: please report this camera size")
+            # A broken invariant of this function (every size >= 2 has the neighbour), not bad input.
+            raise AssertionError(f"rim band without an in-circle neighbour at size {H}: please report this camera size")
         dst = by * 2 * side + bx
         return torch.cat([dst, dst + side]).to(device), torch.cat([src, src + side]).to(device)
 

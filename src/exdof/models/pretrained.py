@@ -26,7 +26,7 @@ import shutil
 from collections.abc import Callable
 from pathlib import Path
 
-from exdof.errors import ExdofError
+from exdof.errors import CheckpointError, ConfigError
 
 __all__ = [
     "PRETRAINED",
@@ -50,7 +50,7 @@ def pretrained_runs(preset: str = "cpu") -> dict[str, Path]:
     root = PRETRAINED / preset
     if not (root / "provenance.json").exists():
         have = sorted(p.parent.name for p in PRETRAINED.glob("*/provenance.json"))
-        raise ExdofError(
+        raise CheckpointError(
             f"no shipped weights for preset {preset!r} (shipped: {have or 'none'}); write trained runs there "
             f"with `exdof pretrained export --runs vunet=RUN envnet=RUN objnet=RUN --out {root}`, or run "
             "`exdof control --runs ...` on your own runs"
@@ -58,7 +58,9 @@ def pretrained_runs(preset: str = "cpu") -> dict[str, Path]:
     runs = {role: root / role for role in ROLES if (root / role / "model.json").exists()}
     missing = [r for r in json.loads((root / "provenance.json").read_text())["roles"] if r not in runs]
     if missing:
-        raise ExdofError(f"{root} is incomplete: {missing} listed in provenance.json but missing")
+        raise CheckpointError(
+            f"{root} is incomplete: {missing} listed in provenance.json but missing; export the runs again"
+        )
     return runs
 
 
@@ -111,12 +113,15 @@ def write_pretrained(
     """
     out = Path(out)
     if dtype not in ("float16", "float32"):
-        raise ExdofError(f"dtype must be float16 or float32, got {dtype!r}")
+        raise ConfigError(f"dtype must be float16 or float32, got {dtype!r}")
     bad = sorted(set(runs) - set(ROLES))
     if bad or not runs:
-        raise ExdofError(f"unknown roles {bad}; roles: {ROLES}" if bad else "no runs to export")
+        raise ConfigError(f"unknown roles {bad}; roles: {ROLES}" if bad else f"no runs to export (runs: {runs!r})")
     if out.exists() and not _is_export(out):
-        raise ExdofError(f"{out} exists and is not an exdof export (no provenance.json of one): not replacing it")
+        raise ConfigError(
+            f"{out} exists and is not an exdof export (no provenance.json of one): not replacing it; "
+            "pass a new --out folder"
+        )
     tmp = out.with_name(out.name + ".partial")
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -124,7 +129,10 @@ def write_pretrained(
     try:
         doc = _export_into(tmp, runs, command, dtype, extra, controller or {}, train_command)
         if doc["bytes"] > max_mb * 1e6:
-            raise ExdofError(f"the shipped weights would take {doc['bytes'] / 1e6:.1f} MB, more than {max_mb} MB")
+            raise CheckpointError(
+                f"the shipped weights would take {doc['bytes'] / 1e6:.1f} MB, more than {max_mb} MB: "
+                "export float16 weights or smaller models"
+            )
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -170,7 +178,7 @@ def _export_into(
         desc = read_model_json(ckpt)
         kind = role_of(desc, run)
         if kind != role:
-            raise ExdofError(f"{run} is a {kind} run, given as the {role} run")
+            raise CheckpointError(f"{run} is a {kind} run, given as the {role} run")
         d = tmp / role
         d.mkdir()
         shutil.copyfile(ckpt / "model.json", d / "model.json")

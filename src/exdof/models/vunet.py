@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from exdof.data.samples import HORIZON
-from exdof.errors import ShapeError
+from exdof.errors import ConfigError, ShapeError
 from exdof.geometry import action_to_pose
 from exdof.models.nets import (
     LENS_SIZE,
@@ -84,19 +84,19 @@ class VUNetConfig:
 
     def __post_init__(self) -> None:
         if self.arch not in ARCHS:
-            raise ValueError(f"arch must be one of {ARCHS}, got {self.arch!r}")
+            raise ConfigError(f"arch must be one of {ARCHS}, got {self.arch!r}")
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
         object.__setattr__(self, "action_scale", tuple(float(a) for a in self.action_scale))
         check_widths(self.size, self.widths)
         if self.horizon < 1:
-            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+            raise ConfigError(f"horizon must be >= 1, got {self.horizon}")
         d = self.depth_downsample
         if d < 1 or self.size % d or (d & (d - 1)):
-            raise ValueError(f"depth_downsample must be a power of two dividing the size, got {d}")
+            raise ConfigError(f"depth_downsample must be a power of two dividing the size {self.size}, got {d}")
         if self.refine < 1:
-            raise ValueError(f"refine must be >= 1, got {self.refine}")
+            raise ConfigError(f"refine must be >= 1, got {self.refine}")
         if not self.max_inverse_depth > 0.5:
-            raise ValueError(f"max_inverse_depth must be > 0.5 /m, got {self.max_inverse_depth}")
+            raise ConfigError(f"max_inverse_depth must be > 0.5 /m, got {self.max_inverse_depth}")
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -35,6 +35,8 @@ import json
 import shutil
 from pathlib import Path
 
+from exdof.errors import EvalError
+
 __all__ = ["finished_step", "pack", "restore", "stage_history"]
 
 #: Per evaluation job, the files that are bundled (recordings: only these names).
@@ -98,7 +100,10 @@ def _merge_record(dst: Path, src: Path) -> None:
         return
     doc = json.loads(dst.read_text())
     if doc.get("preset") != new.get("preset"):
-        raise ValueError(f"{dst} records a {doc.get('preset')!r} reproduction, {src} a {new.get('preset')!r} one")
+        raise EvalError(
+            f"{dst} records a {doc.get('preset')!r} reproduction, {src} a {new.get('preset')!r} one: "
+            "use one bundle per preset"
+        )
     stages = doc.setdefault("stages", {})
     for name, entry in new.get("stages", {}).items():
         old = stages.get(name)

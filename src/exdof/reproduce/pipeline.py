@@ -37,6 +37,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from exdof.control.controllers import REFINE_ITERS
+from exdof.errors import ConfigError, EvalError
 from exdof.models.nets import LENS_SIZE
 from exdof.reproduce.bundle import finished_step, pack, restore, stage_history
 from exdof.reproduce.summary import summary_lines
@@ -181,9 +182,12 @@ class _Record:
         from exdof.provenance import provenance
 
         self.path = out / "reproduce.json"
-        self.doc = json.loads(self.path.read_text()) if self.path.exists() else {}
+        try:
+            self.doc = json.loads(self.path.read_text()) if self.path.exists() else {}
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise EvalError(f"{self.path} is not valid JSON ({exc}): use another --out") from exc
         if self.doc and self.doc.get("preset") != preset:
-            raise ValueError(f"{out} holds a {self.doc.get('preset')!r} reproduction; use another --out for {preset!r}")
+            raise EvalError(f"{out} holds a {self.doc.get('preset')!r} reproduction; use another --out for {preset!r}")
         self.doc.update(
             preset=preset, seed=seed, settings=_jsonable(asdict(REPRODUCE_PRESETS[preset])), provenance=provenance()
         )
@@ -280,7 +284,7 @@ def _train(
             return str(r / name)
         for dep in (extra.get("vunet"), extra.get("init")):
             if dep is not None and finished_step(dep) is None:
-                raise ValueError(f"{name} trains from {Path(dep).name}, which is not trained: train it first")
+                raise EvalError(f"{name} trains from {Path(dep).name}, which is not trained: train it first")
         made[name] = str(r / name)
         opts = dict(p.policy) if model != "vunet" else {}
         opts.update(extra)
@@ -366,7 +370,7 @@ def _eval(
     for name, _, specs in jobs:  # refuse before any trial runs, not when a worker loads a missing run
         missing = sorted({Path(r).name for s in specs for r in s.runs.values() if finished_step(r) is None})
         if missing:
-            raise ValueError(
+            raise EvalError(
                 f"the eval job {name!r} needs {', '.join(missing)}, which {'is' if len(missing) == 1 else 'are'} "
                 "not trained: run the train stage first (or leave the job out with --jobs)"
             )
@@ -398,8 +402,8 @@ def _report(out: Path) -> dict:
     dirs = [out / "eval" / name for name in EVAL_JOBS]
     try:
         combined = combine(dirs, out / "eval" / "all")
-    except ValueError:
-        raise ValueError(f"no evaluation rows under {out / 'eval'}: run the eval stage first") from None
+    except EvalError:
+        raise EvalError(f"no evaluation rows under {out / 'eval'}: run the eval stage first") from None
     path = write_report(combined, out / "report.md", preamble=summary_lines(out, STAGES))
     return {"report": str(path), "trials": pq.read_metadata(combined / "trials.parquet").num_rows}
 
@@ -452,20 +456,20 @@ def reproduce(
     restored into ``out`` first, written after each run and evaluation job, every
     :data:`PACK_EVERY_S` while an evaluation job runs, and at the end."""
     if preset not in REPRODUCE_PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; presets: {sorted(REPRODUCE_PRESETS)}")
+        raise ConfigError(f"unknown preset {preset!r}; presets: {sorted(REPRODUCE_PRESETS)}")
     bad = [s for s in stages if s not in STAGES]
     if bad:
-        raise ValueError(f"unknown stages {bad}; stages: {STAGES}")
+        raise ConfigError(f"unknown stages {bad}; stages: {STAGES}")
     names = tuple(c for c, _, _ in CELLS)
     cells = names if cells is None else tuple(cells)
     if not cells or set(cells) - set(names):
-        raise ValueError(f"cells must be some of {names}, got {cells}")
+        raise ConfigError(f"cells must be some of {names}, got {cells}")
     models = MODELS if models is None else tuple(models)
     if not models or set(models) - set(MODELS):
-        raise ValueError(f"models must be some of {MODELS}, got {models}")
+        raise ConfigError(f"models must be some of {MODELS}, got {models}")
     jobs = EVAL_JOBS if jobs is None else tuple(jobs)
     if not jobs or set(jobs) - set(EVAL_JOBS):
-        raise ValueError(f"jobs must be some of {EVAL_JOBS}, got {jobs}")
+        raise ConfigError(f"jobs must be some of {EVAL_JOBS}, got {jobs}")
     p, out = REPRODUCE_PRESETS[preset], Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if bundle is not None:

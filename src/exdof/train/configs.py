@@ -227,10 +227,7 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 < self.val_fraction < 1.0:
             raise ConfigError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
-        try:
-            self.model_config()  # the widths of this model kind at this size, and the rest
-        except ValueError as exc:  # the model configs' checks
-            raise ConfigError(str(exc)) from exc
+        self.model_config()  # the widths of this model kind at this size, and the rest (a ConfigError)
         for k in self.optim.pool_scales:
             if k < 2 or self.net.size % k:
                 raise ConfigError(f"pool scale {k} must be >= 2 and divide the lens size {self.net.size}")

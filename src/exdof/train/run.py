@@ -42,7 +42,7 @@ from tqdm import tqdm
 
 from exdof.data.samples import SampleConfig, Windows, augment, goal_pairs
 from exdof.data.store import camera_meta
-from exdof.errors import ExdofError, TrainError
+from exdof.errors import ConfigError, ExdofError, TrainError
 from exdof.models import Policy, make_vunet
 from exdof.models.io import checkpoint_dir, load, load_optimizer, load_weights, save_checkpoint
 from exdof.models.losses import action_regulariser, image_loss
@@ -462,7 +462,7 @@ def train(config: TrainConfig, device: str | torch.device | None = None, progres
     """Train (or resume) the run ``config.out``; returns the run folder. See the module docstring."""
     try:
         config.validate()
-    except ValueError as exc:
+    except ConfigError as exc:
         raise TrainError(str(exc)) from exc
     rank, world = _dist()
     if config.model == "vunet" and config.optim.batch // world < 2:
