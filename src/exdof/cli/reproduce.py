@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from exdof.errors import ExdofError
-
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from exdof.reproduce import CELLS, EVAL_JOBS, REPRODUCE_PRESETS, STAGES
@@ -43,11 +41,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from exdof.reproduce import STAGES, reproduce
 
-    try:
-        options = {k: getattr(args, k) for k in ("seed", "device", "cells", "models", "jobs", "bundle")}
-        doc = reproduce(args.preset, args.out, tuple(args.stage or STAGES), **options)
-    except (ValueError, FileNotFoundError) as exc:
-        raise ExdofError(str(exc)) from exc
+    options = {k: getattr(args, k) for k in ("seed", "device", "cells", "models", "jobs", "bundle")}
+    doc = reproduce(args.preset, args.out, tuple(args.stage or STAGES), **options)
     for name, st in doc["stages"].items():
         print(f"{name}: {st['seconds']:.0f} s")
     if "report" in doc["stages"]:
