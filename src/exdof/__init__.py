@@ -12,25 +12,24 @@ So do the errors it raises (:mod:`exdof.errors`): ``except exdof.ExdofError`` ca
 ``except exdof.ConfigError`` a bad setting, and so on.
 """
 
+from exdof import errors
 from exdof._version import __version__
-from exdof.errors import (
-    CheckpointError,
-    ConfigError,
-    ControllerError,
-    DatasetError,
-    EvalError,
-    ExdofError,
-    ImageFileError,
-    LensModelError,
-    MissingFileError,
-    RenderError,
-    RobotError,
-    RotationError,
-    ShapeError,
-    TrainError,
-    UnknownKeyError,
-    WorldError,
-)
+from exdof.errors import CheckpointError as CheckpointError
+from exdof.errors import ConfigError as ConfigError
+from exdof.errors import ControllerError as ControllerError
+from exdof.errors import DatasetError as DatasetError
+from exdof.errors import EvalError as EvalError
+from exdof.errors import ExdofError as ExdofError
+from exdof.errors import ImageFileError as ImageFileError
+from exdof.errors import LensModelError as LensModelError
+from exdof.errors import MissingFileError as MissingFileError
+from exdof.errors import RenderError as RenderError
+from exdof.errors import RobotError as RobotError
+from exdof.errors import RotationError as RotationError
+from exdof.errors import ShapeError as ShapeError
+from exdof.errors import TrainError as TrainError
+from exdof.errors import UnknownKeyError as UnknownKeyError
+from exdof.errors import WorldError as WorldError
 from exdof.geometry import (
     DualFisheye,
     KannalaBrandt,
@@ -50,26 +49,11 @@ from exdof.geometry import (
 from exdof.models.pretrained import pretrained_runs
 
 __all__ = [
-    "CheckpointError",
-    "ConfigError",
-    "ControllerError",
-    "DatasetError",
+    *errors.__all__,  # every error class
     "DualFisheye",
-    "EvalError",
-    "ExdofError",
-    "ImageFileError",
     "KannalaBrandt",
     "LensModel",
-    "LensModelError",
-    "MissingFileError",
-    "RenderError",
-    "RobotError",
-    "RotationError",
-    "ShapeError",
-    "TrainError",
-    "UnknownKeyError",
     "Warp",
-    "WorldError",
     "__version__",
     "action_to_pose",
     "expand_action",
