@@ -12,26 +12,40 @@ images (``(B, 3, 128, 256)``), batch 1 and 64, every image with its own rotation
 - ``pyequilib equi2equi``: rotation of an equirectangular image of the same pixel count
   (3x128x256), every image with its own rotation.
 
+With ``--load N`` the script then measures again under contention: it starts ``N`` background
+torch processes (``--load-threads`` threads each, a matmul and conv loop, as when loader
+workers, an evaluation and a training share the machine), times ``rotate`` and the grid_sample
+floor on the CPU while they keep the cores busy, prints those rows as a second table with the
+ratio to the floor measured under the same load, and always stops the processes (on normal
+exit, on an exception, on Ctrl-C or SIGTERM; each also exits by itself when the script is gone
+or after ``--load-limit-s``).
+
 On CUDA (when present) the three torch rows run on the GPU too. Every number is the median of
 ``--repeats`` timed samples after a warm-up, with the interquartile range, because the machines
 this runs on are noisy; the methods are timed in interleaved rounds so slow drift in the
 machine's speed hits all of them alike.
 
 Run ``python benchmarks/vcr.py`` (``--help`` for options); ``--markdown`` prints the table in
-Markdown, as recorded in ``docs/benchmarks.md``.
+Markdown, as recorded in ``docs/benchmarks.md``; ``--load 2`` adds the contended rows.
 """
 
 from __future__ import annotations
 
 import argparse
+import atexit
 import math
 import os
 import platform
+import select
+import signal
 import statistics
+import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from types import FrameType, TracebackType
 
 import numpy as np
 import torch
@@ -43,9 +57,13 @@ import exdof
 SIZE = 128
 CHANNELS = 3
 BATCHES = (1, 64)
-#: The target: rotate at batch 64 on the CPU at least this fraction of the grid_sample peer.
-TARGET_RATIO = 0.2
+#: The target alone: rotate at batch 64 on the CPU at least this fraction of the grid_sample peer.
+TARGET_RATIO = 0.5
+#: The target with the cores busy (``--load``): the same fraction of the peer under the same load.
+CONTENDED_TARGET_RATIO = 0.2
 TARGET_BATCH = 64
+#: The device label of the rows measured under background load (CPU).
+LOADED = "cpu, loaded"
 
 ROTATE = "exdof rotate"
 WARP = "exdof warp (precomputed)"
@@ -134,6 +152,145 @@ def machine_info(threads: int, devices: list[str]) -> list[str]:
     if "cuda" in devices:
         lines.append(f"CUDA: {torch.cuda.get_device_name(0)}, torch CUDA {torch.version.cuda}")
     return lines
+
+
+#: The program each background process runs: argv is (threads, limit in seconds). It keeps its
+#: threads busy with float32 matmuls and convolutions, prints ``ready`` once warm, and exits by
+#: itself when its parent is gone (it polls ``os.getppid``) or after the limit.
+LOAD_PROGRAM = """
+import os, sys, time
+import torch
+threads, limit = int(sys.argv[1]), float(sys.argv[2])
+parent, deadline = os.getppid(), time.monotonic() + limit
+torch.set_num_threads(threads)
+a, b = torch.rand(384, 384), torch.rand(384, 384) / 384.0
+x, w = torch.rand(8, 16, 64, 64), torch.rand(16, 16, 3, 3) / 144.0
+torch.conv2d(x, w, padding=1), a @ b
+print("ready", flush=True)
+with torch.no_grad():
+    while time.monotonic() < deadline and os.getppid() == parent:
+        a = a @ b + 0.5
+        torch.conv2d(x, w, padding=1)
+"""
+LOAD_WORK = "a 384x384 float32 matmul and a 16->16 3x3 conv on (8, 16, 64, 64), in a loop"
+
+
+def process_cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of process ``pid`` in seconds (Linux ``/proc``), or None."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class BackgroundLoad:
+    """``processes`` background torch processes of ``threads`` threads each keeping the cores busy.
+
+    Use as a context manager: entering starts them and waits until each is warm (``ready``);
+    leaving stops them, however the block ends. They are also stopped at interpreter exit
+    (:mod:`atexit`) and on SIGTERM (turned into :class:`SystemExit` while the load runs); Ctrl-C
+    reaches them through the terminal's process group and raises KeyboardInterrupt here, which
+    leaves the block. Each process also exits by itself once this one is gone, or after
+    ``limit_s`` seconds, so none outlives the script even if it is killed with SIGKILL.
+    """
+
+    def __init__(self, processes: int, threads: int, limit_s: float, ready_timeout_s: float = 120.0) -> None:
+        if processes < 1 or threads < 1 or limit_s <= 0:
+            raise ValueError(f"need processes >= 1, threads >= 1, limit_s > 0; got {processes}, {threads}, {limit_s}")
+        self.processes, self.threads, self.limit_s = processes, threads, limit_s
+        self.ready_timeout_s = ready_timeout_s
+        self.children: list[subprocess.Popen[str]] = []
+        self._old_sigterm: object = None
+        self._sigterm_set = False
+
+    def describe(self) -> str:
+        """One line saying what the load is."""
+        return (
+            f"{self.processes} background torch process(es) of {self.threads} thread(s) each, "
+            f"running {LOAD_WORK} (each stops after {self.limit_s:g} s at most)"
+        )
+
+    def cpu_seconds(self) -> list[float | None]:
+        """CPU seconds used so far by each background process (None where unknown)."""
+        return [process_cpu_seconds(c.pid) for c in self.children]
+
+    def running(self) -> bool:
+        """Whether every background process is still running."""
+        return bool(self.children) and all(c.poll() is None for c in self.children)
+
+    def start(self) -> None:
+        """Start the processes and wait until each has printed ``ready``; stops them on failure."""
+        atexit.register(self.stop)
+        if _in_main_thread() and not self._sigterm_set:
+            self._old_sigterm = signal.signal(signal.SIGTERM, _raise_system_exit)
+            self._sigterm_set = True
+        try:
+            for _ in range(self.processes):
+                self.children.append(
+                    subprocess.Popen(
+                        [sys.executable, "-c", LOAD_PROGRAM, str(self.threads), str(self.limit_s)],
+                        stdin=subprocess.DEVNULL,
+                        stdout=subprocess.PIPE,
+                        stderr=subprocess.PIPE,
+                        text=True,
+                    )
+                )
+            for child in self.children:
+                self._wait_ready(child)
+        except BaseException:
+            self.stop()
+            raise
+
+    def _wait_ready(self, child: subprocess.Popen[str]) -> None:
+        """Block until ``child`` prints ``ready``; RuntimeError if it exits or is too slow."""
+        assert child.stdout is not None
+        ready, _, _ = select.select([child.stdout], [], [], self.ready_timeout_s)
+        line = child.stdout.readline() if ready else ""
+        if line.strip() != "ready":
+            child.kill()
+            _, err = child.communicate()
+            raise RuntimeError(f"background load process {child.pid} did not start: {err.strip()[-500:]}")
+
+    def stop(self) -> None:
+        """Terminate every process (kill those that do not exit within 5 s) and reap them."""
+        for child in self.children:
+            if child.poll() is None:
+                child.terminate()
+        for child in self.children:
+            try:
+                child.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                child.wait()
+            for stream in (child.stdout, child.stderr):
+                if stream is not None:
+                    stream.close()
+        self.children = []
+        atexit.unregister(self.stop)
+        if self._sigterm_set and _in_main_thread():
+            signal.signal(signal.SIGTERM, self._old_sigterm)  # type: ignore[arg-type]
+            self._sigterm_set = False
+
+    def __enter__(self) -> BackgroundLoad:
+        self.start()
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.stop()
+
+
+def _in_main_thread() -> bool:
+    """Whether this is the main thread (the only one that may set signal handlers)."""
+    return threading.current_thread() is threading.main_thread()
+
+
+def _raise_system_exit(signum: int, frame: FrameType | None) -> None:
+    """SIGTERM handler while a load runs: leave through ``finally`` blocks, which stop it."""
+    raise SystemExit(128 + signum)
 
 
 def _grid_to_maps(grid: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -311,18 +468,35 @@ def paired_ratio(cases: list[Case], device: str, batch: int) -> tuple[float, flo
     return quartiles([a / b for a, b in zip(rot.samples, peer.samples, strict=True)])
 
 
-def verdict(rows: list[Row], cases: list[Case]) -> tuple[bool, str]:
-    """PASS/FAIL line for the target: rotate at batch 64 on the CPU >= 0.2x the grid_sample peer."""
-    row = next((r for r in rows if r.device == "cpu" and r.method == ROTATE and r.batch == TARGET_BATCH), None)
-    what = f"rotate at batch {TARGET_BATCH} on CPU >= {TARGET_RATIO}x grid_sample"
+def verdict(
+    rows: list[Row], cases: list[Case], device: str = "cpu", target: float = TARGET_RATIO, batch: int = TARGET_BATCH
+) -> tuple[bool, str]:
+    """PASS/FAIL line: rotate at ``batch`` on ``device`` >= ``target`` x the grid_sample peer on the
+    same device (``"cpu"`` alone, :data:`LOADED` under the background load) in the same run."""
+    row = next((r for r in rows if r.device == device and r.method == ROTATE and r.batch == batch), None)
+    where = "CPU" if device == "cpu" else "CPU with the cores busy"
+    peer = "grid_sample" if device == "cpu" else "grid_sample under the same load"
+    what = f"rotate at batch {batch} on {where} >= {target}x {peer}"
     if row is None or row.ratio is None:
         return False, f"FAIL: {what}: not measured"
-    ok = row.ratio >= TARGET_RATIO
+    ok = row.ratio >= target
     text = f"{'PASS' if ok else 'FAIL'}: {what}: measured {row.ratio:.3f}x (ratio of medians)"
-    paired = paired_ratio(cases, "cpu", TARGET_BATCH)
+    paired = paired_ratio(cases, device, batch)
     if paired is not None:
         text += f"; per-round ratio median {paired[1]:.3f}x, IQR {paired[0]:.3f}-{paired[2]:.3f}x"
     return ok, text
+
+
+def batch_ratios(rows: list[Row], batch: int) -> str:
+    """The line reporting rotate / peer at ``batch`` (no target) on every CPU row set measured."""
+    parts = [
+        f"{'alone' if r.device == 'cpu' else 'cores busy'} {r.ratio:.3f}x"
+        for r in rows
+        if r.method == ROTATE and r.batch == batch and r.device in ("cpu", LOADED) and r.ratio is not None
+    ]
+    return f"rotate at batch {batch} on CPU / grid_sample (reported, no target): " + (
+        ", ".join(parts) or "not measured"
+    )
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -341,16 +515,87 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--min-sample-ms", type=float, default=50.0, help="least duration of one timed sample, ms (default 50)"
     )
     p.add_argument("--warmup", type=int, default=3, help="untimed calls per method before timing (default 3)")
+    p.add_argument(
+        "--load",
+        type=int,
+        default=0,
+        metavar="N",
+        help="after the quiet table, measure rotate and the grid_sample floor on the CPU again while\n"
+        "N background torch processes keep the cores busy (default 0: quiet table only;\n"
+        "2 is the contended case of the targets)",
+    )
+    p.add_argument("--load-threads", type=int, default=2, help="torch threads of each background process (default 2)")
+    p.add_argument(
+        "--load-limit-s",
+        type=float,
+        default=600.0,
+        help="each background process exits by itself after this many seconds (default 600)",
+    )
     args = p.parse_args(argv)
     if args.threads < 1 or args.repeats < 1 or args.min_sample_ms <= 0 or args.warmup < 0:
         p.error("--threads and --repeats must be >= 1, --min-sample-ms > 0, --warmup >= 0")
+    if args.load < 0 or args.load_threads < 1 or args.load_limit_s <= 0:
+        p.error("--load must be >= 0, --load-threads >= 1, --load-limit-s > 0")
     if args.device == "cuda" and not torch.cuda.is_available():
         p.error("--device cuda: CUDA is not available")
+    if args.device == "cuda" and args.load:
+        p.error("--load measures the CPU rows: use --device cpu or all")
     return args
 
 
+def batch_inputs() -> list[tuple[int, torch.Tensor, torch.Tensor]]:
+    """``(batch, R (B, 3, 3), images (B, 3, 128, 256))`` for every batch size, the same every run."""
+    gen_img = torch.Generator().manual_seed(0)
+    inputs = []
+    for batch in BATCHES:
+        R = exdof.random_rotation(batch, generator=torch.Generator().manual_seed(batch))
+        images = torch.rand(batch, CHANNELS, SIZE, 2 * SIZE, generator=gen_img)
+        inputs.append((batch, R, images))
+    return inputs
+
+
+def measure_quiet(args: argparse.Namespace, devices: list[str]) -> list[Case]:
+    """Every method on every device at every batch size, with nothing else started."""
+    cases: list[Case] = []
+    with torch.no_grad():
+        for batch, R, images in batch_inputs():
+            batch_cases: list[Case] = []
+            if "cpu" in devices:
+                batch_cases += torch_cases("cpu", batch, R, images)
+                batch_cases += cv2_cases(batch, R, images)
+                batch_cases.append(equilib_case(batch, R))
+            if "cuda" in devices:
+                batch_cases += torch_cases("cuda", batch, R, images)
+            measure(batch_cases, args.repeats, args.min_sample_ms / 1000.0, args.warmup)
+            cases += batch_cases
+    return cases
+
+
+def measure_loaded(args: argparse.Namespace) -> list[Case]:
+    """rotate and the grid_sample peer on the CPU while ``args.load`` background processes run,
+    labelled :data:`LOADED`; prints the load and the CPU time it used during the timing."""
+    load = BackgroundLoad(args.load, args.load_threads, args.load_limit_s)
+    cases: list[Case] = []
+    with load, torch.no_grad():
+        before, t0 = load.cpu_seconds(), time.perf_counter()
+        for batch, R, images in batch_inputs():
+            batch_cases = [c for c in torch_cases("cpu", batch, R, images) if c.method in (ROTATE, PEER)]
+            for case in batch_cases:
+                case.device = LOADED
+            measure(batch_cases, args.repeats, args.min_sample_ms / 1000.0, args.warmup)
+            cases += batch_cases
+        wall, after = time.perf_counter() - t0, load.cpu_seconds()
+        if not load.running():
+            raise RuntimeError("a background process ended before the timing did: raise --load-limit-s")
+    used = [a - b for a, b in zip(after, before, strict=True) if a is not None and b is not None]
+    print(f"Under load ({LOADED!r} rows): {load.describe()}.")
+    if used:
+        print(f"The load used {sum(used):.1f} CPU-s in the {wall:.1f} s of timing ({sum(used) / wall:.2f} cores).")
+    return cases
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the benchmark and print the machine, the table and the verdict; returns 0."""
+    """Run the benchmark and print the machine, the tables and the verdicts; returns 0."""
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
     try:
@@ -372,28 +617,26 @@ def main(argv: list[str] | None = None) -> int:
     )
     print()
 
-    cases: list[Case] = []
-    gen_img = torch.Generator().manual_seed(0)
-    with torch.no_grad():
-        for batch in BATCHES:
-            R = exdof.random_rotation(batch, generator=torch.Generator().manual_seed(batch))
-            images = torch.rand(batch, CHANNELS, SIZE, 2 * SIZE, generator=gen_img)
-            batch_cases: list[Case] = []
-            if "cpu" in devices:
-                batch_cases += torch_cases("cpu", batch, R, images)
-                batch_cases += cv2_cases(batch, R, images)
-                batch_cases.append(equilib_case(batch, R))
-            if "cuda" in devices:
-                batch_cases += torch_cases("cuda", batch, R, images)
-            measure(batch_cases, args.repeats, args.min_sample_ms / 1000.0, args.warmup)
-            cases += batch_cases
-
+    cases = measure_quiet(args, devices)
     rows = summarise(cases)
     rows.sort(key=lambda r: (r.device != "cpu", r.device, r.batch))
     print(format_table(rows, args.markdown))
     print()
+    loaded_cases: list[Case] = []
+    if args.load:
+        loaded_cases = measure_loaded(args)
+        loaded_rows = summarise(loaded_cases)
+        rows += loaded_rows
+        print()
+        print(format_table(loaded_rows, args.markdown))
+        print()
     if "cpu" in devices:
         print(verdict(rows, cases)[1])
+        if args.load:
+            print(verdict(rows, loaded_cases, LOADED, CONTENDED_TARGET_RATIO)[1])
+        else:
+            print(f"(contended target {CONTENDED_TARGET_RATIO}x not measured: run with --load 2)")
+        print(batch_ratios(rows, 1))
     return 0
 
 
