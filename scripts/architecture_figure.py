@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BOX_W = 0.22  # a package's box width, in axes units
 #: What each package owns, one line under its name.
 OWNS = {
-    "exdof.errors": "errors, the version",
+    "exdof.errors": "the exceptions",
     "exdof.provenance": "run provenance",
     "exdof.images": "image files",
     "exdof._version": "",

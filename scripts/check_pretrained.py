@@ -20,16 +20,16 @@ from pathlib import Path
 
 def main() -> None:
     from exdof.models.io import cast_weights, checkpoint_dir
-    from exdof.models.pretrained import pretrained_provenance, pretrained_runs
+    from exdof.models.pretrained import PRETRAINED_PRESET, ROLES, pretrained_provenance, pretrained_runs
     from exdof.provenance import sha256_file
     from exdof.reproduce.bundle import finished_step
     from exdof.train.configs import TrainConfig
     from exdof.train.run import train
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--roles", nargs="+", choices=("vunet", "envnet", "objnet"), default=["vunet", "envnet", "objnet"])
+    ap.add_argument("--roles", nargs="+", choices=ROLES, default=list(ROLES))
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--preset", default=PRETRAINED_PRESET)
     ap.add_argument("--through-shipped", action="store_true", help="policies train through the shipped VUNet")
     ap.add_argument("--device", default=None)
     args = ap.parse_args()

@@ -64,11 +64,11 @@ def run_collect(args: argparse.Namespace) -> int:
 
 
 def run_preview(args: argparse.Namespace) -> int:
-    from exdof.sim import make_world  # MuJoCo only when a sim command runs
+    from exdof.sim import make_world  # MuJoCo only when a sim command runs (not at parse time)
     from exdof.sim.preview import preview_figure
 
     if args.size < 8:
-        raise SystemExit("exdof sim preview: error: --size must be at least 8 pixels")
+        raise ConfigError(f"--size must be at least 8 pixels per lens, got {args.size}")
     try:
         world = make_world(args.world)
     except ValueError as exc:  # the ValueError-kind ExdofErrors (ConfigError, WorldError, ...); others reach main

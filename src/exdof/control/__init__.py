@@ -4,10 +4,7 @@ the cross-entropy method through VUNet) in one receding-horizon loop."""
 
 from exdof.control.controllers import (
     CONTROLLERS,
-    Controller,
     ControllerConfig,
-    ControllerError,
-    Decision,
     NetworkController,
     Proposal,
     cem,
@@ -16,9 +13,10 @@ from exdof.control.controllers import (
     refine,
     select,
 )
-from exdof.control.interface import PrivilegedController
+from exdof.control.interface import Controller, Decision, PrivilegedController
 from exdof.control.planner import REASONS, MotionPlanner, Plan
 from exdof.control.robot import Execution, Robot, SimArm, Trajectory
+from exdof.errors import ControllerError
 
 __all__ = [
     "CONTROLLERS",

@@ -57,7 +57,6 @@ from exdof.models.losses import policy_pool_scales
 
 __all__ = [
     "CONTROLLERS",
-    "Controller",
     "ControllerConfig",
     "ControllerError",
     "Decision",

@@ -189,11 +189,9 @@ class BuiltinController(Controller):
     def __init__(self, horizon: int = HORIZON, planner_options: dict | None = None) -> None:
         self.horizon = horizon
         self.planner = Planners(planner_options)
-        self._goal: np.ndarray | None = None
 
     def reset(self, goal_image: np.ndarray, goal_mask: np.ndarray | None = None, seed: int | None = None) -> None:
-        """Keep the goal view (unused by the bounds, which see no images); no random state."""
-        self._goal = goal_image
+        """Nothing to keep: the bounds see no images and hold no random state."""
 
 
 class OracleController(BuiltinController, PrivilegedController):

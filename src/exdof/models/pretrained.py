@@ -30,6 +30,7 @@ from exdof.errors import CheckpointError, ConfigError
 
 __all__ = [
     "PRETRAINED",
+    "PRETRAINED_PRESET",
     "ROLES",
     "TrainCommand",
     "pretrained_provenance",
@@ -42,9 +43,11 @@ __all__ = [
 PRETRAINED = Path(__file__).resolve().parents[1] / "assets" / "pretrained"
 #: The roles shipped, in :func:`~exdof.control.make_controller`'s names.
 ROLES = ("vunet", "envnet", "objnet")
+#: The preset of the weights the package ships (a folder of :data:`PRETRAINED`).
+PRETRAINED_PRESET = "cpu"
 
 
-def pretrained_runs(preset: str = "cpu") -> dict[str, Path]:
+def pretrained_runs(preset: str = PRETRAINED_PRESET) -> dict[str, Path]:
     """The shipped runs of ``preset`` by role (``vunet``, ``envnet``, ``objnet``), each a
     checkpoint folder for :func:`exdof.models.load` or ``make_controller(runs=...)``."""
     root = PRETRAINED / preset
@@ -64,13 +67,13 @@ def pretrained_runs(preset: str = "cpu") -> dict[str, Path]:
     return runs
 
 
-def pretrained_provenance(preset: str = "cpu") -> dict:
+def pretrained_provenance(preset: str = PRETRAINED_PRESET) -> dict:
     """The ``provenance.json`` of the shipped ``preset``."""
     pretrained_runs(preset)  # the clear error when it is missing
     return json.loads((PRETRAINED / preset / "provenance.json").read_text())
 
 
-def pretrained_settings(preset: str = "cpu") -> dict:
+def pretrained_settings(preset: str = PRETRAINED_PRESET) -> dict:
     """The controller settings the shipped ``preset`` was exported with (``{}``: the defaults),
     as keyword arguments of :func:`exdof.control.make_controller`; list-valued fields such as
     ``gain`` come back as tuples."""

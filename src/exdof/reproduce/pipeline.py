@@ -39,12 +39,25 @@ from pathlib import Path
 from exdof.control.controllers import REFINE_ITERS
 from exdof.control.episode import EPISODE_STEPS
 from exdof.errors import ConfigError, EvalError
-from exdof.models.nets import LENS_SIZE
+from exdof.eval.protocols import SIM_WORLDS
 from exdof.reproduce.bundle import finished_step, pack, restore, stage_history
 from exdof.reproduce.summary import summary_lines
-from exdof.train.configs import MODELS  # the train stage trains each per cell (ObjNet on gs+ only)
+from exdof.train.configs import (  # MODELS: the train stage trains each per cell (ObjNet on gs+ only)
+    MODELS,
+    TRAIN_PRESETS,
+)
 
-__all__ = ["CELLS", "MODELS", "REPRODUCE_PRESETS", "ReproducePreset", "STAGES", "reproduce"]
+__all__ = [
+    "CELLS",
+    "EVAL_JOBS",
+    "MODELS",
+    "PACK_EVERY_S",
+    "REFINED_VARIANTS",
+    "REPRODUCE_PRESETS",
+    "ReproducePreset",
+    "STAGES",
+    "reproduce",
+]
 
 STAGES = ("data", "train", "eval", "report")
 #: The training-data cells: (label, data set, sample mode).
@@ -62,7 +75,8 @@ class ReproducePreset:
     """The sizes of a reproduction.
 
     Attributes:
-        size: pixels per lens of the data and the networks.
+        size: pixels per lens of the data and the networks: the training preset's (not an
+            argument, so the data and the networks cannot disagree).
         train_preset: the :mod:`exdof.train.configs` preset (widths, batch, checkpoints).
         gs_worlds, gs_frames: the wheeled worlds of the GS data and frames per world.
         gs_mounts: the wheeled robot's camera mounts ``(height m, pitch rad)``
@@ -85,7 +99,7 @@ class ReproducePreset:
         workers: evaluation worker processes (``None``: one per core).
     """
 
-    size: int
+    size: int = field(init=False)
     train_preset: str
     gs_worlds: tuple[str, ...]
     gs_frames: int
@@ -98,12 +112,17 @@ class ReproducePreset:
     steps: dict = field(default_factory=dict)
     policy: dict = field(default_factory=dict)
     controller: dict = field(default_factory=lambda: copy.deepcopy(REFINED_VARIANTS))
-    eval_worlds: tuple[str, ...] = ("arm/0", "arm/1", "arm/2", "heldout/0", "heldout/1", "heldout/2")
+    eval_worlds: tuple[str, ...] = (*SIM_WORLDS, "heldout/0", "heldout/1", "heldout/2")
     pose_trials: int = 50
     ro_trials: int = 15
     object_trials: int = 50
     trial_steps: int = EPISODE_STEPS
     workers: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.train_preset not in TRAIN_PRESETS:
+            raise ConfigError(f"train_preset must be one of {sorted(TRAIN_PRESETS)}, got {self.train_preset!r}")
+        object.__setattr__(self, "size", TRAIN_PRESETS[self.train_preset]["size"])
 
 
 #: The policies' goals (docs/control.md): half the pairs played backwards (a wheeled robot only
@@ -121,14 +140,13 @@ _MOUNTS = ((0.9, 0.0), (0.6, 0.4))
 
 #: The CPU reproduction (the shipped weights' preset); ``paper`` is it at the paper's sizes.
 _CPU = ReproducePreset(
-    size=LENS_SIZE,
     train_preset="cpu",
     gs_worlds=tuple(f"wheeled/{i}" for i in range(50)),
     gs_frames=800,
     gs_mounts=_MOUNTS,
     val_worlds=("wheeled/100", "wheeled/101"),
     val_frames=500,
-    arm_worlds=("arm/0", "arm/1", "arm/2"),
+    arm_worlds=SIM_WORLDS,
     arm_frames=4000,
     rate_hz=9.0,
     # EnvNet at 6,000 steps plateaus 5-12 cm from goals in closed loop (validation action
@@ -139,7 +157,6 @@ _CPU = ReproducePreset(
 
 REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
     "smoke": ReproducePreset(
-        size=16,
         train_preset="tiny",
         gs_worlds=("wheeled/0", "wheeled/1"),
         gs_frames=40,
@@ -161,7 +178,6 @@ REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
     "cpu": _CPU,
     "paper": replace(
         _CPU,
-        size=128,
         train_preset="paper",
         gs_worlds=tuple(f"wheeled/{i}" for i in range(60)),
         gs_frames=4000,

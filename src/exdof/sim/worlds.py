@@ -5,8 +5,8 @@ Families:
 - ``wheeled/<seed>`` (any non-negative seed): two to four rooms of varied size, in a row, an
   L or a 2 x 2 block, joined by doorways; for the wheeled robot's data.
 - ``arm/0``, ``arm/1``, ``arm/2``: three fixed offices, each with a desk against a wall where the
-  arm is mounted (``World.arm_base``), and a second room through a doorway; the Arm data and the
-  evaluation use them, and the wheeled robot can drive in them too.
+  arm is mounted (``Layout.arm_base``; ``World.arm_base_pose()``), and a second room through a
+  doorway; the Arm data and the evaluation use them, and the wheeled robot can drive in them too.
 - ``heldout/<seed>``: offices like ``arm/`` with other layouts, textures and furniture (a
   separate seed stream), never used for training.
 

@@ -56,39 +56,6 @@ MODELS = ("vunet", "envnet", "objnet", "il")
 #: The preset of :func:`resolve` and ``exdof train`` when none is named.
 DEFAULT_PRESET = "cpu"
 
-TRAIN_PRESETS: dict[str, dict[str, Any]] = {
-    "cpu": {  # the networks' own defaults, at LENS_SIZE
-        "size": LENS_SIZE,
-        "vunet_widths": VUNetConfig.widths,
-        "policy_widths": PolicyConfig.widths,
-        "batch": 16,
-        "steps": 3000,
-        "checkpoint_every": 250,
-        "val_every": 250,
-        "workers": 2,
-    },
-    "paper": {
-        "size": 128,
-        "vunet_widths": (64, 128, 256, 512, 512, 512, 512, 512),
-        "policy_widths": (64, 128, 256, 512, 512, 512, 512),
-        "batch": 32,
-        "steps": 100_000,
-        "checkpoint_every": 1000,
-        "val_every": 1000,
-        "workers": 8,
-    },
-    "tiny": {
-        "size": 16,
-        "vunet_widths": (4, 8, 8, 8, 8),
-        "policy_widths": (4, 8, 8, 8),
-        "batch": 4,
-        "steps": 4,
-        "checkpoint_every": 2,
-        "val_every": 2,
-        "workers": 0,
-    },
-}
-
 #: The ObjNet RoI in the front lens (normalised lens coordinates u0, v0, u1, v1; x right, y
 #: down): a rectangle around the gripper's region below the lens centre.
 DEFAULT_ROI = (-0.45, -0.05, 0.45, 0.75)
@@ -288,6 +255,40 @@ class TrainConfig:
             part = FLAT_NAMES[k]
             (parts[part] if part else top)[k] = v
         return cls(**top, **{p: PARTS[p](**kw) for p, kw in parts.items()})
+
+
+TRAIN_PRESETS: dict[str, dict[str, Any]] = {
+    "cpu": {  # the configs' own defaults: the networks' at LENS_SIZE, the optimiser's, the run's
+        "size": LENS_SIZE,
+        "vunet_widths": VUNetConfig.widths,
+        "policy_widths": PolicyConfig.widths,
+        "batch": OptimConfig.batch,
+        "steps": OptimConfig.steps,
+        "checkpoint_every": TrainConfig.checkpoint_every,
+        "val_every": TrainConfig.val_every,
+        "workers": TrainConfig.workers,
+    },
+    "paper": {
+        "size": 128,
+        "vunet_widths": (64, 128, 256, 512, 512, 512, 512, 512),
+        "policy_widths": (64, 128, 256, 512, 512, 512, 512),
+        "batch": 32,
+        "steps": 100_000,
+        "checkpoint_every": 1000,
+        "val_every": 1000,
+        "workers": 8,
+    },
+    "tiny": {
+        "size": 16,
+        "vunet_widths": (4, 8, 8, 8, 8),
+        "policy_widths": (4, 8, 8, 8),
+        "batch": 4,
+        "steps": 4,
+        "checkpoint_every": 2,
+        "val_every": 2,
+        "workers": 0,
+    },
+}
 
 
 def _required(f: dataclasses.Field) -> bool:

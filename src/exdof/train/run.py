@@ -40,9 +40,9 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from exdof.data.samples import SampleConfig, Windows, augment, goal_pairs
+from exdof.data.samples import Windows, augment, goal_pairs
 from exdof.data.store import camera_meta
-from exdof.errors import ConfigError, ExdofError, TrainError
+from exdof.errors import ExdofError, TrainError
 from exdof.models import Policy, make_vunet
 from exdof.models.io import checkpoint_dir, load, load_optimizer, load_weights, save_checkpoint
 from exdof.models.losses import action_regulariser, image_loss
@@ -405,11 +405,11 @@ def _loader(s: _Session) -> torch.utils.data.DataLoader:
     )
 
 
-def _step(s: _Session, batch: dict, step: int, scfg: SampleConfig, metrics: _Metrics) -> dict[str, float]:
+def _step(s: _Session, batch: dict, step: int, metrics: _Metrics) -> dict[str, float]:
     """One optimizer step on the batch of ``step``; returns the logged terms. Stops the run (on
     every rank together, rather than one waiting in an all-reduce) when the loss is not finite."""
     gen = step_generator(s.config.seed, step, s.rank)
-    sample = augment(batch, scfg, None, gen, device=s.device, camera=s.camera)
+    sample = augment(batch, s.config.sample, None, gen, device=s.device, camera=s.camera)
     loss, logged = step_loss(s.config, s.net, s.vunet, sample, gen, step)
     finite = math.isfinite(logged["loss"])
     if s.distributed:
@@ -429,7 +429,6 @@ def _loop(s: _Session, metrics: _Metrics, progress: bool) -> None:
     """Steps ``s.start .. steps``: log every ``log_every``, validate every ``val_every`` and
     checkpoint every ``checkpoint_every`` steps, and at the last step (rank 0 writes)."""
     config = s.config
-    scfg = config.sample
     loader = _loader(s)
     bar = tqdm(
         total=config.optim.steps, initial=s.start, desc=f"train {config.model}", disable=not (s.lead and progress)
@@ -439,7 +438,7 @@ def _loop(s: _Session, metrics: _Metrics, progress: bool) -> None:
     last_val: dict[str, Any] = {}
     s.model.train()
     for batch in loader:
-        logged = _step(s, batch, step, scfg, metrics)
+        logged = _step(s, batch, step, metrics)
         step += 1
         n_last += config.optim.batch
         bar.update(1)
@@ -459,11 +458,8 @@ def _loop(s: _Session, metrics: _Metrics, progress: bool) -> None:
 
 
 def train(config: TrainConfig, device: str | torch.device | None = None, progress: bool = True) -> Path:
-    """Train (or resume) the run ``config.out``; returns the run folder. See the module docstring."""
-    try:
-        config.validate()
-    except ConfigError as exc:
-        raise TrainError(str(exc)) from exc
+    """Train (or resume) the run ``config.out``; returns the run folder. See the module docstring.
+    ``config`` validated itself when it was made (a frozen :class:`TrainConfig`)."""
     rank, world = _dist()
     if config.model == "vunet" and config.optim.batch // world < 2:
         raise TrainError(f"BatchNorm needs >= 2 samples per rank: batch {config.optim.batch} over {world} ranks")
