@@ -59,13 +59,13 @@ class NaiveRO(ROController):
     """The peer: per-candidate image copies and the generic loss, per candidate sequence."""
 
     def cost_fn(self, image, robot):
-        mask = self._mask(robot)
+        mask = self.loss_mask(robot)
 
         def cost(actions):
             M = actions.shape[0]
             pred = self.vunet(image.expand(M, -1, -1, -1).contiguous(), actions.to(self.device))
             return torch.stack(
-                [image_loss(pred[m : m + 1], self._goal[:, None], mask[None, None], self.scales)[0] for m in range(M)]
+                [image_loss(pred[m : m + 1], self.goal[:, None], mask[None, None], self.scales)[0] for m in range(M)]
             )
 
         return cost

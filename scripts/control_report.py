@@ -23,8 +23,10 @@ import torch
 
 import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
 from exdof.cli.common import parse_runs, parse_settings
-from exdof.control import SimArm, make_controller
-from exdof.control.episode import run_episode, sample_start, write_episode
+from exdof.control import ControllerConfig, SimArm, make_controller
+from exdof.control.episode import EPISODE_STEPS, run_episode, sample_start, write_episode
+from exdof.eval.metrics import final_success, trial_success
+from exdof.eval.protocols import TRIALS
 from exdof.geometry import kinematics
 from exdof.provenance import provenance
 from exdof.sim import make_world
@@ -36,12 +38,12 @@ def main(argv=None) -> int:
     ap.add_argument("--controller", default="envnet")
     ap.add_argument("--runs", nargs="+", required=True)
     ap.add_argument("--world", default="arm/0")
-    ap.add_argument("--episodes", type=int, default=10)
-    ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--episodes", type=int, default=TRIALS)
+    ap.add_argument("--steps", type=int, default=EPISODE_STEPS)
     ap.add_argument("--video-of", type=int, default=0, help="which episode to record in full")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--mask-robot", action="store_true")
-    ap.add_argument("--gain", type=float, nargs=2, default=(1.0, 1.0), metavar=("T", "R"))
+    ap.add_argument("--gain", type=float, nargs=2, default=ControllerConfig.gain, metavar=("T", "R"))
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="other controller settings")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
@@ -58,7 +60,7 @@ def main(argv=None) -> int:
         ep = run_episode(robot, ctrl, goal, start, steps=args.steps, predict=seed == args.video_of)
         episodes.append(ep)
         s = ep.summary
-        rows.append({"seed": seed, **s, "success": s["final_e_p"] < 0.05})
+        rows.append({"seed": seed, **s, "success": final_success(s)})
         print(
             f"seed {seed}: {100 * s['start_e_p']:.1f} cm -> final {100 * s['final_e_p']:.1f} cm / "
             f"{s['final_e_r']:.3f} rad (best {100 * s['best_e_p']:.1f} cm), {s['steps']} steps"
@@ -75,8 +77,8 @@ def main(argv=None) -> int:
         "settings": {k: v for k, v in settings.items() if k not in ("mask_robot", "gain")},
         "world": args.world,
         "episodes": args.episodes,
-        "success_rate_final_5cm": float((final < 0.05).mean()),
-        "success_rate_best_5cm": float(np.mean([r["best_e_p"] < 0.05 for r in rows])),
+        "success_rate_final_5cm": float(np.mean([final_success(r) for r in rows])),
+        "success_rate_best_5cm": float(np.mean([trial_success(r) for r in rows])),
         "final_e_p_median": float(np.median(final)),
         "start_e_p_median": float(np.median([r["start_e_p"] for r in rows])),
         "stuck": int(sum(r["stuck"] for r in rows)),

@@ -438,8 +438,15 @@ class NetworkController(Controller):
             union = union | self._goal_mask
         return torch.where(union, self._goal, x)
 
-    def _mask(self, robot: Robot) -> Tensor:
-        """Inside the circles, minus the end-effector pixels, at the model's size ``(S, 2S)``."""
+    @property
+    def goal(self) -> Tensor | None:
+        """The goal view as the models see it, ``(1, 3, S, 2S)`` in [0, 1] (``None`` before
+        :meth:`reset`)."""
+        return self._goal
+
+    def loss_mask(self, robot: Robot) -> Tensor:
+        """The pixels J_i compares, ``(S, 2S)`` bool at the model's size: inside the image
+        circles, minus the end-effector pixels of ``robot`` (its static self-view)."""
         if self._mask_key != id(robot):
             self._m = self.camera.circle_mask(self.device) & ~self._mask_tensor(robot.static_mask())
             self._mask_key = id(robot)
@@ -448,7 +455,7 @@ class NetworkController(Controller):
     def cost_fn(self, image: Tensor, robot: Robot):
         """``actions (M, N, 6) -> J_i (M,)`` through the VUNet for the current image against the
         goal (the masked L1 plus the pooled terms of training)."""
-        j_i = GoalCost(self._goal, self._mask(robot), self.scales)
+        j_i = GoalCost(self._goal, self.loss_mask(robot), self.scales)
         if self._depth:
             rho = self.vunet.inverse_depth(image)  # once per control step
 
