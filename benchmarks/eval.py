@@ -31,6 +31,7 @@ from pathlib import Path
 
 import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
 from exdof.cli.common import parse_runs
+from exdof.control.controllers import NEEDS
 from exdof.eval.methods import MethodSpec
 from exdof.eval.runner import EvalConfig, read_rows, run_evaluation
 
@@ -54,7 +55,7 @@ def main(argv=None) -> int:
     table = []
     try:
         for name in args.methods:
-            roles = {"envnet": ("envnet",), "ro": ("vunet",), "il": ("il",), "full": ("envnet", "objnet")}.get(name, ())
+            roles = NEEDS.get(name, ())
             spec = MethodSpec(name, "", {r: runs[r] for r in roles})
             results = {}
             backends = (("serial", 0, args.workers), ("serial-1", 0, 1), ("parallel", args.workers, 1))

@@ -27,8 +27,9 @@ from tqdm import tqdm
 
 from exdof import DualFisheye, integrate_unicycle
 from exdof.data import DatasetWriter
-from exdof.data.samples import SampleConfig, Windows, augment
+from exdof.data.samples import HORIZON, SampleConfig, Windows, augment
 from exdof.geometry.analytic import box_room, render_dualfisheye
+from exdof.models.nets import LENS_SIZE
 
 
 def make_dataset(root: Path, size: int, frames: int, episode_len: int = 1000) -> None:
@@ -73,7 +74,7 @@ def peak_rss_mb() -> float:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--size", type=int, default=64)
+    ap.add_argument("--size", type=int, default=LENS_SIZE)
     ap.add_argument("--frames", type=int, default=5000)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--workers", type=int, default=2)
@@ -85,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     root = args.data or Path(tempfile.mkdtemp()) / "synthetic"
     if not (root / "dataset.json").exists():
         make_dataset(root, args.size, args.frames)
-    windows = Windows(root, horizon=8)
+    windows = Windows(root, horizon=HORIZON)
     T_c = np.eye(4)
     T_c[2, 3] = 0.9
     cfg = SampleConfig(mode="gs+")

@@ -19,13 +19,13 @@ import time
 import numpy as np
 import torch
 
-from exdof.data.samples import SampleConfig, augment
+from exdof.data.samples import HORIZON, SampleConfig, augment
 from exdof.train import resolve
 from exdof.train.run import build_model, step_loss
 from exdof.train.validation import step_generator
 
 
-def _batch(size: int, B: int, N: int = 8) -> dict:
+def _batch(size: int, B: int, N: int = HORIZON) -> dict:
     """A collated batch of windows: random frames, a smooth random walk of the wheeled base."""
     rng = np.random.default_rng(0)
     images = rng.integers(0, 256, (B, N + 1, size, 2 * size, 3), dtype=np.uint8)

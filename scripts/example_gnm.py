@@ -21,16 +21,16 @@ from PIL import Image
 def main() -> None:
     import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
     from exdof.data.store import Dataset
-    from exdof.sim.collect import collect
+    from exdof.sim.collect import RATE_HZ, SIZE, collect
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--worlds", nargs="+", default=["wheeled/7", "wheeled/8"])
     ap.add_argument("--frames", type=int, default=300, help="frames per trajectory")
-    ap.add_argument("--size", type=int, default=128, help="pixels per lens")
+    ap.add_argument("--size", type=int, default=SIZE, help=f"pixels per lens (default {SIZE})")
     args = ap.parse_args()
     sim = args.out / ".sim"
-    collect("wheeled", args.worlds, args.frames, sim, size=args.size, rate_hz=3.0)
+    collect("wheeled", args.worlds, args.frames, sim, size=args.size, rate_hz=RATE_HZ)
     ds = Dataset(sim)
     for i in range(len(ds)):
         ep = ds.episode(i)

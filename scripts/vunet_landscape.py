@@ -22,12 +22,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from exdof.data.samples import MODES
+
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--vunet", type=Path, required=True, help="a depth VUNet run")
     ap.add_argument("--data", type=Path, required=True)
-    ap.add_argument("--mode", default="arm", choices=("arm", "gs+", "gs-"))
+    ap.add_argument("--mode", default="arm", choices=MODES)
     ap.add_argument("--pairs", type=int, default=480)
     ap.add_argument("--max-angle", type=float, default=0.35)
     ap.add_argument("--max-distance", type=float, default=0.3)

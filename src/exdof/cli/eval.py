@@ -25,6 +25,7 @@ Rerunning a command with the same --out resumes: finished trials are skipped.
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from exdof.control.controllers import REFINE_ITERS
     from exdof.control.episode import CONTROL_PERIOD, EPISODE_STEPS
+    from exdof.data.samples import MODES
     from exdof.eval.protocols import SIM_WORLDS, TRIALS, ObjectReaching, PoseReaching
     from exdof.eval.runner import EvalConfig
 
@@ -79,7 +80,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     o.add_argument("--data", type=Path, required=True, help="a dataset folder (exdof layout)")
     # Unset options take open_loop()'s defaults.
     d = open_loop_defaults()
-    o.add_argument("--mode", choices=("arm", "gs+", "gs-"), help=f"pair sampling (default {d['mode']})")
+    o.add_argument("--mode", choices=MODES, help=f"pair sampling (default {d['mode']})")
     o.add_argument("--pairs", type=int, help=f"goal pairs drawn (default {d['pairs']})")
     o.add_argument("--max-angle", type=float, default=None, help="keep pairs with every |rotation| below (rad)")
     o.add_argument("--max-distance", type=float, default=None, help="keep pairs with translation below (m)")
