@@ -115,7 +115,7 @@ def _windows(dirs: tuple[str, ...], config: TrainConfig, split: str | None) -> t
                 f"{d} has {w.camera.size} px per lens, this run expects {config.net.size} "
                 f"(collect or import at {config.net.size} px, or pass --size {w.camera.size})"
             )
-        if parts and camera_meta(w.camera) != camera_meta(parts[0].camera):
+        if parts and w.camera != parts[0].camera:
             raise TrainError(f"{d} has another camera model than {dirs[0]}: train on one camera model per run")
         if config.sample.mode in ("gs-", "gs+") and w.T_c is None:
             raise TrainError(f"{d} has no camera mount T_c (not wheeled data): use --mode arm")
@@ -324,7 +324,7 @@ def _pinned_vunet(config: TrainConfig, device, camera, before: dict) -> tuple[Pa
         return None, None
     ckpt = Path(before["vunet_checkpoint"]) if "vunet_checkpoint" in before else checkpoint_dir(config.vunet)
     vunet = _frozen_vunet(config, device, ckpt)
-    if camera_meta(vunet.camera) != camera_meta(camera):
+    if vunet.camera != camera:
         raise TrainError(f"the VUNet {config.vunet} was trained for another camera model than the data's")
     return ckpt, vunet
 
