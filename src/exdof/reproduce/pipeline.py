@@ -42,10 +42,9 @@ from exdof.errors import ConfigError, EvalError
 from exdof.eval.protocols import SIM_WORLDS
 from exdof.reproduce.bundle import finished_step, pack, restore, stage_history
 from exdof.reproduce.summary import summary_lines
-from exdof.train.configs import (  # MODELS: the train stage trains each per cell (ObjNet on gs+ only)
-    MODELS,
-    TRAIN_PRESETS,
-)
+
+# MODELS: the train stage trains each per cell (ObjNet on gs+ only).
+from exdof.train.configs import MODELS, TRAIN_PRESETS
 
 __all__ = [
     "CELLS",
