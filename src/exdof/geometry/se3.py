@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -148,18 +149,17 @@ def check_rotation(R: Tensor, atol: float | None = None, name: str = "R") -> Non
     _check_last(R, (3, 3), name)
     if atol is None:
         atol = 1e-4 if R.dtype in (torch.float16, torch.bfloat16, torch.float32) else 1e-8
-    Rd = R.detach().double()
-    eye = torch.eye(3, dtype=torch.float64, device=R.device)
-    ortho_err = (Rd @ Rd.transpose(-1, -2) - eye).abs().amax(dim=(-1, -2))
-    det = torch.linalg.det(Rd)
-    if not torch.isfinite(Rd).all():
+    # In numpy on the host: a few small matrices, where torch's per-operation cost dominates.
+    Rd = R.detach().to("cpu", torch.float64).numpy().reshape(-1, 3, 3)
+    if not np.isfinite(Rd).all():
         raise RotationError(f"{name} contains non-finite values")
-    if bool((ortho_err > atol).any()):
+    ortho_err = np.abs(Rd @ Rd.transpose(0, 2, 1) - np.eye(3)).max(initial=0.0)
+    if ortho_err > atol:
         raise RotationError(
-            f"{name} is not a rotation: |R R^T - I| reaches {float(ortho_err.max()):.3g} (tolerance "
+            f"{name} is not a rotation: |R R^T - I| reaches {ortho_err:.3g} (tolerance "
             f"{atol:g}); pass an orthonormal matrix (e.g. from rpy_to_matrix)"
         )
-    if bool((det < 0).any()):
+    if Rd.shape[0] and bool((np.linalg.det(Rd) < 0).any()):
         raise RotationError(f"{name} is a reflection (det = -1), not a rotation")
 
 

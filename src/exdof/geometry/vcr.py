@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from exdof.errors import ConfigError, ShapeError
+from exdof.geometry import kernels
 from exdof.geometry.cache import ConstantCache, Scratch
 from exdof.geometry.se3 import check_rotation
 
@@ -114,6 +115,7 @@ class VCR:
         self._back_is_mirror = bool(torch.allclose(self._Q_back_from_front, mirror, rtol=0.0, atol=1e-12))
         self._cache = ConstantCache()
         self._scratch = Scratch()
+        self._series: kernels.LensSeries | bool | None = False  # False: not fitted yet
 
     def __repr__(self) -> str:
         return f"VCR({self.camera!r})"
@@ -147,6 +149,10 @@ class VCR:
         B = images.shape[0]
         if R.shape[0] not in (1, B):
             raise ShapeError(f"R has batch {R.shape[0]}, images have batch {B}")
+        series = self._kernel_series(images)
+        if series is not None and not (torch.is_grad_enabled() and (images.requires_grad or R.requires_grad)):
+            out, valid = self._rotate_direct(images, R, series, return_mask)
+            return self._finish(out, valid, in_dtype, squeeze, return_mask)
         # Without autograd the warp is internal here: it goes into scratch memory.
         scratch = images.device.type == "cpu" and not (
             torch.is_grad_enabled() and (images.requires_grad or R.requires_grad)
@@ -154,6 +160,49 @@ class VCR:
         w = self._rotation_warp(R, scratch=scratch, want_valid=return_mask)
         out, valid = self._sample(images, w, "bilinear", reuse=True)
         return self._finish(out, valid, in_dtype, squeeze, return_mask)
+
+    def _rotate_direct(
+        self, images: Tensor, R: Tensor, series: kernels.LensSeries, return_mask: bool
+    ) -> tuple[Tensor, Tensor]:
+        """:meth:`rotate` of float32 CPU images without autograd, by the compiled kernels and one
+        ``grid_sample`` straight from the images: the grid points into the images themselves
+        (no padded buffer), and the pixels whose taps may leave their source circle (a ring about
+        3 px wide along each rim) are then resampled as the buffer would give them
+        (:func:`exdof.geometry.kernels.fix_rim`). The same values as the buffer path."""
+        H = self.camera.size
+        B, C, N = images.shape[0], images.shape[1], 2 * H * H
+        circle = self.camera.pixel_rays(torch.float32, None, copy=False)[1]
+        limit = self._cache.get(
+            ("t2_limit_circle",), None, lambda: (torch.where(circle.reshape(1, -1), series.t_max**2, -1.0),)
+        )[0]
+        scratch = self._scratch
+        planar = scratch.get("grid_planar", (B, 2, N), torch.float32, None)
+        valid = torch.empty(B, N, dtype=torch.bool) if return_mask else scratch.get("g_ok", (B, N), torch.bool, None)
+        fix = (
+            scratch.get("fix_index", (B * N,), torch.int64, None),
+            scratch.get("fix_value", (B * N, C), torch.float32, None),
+            scratch.get("fix_count", (B * N,), torch.int64, None),
+        )
+        M = (self._front_from_body(torch.float32, None) @ R).expand(B, 3, 3).contiguous()
+        src = images.contiguous()
+        rim = kernels.rotate_grid(
+            planar, valid, scratch.get("rim", (B, N), torch.uint8, None), M, self._pixel_rays_T(torch.float32, None),
+            limit, series, self._Q_back_from_front, self._back_is_mirror, src.view(B, C, N), self._pixmap(), _PAD, fix,
+        )  # fmt: skip
+        out = F.grid_sample(src, planar.transpose(1, 2).view(B, H, 2 * H, 2), align_corners=False)
+        rim.apply(out)
+        return out, valid.view(B, H, 2 * H)
+
+    def _pixmap(self) -> Tensor:
+        """``(H + 4, 2 (H + 4))`` int32: the flat image index each pixel of the padded source
+        buffer holds (:meth:`source_buffer` of the indices themselves), or -1 where it is 0."""
+
+        def make() -> tuple[Tensor]:
+            H = self.camera.size
+            index = torch.arange(1, 2 * H * H + 1, dtype=torch.float64).view(1, 1, H, 2 * H)
+            return ((self._source_buffer(index)[0, 0] - 1.0).round().to(torch.int32).contiguous(),)
+
+        return self._cache.get(("pixmap",), None, make)[0]
 
     def rotation_warp(self, R: Tensor, dtype: torch.dtype = torch.float32, device=None) -> Warp:
         """The :class:`Warp` of a virtual camera rotation (compute once, apply to many tensors).
@@ -235,9 +284,7 @@ class VCR:
         if warp.grid.shape[0] not in (1, B):
             raise ShapeError(f"warp batch {warp.grid.shape[0]} does not match frame batch {B}")
         with torch.no_grad():
-            out, valid = self._sample(frames, warp, "bilinear", reuse=True, dtype=torch.float32)
-            if scale != 1.0:
-                out.mul_(scale)
+            out, valid = self._sample(frames, warp, "bilinear", reuse=True, dtype=torch.float32, scale=scale)
         return out, valid
 
     def source_buffer(self, images: Tensor, dtype: torch.dtype | None = None) -> Tensor:
@@ -293,14 +340,19 @@ class VCR:
         # T^{mu nu} of Eq. (1) folded into one matrix: front optical <- original body <- virtual
         # body (the back lens follows from the front one inside _grid).
         M = self._front_from_body(dtype, device) @ R  # (B, 3, 3)
-        grid, ok = self._grid(M, self._pixel_rays_T(dtype, device), circle.reshape(1, -1), out=out)
+        grid, ok = self._grid(M, self._pixel_rays_T(dtype, device), circle.reshape(1, -1), out=out, unit=True)
         valid = ok.view(B, H, 2 * H) if ok is not None else circle[None]
         if scratch and ok is not None:
             valid = valid.clone()
         return Warp(grid=grid.view(B, H, 2 * H, 2), valid=valid, size=H)
 
     def _grid(
-        self, M: Tensor, rays: Tensor, out_mask: Tensor | None = None, out: tuple[Tensor, Tensor | None] | None = None
+        self,
+        M: Tensor,
+        rays: Tensor,
+        out_mask: Tensor | None = None,
+        out: tuple[Tensor, Tensor | None] | None = None,
+        unit: bool = False,
     ) -> tuple[Tensor, Tensor]:
         """Sampling grid ``(B, N, 2)`` (into the padded source buffer, see :meth:`source_buffer`)
         and validity ``(B, N)`` of rays ``rays`` ``(B or 1, 3, N)`` seen through ``M``
@@ -315,6 +367,9 @@ class VCR:
         limit = half if out_mask is None else torch.where(out_mask, half, -1.0).to(rays.dtype)
         if torch.is_grad_enabled() and (M.requires_grad or rays.requires_grad):
             return self._grid_chunk(M, rays, limit, B)
+        series = self._kernel_series(rays)
+        if series is not None:
+            return self._grid_kernel(M, rays, out_mask, B, out, series, unit)
         if out is None:
             out = (rays.new_empty(B, N, 2), torch.empty(B, N, dtype=torch.bool, device=rays.device))
         chunk = max(1, _CHUNK_PIXELS // N)
@@ -328,6 +383,54 @@ class VCR:
                 (out[0][sl], None if out[1] is None else out[1][sl]),
             )
         return out  # type: ignore[return-value]
+
+    def _kernel_series(self, x: Tensor) -> kernels.LensSeries | None:
+        """The lens series of the compiled kernels where they serve tensors like ``x`` (float32
+        on a CPU, kernels available and the lens fitted), else ``None``."""
+        if x.device.type != "cpu" or x.dtype != torch.float32 or not kernels.available():
+            return None
+        if self._series is False:
+            self._series = kernels.LensSeries.fit(self.camera.lens, self.camera.fov)
+        return self._series  # type: ignore[return-value]
+
+    def _grid_kernel(
+        self,
+        M: Tensor,
+        rays: Tensor,
+        out_mask: Tensor | None,
+        B: int,
+        out: tuple[Tensor, Tensor | None] | None,
+        series: kernels.LensSeries,
+        unit: bool,
+    ) -> tuple[Tensor, Tensor | None]:
+        """:meth:`_grid` by the compiled kernel (:func:`exdof.geometry.kernels.fill_grid`): the
+        grid is a ``(B, N, 2)`` view of a planar ``(B, 2, N)`` tensor (``grid_sample`` reads it
+        as fast), in scratch memory when ``out`` is given (whose tensors it does not use)."""
+        N = rays.shape[-1]
+        if out_mask is None:
+            limit = self._cache.get(("t2_limit", N), None, lambda: (torch.full((1, N), series.t_max**2),))[0]
+        else:
+            limit = torch.where(out_mask, series.t_max**2, -1.0).to(torch.float32)
+        if out is not None:
+            planar = self._scratch.get("grid_planar", (B, 2, N), torch.float32, None)
+            valid = self._scratch.get("valid", (B, N), torch.bool, None) if out[1] is not None else None
+        else:
+            planar, valid = torch.empty(B, 2, N), torch.empty(B, N, dtype=torch.bool)
+        ok = valid if valid is not None else self._scratch.get("g_ok", (B, N), torch.bool, None)
+        kernels.fill_grid(
+            planar,
+            ok,
+            M.to(torch.float32).contiguous(),
+            rays.contiguous(),
+            limit.contiguous(),
+            series,
+            unit,
+            self.camera.size / (self.camera.size + 2 * _PAD),
+            self._Q_back_from_front,
+            self._back_is_mirror,
+            self._scratch.get("rim", (B, N), torch.uint8, None),
+        )
+        return planar.transpose(1, 2), valid
 
     def _grid_chunk(
         self,
@@ -440,6 +543,22 @@ class VCR:
         flat[:, dst] = flat[:, src]
         return buf
 
+    def _source_buffer_kernel(self, images: Tensor, reuse: bool, scale: float) -> Tensor:
+        """:meth:`_source_buffer` in float32 times ``scale`` by the compiled kernel
+        (:func:`exdof.geometry.kernels.fill_source_buffer`), from any real dtype and strides."""
+        H = self.camera.size
+        side = H + 2 * _PAD
+        lead = images.shape[:-2]
+        src = images.reshape(-1, lead[-1], H, 2 * H) if len(lead) > 1 else images.reshape(-1, 1, H, 2 * H)
+        shape = (*lead, side, 2 * side)
+        if reuse:
+            buf = self._scratch.get("buffer", shape, torch.float32, None)
+        else:
+            buf = torch.empty(shape, dtype=torch.float32)
+        dst, near = self.rim_band(None)
+        kernels.fill_source_buffer(src, buf.view(*src.shape[:2], side, 2 * side), scale, dst, near, _PAD)
+        return buf
+
     def _check_images(self, images: Tensor) -> tuple[Tensor, torch.dtype, bool]:
         if not isinstance(images, Tensor):
             raise ShapeError(f"images must be a torch.Tensor, got {type(images).__name__}")
@@ -460,11 +579,17 @@ class VCR:
         return images, in_dtype, squeeze
 
     def _sample(
-        self, images: Tensor, warp: Warp, mode: str, reuse: bool = False, dtype: torch.dtype | None = None
+        self,
+        images: Tensor,
+        warp: Warp,
+        mode: str,
+        reuse: bool = False,
+        dtype: torch.dtype | None = None,
+        scale: float = 1.0,
     ) -> tuple[Tensor, Tensor]:
         """Sample ``images`` ``(B, *C, H, 2H)`` through ``warp`` -> samples ``(B, *C, *out_shape)``
-        (in ``dtype``, default the images') and valid ``(B, *out_shape)``. Outputs without a
-        source were sent outside the buffer by the grid, so they are 0."""
+        (in ``dtype``, default the images', times ``scale``) and valid ``(B, *out_shape)``.
+        Outputs without a source were sent outside the buffer by the grid, so they are 0."""
         B, channels = images.shape[0], images.shape[1:-2]
         dtype = dtype or images.dtype
         grid, valid = warp.grid.to(dtype), warp.valid
@@ -474,8 +599,15 @@ class VCR:
         # Scratch memory only where nothing keeps the buffer alive: grid_sample saves it for the
         # gradient with respect to the grid, and CUDA streams may still be reading it.
         grad = torch.is_grad_enabled() and (images.requires_grad or grid.requires_grad)
-        buf = self._source_buffer(images, reuse=reuse and not grad and images.device.type == "cpu", dtype=dtype)
+        reuse = reuse and not grad and images.device.type == "cpu"
+        if not grad and self._kernel_series(torch.empty(0, dtype=dtype, device=images.device)) is not None:
+            buf = self._source_buffer_kernel(images, reuse, scale)
+            scale = 1.0
+        else:
+            buf = self._source_buffer(images, reuse=reuse, dtype=dtype)
         out = F.grid_sample(buf.view(B, -1, *buf.shape[-2:]), g4, mode=mode, padding_mode="zeros", align_corners=False)
+        if scale != 1.0:
+            out.mul_(scale)
         return out.reshape(B, *channels, *valid.shape[1:]), valid
 
     @staticmethod

@@ -1,0 +1,470 @@
+"""Compiled CPU kernels of VCR: a rotation's sampling grid and the padded source buffer, each in
+one pass over memory.
+
+:mod:`exdof.geometry.vcr` computes its warps with torch operations (any device, autograd). On a
+CPU, without autograd, two steps of it are many small elementwise operations, each of which
+streams through memory and waits at a thread barrier: the sampling grid (rotate the pixel rays,
+choose the lens, project) and the padded source buffer (copy, pad, fill the rim band). On
+shared cores every barrier waits for a thread that is not running, so a warp made of twenty
+operations loses 20x where one kernel loses 2-3x (docs/benchmarks.md). These kernels do each
+step in one vectorised pass (numba, compiled once per machine and cached on disk), on a pool of
+``torch.get_num_threads()`` threads that take chunks of work as they come free, so a thread
+descheduled by another process holds up only its own chunk.
+
+The lens model enters the grid kernel through a Chebyshev series: for every lens,
+
+    q(t) = r(2 atan t) / (t r(fov / 2)),   t = tan(theta / 2) = s / (|d| + z),
+
+so a ray ``d = (x, y, z)`` in the lens' optical frame (``s = |(x, y)|``) lands at normalised
+lens coordinates ``(u, v) = q(t) (x, y) / (|d| + z)``: no ``atan2``, no singularity on the
+axis, and one polynomial for any invertible lens model (:class:`LensSeries` fits it and checks
+the fit; a lens it cannot fit to float32 precision keeps the torch path).
+
+Use :func:`available` to know whether the kernels run; ``EXDOF_VCR_KERNELS=0`` in the
+environment turns them off (the torch path then runs everywhere, as on a GPU).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["DEGREE", "ENV", "LensSeries", "RimFix", "available", "fill_grid", "fill_source_buffer", "rotate_grid"]
+
+#: Environment variable that turns the kernels off when set to ``0``.
+ENV = "EXDOF_VCR_KERNELS"
+#: Degree of the Chebyshev series of q in t^2 (q is even in t for every lens whose r(theta) is
+#: odd; fixed, so the kernel's loop over it is unrolled).
+DEGREE = 10
+#: Largest error of the fitted q(t), relative to max |q|, accepted for the kernel (float32's
+#: precision is 6e-8; at H = 512 this is 1e-4 px at the rim).
+FIT_TOLERANCE = 4e-7
+#: Pixels (grid) or image planes (buffer) per chunk at least: below it a thread costs more than
+#: it saves.
+_MIN_GRID_CHUNK = 1 << 16
+_MIN_BUFFER_CHUNK = 2
+#: Chunks per thread: idle threads take the chunks of a descheduled one.
+_CHUNKS_PER_THREAD = 4
+
+try:  # numba is a dependency; without it (an unsupported Python, say) the torch path runs.
+    import numba
+except ImportError:  # pragma: no cover - exercised only where numba is missing
+    numba = None
+
+
+def available() -> bool:
+    """Whether the compiled kernels run: numba imports and ``EXDOF_VCR_KERNELS`` is not ``0``."""
+    return numba is not None and os.environ.get(ENV, "1") != "0"
+
+
+# ---------------------------------------------------------------------------------- the lens
+@dataclass(frozen=True)
+class LensSeries:
+    """The lens of a camera as the grid kernel needs it: q(t) on ``[0, t_max]`` as a Chebyshev
+    series in ``tau = 2 (t / t_max)^2 - 1``.
+
+    Attributes:
+        coefficients: ``(DEGREE + 1,)`` float32 Chebyshev coefficients of q.
+        t_max: ``tan(fov / 4)``: t of a ray on the image circle; rays with larger t are outside.
+        error: the fit's largest error relative to max |q|, measured in float64 on 4,097 points.
+    """
+
+    coefficients: np.ndarray
+    t_max: float
+    error: float
+
+    @classmethod
+    def fit(cls, lens, fov: float) -> LensSeries | None:
+        """Fit q(t) of ``lens`` (a :class:`~exdof.geometry.lenses.LensModel`) for ``fov``
+        (radians); ``None`` where the series misses :data:`FIT_TOLERANCE` (e.g. a field of view
+        beyond about 220 deg, where t_max grows fast, or a lens whose r(theta) is not odd)."""
+        half = 0.5 * fov
+        if not (0.0 < half < 0.5 * math.pi * 1.98):  # t_max = tan(fov / 4) stays moderate
+            return None
+        t_max = math.tan(0.5 * half)
+        r_max = float(lens.radius(torch.tensor(half, dtype=torch.float64)))
+
+        def q(t: np.ndarray) -> np.ndarray:
+            theta = torch.from_numpy(2.0 * np.arctan(t))
+            r = lens.radius(theta).numpy()
+            with np.errstate(divide="ignore", invalid="ignore"):
+                out = r / (t * r_max)
+            return np.where(t > 0, out, 2.0 * lens.radius_derivative_at_zero() / r_max)
+
+        # Chebyshev interpolation at the points of the first kind (never t = 0 exactly).
+        c = np.polynomial.chebyshev.chebinterpolate(lambda tau: q(t_max * np.sqrt(0.5 * (tau + 1.0))), DEGREE)
+        t = np.linspace(0.0, t_max, 4097)
+        exact = q(t)
+        if not np.all(np.isfinite(exact)):
+            return None
+        fitted = np.polynomial.chebyshev.chebval(2.0 * (t / t_max) ** 2 - 1.0, c.astype(np.float32).astype(np.float64))
+        error = float(np.max(np.abs(fitted - exact)) / np.max(np.abs(exact)))
+        if not error <= FIT_TOLERANCE:
+            return None
+        return cls(coefficients=c.astype(np.float32), t_max=t_max, error=error)
+
+
+# ---------------------------------------------------------------------------------- threads
+_pool: ThreadPoolExecutor | None = None
+_pool_size = 0
+_pool_lock = threading.Lock()
+
+
+def _reset_pool() -> None:
+    global _pool, _pool_size
+    _pool, _pool_size = None, 0
+
+
+os.register_at_fork(after_in_child=_reset_pool)  # a forked child has none of the parent's threads
+
+
+def _workers(n: int) -> ThreadPoolExecutor:
+    global _pool, _pool_size
+    with _pool_lock:
+        if _pool is None or _pool_size < n:
+            if _pool is not None:
+                _pool.shutdown(wait=False)
+            _pool, _pool_size = ThreadPoolExecutor(max_workers=n, thread_name_prefix="exdof-vcr"), n
+        return _pool
+
+
+def _parallel(kernel, total: int, min_chunk: int, *args) -> list[int]:
+    """Run ``kernel(*args, start, stop)`` over ``[0, total)`` in chunks on
+    ``torch.get_num_threads()`` threads (the caller's among them), each taking the next chunk
+    when it is done with one. Returns the chunk boundaries."""
+    threads = max(1, torch.get_num_threads())
+    chunks = max(1, min(threads * _CHUNKS_PER_THREAD, total // min_chunk))
+    if threads == 1 or chunks == 1:
+        kernel(*args, 0, total)
+        return [0, total]
+    cuts = [total * i // chunks for i in range(chunks + 1)]
+    order = itertools.count()  # next() is atomic under the GIL
+
+    def drain() -> None:
+        while (i := next(order)) < chunks:
+            kernel(*args, cuts[i], cuts[i + 1])
+
+    futures = [_workers(threads - 1).submit(drain) for _ in range(min(threads, chunks) - 1)]
+    try:
+        drain()
+    finally:
+        for f in futures:
+            f.result()
+    return cuts
+
+
+# ---------------------------------------------------------------------------------- kernels
+def _jit(fn):
+    return numba.njit(nogil=True, cache=True, boundscheck=False, error_model="numpy", fastmath={"contract"})(fn)
+
+
+def _grid_kernel(grid, valid, rim, rim_c, M, rays, unit, limit, cheb, t_max, scale, Q, mirror, start, stop):
+    """Planar grid ``(B, 2, N)``, validity ``(B, N)`` (uint8) and rim candidates ``(B, N)`` (for
+    ``rim_c = H / 2``; 0: none) of the flat pixels ``[start, stop)`` of ``B x N``: see
+    :func:`fill_grid` and :func:`rotate_grid` (this is their loop, compiled; numba does not
+    trace coverage). Planar, because interleaved stores keep the loop from vectorising."""
+    rim_from = np.float32(1.0) - (np.float32(1.5) / rim_c if rim_c > np.float32(0.0) else np.float32(0.0))
+    rim_from2 = rim_from * rim_from
+    N = grid.shape[2]
+    inv_t2 = np.float32(1.0 / (t_max * t_max))
+    for b in range(start // N, (stop - 1) // N + 1):
+        p0 = max(start - b * N, 0)
+        p1 = min(stop - b * N, N)
+        mb = b if M.shape[0] > 1 else 0
+        r = rays[b if rays.shape[0] > 1 else 0]
+        lim = limit[b if limit.shape[0] > 1 else 0]
+        m00, m01, m02 = M[mb, 0, 0], M[mb, 0, 1], M[mb, 0, 2]
+        m10, m11, m12 = M[mb, 1, 0], M[mb, 1, 1], M[mb, 1, 2]
+        m20, m21, m22 = M[mb, 2, 0], M[mb, 2, 1], M[mb, 2, 2]
+        g = grid[b]
+        ok_out = valid[b]
+        rim_out = rim[b if rim.shape[0] > 1 else 0]
+        for j in range(p1 - p0):  # not range(p0, p1): numba's lowering of that keeps LLVM from vectorising
+            p = p0 + j
+            dx, dy, dz = r[0, p], r[1, p], r[2, p]
+            x = m00 * dx + m01 * dy + m02 * dz
+            y = m10 * dx + m11 * dy + m12 * dz
+            z = m20 * dx + m21 * dy + m22 * dz
+            # The lens where the ray lies farthest inside its circle: the larger optical z.
+            if mirror:  # the default T_l: the back optical frame is (-x, y, -z) of the front one
+                front = z >= np.float32(0.0)
+                z = abs(z)
+            else:
+                xb = Q[0, 0] * x + Q[0, 1] * y + Q[0, 2] * z
+                yb = Q[1, 0] * x + Q[1, 1] * y + Q[1, 2] * z
+                zb = Q[2, 0] * x + Q[2, 1] * y + Q[2, 2] * z
+                front = z >= zb
+                x = x if front else -xb  # the source lens' x, times +-1 as in the torch path
+                y = y if front else yb
+                z = z if front else zb
+            half_sign = np.float32(0.5) if front else np.float32(-0.5)
+            s2 = x * x + y * y
+            # |d| + z, and t^2 = tan^2(theta / 2) = s^2 / (|d| + z)^2: no atan2, one division.
+            den = (np.float32(1.0) if unit else math.sqrt(s2 + z * z)) + z
+            inv = np.float32(1.0) / den
+            t2 = s2 * inv * inv
+            ok = t2 <= lim[p]
+            # q by Clenshaw's recurrence in tau = 2 (t / t_max)^2 - 1, in [-1, 1].
+            tau = np.float32(2.0) * min(t2 * inv_t2, np.float32(1.0)) - np.float32(1.0)
+            b1 = np.float32(0.0)
+            b2 = np.float32(0.0)
+            for k in range(DEGREE, 0, -1):
+                b1, b2 = cheb[k] + np.float32(2.0) * tau * b1 - b2, b1
+            q = cheb[0] + tau * b1 - b2
+            k_ = scale * q * inv
+            gx = k_ * x - np.float32(1.0)
+            g[0, p] = (gx if ok else np.float32(-8.0)) * half_sign
+            g[1, p] = k_ * y if ok else np.float32(0.0)
+            ok_out[p] = ok
+            # Might a bilinear tap of the source point leave the source circle? Taps lie within
+            # sqrt(2) px of it, and the circle's radius is c = H / 2 px: candidates have a
+            # normalised radius q t > 1 - sqrt(2) / c (about 3% of the pixels at H = 128;
+            # _rim_values tests them exactly).
+            rho2 = q * q * t2
+            rim_out[p] = (np.uint8(1) if front else np.uint8(2)) if ok and rho2 > rim_from2 else np.uint8(0)
+
+
+def _buffer_kernel(src, buf, scale, dst, near, pad, start, stop):
+    """Planes ``[start, stop)`` of the ``P x C`` planes of the padded buffer: see
+    :func:`fill_source_buffer`."""
+    C, H = src.shape[1], src.shape[2]
+    side = H + 2 * pad
+    for k in range(start, stop):
+        s_plane = src[k // C, k % C]
+        plane = buf[k // C, k % C]
+        for i in range(side):
+            row = plane[i]
+            if i < pad or i >= pad + H:
+                for j in range(2 * side):
+                    row[j] = 0.0
+                continue
+            s = s_plane[i - pad]
+            for lens in range(2):
+                x0 = lens * side
+                for j in range(pad):
+                    row[x0 + j] = 0.0
+                    row[x0 + pad + H + j] = 0.0
+                for j in range(H):
+                    row[x0 + pad + j] = s[lens * H + j] * scale
+        flat = plane.reshape(side * 2 * side)
+        for m in range(dst.shape[0]):
+            flat[dst[m]] = flat[near[m]]
+
+
+def _rim_values(rim, images, grid, pixmap, pad, fix_index, fix_value, fix_count, start, stop):
+    """The rim pixels among ``[start, stop)``: see :func:`fill_grid`."""
+    N = rim.shape[1]
+    C = images.shape[1]
+    H = pixmap.shape[0] - 2 * pad  # the lens size
+    side_h, side_w = pixmap.shape[0], pixmap.shape[1]
+    centre = 0.5 * H
+    inside2 = centre * centre - 1e-3 * centre
+    n = 0
+    for b in range(start // N, (stop - 1) // N + 1):
+        p0 = max(start - b * N, 0)
+        p1 = min(stop - b * N, N)
+        codes = rim[b]
+        for j in range(p1 - p0):
+            p = p0 + j
+            code = codes[p]
+            if code == 0:
+                continue
+            # grid_sample's pixel coordinates (align_corners=False) in the image, then in the
+            # padded buffer, where the lens' square starts pad (front) or 3 pad (back) further.
+            ix = (grid[b, 0, p] + np.float32(1.0)) * np.float32(H) - np.float32(0.5) + np.float32(pad * (2 * code - 1))
+            iy = (grid[b, 1, p] + np.float32(1.0)) * np.float32(0.5 * H) - np.float32(0.5) + np.float32(pad)
+            x0 = int(ix)
+            x0 -= 1 if ix < x0 else 0  # floor
+            y0 = int(iy)
+            y0 -= 1 if iy < y0 else 0
+            # Exactly: is a tap's centre outside the circle (farther than c from the lens
+            # centre, the rim band's definition; the margin takes ties, which float32 may round
+            # either way)? If not, grid_sample straight from the images is right.
+            ox = x0 - pad - (side_w // 2 if code == 2 else 0) + 0.5 - centre
+            oy = y0 - pad + 0.5 - centre
+            far = max(ox * ox, (ox + 1.0) ** 2) + max(oy * oy, (oy + 1.0) ** 2)
+            if far <= inside2:
+                continue
+            wx = ix - np.float32(x0)
+            wy = iy - np.float32(y0)
+            # The four taps' image indices (-1: zero) and weights.
+            i00 = pixmap[y0, x0] if 0 <= y0 < side_h and 0 <= x0 < side_w else -1
+            i01 = pixmap[y0, x0 + 1] if 0 <= y0 < side_h and 0 <= x0 + 1 < side_w else -1
+            i10 = pixmap[y0 + 1, x0] if 0 <= y0 + 1 < side_h and 0 <= x0 < side_w else -1
+            i11 = pixmap[y0 + 1, x0 + 1] if 0 <= y0 + 1 < side_h and 0 <= x0 + 1 < side_w else -1
+            w00 = (np.float32(1.0) - wx) * (np.float32(1.0) - wy) if i00 >= 0 else np.float32(0.0)
+            w01 = wx * (np.float32(1.0) - wy) if i01 >= 0 else np.float32(0.0)
+            w10 = (np.float32(1.0) - wx) * wy if i10 >= 0 else np.float32(0.0)
+            w11 = wx * wy if i11 >= 0 else np.float32(0.0)
+            i00, i01, i10, i11 = max(i00, 0), max(i01, 0), max(i10, 0), max(i11, 0)
+            at = start + n
+            fix_index[at] = (b * C) * N + p
+            img = images[b]
+            for c in range(C):
+                plane = img[c]
+                fix_value[at, c] = w00 * plane[i00] + w01 * plane[i01] + w10 * plane[i10] + w11 * plane[i11]
+            n += 1
+    fix_count[start] = n
+
+
+def _grid_rim_kernel(
+    grid, valid, rim, rim_c, M, rays, unit, limit, cheb, t_max, scale, Q, mirror,
+    images, pixmap, pad, fix_index, fix_value, fix_count, start, stop,
+):  # fmt: skip
+    """:func:`_grid_kernel`, then :func:`_rim_values` on the same pixels while they are in cache."""
+    _grid_jit(grid, valid, rim, rim_c, M, rays, unit, limit, cheb, t_max, scale, Q, mirror, start, stop)
+    _rim_jit(rim, images, grid, pixmap, pad, fix_index, fix_value, fix_count, start, stop)
+
+
+def _scatter_kernel(out, C, N, fix_index, fix_value, fix_count, cuts, start, stop):
+    """Write the rim values of chunks ``[start, stop)`` (of ``cuts``) into ``out`` ``(B * C * N,)``."""
+    for i in range(start, stop):
+        a = cuts[i]
+        for m in range(fix_count[a]):
+            base = fix_index[a + m]
+            for c in range(C):
+                out[base + c * N] = fix_value[a + m, c]
+
+
+if numba is not None:  # compiled on first call, then cached on disk
+    _grid_jit = _jit(_grid_kernel)
+    _rim_jit = _jit(_rim_values)
+    _grid_rim_jit = _jit(_grid_rim_kernel)
+    _buffer_jit = _jit(_buffer_kernel)
+    _scatter_jit = _jit(_scatter_kernel)
+
+
+# ---------------------------------------------------------------------------------- entry points
+def fill_grid(
+    grid: Tensor,
+    valid: Tensor,
+    M: Tensor,
+    rays: Tensor,
+    limit: Tensor,
+    lens: LensSeries,
+    unit: bool,
+    scale: float,
+    Q_back_from_front: Tensor,
+    mirror: bool,
+    rim: Tensor,
+) -> None:
+    """The sampling grid of rays seen through ``M``, written into ``grid`` and ``valid``.
+
+    Args:
+        grid: ``(B, 2, N)`` float32 contiguous output, planar (``grid.transpose(1, 2)`` is the
+            ``(B, N, 2)`` grid): ``grid_sample`` coordinates (``align_corners=False``) into the
+            padded source buffer of :meth:`exdof.geometry.VCR.source_buffer`; rays without a
+            source get ``x = +-4``, far outside (and y = 0).
+        valid: ``(B, N)`` bool contiguous output.
+        M: ``(B or 1, 3, 3)`` float32: the front lens' optical frame from the rays' frame.
+        rays: ``(B or 1, 3, N)`` float32 directions (any non-zero length), component-major.
+        limit: ``(B or 1, N)`` float32: the largest t^2 = tan^2(theta / 2) accepted per position
+            (``lens.t_max ** 2``, or -1 where no output is wanted).
+        lens: the camera's :class:`LensSeries`.
+        unit: whether ``M @ rays`` are unit vectors (the rotated pixel rays): saves a sqrt.
+        scale: ``H / (H + 2 pad)``, the lens' circle in the buffer's normalised coordinates.
+        Q_back_from_front: ``(3, 3)``: the back lens' optical frame from the front one's.
+        mirror: whether ``Q_back_from_front`` is ``diag(-1, 1, -1)`` (the default T_l).
+        rim: ``(B, N)`` uint8 scratch (the kernel writes rim codes, see :func:`rotate_grid`,
+            meaningful only for ``scale = 1``: one kernel, so that it stays vectorised).
+    """
+    B, N = grid.shape[0], grid.shape[2]
+    args = (
+        grid.numpy(),
+        valid.numpy().view(np.uint8),
+        rim.numpy(),
+        np.float32(0.0),
+        M.numpy(),
+        rays.numpy(),
+        bool(unit),
+        limit.numpy(),
+        lens.coefficients,
+        np.float32(lens.t_max),
+        np.float32(scale),
+        Q_back_from_front.to(torch.float32).numpy(),
+        bool(mirror),
+    )
+    _parallel(_grid_jit, B * N, _MIN_GRID_CHUNK, *args)
+
+
+def fill_source_buffer(images: Tensor, buf: Tensor, scale: float, dst: Tensor, near: Tensor, pad: int) -> None:
+    """The padded sampling buffer of :meth:`exdof.geometry.VCR.source_buffer`, written into
+    ``buf`` in one pass: ``images`` ``(P, C, H, 2H)`` (any real dtype and strides) -> ``buf``
+    ``(P, C, H + 2 pad, 2 (H + 2 pad))`` float32 contiguous, times ``scale``; ``dst`` and
+    ``near`` ``(K,)`` int64 are the rim band's flat indices into one plane and those of their
+    in-circle neighbours."""
+    P, C = images.shape[:2]
+    args = (images.numpy(), buf.numpy(), np.float32(scale), dst.numpy(), near.numpy(), pad)
+    _parallel(_buffer_jit, P * C, _MIN_BUFFER_CHUNK, *args)
+
+
+@dataclass
+class RimFix:
+    """The rim pixels of a direct rotation (see :func:`rotate_grid`), computed before the
+    ``grid_sample`` and written over its output by :meth:`apply`."""
+
+    index: np.ndarray
+    value: np.ndarray
+    count: np.ndarray
+    cuts: np.ndarray
+    channels: int
+    pixels: int
+
+    def apply(self, out: Tensor) -> None:
+        """Write the rim values into ``out`` ``(B, C, N)`` float32 contiguous, in place."""
+        args = (out.view(-1).numpy(), self.channels, self.pixels, self.index, self.value, self.count, self.cuts)
+        _parallel(_scatter_jit, self.cuts.shape[0] - 1, 4, *args)
+
+
+def rotate_grid(
+    grid: Tensor,
+    valid: Tensor,
+    rim: Tensor,
+    M: Tensor,
+    rays: Tensor,
+    limit: Tensor,
+    lens: LensSeries,
+    Q_back_from_front: Tensor,
+    mirror: bool,
+    images: Tensor,
+    pixmap: Tensor,
+    pad: int,
+    fix: tuple[Tensor, Tensor, Tensor],
+) -> RimFix:
+    """A rotation's grid straight into ``images`` (no padded buffer), and its rim fix.
+
+    ``grid_sample(images, grid)`` is exact wherever all four bilinear taps lie inside the
+    source image circle. Where they do not (about 1% of the pixels at H = 128), this
+    computes the value the padded buffer would give (taps outside the circle read the rim
+    band's nearest in-circle pixel or 0, never the other lens), in the same pass as the grid:
+    :meth:`RimFix.apply` then writes it over the ``grid_sample`` output.
+
+    Args:
+        grid, valid, M, rays, limit, lens, Q_back_from_front, mirror: as for :func:`fill_grid`
+            (unit rays; ``M`` of the images' batch B).
+        rim: ``(B, N)`` uint8 scratch: 1 (front lens) or 2 (back lens) where a bilinear tap of
+            the valid source point lies outside the source circle, else 0.
+        images: ``(B, C, N)`` float32 contiguous: the source images, flattened.
+        pixmap: ``(H + 2 pad, 2 (H + 2 pad))`` int32: for each pixel of the padded buffer the
+            flat image index it holds, or -1 (zero).
+        fix: scratch ``(B N,)`` int64, ``(B N, C)`` float32 and ``(B N,)`` int64.
+    """
+    B, N = grid.shape[0], grid.shape[2]
+    H = pixmap.shape[0] - 2 * pad
+    index, value, count = (t.numpy() for t in fix)
+    args = (
+        grid.numpy(), valid.numpy().view(np.uint8), rim.numpy(), np.float32(0.5 * H), M.numpy(), rays.numpy(),
+        True, limit.numpy(), lens.coefficients, np.float32(lens.t_max), np.float32(1.0),
+        Q_back_from_front.to(torch.float32).numpy(), bool(mirror),
+        images.numpy(), pixmap.numpy(), pad, index, value, count,
+    )  # fmt: skip
+    cuts = _parallel(_grid_rim_jit, B * N, _MIN_GRID_CHUNK, *args)
+    return RimFix(index, value, count, np.asarray(cuts, dtype=np.int64), images.shape[1], N)

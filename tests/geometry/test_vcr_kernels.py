@@ -1,0 +1,221 @@
+"""The compiled CPU kernels of VCR (exdof.geometry.kernels) against the torch path they replace.
+
+The torch path (``EXDOF_VCR_KERNELS=0``, and every GPU or autograd call) is the reference: it is
+itself checked against analytic renders, identities and round trips in test_dualfisheye.py. Here
+every warp the kernels serve must give the same values on the same inputs, for every lens model,
+both lens layouts (the default mirror T_l and a general one), odd and tiny sizes, batches of one
+and many, one rotation for many images, uint8 and strided inputs, and any thread count.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+
+import numpy as np
+import pytest
+import torch
+
+from exdof.geometry import DualFisheye, kernels, random_rotation, rpy_to_matrix
+
+pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba is not installed")
+
+ATOL = 2e-4  # float32 paths that round differently: 1e-4 of a [0, 1] image is far below 1/255
+
+
+def _torch_path(monkeypatch, fn):
+    """``fn()`` with the kernels off (the torch reference), then on."""
+    with monkeypatch.context() as m:
+        m.setenv(kernels.ENV, "0")
+        ref = fn()
+    return ref, fn()
+
+
+def _images(B: int, H: int, seed: int = 0) -> torch.Tensor:
+    """Random values everywhere, outside the circles too: a warp that read outside a circle or
+    across the lens seam would show."""
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(B, 3, H, 2 * H, generator=g)
+
+
+@pytest.mark.parametrize("lens", ["equidistant", "equisolid", "stereographic", "kannala_brandt"])
+@pytest.mark.parametrize("fov_deg", [160.0, 180.0, 200.0])
+def test_rotate_matches_torch_path(monkeypatch, lens, fov_deg):
+    cam = DualFisheye(24, fov=math.radians(fov_deg), lens=lens)
+    assert kernels.LensSeries.fit(cam.lens, cam.fov) is not None  # the kernels do serve this camera
+    img, R = _images(5, 24), random_rotation(5, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        (ref, vref), (out, v) = _torch_path(monkeypatch, lambda: cam.rotate(img, R, return_mask=True))
+    assert torch.equal(v, vref)
+    torch.testing.assert_close(out, ref, atol=ATOL, rtol=0)
+
+
+def test_orthographic_180_matches_torch_path(monkeypatch):
+    cam = DualFisheye(20, fov=math.pi, lens="orthographic")
+    img, R = _images(3, 20), random_rotation(3, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        ref, out = _torch_path(monkeypatch, lambda: cam.rotate(img, R))
+    torch.testing.assert_close(out, ref, atol=ATOL, rtol=0)
+
+
+@pytest.mark.parametrize("H", [2, 3, 17, 64])
+@pytest.mark.parametrize("B", [1, 4])
+def test_sizes_and_batches(monkeypatch, H, B):
+    cam = DualFisheye(H)
+    img, R = _images(B, H, seed=H), random_rotation(B, generator=torch.Generator().manual_seed(H))
+    with torch.no_grad():
+        (ref, vref), (out, v) = _torch_path(monkeypatch, lambda: cam.rotate(img, R, return_mask=True))
+    assert torch.equal(v, vref)
+    torch.testing.assert_close(out, ref, atol=ATOL, rtol=0)
+
+
+def test_general_lens_layout(monkeypatch):
+    """A T_l whose back lens is not the mirror of the front one: the kernels' general lens
+    choice, not the mirror shortcut."""
+    T_l = torch.eye(4, dtype=torch.float64)
+    T_l[:3, :3] = rpy_to_matrix(torch.tensor([0.0, 0.0, math.radians(170.0)], dtype=torch.float64))
+    cam = DualFisheye(20, fov=math.radians(200.0), T_l=T_l)
+    assert not cam.vcr._back_is_mirror
+    img, R = _images(3, 20), random_rotation(3, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        (ref, vref), (out, v) = _torch_path(monkeypatch, lambda: cam.rotate(img, R, return_mask=True))
+    assert torch.equal(v, vref)
+    torch.testing.assert_close(out, ref, atol=ATOL, rtol=0)
+
+
+def test_one_rotation_for_many_images_and_uint8(monkeypatch):
+    cam = DualFisheye(16)
+    img = (_images(4, 16) * 255).round().to(torch.uint8)
+    R = random_rotation(1, generator=torch.Generator().manual_seed(4))[0]
+    with torch.no_grad():
+        ref, out = _torch_path(monkeypatch, lambda: cam.rotate(img, R))
+    assert out.dtype == torch.uint8
+    assert (out.int() - ref.int()).abs().max() <= 1  # rounding of values that differ by < 1e-4
+
+
+def test_identity_and_half_turn_exact_enough():
+    """The kernels keep VCR's defining properties on their own: the identity returns the image
+    inside the circles, a half turn about z swaps the lenses."""
+    cam = DualFisheye(32)
+    img = _images(2, 32) * cam.circle_mask()
+    with torch.no_grad():
+        same = cam.rotate(img, torch.eye(3))
+        swapped = cam.rotate(img, rpy_to_matrix(torch.tensor([0.0, 0.0, math.pi])))
+    torch.testing.assert_close(same, img, atol=1e-5, rtol=0)
+    torch.testing.assert_close(swapped, torch.cat([img[..., 32:], img[..., :32]], -1), atol=1e-5, rtol=0)
+
+
+def test_rotation_warp_and_frames(monkeypatch):
+    """rotation_warp's grid (kernel, planar) and warp_frames from strided uint8 frames."""
+    cam = DualFisheye(16)
+    R = random_rotation(3, generator=torch.Generator().manual_seed(5))
+    frames = (torch.rand(3, 4, 16, 32, 3, generator=torch.Generator().manual_seed(6)) * 255).to(torch.uint8)
+    frames = frames.permute(0, 1, 4, 2, 3)  # (B, S, C, H, 2H), strided, as the sample pipeline reads it
+
+    def run():
+        w = cam.rotation_warp(R)
+        x, valid = cam.warp_frames(frames, w, scale=1 / 255)
+        labels = cam.warp(frames[:, 0, :1].float(), w, mode="nearest")
+        return w.grid.clone(), w.valid.clone(), x, valid, labels
+
+    ref, out = _torch_path(monkeypatch, run)
+    assert torch.equal(out[1], ref[1]) and torch.equal(out[3], ref[3])
+    torch.testing.assert_close(out[0][ref[1]], ref[0][ref[1]], atol=1e-5, rtol=0)
+    torch.testing.assert_close(out[2], ref[2], atol=ATOL, rtol=0)
+    assert (out[4] != ref[4]).float().mean() < 1e-3  # nearest: only exact ties may differ
+
+
+def test_lookup_with_non_unit_rays(monkeypatch):
+    cam = DualFisheye(16)
+    g = torch.Generator().manual_seed(7)
+    rays = torch.randn(2, 10, 12, 3, generator=g) * 3.0  # any non-zero length
+    img = _images(2, 16)
+
+    def run():
+        w = cam.lookup(rays)
+        return w.valid.clone(), cam.warp(img, w)
+
+    (vref, ref), (v, out) = _torch_path(monkeypatch, run)
+    assert torch.equal(v, vref)
+    torch.testing.assert_close(out, ref, atol=ATOL, rtol=0)
+
+
+def test_threads_do_not_change_results():
+    cam = DualFisheye(96)
+    img, R = _images(6, 96), random_rotation(6, generator=torch.Generator().manual_seed(8))
+    before = torch.get_num_threads()
+    try:
+        outs = []
+        for n in (1, 2, 3):
+            torch.set_num_threads(n)
+            with torch.no_grad():
+                outs.append(cam.rotate(img, R))
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
+
+
+def test_lens_series_fit_and_fallback(monkeypatch):
+    """A camera the series cannot fit (fov 300 deg) keeps the torch path, with the same results."""
+    wide = DualFisheye(12, fov=math.radians(300.0), lens="stereographic")
+    far = DualFisheye(12, fov=math.radians(300.0), lens="equidistant")
+    assert kernels.LensSeries.fit(far.lens, far.fov) is None
+    series = kernels.LensSeries.fit(wide.lens, wide.fov)
+    assert series is not None and series.error <= kernels.FIT_TOLERANCE
+    img, R = _images(2, 12), random_rotation(2, generator=torch.Generator().manual_seed(9))
+    with torch.no_grad():
+        ref, out = _torch_path(monkeypatch, lambda: far.rotate(img, R))
+    assert torch.equal(out, ref)  # the same torch path both times
+
+
+def test_lens_series_values():
+    """q(t) = r(2 atan t) / (t r(fov / 2)) from the series, against the lens model in float64."""
+    cam = DualFisheye(8, fov=math.radians(190.0), lens="equisolid")
+    s = kernels.LensSeries.fit(cam.lens, cam.fov)
+    t = np.linspace(1e-3, s.t_max, 101)
+    q = np.polynomial.chebyshev.chebval(2 * (t / s.t_max) ** 2 - 1, s.coefficients.astype(np.float64))
+    r = cam.lens.radius(torch.from_numpy(2 * np.arctan(t))).numpy()
+    r_max = float(cam.lens.radius(torch.tensor(cam.fov / 2, dtype=torch.float64)))
+    np.testing.assert_allclose(q, r / (t * r_max), rtol=1e-6)
+
+
+_CAM = DualFisheye(16)
+
+
+def _child(queue) -> None:
+    torch.set_num_threads(1)  # as a DataLoader worker does (torch's OpenMP does not survive fork)
+    pool_inherited = kernels._pool is not None
+    with torch.no_grad():
+        out = _CAM.rotate(_images(2, 16), random_rotation(2, generator=torch.Generator().manual_seed(10)))
+    queue.put((pool_inherited, float(out.sum())))
+
+
+def test_works_after_fork():
+    """A process forked after the kernels ran on their thread pool (a DataLoader worker) runs
+    them too, without the parent's pool threads (which a fork does not copy)."""
+    with torch.no_grad():
+        big = DualFisheye(128).rotate(_images(8, 128), random_rotation(8))  # the pool starts
+        expected = _CAM.rotate(_images(2, 16), random_rotation(2, generator=torch.Generator().manual_seed(10)))
+    assert big.shape[0] == 8 and (torch.get_num_threads() == 1 or kernels._pool is not None)
+    ctx = mp.get_context("fork")
+    queue = ctx.Queue()
+    p = ctx.Process(target=_child, args=(queue,))
+    p.start()
+    try:
+        pool_inherited, got = queue.get(timeout=60)
+    finally:
+        p.join(timeout=60)
+        if p.is_alive():
+            p.kill()
+    assert p.exitcode == 0 and not pool_inherited
+    assert got == pytest.approx(float(expected.sum()), abs=1e-3)
+
+
+def test_autograd_keeps_the_torch_path():
+    """With gradients wanted, rotate runs the torch path (float64 gradcheck lives in
+    test_dualfisheye.py); the kernels are for no-grad float32 calls."""
+    cam = DualFisheye(8)
+    img = _images(1, 8).requires_grad_()
+    out = cam.rotate(img, torch.eye(3))
+    out.sum().backward()
+    assert img.grad is not None and torch.isfinite(img.grad).all()
