@@ -52,7 +52,7 @@ def _config_arguments() -> list[tuple[str, dict]]:
     add_argument options)``. Each defaults to ``None``: the preset's value."""
     from exdof.data.samples import MODES, SampleConfig
     from exdof.models.vunet import ARCHS
-    from exdof.train.configs import NetConfig
+    from exdof.train.configs import PRECISIONS, NetConfig
 
     goal_min = "policies: 0 lets the current view be the goal"
     return [
@@ -72,6 +72,10 @@ def _config_arguments() -> list[tuple[str, dict]]:
         ("--size", {"type": int, "help": "pixels per lens (the data's)"}),
         ("--widths", {"type": int, "nargs": "+", "help": "network widths (first conv, then each block)"}),
         ("--pool-scales", {"type": int, "nargs": "*", "help": "pooled L1 terms of the image losses"}),
+        (
+            "--precision",
+            {"choices": PRECISIONS, "help": "networks in fp32 or bf16 (default auto: bf16 on CPUs with native bf16)"},
+        ),
         ("--workers", {"type": int, "help": "data-loader processes"}),
         ("--checkpoint-every", {"type": int}),
         ("--val-every", {"type": int}),

@@ -37,7 +37,17 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["DEGREE", "ENV", "LensSeries", "RimFix", "available", "fill_grid", "fill_source_buffer", "rotate_grid"]
+__all__ = [
+    "DEGREE",
+    "ENV",
+    "LensSeries",
+    "RimFix",
+    "available",
+    "fill_grid",
+    "fill_source_buffer",
+    "grid_backward",
+    "rotate_grid",
+]
 
 #: Environment variable that turns the kernels off when set to ``0``.
 ENV = "EXDOF_VCR_KERNELS"
@@ -75,11 +85,13 @@ class LensSeries:
         coefficients: ``(DEGREE + 1,)`` float32 Chebyshev coefficients of q.
         t_max: ``tan(fov / 4)``: t of a ray on the image circle; rays with larger t are outside.
         error: the fit's largest error relative to max |q|, measured in float64 on 4,097 points.
+        derivative: ``(DEGREE + 1,)`` float32 Chebyshev coefficients of dq/dtau (the last 0).
     """
 
     coefficients: np.ndarray
     t_max: float
     error: float
+    derivative: np.ndarray
 
     @classmethod
     def fit(cls, lens, fov: float) -> LensSeries | None:
@@ -109,7 +121,9 @@ class LensSeries:
         error = float(np.max(np.abs(fitted - exact)) / np.max(np.abs(exact)))
         if not error <= FIT_TOLERANCE:
             return None
-        return cls(coefficients=c.astype(np.float32), t_max=t_max, error=error)
+        dc = np.zeros(DEGREE + 1)
+        dc[:DEGREE] = np.polynomial.chebyshev.chebder(c)
+        return cls(coefficients=c.astype(np.float32), t_max=t_max, error=error, derivative=dc.astype(np.float32))
 
 
 # ---------------------------------------------------------------------------------- threads
@@ -232,6 +246,73 @@ def _grid_kernel(grid, valid, rim, rim_c, M, rays, unit, limit, cheb, t_max, sca
             rim_out[p] = (np.uint8(1) if front else np.uint8(2)) if ok and rho2 > rim_from2 else np.uint8(0)
 
 
+def _grid_grad_kernel(grad_rays, grad_grid, valid, M, rays, cheb, dcheb, t_max, scale, start, stop):
+    """Rays' gradient ``(B, 3, N)`` of the flat pixels ``[start, stop)`` from the planar grid's
+    ``(B, 2, N)``: see :func:`grid_backward` (the chain rule through :func:`_grid_kernel`'s
+    formula, mirror lens layout, rays of any length)."""
+    N = grad_grid.shape[2]
+    inv_t2 = np.float32(1.0 / (t_max * t_max))
+    for b in range(start // N, (stop - 1) // N + 1):
+        p0 = max(start - b * N, 0)
+        p1 = min(stop - b * N, N)
+        mb = b if M.shape[0] > 1 else 0
+        r = rays[b if rays.shape[0] > 1 else 0]
+        m00, m01, m02 = M[mb, 0, 0], M[mb, 0, 1], M[mb, 0, 2]
+        m10, m11, m12 = M[mb, 1, 0], M[mb, 1, 1], M[mb, 1, 2]
+        m20, m21, m22 = M[mb, 2, 0], M[mb, 2, 1], M[mb, 2, 2]
+        g = grad_grid[b]
+        ok_in = valid[b]
+        out = grad_rays[b]
+        for j in range(p1 - p0):
+            p = p0 + j
+            dx, dy, dz = r[0, p], r[1, p], r[2, p]
+            x = m00 * dx + m01 * dy + m02 * dz
+            y = m10 * dx + m11 * dy + m12 * dz
+            z = m20 * dx + m21 * dy + m22 * dz
+            front = z >= np.float32(0.0)
+            sz = np.float32(1.0) if front else np.float32(-1.0)
+            zz = abs(z)
+            half_sign = np.float32(0.5) if front else np.float32(-0.5)
+            s2 = x * x + y * y
+            n = math.sqrt(s2 + zz * zz)
+            inv = np.float32(1.0) / (n + zz)
+            t2 = s2 * inv * inv
+            w = t2 * inv_t2
+            inside = w < np.float32(1.0)  # beyond, q is evaluated at the clamp: no gradient through t
+            tau = np.float32(2.0) * min(w, np.float32(1.0)) - np.float32(1.0)
+            b1 = np.float32(0.0)
+            b2 = np.float32(0.0)
+            d1 = np.float32(0.0)
+            d2 = np.float32(0.0)
+            for k in range(DEGREE, 0, -1):
+                b1, b2 = cheb[k] + np.float32(2.0) * tau * b1 - b2, b1
+                d1, d2 = dcheb[k] + np.float32(2.0) * tau * d1 - d2, d1
+            q = cheb[0] + tau * b1 - b2
+            dq_dtau = dcheb[0] + tau * d1 - d2
+            k_ = scale * q * inv
+            ok = ok_in[p] != 0
+            Gx = g[0, p] if ok else np.float32(0.0)
+            Gy = g[1, p] if ok else np.float32(0.0)
+            # Reverse mode through gx = half_sign (k x - 1), gy = k y, k = scale q(tau) / (n + |z|).
+            dk = Gx * half_sign * x + Gy * y
+            gx_ = Gx * half_sign * k_
+            gy_ = Gy * k_
+            dq = dk * scale * inv
+            dinv = dk * scale * q
+            dt2 = dq * dq_dtau * np.float32(2.0) * inv_t2 if inside else np.float32(0.0)
+            ds2 = dt2 * inv * inv
+            dinv += dt2 * np.float32(2.0) * s2 * inv
+            dden = -dinv * inv * inv  # d(inv) = -inv^2 d(n + |z|)
+            ds2 += dden * np.float32(0.5) / n
+            dzz = dden + dden * zz / n
+            gx_ += ds2 * np.float32(2.0) * x
+            gy_ += ds2 * np.float32(2.0) * y
+            gz_ = dzz * sz
+            out[0, p] = m00 * gx_ + m10 * gy_ + m20 * gz_  # M^T
+            out[1, p] = m01 * gx_ + m11 * gy_ + m21 * gz_
+            out[2, p] = m02 * gx_ + m12 * gy_ + m22 * gz_
+
+
 def _buffer_kernel(src, buf, scale, dst, near, pad, start, stop):
     """Planes ``[start, stop)`` of the ``P x C`` planes of the padded buffer: see
     :func:`fill_source_buffer`."""
@@ -336,6 +417,7 @@ def _scatter_kernel(out, C, N, fix_index, fix_value, fix_count, cuts, start, sto
 
 if numba is not None:  # compiled on first call, then cached on disk
     _grid_jit = _jit(_grid_kernel)
+    _grid_grad_jit = _jit(_grid_grad_kernel)
     _rim_jit = _jit(_rim_values)
     _grid_rim_jit = _jit(_grid_rim_kernel)
     _buffer_jit = _jit(_buffer_kernel)
@@ -393,6 +475,33 @@ def fill_grid(
         bool(mirror),
     )
     _parallel(_grid_jit, B * N, _MIN_GRID_CHUNK, *args)
+
+
+def grid_backward(
+    grad_rays: Tensor, grad_grid: Tensor, valid: Tensor, M: Tensor, rays: Tensor, lens: LensSeries, scale: float
+) -> None:
+    """The gradient of :func:`fill_grid`'s grid with respect to its rays (mirror lens layout,
+    ``unit = False``), written into ``grad_rays``.
+
+    Args:
+        grad_rays: ``(B, 3, N)`` float32 contiguous output.
+        grad_grid: ``(B, 2, N)`` float32 contiguous: the gradient of the planar grid.
+        valid: ``(B, N)`` bool: the forward's validity (invalid rays get zero gradient).
+        M, rays, lens, scale: as given to :func:`fill_grid`.
+    """
+    B, N = grad_grid.shape[0], grad_grid.shape[2]
+    args = (
+        grad_rays.numpy(),
+        grad_grid.numpy(),
+        valid.numpy().view(np.uint8),
+        M.numpy(),
+        rays.numpy(),
+        lens.coefficients,
+        lens.derivative,
+        np.float32(lens.t_max),
+        np.float32(scale),
+    )
+    _parallel(_grid_grad_jit, B * N, _MIN_GRID_CHUNK, *args)
 
 
 def fill_source_buffer(images: Tensor, buf: Tensor, scale: float, dst: Tensor, near: Tensor, pad: int) -> None:

@@ -366,6 +366,9 @@ class VCR:
         half = 0.5 * self.camera.fov
         limit = half if out_mask is None else torch.where(out_mask, half, -1.0).to(rays.dtype)
         if torch.is_grad_enabled() and (M.requires_grad or rays.requires_grad):
+            series = self._kernel_series(rays) if not M.requires_grad and self._back_is_mirror else None
+            if series is not None:  # gradients to the rays only: the kernels' forward and backward
+                return _KernelGrid.apply(rays, M, self._t2_limit(out_mask, N, series), self, series, unit)
             return self._grid_chunk(M, rays, limit, B)
         series = self._kernel_series(rays)
         if series is not None:
@@ -407,10 +410,7 @@ class VCR:
         grid is a ``(B, N, 2)`` view of a planar ``(B, 2, N)`` tensor (``grid_sample`` reads it
         as fast), in scratch memory when ``out`` is given (whose tensors it does not use)."""
         N = rays.shape[-1]
-        if out_mask is None:
-            limit = self._cache.get(("t2_limit", N), None, lambda: (torch.full((1, N), series.t_max**2),))[0]
-        else:
-            limit = torch.where(out_mask, series.t_max**2, -1.0).to(torch.float32)
+        limit = self._t2_limit(out_mask, N, series)
         if out is not None:
             planar = self._scratch.get("grid_planar", (B, 2, N), torch.float32, None)
             valid = self._scratch.get("valid", (B, N), torch.bool, None) if out[1] is not None else None
@@ -431,6 +431,13 @@ class VCR:
             self._scratch.get("rim", (B, N), torch.uint8, None),
         )
         return planar.transpose(1, 2), valid
+
+    def _t2_limit(self, out_mask: Tensor | None, N: int, series: kernels.LensSeries) -> Tensor:
+        """``(B or 1, N)`` float32: the kernels' per-position limit on tan^2(theta / 2)
+        (``series.t_max ** 2``; -1 where ``out_mask`` wants no output)."""
+        if out_mask is None:
+            return self._cache.get(("t2_limit", N), None, lambda: (torch.full((1, N), series.t_max**2),))[0]
+        return torch.where(out_mask, series.t_max**2, -1.0).to(torch.float32).contiguous()
 
     def _grid_chunk(
         self,
@@ -621,3 +628,36 @@ class VCR:
         if squeeze:
             out, valid = out[0], valid[0]
         return (out, valid) if return_mask else out
+
+
+class _KernelGrid(torch.autograd.Function):
+    """:meth:`VCR._grid` of rays that need gradients, by the compiled kernels: the forward of
+    :func:`~exdof.geometry.kernels.fill_grid` and the chain rule through the same formula
+    (:func:`~exdof.geometry.kernels.grid_backward`), instead of autograd through some twenty
+    torch operations. Mirror lens layout, float32 CPU, gradients to the rays only (``M`` fixed);
+    the torch path serves everything else, float64 gradcheck included."""
+
+    @staticmethod
+    def forward(ctx, rays: Tensor, M: Tensor, limit: Tensor, vcr: VCR, series: kernels.LensSeries, unit: bool):
+        B, N = max(M.shape[0], rays.shape[0]), rays.shape[-1]
+        planar = torch.empty(B, 2, N)
+        valid = torch.empty(B, N, dtype=torch.bool)
+        M32, rays32 = M.detach().to(torch.float32).contiguous(), rays.detach().contiguous()
+        scale = vcr.camera.size / (vcr.camera.size + 2 * _PAD)
+        rim = vcr._scratch.get("rim", (B, N), torch.uint8, None)
+        kernels.fill_grid(planar, valid, M32, rays32, limit, series, unit, scale, vcr._Q_back_from_front, True, rim)
+        ctx.save_for_backward(rays32, M32, valid)
+        ctx.series, ctx.scale, ctx.ray_batch = series, scale, rays.shape[0]
+        ctx.mark_non_differentiable(valid)
+        return planar.transpose(1, 2), valid
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_grid: Tensor, _grad_valid: Tensor | None):
+        rays, M, valid = ctx.saved_tensors
+        B, N = valid.shape
+        grad = torch.empty(B, 3, N)
+        kernels.grid_backward(grad, grad_grid.transpose(1, 2).contiguous(), valid, M, rays, ctx.series, ctx.scale)
+        if ctx.ray_batch == 1 and B > 1:
+            grad = grad.sum(0, keepdim=True)
+        return grad, None, None, None, None, None

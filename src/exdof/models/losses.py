@@ -51,16 +51,28 @@ def pooled_l1(pred: Tensor, target: Tensor, mask: Tensor, scales: tuple[int, ...
     if not scales:
         return pred.new_zeros(pred.shape[:-3])
     lead = pred.shape[:-3]
-    C, H, W = pred.shape[-3:]
-    m = mask.to(pred.dtype).expand(*lead, H, W).reshape(-1, 1, H, W)
-    p = pred.reshape(-1, C, H, W) * m
-    t = target.expand_as(pred).reshape(-1, C, H, W) * m
-    total = pred.new_zeros(p.shape[0])
-    for k in scales:
+    m = mask.to(pred.dtype).expand(*lead, *pred.shape[-2:]).unsqueeze(-3)
+    return _pooled_terms((pred - target.expand_as(pred)) * m, m, scales)
+
+
+def _pooled_terms(d: Tensor, m: Tensor, scales: tuple[int, ...]) -> Tensor:
+    """:func:`pooled_l1` from the masked difference ``d = (pred - target) m`` ``(..., C, H, W)``
+    and the mask ``m`` ``(..., 1, H, W)``: pooling is linear, so ``pool(p m) - pool(t m) =
+    pool(d)``, and a scale that a smaller one divides is pooled from that one's level (a 2x2
+    average of 2x2 averages is the 4x4 average): one pass at full resolution in all."""
+    lead = d.shape[:-3]
+    C, H, W = d.shape[-3:]
+    level, mlevel, at = d.reshape(-1, C, H, W), m.reshape(-1, 1, H, W), 1
+    total = d.new_zeros(level.shape[0])
+    for k in sorted(scales):
         if H % k:
             raise ConfigError(f"pool scale {k} does not divide the lens size {H}: choose pool scales that divide it")
-        mp = F.avg_pool2d(m, k)
-        total = total + masked_l1(F.avg_pool2d(p, k), F.avg_pool2d(t, k), mp[:, 0] > 0)
+        if k % at:  # not a multiple of the level reached: pool from full resolution
+            level, mlevel, at = d.reshape(-1, C, H, W), m.reshape(-1, 1, H, W), 1
+        level, mlevel, at = F.avg_pool2d(level, k // at), F.avg_pool2d(mlevel, k // at), k
+        keep = (mlevel > 0).to(d.dtype)
+        num = (level.abs() * keep).sum(dim=(-3, -2, -1))
+        total = total + num / (keep.sum(dim=(-3, -2, -1)) * C).clamp_min(1.0)
     return total.view(lead)
 
 
@@ -68,16 +80,21 @@ def image_loss(pred: Tensor, target: Tensor, mask: Tensor, scales: tuple[int, ..
     """``J_v`` / ``J_i`` of predictions ``(B, N, 3, H, 2H)`` against targets ``(B, N, ...)`` or
     one goal ``(B, 1, ...)``, with ``mask`` ``(B, N or 1, H, 2H)``.
 
+    The same values as :func:`masked_l1` plus :func:`pooled_l1`, in fewer passes over the
+    images: the masked difference ``d = (pred - target) m`` is formed once, ``|d| = m |pred -
+    target|`` gives the plain term (``m >= 0``) and the pooled terms pool ``d`` itself.
+
     Returns:
         ``(loss, per_step)``: the training loss (plain term plus the pooled terms), a scalar, and
         the plain term per step ``(N,)`` (detached; the paper's metric).
     """
-    target = target.expand_as(pred)
-    mask = mask.expand(*pred.shape[:2], *pred.shape[-2:])
-    plain = masked_l1(pred, target, mask)  # (B, N)
+    m = mask.to(pred.dtype).expand(*pred.shape[:2], *pred.shape[-2:]).unsqueeze(-3)  # (B, N, 1, H, 2H)
+    d = (pred - target.expand_as(pred)) * m
+    den = (m.sum(dim=(-3, -2, -1)) * pred.shape[-3]).clamp_min(1.0)
+    plain = d.abs().sum(dim=(-3, -2, -1)) / den  # (B, N)
     loss = plain.mean()
     if scales:
-        loss = loss + pooled_l1(pred, target, mask, scales).mean()
+        loss = loss + _pooled_terms(d, m, scales).mean()
     return loss, plain.detach().mean(0)
 
 

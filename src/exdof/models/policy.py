@@ -88,7 +88,7 @@ class Policy(nn.Module):
             ],
             1,
         )
-        raw = self.out(self.encoder(x)).view(image.shape[0], self.config.horizon, 6)
+        raw = self.out(self.encoder(x)).float().view(image.shape[0], self.config.horizon, 6)  # float32 under autocast
         return torch.tanh(raw) * self.scale
 
     def act(self, image: Tensor, goal: Tensor) -> Tensor:

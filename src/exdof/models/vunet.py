@@ -177,7 +177,7 @@ class FlowVUNet(VUNet):
         B, N, H = image.shape[0], self.config.horizon, self.config.size
         z = self.encoder(self.preprocess(image))  # (B, C, 1, 1)
         a = (actions / self.scale).reshape(B, 6 * N, 1, 1)
-        out = self.head(self.decoder(torch.cat([z, a], 1))).view(B, N, 2, 6, H, H)
+        out = self.head(self.decoder(torch.cat([z, a.to(z.dtype)], 1))).float().view(B, N, 2, 6, H, H)
         grids = self.identity + 2.0 * torch.tanh(out[:, :, :, :4]).view(B, N, 2, 2, 2, H, H).permute(
             0, 1, 2, 3, 5, 6, 4
         )
@@ -224,7 +224,8 @@ class DepthVUNet(VUNet):
         for k, (up, fuse) in enumerate(zip(self.ups, self.fuse, strict=True)):
             level = len(feats) - 2 - k
             x = fuse(torch.cat([up(x), feats[level]], 1))
-        rho = torch.sigmoid(self.head(x)) * self.config.max_inverse_depth  # (B, 2, h, h)
+        # (B, 2, h, h), float32 under autocast too
+        rho = torch.sigmoid(self.head(x).float()) * self.config.max_inverse_depth
         rho = F.interpolate(rho, size=(self.config.size, self.config.size), mode="bilinear", align_corners=False)
         return channels_to_lenses(rho)
 
@@ -250,11 +251,15 @@ class DepthVUNet(VUNet):
                 C = x.shape[1]
                 return out.view(parts, C, B * N // parts, H, 2 * H).transpose(1, 2).reshape(B * N, C, H, 2 * H)
         else:
-            rho = rho.expand(B, -1, -1, -1).repeat_interleave(N, 0)
-            image = image.expand(B, -1, -1, -1).repeat_interleave(N, 0)
+            # Each image serves its N steps: sample it once through a grid N images tall
+            # (B, N H, 2H) instead of repeating it N times (same values, N times fewer copies).
+            rho = rho.expand(B, -1, -1, -1)
+            image = image.expand(B, -1, -1, -1)
 
             def sample(x: Tensor, rays: Tensor) -> Tensor:
-                return cam.warp(x, cam.lookup(rays))
+                out = cam.warp(x, cam.lookup(rays.reshape(B, N * H, 2 * H, 3)))  # (B, C, N H, 2H)
+                C = x.shape[1]
+                return out.view(B, C, N, H, 2 * H).transpose(1, 2).reshape(B * N, C, H, 2 * H)
 
         # Iteration 1 is the formula as written: the inverse depth of I(0) at R_i d scales t_i.
         rho_src = sample(rho, Rd).permute(0, 2, 3, 1)
@@ -272,7 +277,10 @@ class DepthVUNet(VUNet):
         return pred.reshape(B, N, 3, H, 2 * H) * self.circle
 
     def forward(self, image: Tensor, actions: Tensor) -> Tensor:
-        return self.render(image, self.inverse_depth(image), actions)
+        rho = self.inverse_depth(image)
+        # The geometry in float32 even under a training's bf16 autocast (rays, poses, sampling).
+        with torch.autocast(image.device.type, enabled=False):
+            return self.render(image.float(), rho.float(), actions.float())
 
 
 def make_vunet(config: VUNetConfig) -> VUNet:

@@ -32,6 +32,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from exdof.data.samples import VAL_FRACTION, SampleConfig
 from exdof.errors import ConfigError
 from exdof.models.losses import policy_pool_scales
@@ -45,7 +47,9 @@ __all__ = [
     "TRAIN_PRESETS",
     "NetConfig",
     "OptimConfig",
+    "PRECISIONS",
     "TrainConfig",
+    "autocast_dtype",
     "flat_config",
     "resolve",
     "run_config",
@@ -53,6 +57,8 @@ __all__ = [
 
 #: The model kinds a run trains.
 MODELS = ("vunet", "envnet", "objnet", "il")
+#: :attr:`OptimConfig.precision`'s choices.
+PRECISIONS = ("auto", "fp32", "bf16")
 #: The preset of :func:`resolve` and ``exdof train`` when none is named.
 DEFAULT_PRESET = "cpu"
 
@@ -103,6 +109,12 @@ class OptimConfig:
         k_r: the weight of the action regulariser in the policies' loss ``J_i + k_r J_r``.
         pool_scales: the pooled L1 terms of the image losses (each >= 2, dividing the lens size;
             :func:`resolve` gives policies coarser ones).
+        precision: the networks' convolutions and linear layers in ``"fp32"`` or ``"bf16"``
+            (autocast; the geometry, the rendering and the losses stay float32), or ``"auto"``:
+            bf16 on a CPU with native bf16 (AMX or AVX512-BF16), float32 elsewhere
+            (:func:`autocast_dtype`; the run's config.json records what it used).
+        channels_last: the networks' 4-D weights and activations in channels-last memory
+            format (the same arithmetic, faster convolutions on CPUs).
     """
 
     batch: int = 16
@@ -110,9 +122,13 @@ class OptimConfig:
     lr: float = 1e-3
     k_r: float = 0.1
     pool_scales: tuple[int, ...] = (2, 4, 8)
+    precision: str = "auto"
+    channels_last: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "pool_scales", tuple(self.pool_scales))
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         for name in ("batch", "steps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -289,6 +305,19 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         "workers": 0,
     },
 }
+
+
+def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
+    """The autocast dtype of :attr:`OptimConfig.precision` on ``device``: ``torch.bfloat16`` or
+    ``None`` (float32). ``"auto"`` picks bf16 on a CPU whose oneDNN has native bf16 (AMX or
+    AVX512-BF16: convolutions 2-4x faster there), never on other devices."""
+    if precision == "bf16":
+        return torch.bfloat16
+    if precision == "auto" and device.type == "cpu":
+        probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+        native = any(bool(getattr(torch.cpu, p, lambda: False)()) for p in probes)
+        return torch.bfloat16 if native else None
+    return None
 
 
 def _required(f: dataclasses.Field) -> bool:

@@ -46,7 +46,7 @@ from exdof.errors import ExdofError, TrainError
 from exdof.models import Policy, make_vunet
 from exdof.models.io import checkpoint_dir, load, load_optimizer, load_weights, save_checkpoint
 from exdof.models.losses import action_regulariser, image_loss
-from exdof.train.configs import TrainConfig, run_config
+from exdof.train.configs import TrainConfig, autocast_dtype, run_config
 from exdof.train.validation import (
     evaluate_vunet,
     fixed_batches,
@@ -55,7 +55,17 @@ from exdof.train.validation import (
     vunet_baselines,
 )
 
-__all__ = ["StepBatches", "TrainError", "build_model", "goal_limit", "step_loss", "train", "validate"]
+__all__ = [
+    "StepBatches",
+    "TrainError",
+    "build_model",
+    "goal_limit",
+    "make_optimizer",
+    "precision_context",
+    "step_loss",
+    "train",
+    "validate",
+]
 
 
 # ----------------------------------------------------------------------------- data
@@ -156,6 +166,21 @@ def goal_limit(config: TrainConfig, step: int | None) -> int | None:
         return top
     cur = 1 + (config.sample.horizon - 1) * step // config.sample.goal_curriculum
     return cur if top is None else min(cur, top)
+
+
+def make_optimizer(config: TrainConfig, model: nn.Module) -> torch.optim.Adam:
+    """Adam over ``model``'s parameters. Not the fused form: with channels-last parameters and
+    moments restored from a checkpoint (stored contiguous) it did not resume to identical
+    weights, and it saved little here (one Adam step is ~4% of a CPU step)."""
+    return torch.optim.Adam(model.parameters(), lr=config.optim.lr)
+
+
+def precision_context(config: TrainConfig, device: torch.device):
+    """The autocast of ``config.optim.precision`` on ``device`` (a no-op context for float32):
+    the networks' convolutions and linear layers in bf16; the models keep their geometry,
+    rendering and outputs in float32 (see :class:`~exdof.models.DepthVUNet`)."""
+    dtype = autocast_dtype(config.optim.precision, device)
+    return torch.autocast(device.type, dtype=dtype, enabled=dtype is not None)
 
 
 def step_loss(
@@ -342,7 +367,7 @@ def _restore(config: TrainConfig, run: Path, model: nn.Module, opt: torch.optim.
 
 
 def _write_config(
-    run: Path, config: TrainConfig, world: int, before: dict, start: int, vunet_ckpt: Path | None
+    run: Path, config: TrainConfig, world: int, before: dict, start: int, vunet_ckpt: Path | None, device: torch.device
 ) -> None:
     """``RUN/config.json``. ``provenance`` is the run's first segment's; each resume that trains
     appends its own (step it resumed from, revision, versions), so a run made across revisions
@@ -358,6 +383,7 @@ def _write_config(
             {
                 "config": config.to_dict(),
                 "world_size": world,
+                "autocast": str(autocast_dtype(config.optim.precision, device) or "off").replace("torch.", ""),
                 "provenance": before.get("provenance") or now,
                 **({"resumed": resumed} if resumed else {}),
                 **({"vunet_checkpoint": str(vunet_ckpt.resolve())} if vunet_ckpt is not None else {}),
@@ -377,15 +403,17 @@ def _setup(config: TrainConfig, device: torch.device, rank: int, world: int) -> 
     train_ds, val_ds, camera = _datasets(config)
     torch.manual_seed(config.seed)
     model = build_model(config, camera).to(device)
+    if config.optim.channels_last:
+        model = model.to(memory_format=torch.channels_last)
     # A folder whose run was stopped before its first checkpoint holds a config.json but nothing
     # trained: that run starts afresh, with this segment's provenance and VUNet checkpoint.
     trained = (run / "latest.json").exists()
     before = json.loads((run / "config.json").read_text()) if trained else {}
     vunet_ckpt, vunet = _pinned_vunet(config, device, camera, before)
-    opt = torch.optim.Adam(model.parameters(), lr=config.optim.lr)
+    opt = make_optimizer(config, model)
     start = _restore(config, run, model, opt, trained)
     if rank == 0:
-        _write_config(run, config, world, before, start, vunet_ckpt)
+        _write_config(run, config, world, before, start, vunet_ckpt, device)
     net = model
     if world > 1:
         net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
@@ -410,7 +438,8 @@ def _step(s: _Session, batch: dict, step: int, metrics: _Metrics) -> dict[str, f
     every rank together, rather than one waiting in an all-reduce) when the loss is not finite."""
     gen = step_generator(s.config.seed, step, s.rank)
     sample = augment(batch, s.config.sample, None, gen, device=s.device, camera=s.camera)
-    loss, logged = step_loss(s.config, s.net, s.vunet, sample, gen, step)
+    with precision_context(s.config, s.device):
+        loss, logged = step_loss(s.config, s.net, s.vunet, sample, gen, step)
     finite = math.isfinite(logged["loss"])
     if s.distributed:
         flag = torch.tensor([1.0 if finite else 0.0], device=s.device)
