@@ -243,3 +243,34 @@ def test_worker_processes_start_from_a_script_on_standard_input(tmp_path):
     out = subprocess.run([sys.executable, str(tmp_path / "unguarded.py")], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "2" and len(read_rows(tmp_path / "b")) == 2
+
+
+def test_threads_left_to_the_runner(tmp_path):
+    """``threads=None``: all cores for RO and refining controllers, one thread for the rest;
+    the plan is recorded in config.json and kept when the evaluation resumes on another
+    machine; the default backend runs each thread group on the processes its threads leave
+    cores for, with the rows of a serial run."""
+    from exdof.eval.runner import _grouped, _pending_jobs, _serial, method_threads, plan_trials
+
+    assert method_threads(MethodSpec("ro", "gs+", {"vunet": "v"}), cores=4) == 4
+    assert method_threads(MethodSpec("envnet", "gs+", {"envnet": "e"}, {"refine_iters": 40}), cores=4) == 4
+    assert method_threads(MethodSpec("envnet", "gs+", {"envnet": "e"}), cores=4) == 1
+    assert method_threads(MethodSpec("oracle"), cores=4) == 1
+    methods = [MethodSpec("still"), MethodSpec("oracle")]
+    cfg = EvalConfig(methods=methods, worlds=["arm/0"], trials=2, steps=2)
+    assert cfg.threads is None
+    run_evaluation(cfg, tmp_path / "a", progress=False)  # the default backend
+    doc = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert doc["threads_by_method"] == {"still": 1, "oracle": 1} and doc["config"]["threads"] is None
+    # A plan recorded elsewhere (another machine) wins over this machine's.
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "config.json").write_text(
+        json.dumps({"config": cfg.to_dict(), "threads_by_method": {"still": 2}, "started": "", "provenance": {}})
+    )
+    jobs = _pending_jobs(cfg, plan_trials(cfg), tmp_path / "b")
+    assert {(j["method"]["name"], j["threads"]) for j in jobs} == {("still", 2), ("oracle", 1)}
+    grouped = sorted((r["method"], r["key"], r["e_p"]) for r in _grouped(jobs, cores=2))
+    serial = sorted((r["method"], r["key"], r["e_p"]) for r in _serial(jobs))
+    assert grouped == serial and len(grouped) == 4
+    rows_a = sorted((r["method"], r["key"], r["e_p"]) for r in read_rows(tmp_path / "a"))
+    assert [r for r in rows_a if r[0] == "oracle"] == [r for r in serial if r[0] == "oracle"]

@@ -219,3 +219,37 @@ def test_autograd_keeps_the_torch_path():
     out = cam.rotate(img, torch.eye(3))
     out.sum().backward()
     assert img.grad is not None and torch.isfinite(img.grad).all()
+
+
+def test_lookup_gradients_to_the_rays_match_the_torch_path(monkeypatch):
+    """Lookups whose rays need gradients (the depth VUNet's reprojection, training through it)
+    run the kernels' forward and analytic backward; gradients equal autograd through the torch
+    path's formula (atan2 and the lens model), and finite differences of the grid."""
+    cam = DualFisheye(16, fov=math.radians(190.0), lens="equisolid")
+    g = torch.Generator().manual_seed(11)
+    img = _images(2, 16)
+    rays0 = torch.randn(2, 9, 14, 3, generator=g) * 2.0
+    weights = torch.rand(2, 3, 9, 14, generator=g)
+
+    def run():
+        rays = rays0.clone().requires_grad_()
+        out = cam.warp(img, cam.lookup(rays))
+        (out * weights).sum().backward()
+        return out.detach(), rays.grad
+
+    (ref, ref_g), (out, grad) = _torch_path(monkeypatch, run)
+    torch.testing.assert_close(out, ref, atol=ATOL, rtol=0)
+    torch.testing.assert_close(grad, ref_g, atol=1e-4, rtol=1e-3)
+    # The grid's own derivative by central differences (float64 rays, rounded to float32 in).
+    rays = rays0[:1, :2, :3].clone().requires_grad_()
+    w = cam.lookup(rays)
+    coeff = torch.randn(w.grid.shape, generator=g)
+    (grad,) = torch.autograd.grad((w.grid * coeff).sum(), rays)
+    eps = 1e-2
+    for idx in [(0, 0, 0, 0), (0, 1, 2, 1), (0, 1, 1, 2)]:
+        plus, minus = rays0[:1, :2, :3].clone(), rays0[:1, :2, :3].clone()
+        plus[idx] += eps
+        minus[idx] -= eps
+        with torch.no_grad():
+            fd = ((cam.lookup(plus).grid - cam.lookup(minus).grid) * coeff).sum() / (2 * eps)
+        assert float(grad[idx]) == pytest.approx(float(fd), rel=2e-2, abs=2e-3)

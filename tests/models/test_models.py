@@ -179,3 +179,63 @@ def test_depth_render_of_one_image_for_many_candidates_equals_the_batched_render
         fast = v.render(img, rho, a)
         slow = v.render(img.expand(5, -1, -1, -1).clone(), rho.expand(5, -1, -1, -1).clone(), a)
     torch.testing.assert_close(fast, slow, atol=1e-6, rtol=0)
+
+
+def _pooled_reference(pred, target, mask, scales):
+    """The pooled terms written out: each scale pooled from full resolution, the masked images
+    pooled separately (the definition; losses.py pools their difference, level by level)."""
+    import torch.nn.functional as F
+
+    lead, (C, H, W) = pred.shape[:-3], pred.shape[-3:]
+    m = mask.to(pred.dtype).expand(*lead, H, W).reshape(-1, 1, H, W)
+    p = pred.reshape(-1, C, H, W) * m
+    t = target.expand_as(pred).reshape(-1, C, H, W) * m
+    total = pred.new_zeros(p.shape[0])
+    for k in scales:
+        keep = F.avg_pool2d(m, k)[:, 0] > 0
+        total = total + masked_l1(F.avg_pool2d(p, k), F.avg_pool2d(t, k), keep)
+    return total.view(lead)
+
+
+@pytest.mark.parametrize("scales", [(), (2,), (2, 4, 8), (4, 2), (2, 8), (4, 8, 16)])
+def test_image_loss_equals_its_definition_with_gradients(scales):
+    """image_loss's single pass (the masked difference pooled level by level) against the
+    definition, value and gradient, in float64; one goal broadcast over the steps."""
+    g = torch.Generator().manual_seed(1)
+    pred = torch.rand(2, 3, 3, 16, 32, generator=g, dtype=torch.float64, requires_grad=True)
+    goal = torch.rand(2, 1, 3, 16, 32, generator=g, dtype=torch.float64)
+    mask = torch.rand(2, 1, 16, 32, generator=g) > 0.3
+    loss, per_step = image_loss(pred, goal, mask, scales)
+    (grad,) = torch.autograd.grad(loss, pred)
+    full = mask.expand(2, 3, 16, 32)
+    plain = masked_l1(pred, goal.expand_as(pred), full)
+    want = plain.mean() + (_pooled_reference(pred, goal, full, scales).mean() if scales else 0.0)
+    (want_grad,) = torch.autograd.grad(want, pred)
+    torch.testing.assert_close(loss, want, atol=1e-12, rtol=0)
+    torch.testing.assert_close(grad, want_grad, atol=1e-12, rtol=0)
+    torch.testing.assert_close(per_step, plain.detach().mean(0), atol=1e-12, rtol=0)
+    if scales:
+        torch.testing.assert_close(pooled_l1(pred, goal, full, scales), _pooled_reference(pred, goal, full, scales))
+
+
+def test_depth_render_of_a_batch_equals_per_step_copies():
+    """The batched render (each image sampled once through an N-tall grid) equals sampling
+    per-step copies of the images, value and gradient to the actions."""
+    torch.manual_seed(0)
+    v = make_vunet(VUNetConfig(arch="depth", size=16, horizon=3, widths=(4,) * 5, refine=2)).eval()
+    img = torch.rand(4, 3, 16, 32)
+    a = (torch.randn(4, 3, 6) * 0.1).requires_grad_()
+    with torch.no_grad():
+        rho = v.inverse_depth(img)
+    out = v.render(img, rho, a)
+    (g,) = torch.autograd.grad(out.sum(), a)
+    # The reference: every (image, step) pair rendered on its own, batch 1 and one step at a time.
+    ref, ref_g = [], []
+    for b in range(4):
+        for n in range(3):
+            an = a[b : b + 1, n : n + 1].detach().requires_grad_()
+            o = v.render(img[b : b + 1], rho[b : b + 1], an)
+            ref.append(o[0, 0])
+            ref_g.append(torch.autograd.grad(o.sum(), an)[0][0, 0])
+    torch.testing.assert_close(out.detach().reshape(12, 3, 16, 32), torch.stack(ref).detach(), atol=1e-5, rtol=0)
+    torch.testing.assert_close(g.reshape(12, 6), torch.stack(ref_g), atol=1e-4, rtol=1e-4)

@@ -87,6 +87,7 @@ def test_the_parts_and_flat_names():
         ({"widths": (4, 4)}, "widths must have 5 entries for 16 px"),
         ({"pool_scales": (3,)}, "pool scale 3 must be >= 2 and divide the lens size 16"),
         ({"depth_downsample": 3}, "depth_downsample must be a power of two"),
+        ({"precision": "fp16"}, "precision must be one of"),
     ],
 )
 def test_errors_name_the_field_and_value(overrides, match):
@@ -118,3 +119,21 @@ def test_a_run_with_a_flat_config_resumes_with_the_same_settings(tmp_path):
         _check_resumable(
             tmp_path, resolve("envnet", "tiny", data=("d",), out="o", vunet="v", reverse_goals=0.5, lr=0.5)
         )
+
+
+def test_precision_resolves_per_device():
+    """``auto`` is bf16 only on a CPU with native bf16 (never on another device); fp32 and bf16
+    are what they say; a config written before the settings existed reads their defaults."""
+    import torch
+
+    from exdof.train.configs import OptimConfig, autocast_dtype
+
+    cpu, meta = torch.device("cpu"), torch.device("meta")
+    assert autocast_dtype("fp32", cpu) is None and autocast_dtype("bf16", cpu) is torch.bfloat16
+    assert autocast_dtype("auto", meta) is None
+    native = bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    assert autocast_dtype("auto", cpu) is (torch.bfloat16 if native else None)
+    assert OptimConfig().precision == "auto" and OptimConfig().channels_last
+    old = resolve("vunet", "tiny", data=("d",), out="o").to_dict()
+    del old["optim"]["precision"], old["optim"]["channels_last"]
+    assert TrainConfig.from_dict(old).optim == OptimConfig(**{**old["optim"]})

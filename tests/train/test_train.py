@@ -45,6 +45,7 @@ def test_vunet_run_writes_everything_and_loads(vunet_run):
     run = vunet_run
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["config"]["model"] == "vunet" and cfg["config"]["seed"] == 0 and cfg["provenance"]["git"]
+    assert cfg["autocast"] in ("bfloat16", "off")  # what the run's precision resolved to here
     assert json.loads((run / "latest.json").read_text())["step"] == 4
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["step_0000002", "step_0000004"]
     rows = (run / "metrics.csv").read_text().splitlines()

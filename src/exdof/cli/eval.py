@@ -52,8 +52,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         q.add_argument("--seed", type=int, help=f"the evaluation seed (default {EvalConfig.seed})")
         q.add_argument("--steps", type=int, help=f"control steps per trial (default {EPISODE_STEPS})")
         q.add_argument("--period", type=float, help=f"control period, s (default {CONTROL_PERIOD})")
-        q.add_argument("--threads", type=int, help=f"torch threads per trial (default {EvalConfig.threads})")
-        q.add_argument("--workers", type=int, help="local worker processes (default: one per core; 0: this process)")
+        q.add_argument(
+            "--threads", type=int, help="torch threads per trial (default: all cores for RO and refinement, else 1)"
+        )
+        q.add_argument(
+            "--workers",
+            type=int,
+            help="local worker processes (default: as many as the trials' threads leave cores for; 0: this process)",
+        )
         q.add_argument("--ray", metavar="ADDRESS", help="run trials as Ray tasks: 'auto', ray://HOST:PORT or 'local'")
         q.add_argument("--record", type=int, default=1, help="record N trials per method and world")
         q.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="e.g. mask_robot=true")

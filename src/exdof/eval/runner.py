@@ -4,8 +4,9 @@ per trial.
 ``run_evaluation(config, out)`` plans the trials of the protocol in each world
 (:mod:`exdof.eval.protocols`), skips the ones already in ``out``, and runs the rest:
 
-- in this process (``workers=0``), in local worker processes (``workers=N``, the default: one
-  per core, each with one torch thread), or as Ray tasks on a cluster (``ray="auto"`` or an
+- in this process (``workers=0``), in local worker processes (``workers=N``; by default a
+  process per core for one-thread trials and this process with every core for network-heavy
+  ones, see :func:`method_threads`), or as Ray tasks on a cluster (``ray="auto"`` or an
   address; ``ray="local"`` starts a local Ray). Every backend runs the same function,
   :func:`run_job`, and a trial's result depends on the trial alone (its seed drives the
   controller, the planner reseeds per problem, the arm's reset clears the solver state), so
@@ -53,6 +54,7 @@ __all__ = [
     "SUCCESS_E_P",
     "TRIAL_FIELDS",
     "combine",
+    "method_threads",
     "read_rows",
     "row_id",
     "run_evaluation",
@@ -121,7 +123,9 @@ class EvalConfig:
         seed: the evaluation seed (the trials' seeds derive from it).
         steps: control steps per trial (30 = 15 s at 2 Hz).
         period: the control period, s of simulated time.
-        threads: torch threads per trial (the same in every backend: results depend on it).
+        threads: torch threads per trial (the same in every backend: results depend on it);
+            ``None``: each method's :func:`method_threads` on this machine, recorded in
+            ``config.json`` when the evaluation starts and kept when it resumes elsewhere.
         record: the first ``record`` trials of each (method, world) are recorded.
     """
 
@@ -132,7 +136,7 @@ class EvalConfig:
     seed: int = 0
     steps: int = EPISODE_STEPS
     period: float = CONTROL_PERIOD
-    threads: int = 1
+    threads: int | None = None
     record: int = 0
 
     def __post_init__(self) -> None:
@@ -144,7 +148,8 @@ class EvalConfig:
             family, _ = parse_world_name(w)
             if family == "wheeled":
                 raise WorldError(f"{w} has no arm; evaluate in arm/* (Sim) or heldout/* worlds")
-        if self.trials < 1 or self.steps < 1 or self.period <= 0 or self.threads < 1 or self.record < 0:
+        threads_ok = self.threads is None or self.threads >= 1
+        if self.trials < 1 or self.steps < 1 or self.period <= 0 or not threads_ok or self.record < 0:
             raise ConfigError(
                 "trials, steps and threads must be >= 1, period > 0, record >= 0; got "
                 f"trials={self.trials}, steps={self.steps}, threads={self.threads}, period={self.period}, "
@@ -432,8 +437,8 @@ def _ray(jobs: list[dict], address: str) -> Iterator[dict]:
             ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
         else:
             ray.init(address=address, log_to_driver=False)
-    task = ray.remote(num_cpus=1)(run_job)
-    pending = [task.remote(j) for j in jobs]
+    task = ray.remote(run_job)
+    pending = [task.options(num_cpus=int(j["threads"])).remote(j) for j in jobs]  # a CPU per thread
     try:
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
@@ -445,6 +450,28 @@ def _ray(jobs: list[dict], address: str) -> Iterator[dict]:
 
 
 # ---------------------------------------------------------------------- the evaluation
+def method_threads(spec: MethodSpec, cores: int | None = None) -> int:
+    """The torch threads a trial of ``spec`` gets when the evaluation leaves them to the runner:
+    every core (``cores``, default this machine's) for the network-heavy controllers, whose
+    step is one large batched computation (RO's CEM through the VUNet, any controller refining
+    through it), so that one process with all the threads runs them; one thread for the others
+    (MPC, IL, the built-ins), whose trials spend their time rendering, planning and stepping the
+    physics, so that a process per core runs them (docs/benchmarks.md: evaluation throughput)."""
+    cores = max(1, cores or os.cpu_count() or 1)
+    heavy = spec.name == "ro" or int(spec.settings.get("refine_iters", 0) or 0) > 0
+    return cores if heavy else 1
+
+
+def _thread_plan(out: Path, config: EvalConfig) -> dict[str, int]:
+    """Torch threads per method label: ``config.threads`` for all, or (``None``) the plan that
+    ``out/config.json`` recorded for the methods it has, :func:`method_threads` for new ones."""
+    if config.threads is not None:
+        return {m.label: config.threads for m in config.methods}
+    path = out / "config.json"
+    recorded = json.loads(path.read_text()).get("threads_by_method", {}) if path.exists() else {}
+    return {m.label: int(recorded.get(m.label, method_threads(m))) for m in config.methods}
+
+
 def _check_config(out: Path, config: EvalConfig) -> None:
     from exdof.provenance import provenance
 
@@ -466,6 +493,7 @@ def _check_config(out: Path, config: EvalConfig) -> None:
         doc.setdefault("resumed", []).append(time.strftime("%Y-%m-%dT%H:%M:%S"))
     else:
         doc = {"config": new, "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "provenance": provenance()}
+    doc["threads_by_method"] = _thread_plan(out, config)  # what the rows were (and will be) run with
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(doc, indent=1))
     tmp.replace(path)
@@ -489,7 +517,8 @@ def run_evaluation(
     "parquet"}``.
 
     Args:
-        workers: local worker processes; ``0`` runs in this process; default one per core.
+        workers: local worker processes; ``0`` runs in this process; default: as many as
+            each method's threads leave cores for (see :func:`method_threads`).
         ray: a Ray address (``"auto"``, ``"ray://host:10001"``) or ``"local"``; overrides
             ``workers``.
     """
@@ -520,6 +549,7 @@ def run_evaluation(
 def _pending_jobs(config: EvalConfig, trials: list[Trial], out: Path) -> list[dict]:
     """The jobs (:func:`run_job`) of the (trial, method) pairs without a row in ``out``."""
     done = {row_id(r) for r in read_rows(out)}
+    threads = _thread_plan(out, config)
     jobs = []
     for t in trials:  # world-major order: workers reuse their world and controllers
         for m in config.methods:
@@ -531,7 +561,7 @@ def _pending_jobs(config: EvalConfig, trials: list[Trial], out: Path) -> list[di
                 "protocol": config.protocol,
                 "steps": config.steps,
                 "period": config.period,
-                "threads": config.threads,
+                "threads": threads[m.label],
                 "record": None,
             }
             if t.index < config.record:
@@ -542,14 +572,26 @@ def _pending_jobs(config: EvalConfig, trials: list[Trial], out: Path) -> list[di
 
 
 def _backend(jobs: list[dict], workers: int | None, ray: str | None) -> Iterator[dict]:
-    """The rows of ``jobs`` as they finish: on Ray, in worker processes, or in this process."""
-    if workers is None:
-        workers = min(os.cpu_count() or 1, max(1, len(jobs)))
+    """The rows of ``jobs`` as they finish: on Ray, in worker processes, or in this process.
+
+    By default (``workers=None``) jobs run in groups of equal thread count, each group on
+    ``cores // threads`` processes (at least one): one-thread trials a process per core,
+    all-core trials one after another in this process. Explicit ``workers`` run every job on
+    that many processes (0: in this process)."""
     if ray:
         return _ray(jobs, ray)
-    if workers == 0 or len(jobs) <= 1:
-        return _serial(jobs)
-    return _processes(jobs, workers)
+    if workers is not None:
+        return _serial(jobs) if workers == 0 or len(jobs) <= 1 else _processes(jobs, workers)
+    return _grouped(jobs, os.cpu_count() or 1)
+
+
+def _grouped(jobs: list[dict], cores: int) -> Iterator[dict]:
+    """:func:`_backend`'s default: groups of equal ``threads`` (fewest threads first), each
+    on as many processes as its threads leave cores for."""
+    for t in sorted({int(j["threads"]) for j in jobs}):
+        group = [j for j in jobs if int(j["threads"]) == t]
+        n = min(len(group), max(1, cores // t))
+        yield from _serial(group) if n <= 1 else _processes(group, n)
 
 
 def _store(results: Iterator[dict], out: Path, bar, parquet_every: int) -> tuple[int, int]:
