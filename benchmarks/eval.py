@@ -8,8 +8,11 @@ recordings) three times in this run:
 
 - ``serial``: the peer, all trials in this process with ``--workers`` torch threads;
 - ``serial``, one thread: what one trial costs a worker process that has one core;
-- ``parallel``: ``--workers`` local worker processes, one torch thread each (the default
-  backend of ``exdof eval``).
+- ``parallel``: ``--workers`` local worker processes, one torch thread each;
+- ``default``: the runner's own choice (``threads`` and ``workers`` left unset, as
+  ``exdof eval`` runs without ``--threads``/``--workers``: see
+  :func:`exdof.eval.runner.method_threads`), which must make at least the trials per hour of
+  the best of the other three.
 
 Printed per (method, backend): trials, end-to-end wall time (process start-up, model loading
 and trial planning included), trials per hour end to end and in the steady state (processes x
@@ -22,6 +25,8 @@ same, see tests/eval/test_runner.py). Medians and ratios; the machine is noisy.
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import shutil
 import statistics
 import sys
@@ -58,7 +63,12 @@ def main(argv=None) -> int:
             roles = NEEDS.get(name, ())
             spec = MethodSpec(name, "", {r: runs[r] for r in roles})
             results = {}
-            backends = (("serial", 0, args.workers), ("serial-1", 0, 1), ("parallel", args.workers, 1))
+            backends = (
+                ("serial", 0, args.workers),
+                ("serial-1", 0, 1),
+                ("parallel", args.workers, 1),
+                ("default", None, None),
+            )
             for backend, workers, threads in backends:
                 cfg = EvalConfig(
                     protocol={"name": "pose-reaching"},
@@ -74,6 +84,10 @@ def main(argv=None) -> int:
                 wall = time.perf_counter() - t0
                 rows = read_rows(out)
                 results[backend] = out
+                if backend == "default":  # what the runner chose
+                    threads = json.loads((out / "config.json").read_text())["threads_by_method"][spec.label]
+                    workers = max(1, (os.cpu_count() or 1) // threads)
+                    workers = 0 if workers == 1 else workers
                 row = {
                     "method": name,
                     "backend": f"{backend.split('-')[0]} ({workers or 1} proc x {threads} thr)",
@@ -86,7 +100,10 @@ def main(argv=None) -> int:
                     "sr": sum(r["success"] for r in rows) / len(rows),
                     "peer": backend == "serial",
                 }
-                if backend == "parallel":  # same thread count as serial-1: the same rows exactly
+                if backend == "default":  # the rows of the serial run with its thread count, exactly
+                    same = results["serial"] if threads == args.workers else results["serial-1"]
+                    row["agree"] = "identical" if _rows(out) == _rows(same) else "DIFFERENT"
+                elif backend == "parallel":  # same thread count as serial-1: the same rows exactly
                     row["agree"] = "identical" if _rows(out) == _rows(results["serial-1"]) else "DIFFERENT"
                 elif backend == "serial-1":  # other thread count: outcomes (float reductions differ)
                     pairs = zip(_rows(results["serial"]), _rows(out), strict=True)
@@ -110,6 +127,15 @@ def main(argv=None) -> int:
     for r in table:
         if r["backend"].startswith("parallel"):
             print(f"\n{r['method']}: parallel / serial throughput = {r['per_hour'] / serial[r['method']]:.2f}x")
+    for name in args.methods:
+        rows = [r for r in table if r["method"] == name]
+        best = max((r for r in rows if not r["backend"].startswith("default")), key=lambda r: r["steady"])
+        default = next(r for r in rows if r["backend"].startswith("default"))
+        verdict = "PASS" if default["steady"] >= 0.95 * best["steady"] else "FAIL"
+        print(
+            f"{verdict}: {name}: the runner's default ({default['backend']}) makes {default['steady']:.0f} trials/hour "
+            f"steady, the best other setting ({best['backend']}) {best['steady']:.0f} (noise allowance 5%)"
+        )
     return 0
 
 

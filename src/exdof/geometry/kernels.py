@@ -530,7 +530,9 @@ class RimFix:
     def apply(self, out: Tensor) -> None:
         """Write the rim values into ``out`` ``(B, C, N)`` float32 contiguous, in place."""
         args = (out.view(-1).numpy(), self.channels, self.pixels, self.index, self.value, self.count, self.cuts)
-        _parallel(_scatter_jit, self.cuts.shape[0] - 1, 4, *args)
+        # Small, and right after torch's grid_sample, whose OpenMP threads still spin on the other
+        # cores for a while: in this thread (benchmarks/vcr.py: +10%).
+        _scatter_jit(*args, 0, self.cuts.shape[0] - 1)
 
 
 def rotate_grid(
