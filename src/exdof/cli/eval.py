@@ -22,6 +22,10 @@ Rerunning a command with the same --out resumes: finished trials are skipped.
 """
 
 
+_THREADS = "torch threads per trial (default: all cores for RO and refinement, else 1)"
+_WORKERS = "local worker processes (default: as many as the trials' threads leave cores for; 0: this process)"
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from exdof.control.controllers import REFINE_ITERS
     from exdof.control.episode import CONTROL_PERIOD, EPISODE_STEPS
@@ -52,14 +56,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         q.add_argument("--seed", type=int, help=f"the evaluation seed (default {EvalConfig.seed})")
         q.add_argument("--steps", type=int, help=f"control steps per trial (default {EPISODE_STEPS})")
         q.add_argument("--period", type=float, help=f"control period, s (default {CONTROL_PERIOD})")
-        q.add_argument(
-            "--threads", type=int, help="torch threads per trial (default: all cores for RO and refinement, else 1)"
-        )
-        q.add_argument(
-            "--workers",
-            type=int,
-            help="local worker processes (default: as many as the trials' threads leave cores for; 0: this process)",
-        )
+        q.add_argument("--threads", type=int, help=_THREADS)
+        q.add_argument("--workers", type=int, help=_WORKERS)
         q.add_argument("--ray", metavar="ADDRESS", help="run trials as Ray tasks: 'auto', ray://HOST:PORT or 'local'")
         q.add_argument("--record", type=int, default=1, help="record N trials per method and world")
         q.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="e.g. mask_robot=true")
