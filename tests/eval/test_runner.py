@@ -246,23 +246,21 @@ def test_worker_processes_start_from_a_script_on_standard_input(tmp_path):
 
 
 def test_threads_left_to_the_runner(tmp_path):
-    """``threads=None``: all cores for RO and refining controllers, one thread for the rest;
-    the plan is recorded in config.json and kept when the evaluation resumes on another
-    machine; the default backend runs each thread group on the processes its threads leave
+    """``threads=None``: the runner's plan (one thread per trial, a process per core), recorded
+    in config.json; a resumed evaluation keeps the plan or the explicit thread count it was
+    started with; the default backend runs each thread group on the processes its threads leave
     cores for, with the rows of a serial run."""
     from exdof.eval.runner import _grouped, _pending_jobs, _serial, method_threads, plan_trials
 
-    assert method_threads(MethodSpec("ro", "gs+", {"vunet": "v"}), cores=4) == 4
-    assert method_threads(MethodSpec("envnet", "gs+", {"envnet": "e"}, {"refine_iters": 40}), cores=4) == 4
-    assert method_threads(MethodSpec("envnet", "gs+", {"envnet": "e"}), cores=4) == 1
-    assert method_threads(MethodSpec("oracle"), cores=4) == 1
+    for spec in (MethodSpec("ro", "gs+", {"vunet": "v"}), MethodSpec("envnet", "gs+", {"envnet": "e"})):
+        assert method_threads(spec, cores=4) == 1
     methods = [MethodSpec("still"), MethodSpec("oracle")]
     cfg = EvalConfig(methods=methods, worlds=["arm/0"], trials=2, steps=2)
     assert cfg.threads is None
     run_evaluation(cfg, tmp_path / "a", progress=False)  # the default backend
     doc = json.loads((tmp_path / "a" / "config.json").read_text())
     assert doc["threads_by_method"] == {"still": 1, "oracle": 1} and doc["config"]["threads"] is None
-    # A plan recorded elsewhere (another machine) wins over this machine's.
+    # A plan recorded elsewhere (another machine, another revision) wins over this machine's.
     (tmp_path / "b").mkdir()
     (tmp_path / "b" / "config.json").write_text(
         json.dumps({"config": cfg.to_dict(), "threads_by_method": {"still": 2}, "started": "", "provenance": {}})
@@ -274,3 +272,9 @@ def test_threads_left_to_the_runner(tmp_path):
     assert grouped == serial and len(grouped) == 4
     rows_a = sorted((r["method"], r["key"], r["e_p"]) for r in read_rows(tmp_path / "a"))
     assert [r for r in rows_a if r[0] == "oracle"] == [r for r in serial if r[0] == "oracle"]
+    # An evaluation started with an explicit thread count resumes with it when left unset.
+    explicit = EvalConfig(methods=methods[:1], worlds=["arm/0"], trials=1, steps=1, threads=2)
+    run_evaluation(explicit, tmp_path / "c", workers=0, progress=False)
+    resumed = EvalConfig(methods=methods[:1], worlds=["arm/0"], trials=2, steps=1)
+    run_evaluation(resumed, tmp_path / "c", workers=0, progress=False)
+    assert resumed.threads == 2 and len(read_rows(tmp_path / "c")) == 2

@@ -5,9 +5,8 @@ per trial.
 (:mod:`exdof.eval.protocols`), skips the ones already in ``out``, and runs the rest:
 
 - in this process (``workers=0``), in local worker processes (``workers=N``; by default a
-  process per core for one-thread trials and this process with every core for network-heavy
-  ones, see :func:`method_threads`), or as Ray tasks on a cluster (``ray="auto"`` or an
-  address; ``ray="local"`` starts a local Ray). Every backend runs the same function,
+  process per core, each trial with the threads of :func:`method_threads`), or as Ray tasks
+  on a cluster (``ray="auto"`` or an address; ``ray="local"`` starts a local Ray). Every backend runs the same function,
   :func:`run_job`, and a trial's result depends on the trial alone (its seed drives the
   controller, the planner reseeds per problem, the arm's reset clears the solver state), so
   serial, parallel and Ray runs give the same rows (all but the wall ``time``);
@@ -451,15 +450,14 @@ def _ray(jobs: list[dict], address: str) -> Iterator[dict]:
 
 # ---------------------------------------------------------------------- the evaluation
 def method_threads(spec: MethodSpec, cores: int | None = None) -> int:
-    """The torch threads a trial of ``spec`` gets when the evaluation leaves them to the runner:
-    every core (``cores``, default this machine's) for the network-heavy controllers, whose
-    step is one large batched computation (RO's CEM through the VUNet, any controller refining
-    through it), so that one process with all the threads runs them; one thread for the others
-    (MPC, IL, the built-ins), whose trials spend their time rendering, planning and stepping the
-    physics, so that a process per core runs them (docs/benchmarks.md: evaluation throughput)."""
-    cores = max(1, cores or os.cpu_count() or 1)
-    heavy = spec.name == "ro" or int(spec.settings.get("refine_iters", 0) or 0) > 0
-    return cores if heavy else 1
+    """The torch threads a trial of ``spec`` gets when the evaluation leaves them to the runner
+    (``EvalConfig.threads=None``): one, for every method, and a worker process per core
+    (:func:`_backend`). Measured on 2 cores (docs/benchmarks.md, evaluation throughput): MPC
+    gains nothing from a second thread, and RO (CEM through the VUNet, the most network-heavy
+    controller) runs 1.6x faster per trial on two threads but 1.2x more trials an hour as two
+    one-thread processes. ``spec`` and ``cores`` are the inputs a per-method rule would use."""
+    del spec, cores
+    return 1
 
 
 def _thread_plan(out: Path, config: EvalConfig) -> dict[str, int]:
@@ -472,10 +470,22 @@ def _thread_plan(out: Path, config: EvalConfig) -> dict[str, int]:
     return {m.label: int(recorded.get(m.label, method_threads(m))) for m in config.methods}
 
 
+def _adopt_recorded_threads(out: Path, config: EvalConfig) -> None:
+    """``threads=None`` means the runner's plan, and a resumed evaluation keeps the plan it was
+    started with: an explicit thread count recorded in ``out/config.json`` is adopted."""
+    path = out / "config.json"
+    if config.threads is None and path.exists():
+        with contextlib.suppress(json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError):
+            recorded = json.loads(path.read_text())["config"].get("threads")
+            if recorded is not None:
+                config.threads = int(recorded)
+
+
 def _check_config(out: Path, config: EvalConfig) -> None:
     from exdof.provenance import provenance
 
     path = out / "config.json"
+    _adopt_recorded_threads(out, config)
     new = config.to_dict()
     if path.exists():
         try:

@@ -392,7 +392,6 @@ def _eval(
             )
     for name, protocol, specs in jobs:
         trials = {"pose": p.pose_trials, "pose_ro": p.ro_trials, "object": p.object_trials}[name]
-        ro = name == "pose_ro"
         cfg = EvalConfig(
             protocol={"name": protocol},
             methods=specs,
@@ -400,10 +399,10 @@ def _eval(
             trials=trials,
             seed=seed,
             steps=p.trial_steps,
-            threads=2 if ro else 1,  # RO is fastest as one process with both cores (docs/benchmarks.md)
+            threads=None,  # the runner's plan; an evaluation started before keeps its threads
             record=1,
         )
-        res = run_evaluation(cfg, out / "eval" / name, workers=0 if ro else p.workers)
+        res = run_evaluation(cfg, out / "eval" / name, workers=p.workers)
         made[name] = {"path": str(out / "eval" / name), **{k: res[k] for k in ("rows", "ran", "skipped")}}
         saved()
     return made
