@@ -38,16 +38,23 @@ def _images(B: int, H: int, seed: int = 0) -> torch.Tensor:
     return torch.rand(B, 3, H, 2 * H, generator=g)
 
 
+def _assert_rotate_matches(monkeypatch, cam: DualFisheye, B: int, seed: int, image_seed: int = 0) -> None:
+    """``cam.rotate`` of ``B`` random images by ``B`` random rotations (seeded) gives the torch
+    path's images and masks."""
+    img = _images(B, cam.size, seed=image_seed)
+    R = random_rotation(B, generator=torch.Generator().manual_seed(seed))
+    with torch.no_grad():
+        (ref, vref), (out, v) = _torch_path(monkeypatch, lambda: cam.rotate(img, R, return_mask=True))
+    assert torch.equal(v, vref)
+    torch.testing.assert_close(out, ref, atol=ATOL, rtol=0)
+
+
 @pytest.mark.parametrize("lens", ["equidistant", "equisolid", "stereographic", "kannala_brandt"])
 @pytest.mark.parametrize("fov_deg", [160.0, 180.0, 200.0])
 def test_rotate_matches_torch_path(monkeypatch, lens, fov_deg):
     cam = DualFisheye(24, fov=math.radians(fov_deg), lens=lens)
     assert kernels.LensSeries.fit(cam.lens, cam.fov) is not None  # the kernels do serve this camera
-    img, R = _images(5, 24), random_rotation(5, generator=torch.Generator().manual_seed(1))
-    with torch.no_grad():
-        (ref, vref), (out, v) = _torch_path(monkeypatch, lambda: cam.rotate(img, R, return_mask=True))
-    assert torch.equal(v, vref)
-    torch.testing.assert_close(out, ref, atol=ATOL, rtol=0)
+    _assert_rotate_matches(monkeypatch, cam, 5, seed=1)
 
 
 def test_orthographic_180_matches_torch_path(monkeypatch):
@@ -61,12 +68,7 @@ def test_orthographic_180_matches_torch_path(monkeypatch):
 @pytest.mark.parametrize("H", [2, 3, 17, 64])
 @pytest.mark.parametrize("B", [1, 4])
 def test_sizes_and_batches(monkeypatch, H, B):
-    cam = DualFisheye(H)
-    img, R = _images(B, H, seed=H), random_rotation(B, generator=torch.Generator().manual_seed(H))
-    with torch.no_grad():
-        (ref, vref), (out, v) = _torch_path(monkeypatch, lambda: cam.rotate(img, R, return_mask=True))
-    assert torch.equal(v, vref)
-    torch.testing.assert_close(out, ref, atol=ATOL, rtol=0)
+    _assert_rotate_matches(monkeypatch, DualFisheye(H), B, seed=H, image_seed=H)
 
 
 def test_general_lens_layout(monkeypatch):
@@ -76,11 +78,7 @@ def test_general_lens_layout(monkeypatch):
     T_l[:3, :3] = rpy_to_matrix(torch.tensor([0.0, 0.0, math.radians(170.0)], dtype=torch.float64))
     cam = DualFisheye(20, fov=math.radians(200.0), T_l=T_l)
     assert not cam.vcr._back_is_mirror
-    img, R = _images(3, 20), random_rotation(3, generator=torch.Generator().manual_seed(3))
-    with torch.no_grad():
-        (ref, vref), (out, v) = _torch_path(monkeypatch, lambda: cam.rotate(img, R, return_mask=True))
-    assert torch.equal(v, vref)
-    torch.testing.assert_close(out, ref, atol=ATOL, rtol=0)
+    _assert_rotate_matches(monkeypatch, cam, 3, seed=3)
 
 
 def test_one_rotation_for_many_images_and_uint8(monkeypatch):

@@ -180,6 +180,18 @@ def _jit(fn):
     return numba.njit(nogil=True, cache=True, boundscheck=False, error_model="numpy", fastmath={"contract"})(fn)
 
 
+def _span(b, N, start, stop):
+    """The pixels ``[p0, p1)`` of batch item ``b`` (``N`` pixels each) within the flat range
+    ``[start, stop)`` of a chunk: every kernel walks its chunk item by item."""
+    return max(start - b * N, 0), min(stop - b * N, N)
+
+
+def _entries(M):
+    """The nine entries of a ``(3, 3)`` matrix, row by row, as scalars (kept in registers
+    through the pixel loop)."""
+    return M[0, 0], M[0, 1], M[0, 2], M[1, 0], M[1, 1], M[1, 2], M[2, 0], M[2, 1], M[2, 2]
+
+
 def _grid_kernel(grid, valid, rim, rim_c, M, rays, unit, limit, cheb, t_max, scale, Q, mirror, start, stop):
     """Planar grid ``(B, 2, N)``, validity ``(B, N)`` (uint8) and rim candidates ``(B, N)`` (for
     ``rim_c = H / 2``; 0: none) of the flat pixels ``[start, stop)`` of ``B x N``: see
@@ -190,14 +202,10 @@ def _grid_kernel(grid, valid, rim, rim_c, M, rays, unit, limit, cheb, t_max, sca
     N = grid.shape[2]
     inv_t2 = np.float32(1.0 / (t_max * t_max))
     for b in range(start // N, (stop - 1) // N + 1):
-        p0 = max(start - b * N, 0)
-        p1 = min(stop - b * N, N)
-        mb = b if M.shape[0] > 1 else 0
+        p0, p1 = _span_jit(b, N, start, stop)
         r = rays[b if rays.shape[0] > 1 else 0]
         lim = limit[b if limit.shape[0] > 1 else 0]
-        m00, m01, m02 = M[mb, 0, 0], M[mb, 0, 1], M[mb, 0, 2]
-        m10, m11, m12 = M[mb, 1, 0], M[mb, 1, 1], M[mb, 1, 2]
-        m20, m21, m22 = M[mb, 2, 0], M[mb, 2, 1], M[mb, 2, 2]
+        m00, m01, m02, m10, m11, m12, m20, m21, m22 = _entries_jit(M[b if M.shape[0] > 1 else 0])
         g = grid[b]
         ok_out = valid[b]
         rim_out = rim[b if rim.shape[0] > 1 else 0]
@@ -253,13 +261,9 @@ def _grid_grad_kernel(grad_rays, grad_grid, valid, M, rays, cheb, dcheb, t_max, 
     N = grad_grid.shape[2]
     inv_t2 = np.float32(1.0 / (t_max * t_max))
     for b in range(start // N, (stop - 1) // N + 1):
-        p0 = max(start - b * N, 0)
-        p1 = min(stop - b * N, N)
-        mb = b if M.shape[0] > 1 else 0
+        p0, p1 = _span_jit(b, N, start, stop)
         r = rays[b if rays.shape[0] > 1 else 0]
-        m00, m01, m02 = M[mb, 0, 0], M[mb, 0, 1], M[mb, 0, 2]
-        m10, m11, m12 = M[mb, 1, 0], M[mb, 1, 1], M[mb, 1, 2]
-        m20, m21, m22 = M[mb, 2, 0], M[mb, 2, 1], M[mb, 2, 2]
+        m00, m01, m02, m10, m11, m12, m20, m21, m22 = _entries_jit(M[b if M.shape[0] > 1 else 0])
         g = grad_grid[b]
         ok_in = valid[b]
         out = grad_rays[b]
@@ -350,8 +354,7 @@ def _rim_values(rim, images, grid, pixmap, pad, fix_index, fix_value, fix_count,
     inside2 = centre * centre - 1e-3 * centre
     n = 0
     for b in range(start // N, (stop - 1) // N + 1):
-        p0 = max(start - b * N, 0)
-        p1 = min(stop - b * N, N)
+        p0, p1 = _span_jit(b, N, start, stop)
         codes = rim[b]
         for j in range(p1 - p0):
             p = p0 + j
@@ -416,6 +419,9 @@ def _scatter_kernel(out, C, N, fix_index, fix_value, fix_count, cuts, start, sto
 
 
 if numba is not None:  # compiled on first call, then cached on disk
+    # Helpers, inlined into the kernels at numba's IR level (no call in the compiled loops).
+    _span_jit = numba.njit(inline="always")(_span)
+    _entries_jit = numba.njit(inline="always")(_entries)
     _grid_jit = _jit(_grid_kernel)
     _grid_grad_jit = _jit(_grid_grad_kernel)
     _rim_jit = _jit(_rim_values)

@@ -372,7 +372,7 @@ class VCR:
         if torch.is_grad_enabled() and (M.requires_grad or rays.requires_grad):
             series = self._kernel_series(rays) if not M.requires_grad and self._back_is_mirror else None
             if series is not None:  # gradients to the rays only: the kernels' forward and backward
-                return _KernelGrid.apply(rays, M, self._t2_limit(out_mask, N, series), self, series, unit)
+                return _KernelGrid.apply(rays, M, out_mask, self, series, unit)
             return self._grid_chunk(M, rays, limit, B)
         series = self._kernel_series(rays)
         if series is not None:
@@ -429,12 +429,17 @@ class VCR:
             limit.contiguous(),
             series,
             unit,
-            self.camera.size / (self.camera.size + 2 * _PAD),
+            self._buffer_scale,
             self._Q_back_from_front,
             self._back_is_mirror,
             self._scratch.get("rim", (B, N), torch.uint8, None),
         )
         return planar.transpose(1, 2), valid
+
+    @property
+    def _buffer_scale(self) -> float:
+        """``H / (H + 2 pad)``: the lens' circle in the padded buffer's normalised coordinates."""
+        return self.camera.size / (self.camera.size + 2 * _PAD)
 
     def _t2_limit(self, out_mask: Tensor | None, N: int, series: kernels.LensSeries) -> Tensor:
         """``(B or 1, N)`` float32: the kernels' per-position limit on tan^2(theta / 2)
@@ -486,7 +491,7 @@ class VCR:
         # the middle: gx = half_sign (a u - 1) and gy = a v with a = H / (H + 2p), where u = k x,
         # v = k y for the source lens. Rays with no source get a u - 1 = -8, so gx = -+4: far
         # outside, where every tap is zero padding.
-        scale = self.camera.size / (self.camera.size + 2 * _PAD)
+        scale = self._buffer_scale
         project = self.camera.project_components
         if scratch is None:
             k, theta = project(x, y, z, scale=scale)
@@ -642,18 +647,14 @@ class _KernelGrid(torch.autograd.Function):
     the torch path serves everything else, float64 gradcheck included."""
 
     @staticmethod
-    def forward(ctx, rays: Tensor, M: Tensor, limit: Tensor, vcr: VCR, series: kernels.LensSeries, unit: bool):
-        B, N = max(M.shape[0], rays.shape[0]), rays.shape[-1]
-        planar = torch.empty(B, 2, N)
-        valid = torch.empty(B, N, dtype=torch.bool)
+    def forward(ctx, rays: Tensor, M: Tensor, out_mask: Tensor | None, vcr: VCR, series, unit: bool):
         M32, rays32 = M.detach().to(torch.float32).contiguous(), rays.detach().contiguous()
-        scale = vcr.camera.size / (vcr.camera.size + 2 * _PAD)
-        rim = vcr._scratch.get("rim", (B, N), torch.uint8, None)
-        kernels.fill_grid(planar, valid, M32, rays32, limit, series, unit, scale, vcr._Q_back_from_front, True, rim)
+        B = max(M.shape[0], rays.shape[0])
+        grid, valid = vcr._grid_kernel(M32, rays32, out_mask, B, None, series, unit)
         ctx.save_for_backward(rays32, M32, valid)
-        ctx.series, ctx.scale, ctx.ray_batch = series, scale, rays.shape[0]
+        ctx.series, ctx.scale, ctx.ray_batch = series, vcr._buffer_scale, rays.shape[0]
         ctx.mark_non_differentiable(valid)
-        return planar.transpose(1, 2), valid
+        return grid, valid
 
     @staticmethod
     @torch.autograd.function.once_differentiable
