@@ -201,6 +201,10 @@ def _grid_kernel(grid, valid, rim, rim_c, M, rays, unit, limit, cheb, t_max, sca
     rim_from2 = rim_from * rim_from
     N = grid.shape[2]
     inv_t2 = np.float32(1.0 / (t_max * t_max))
+    # Q's entries as scalars, not loads in the loop: LLVM cannot prove they do not alias the
+    # outputs, and on AVX2 (no masked stores) its cost model then refuses to vectorise the loop
+    # at all, even with mirror set (benchmarks/vcr.py on a Zen 3: 6x slower).
+    q00, q01, q02, q10, q11, q12, q20, q21, q22 = _entries_jit(Q)
     for b in range(start // N, (stop - 1) // N + 1):
         p0, p1 = _span_jit(b, N, start, stop)
         r = rays[b if rays.shape[0] > 1 else 0]
@@ -220,9 +224,9 @@ def _grid_kernel(grid, valid, rim, rim_c, M, rays, unit, limit, cheb, t_max, sca
                 front = z >= np.float32(0.0)
                 z = abs(z)
             else:
-                xb = Q[0, 0] * x + Q[0, 1] * y + Q[0, 2] * z
-                yb = Q[1, 0] * x + Q[1, 1] * y + Q[1, 2] * z
-                zb = Q[2, 0] * x + Q[2, 1] * y + Q[2, 2] * z
+                xb = q00 * x + q01 * y + q02 * z
+                yb = q10 * x + q11 * y + q12 * z
+                zb = q20 * x + q21 * y + q22 * z
                 front = z >= zb
                 x = x if front else -xb  # the source lens' x, times +-1 as in the torch path
                 y = y if front else yb
