@@ -251,3 +251,35 @@ def test_lookup_gradients_to_the_rays_match_the_torch_path(monkeypatch):
         with torch.no_grad():
             fd = ((cam.lookup(plus).grid - cam.lookup(minus).grid) * coeff).sum() / (2 * eps)
         assert float(grad[idx]) == pytest.approx(float(fd), rel=2e-2, abs=2e-3)
+
+
+@pytest.mark.parametrize("name", ["_grid_kernel", "_grid_grad_kernel", "_buffer_kernel"])
+def test_pixel_loops_vectorise_on_this_cpu(name):
+    """The kernels' speed rests on LLVM vectorising their pixel loops, which its cost model can
+    refuse silently (a load it cannot prove independent of the outputs did, on AVX2: 4.8x
+    slower). Compiled afresh (the cached code cannot be inspected), the LLVM IR must hold a
+    vectorised loop body."""
+    import numba
+
+    f32 = np.float32
+    B, N, H, pad = 2, 64, 8, 2
+    a32 = lambda *shape: np.zeros(shape, f32)  # noqa: E731
+    cheb = np.zeros(kernels.DEGREE + 1, f32)
+    M = np.tile(np.eye(3, dtype=f32), (B, 1, 1))
+    args = {
+        "_grid_kernel": (
+            a32(B, 2, N), np.zeros((B, N), np.uint8), np.zeros((B, N), np.uint8), f32(0.0), M, a32(B, 3, N),
+            True, a32(B, N), cheb, f32(1.0), f32(1.0), np.eye(3, dtype=f32), True, 0, B * N,
+        ),
+        "_grid_grad_kernel": (
+            a32(B, 3, N), a32(B, 2, N), np.zeros((B, N), np.uint8), M, a32(B, 3, N), cheb, cheb,
+            f32(1.0), f32(1.0), 0, B * N,
+        ),
+        "_buffer_kernel": (
+            a32(B, 3, H, 2 * H), a32(B, 3, H + 2 * pad, 2 * (H + 2 * pad)), f32(1.0),
+            np.zeros(1, np.int64), np.zeros(1, np.int64), pad, 0, B * 3,
+        ),
+    }[name]  # fmt: skip
+    f = numba.njit(nogil=True, boundscheck=False, error_model="numpy", fastmath={"contract"})(getattr(kernels, name))
+    f(*args)
+    assert "vector.body" in f.inspect_llvm(f.signatures[0])
