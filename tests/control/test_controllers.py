@@ -421,3 +421,39 @@ def test_refinement_settings_are_checked(tmp_path):
     save_checkpoint(tmp_path / "flow", flow)
     with pytest.raises(ControllerError, match="depth VUNet"):
         make_controller("envnet", runs={"envnet": tmp_path / "envnet", "vunet": tmp_path / "flow"}, refine_iters=10)
+
+
+def test_a_policy_with_a_self_view_gets_the_arms_links_hidden_too(arm):
+    """A policy trained with the self-view mask hides it itself; the controller adds the moving
+    links of the view (robot.self_mask()) and of the goal (its mask at reset), and the episode
+    loop asks for the goal's mask. Its actions equal the policy's own on those hidden inputs."""
+    from exdof.control.episode import run_episode
+    from exdof.models.masks import encode_mask
+
+    torch.manual_seed(0)
+    static = arm.static_mask()
+    cfg = PolicyConfig(size=SIZE, widths=WIDTHS, self_mask=encode_mask(static), step_bound=(0.05, 0.1))
+    policy = Policy(cfg).eval().requires_grad_(False)
+    ctrl = make_controller("envnet", models={"envnet": policy})
+    assert ctrl.needs_goal_mask and ctrl.hides_links
+    arm.reset(READY)
+    goal, goal_mask = arm.image(), arm.self_mask()
+    arm.reset(READY + np.array([0.2, -0.1, 0.1, 0.0, 0.1, 0.0]))
+    view, view_mask = arm.image(), arm.self_mask()
+    assert (view_mask & ~static).any()  # moving links beyond the static self-view show
+    ctrl.reset(goal, goal_mask)
+    d = ctrl.act(view, arm)
+    hide, hide_goal = (torch.as_tensor(m)[None] for m in (view_mask, goal_mask))
+    with torch.no_grad():
+        want = policy.act(ctrl.preprocess(view), ctrl.preprocess(goal), hide=hide, hide_goal=hide_goal)[0]
+        plain = policy.act(ctrl.preprocess(view), ctrl.preprocess(goal))[0]
+    np.testing.assert_allclose(d.proposals["envnet"], want.double().numpy(), atol=1e-6)
+    assert not np.allclose(d.proposals["envnet"], plain.double().numpy(), atol=1e-6)
+    # hide_links off: the policy's own self-view only.
+    off = make_controller("envnet", models={"envnet": policy}, hide_links=False)
+    assert not off.needs_goal_mask
+    off.reset(goal)
+    np.testing.assert_allclose(off.act(view, arm).proposals["envnet"], plain.double().numpy(), atol=1e-6)
+    # Through the episode loop: the goal's mask is taken at the goal.
+    ep = run_episode(arm, ctrl, goal_joints=READY, start_joints=READY, steps=1)
+    assert len(ep.records) == 2  # the start and one step

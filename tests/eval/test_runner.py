@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
@@ -278,3 +279,53 @@ def test_threads_left_to_the_runner(tmp_path):
     resumed = EvalConfig(methods=methods[:1], worlds=["arm/0"], trials=2, steps=1)
     run_evaluation(resumed, tmp_path / "c", workers=0, progress=False)
     assert resumed.threads == 2 and len(read_rows(tmp_path / "c")) == 2
+
+
+def test_why_columns_count_each_steps_planning_attempts():
+    from exdof.eval.runner import why_columns
+
+    records = [
+        {"step": 0},  # the start: no decision
+        {"attempts": [[1, "unreachable"], [2, "ok"]], "index": 2, "stuck": False},
+        {"attempts": [[1, "ok"]], "index": 1, "stuck": False},
+        {"attempts": [[i, "unreachable"] for i in range(1, 7)] + [[7, "collision"], [8, "joint limits"]],
+         "index": None, "stuck": True},
+    ]  # fmt: skip
+    w = why_columns(records)
+    assert w["chosen"] == [2, 1, 0]
+    counts = [w[f"attempts_{k}"] for k in ("unreachable", "collision", "limits", "other")]
+    assert counts == [7, 1, 1, 0]
+    assert w["stuck_reason"] == "unreachable x6, collision x1, joint limits x1"
+    assert w["step_attempts"].split(";")[0] == "unreachable,ok" and len(w["step_attempts"].split(";")) == 3
+    assert why_columns(records[:3])["stuck_reason"] == ""
+    assert why_columns([{"attempts": [[1, "planner timeout"]], "index": None, "stuck": True}])["attempts_other"] == 1
+
+
+def test_a_trials_row_says_why_it_ended_and_the_report_tables_it(tmp_path, tiny_runs):
+    """The planning columns of each row agree with its recorded episode, and the report has the
+    table of them."""
+    import json
+
+    from exdof.eval.report import failure_summary, load_trials
+    from exdof.eval.runner import why_columns
+
+    out = tmp_path / "why"
+    assert main(_cli(out, tiny_runs, trials=3)) == 0
+    rows = [r for r in read_rows(out) if r["method"] == "envnet"]
+    assert len(rows) == 3
+    for r in rows:
+        assert len(r["chosen"]) == r["steps"]  # one decision per control step, the stuck one included
+        assert all(0 <= c <= 4 for c in r["chosen"]) and (r["stuck"] == (r["chosen"][-1] == 0))
+        assert len(r["step_attempts"].split(";")) == len(r["chosen"])
+    rec = next(r for r in rows if r["recording"])
+    episode = json.loads((out / rec["recording"] / "episode.json").read_text())
+    want = why_columns(episode["records"])
+    assert {k: rec[k] for k in want} == want
+    cols = load_trials(out)
+    idx = np.flatnonzero(cols["method"] == "envnet")
+    f = failure_summary(cols, idx)
+    failed = sum(r[f"attempts_{k}"] for r in rows for k in ("unreachable", "collision", "limits", "other"))
+    assert f["failed_per_trial"] == pytest.approx(failed / 3)
+    assert main(["eval", "report", str(out), "-o", str(out / "report.md")]) == 0
+    text = (out / "report.md").read_text()
+    assert "## Why trials stopped" in text and "ran a(2..N) %" in text

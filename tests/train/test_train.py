@@ -4,6 +4,7 @@ kill, DDP with two gloo processes, and clear errors."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import signal
@@ -12,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -19,7 +21,7 @@ from safetensors.torch import load_file
 from exdof.cli.main import main
 from exdof.models import load
 from exdof.sim.collect import collect
-from exdof.train import TrainError, resolve, train
+from exdof.train import TrainConfig, TrainError, resolve, train
 
 
 @pytest.fixture(scope="module")
@@ -207,3 +209,110 @@ def test_a_fresh_run_starts_from_another_runs_weights(gs, vunet_run, tmp_path):
     train(resolve("envnet", "tiny", out=str(c), steps=1, lr=1e-12, **common), progress=False)
     wc = _weights(c)
     assert not all(torch.allclose(wa[k].float(), wc[k].float(), atol=1e-6) for k in params)
+
+
+def _self_mask_file(path: Path, size: int = 16) -> Path:
+    from exdof.models.masks import write_mask_file
+
+    m = np.zeros((size, 2 * size), bool)
+    m[size * 3 // 4 :, size // 4 : size * 3 // 4] = True
+    m[size * 3 // 4 :, size + size // 4 : size + size * 3 // 4] = True
+    return write_mask_file(m, path)
+
+
+def test_the_robot_aware_recipe_trains_records_and_resumes(gs, vunet_run, tmp_path):
+    """The self-view mask, per-step increments with the bound from the data, and the VCR
+    curriculum, end to end: recorded in config.json and model.json, applied by the loaded policy,
+    resumed only with the same mask."""
+    from exdof.data.samples import Windows
+    from exdof.geometry import rotation_angle
+
+    mask_file = _self_mask_file(tmp_path / "mask.png", 32)  # another size: resized to the run's
+    run = tmp_path / "robot_aware"
+    cfg = resolve(
+        "envnet", "tiny", data=(str(gs),), out=str(run), steps=2, vunet=str(vunet_run),
+        self_mask_file=str(mask_file), step_bound="auto", vcr_curriculum=10,
+    )  # fmt: skip
+    train(cfg, progress=False)
+    rec = json.loads((run / "config.json").read_text())["resolved"]
+    # The auto bound from the data, computed here independently from the recorded camera poses.
+    w = Windows(gs, split="train")
+    C = torch.as_tensor(w.ds.episode(0)["camera_pose"][...])
+    rel = torch.linalg.inv(C[:-1]) @ C[1:]
+    t99 = float(np.quantile(torch.linalg.vector_norm(rel[:, :3, 3], dim=-1).numpy(), 0.99))
+    r99 = float(np.quantile(rotation_angle(rel[:, :3, :3]).numpy(), 0.99))
+    assert rec["step_bound"] == pytest.approx([1.25 * t99, 1.25 * r99], rel=1e-9)
+    assert rec["self_mask"]["fraction"] == pytest.approx(0.25 * 0.5)
+    policy = load(run, expect="policy")
+    assert policy.config.step_bound == pytest.approx((1.25 * t99, 1.25 * r99))
+    assert policy.self_region.shape == (16, 32) and int(policy.self_region.sum()) == 4 * 8 * 2
+    # Resuming with another mask is refused.
+    other = _self_mask_file(tmp_path / "other.png")
+    with pytest.raises(TrainError, match="another configuration"):
+        train(TrainConfig.from_dict({**cfg.flat(), "steps": 3, "self_mask_file": str(other)}), progress=False)
+    # The same file changed in place: the checkpoint's model differs, also refused.
+    _self_mask_file(mask_file, 16)
+    from exdof.models.masks import read_mask_file, write_mask_file
+
+    m = read_mask_file(mask_file)
+    m[0, :4] = True
+    write_mask_file(m, mask_file)
+    with pytest.raises(TrainError, match="self-view mask file or the data changed"):
+        train(TrainConfig.from_dict({**cfg.flat(), "steps": 3}), progress=False)
+    with pytest.raises(ValueError, match="settings of the policies"):
+        resolve("vunet", "tiny", data=("x",), out="o", self_mask_file=str(mask_file))
+
+
+def test_j_i_leaves_the_self_view_out(gs, vunet_run, tmp_path):
+    """The gradient of the policy loss reaches no predicted pixel of the self-view."""
+    from exdof.data.samples import Windows, augment
+    from exdof.models.io import load as load_model
+    from exdof.models.masks import encode_mask, read_mask_file
+    from exdof.train.run import build_model, step_loss
+    from exdof.train.validation import step_generator
+
+    cfg = resolve("envnet", "tiny", data=(str(gs),), out=str(tmp_path / "r"), vunet=str(vunet_run))
+    w = Windows(gs)
+    mask = read_mask_file(_self_mask_file(tmp_path / "m.png"), 16)
+    torch.manual_seed(0)
+    policy = build_model(cfg, w.camera, None, encode_mask(mask))
+    vunet = load_model(vunet_run)
+    batch = torch.utils.data.default_collate([w[i] for i in range(4)])
+    sample = augment(batch, cfg.sample, None, step_generator(0, 0), camera=w.camera)
+    seen = {}
+
+    def keep(module, args, out):
+        out.retain_grad()
+        seen["pred"] = out
+
+    handle = vunet.register_forward_hook(keep)
+    loss, _ = step_loss(cfg, policy, vunet, sample, step_generator(0, 0))
+    handle.remove()
+    loss.backward()
+    g = seen["pred"].grad.abs().sum(dim=(0, 1, 2))  # (H, 2H)
+    sel = torch.from_numpy(mask)
+    assert float(g[sel].sum()) == 0.0 and float(g[~sel].sum()) > 0
+
+
+def test_vcr_curriculum_angles():
+    from exdof.data.samples import SampleConfig
+
+    c = SampleConfig(vcr_curriculum=100, vcr_start_angle=0.5)
+    assert [c.at_step(s).max_angle for s in (0, 50)] == pytest.approx([0.5, 0.5 + (math.pi - 0.5) / 2])
+    assert c.at_step(100).max_angle is None and c.at_step(None) is c  # uniform on SO(3) once it ends
+    c = SampleConfig(vcr_curriculum=10, vcr_start_angle=0.2, max_angle=1.0)
+    assert c.at_step(5).max_angle == pytest.approx(0.6) and c.at_step(10).max_angle == 1.0
+    with pytest.raises(ValueError, match="vcr_start_angle"):
+        SampleConfig(vcr_curriculum=10, vcr_start_angle=1.5, max_angle=1.0)
+    assert SampleConfig(max_angle=0.05).max_angle == 0.05  # no curriculum: the start angle is not checked
+
+
+def test_cli_flags_of_the_recipe(gs, vunet_run, tmp_path):
+    out = tmp_path / "cli"
+    argv = ["train", "envnet", "--preset", "tiny", "--data", str(gs), "--out", str(out), "--vunet", str(vunet_run),
+            "--steps", "1", "--step-bound", "0.05", "0.1", "--self-mask-file", str(_self_mask_file(tmp_path / "m.npy")),
+            "--vcr-curriculum", "5", "--vcr-start-angle", "0.4"]  # fmt: skip
+    assert main(argv) == 0
+    c = json.loads((out / "config.json").read_text())["config"]
+    assert c["net"]["step_bound"] == [0.05, 0.1] and c["sample"]["vcr_curriculum"] == 5
+    assert load(out).config.step_bound == (0.05, 0.1)

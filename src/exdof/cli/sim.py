@@ -40,6 +40,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     co.add_argument("--camera-height", type=float, help=f"wheeled: camera above the floor, m (default {CAMERA_HEIGHT})")
     co.add_argument("--camera-pitch", type=float, help="wheeled: camera pitched down, rad (default 0)")
     co.set_defaults(func=run_collect)
+    sm = ssub.add_parser(
+        "self-mask",
+        help="the simulated UR3e's self-view mask (for training policies: --self-mask-file)",
+        description="Render the pixels where the simulated UR3e's flange, gripper and camera holder show in its "
+        "own camera (rigid with it: one mask for every configuration) into a PNG (255: the robot) or .npy.",
+    )
+    sm.add_argument("--size", type=int, default=128, help="pixels per lens (default 128; resized to a run's)")
+    sm.add_argument("--world", default="arm/0", help="an arm world (default arm/0; the mask is the same in all)")
+    sm.add_argument("-o", "--out", type=Path, required=True, help="output file (.png or .npy)")
+    sm.set_defaults(func=run_self_mask)
 
 
 def run_collect(args: argparse.Namespace) -> int:
@@ -74,4 +84,22 @@ def run_preview(args: argparse.Namespace) -> int:
     except ValueError as exc:  # the ValueError-kind ExdofErrors (ConfigError, WorldError, ...); others reach main
         raise SystemExit(f"exdof sim preview: error: {exc}") from None
     print(preview_figure(world, args.out, size=args.size))
+    return 0
+
+
+def run_self_mask(args: argparse.Namespace) -> int:
+    from exdof.assets import render_self_mask
+    from exdof.models.masks import write_mask_file
+
+    if args.size < 8:
+        raise ConfigError(f"--size must be at least 8 pixels per lens, got {args.size}")
+    try:
+        mask = render_self_mask(args.size, args.world)
+    except ValueError as exc:  # the ValueError-kind ExdofErrors (WorldError, ...); others reach main
+        raise SystemExit(f"exdof sim self-mask: error: {exc}") from None
+    path = write_mask_file(mask, args.out)
+    print(
+        f"{path}: {mask.mean():.1%} of the image ({mask[:, : args.size].mean():.1%} of the front lens, "
+        f"{mask[:, args.size :].mean():.1%} of the back)"
+    )
     return 0

@@ -64,6 +64,26 @@ def _config_arguments() -> list[tuple[str, dict]]:
         ("--reverse-goals", {"type": float, "help": "policies: probability of a goal pair played backwards"}),
         ("--goal-min-index", {"type": int, "choices": (0, 1), "help": goal_min}),
         ("--goal-max-index", {"type": int, "help": "policies: the farthest goal step (default N)"}),
+        ("--vcr-curriculum", {"type": int, "help": "steps over which the VCR angle grows to --max-angle (0: off)"}),
+        ("--vcr-start-angle", {"type": float, "help": "the VCR curriculum's first largest angle, rad"}),
+        (
+            "--self-mask-file",
+            {
+                "type": Path,
+                "help": "policies: the target robot's self-view mask (PNG/.npy), hidden in the inputs and "
+                "left out of J_i (`exdof sim self-mask` makes the UR3e's)",
+            },
+        ),
+        (
+            "--step-bound",
+            {
+                "nargs": "+",
+                "metavar": "M_RAD",
+                "type": _step_bound_arg,
+                "help": "policies: per-step increments composed into a(1..N), bounded by M RAD, or 'auto' "
+                "(from the data's per-step motion)",
+            },
+        ),
         ("--init", {"help": "start a fresh run from this run's weights (fine-tuning)"}),
         ("--steps", {"type": int, "help": "total optimizer steps"}),
         ("--batch", {"type": int, "help": "global batch"}),
@@ -80,6 +100,10 @@ def _config_arguments() -> list[tuple[str, dict]]:
         ("--checkpoint-every", {"type": int}),
         ("--val-every", {"type": int}),
     ]
+
+
+def _step_bound_arg(text: str) -> float | str:
+    return "auto" if text == "auto" else float(text)
 
 
 def config_flags() -> dict[str, str]:
@@ -101,6 +125,8 @@ def config_from_args(args: argparse.Namespace):
     from exdof.train import resolve
 
     values = {name: _plain(getattr(args, name)) for name in config_flags()}
+    if values.get("step_bound") == ("auto",):
+        values["step_bound"] = "auto"
     return resolve(
         args.model,
         args.preset,

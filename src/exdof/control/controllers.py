@@ -113,6 +113,10 @@ class ControllerConfig:
             paper's system; needs a VUNet run).
         refine_lr: the Adam step size of :func:`refine` (m, rad).
         refine_radius: how far (m, rad) each element may move from the proposal.
+        hide_links: for policies trained with a self-view mask (which they hide themselves):
+            also hide the robot's other links where they show, in the view
+            (``robot.self_mask()``) and in the goal (its mask at ``reset``), the way the policy
+            learned to read a view with its self-view hidden.
         other_before_stuck: ``full`` only: when no step of the selected policy's sequence plans,
             try the other policy's sequence (EnvNet's as refined, ObjNet's as proposed) before
             the system is stuck (False: the paper's system, stuck after the selected N steps).
@@ -134,6 +138,7 @@ class ControllerConfig:
     refine_lr: float = REFINE_LR
     refine_radius: tuple[float, float] = REFINE_RADIUS
     other_before_stuck: bool = False
+    hide_links: bool = True
     seed: int = 0
     device: str = "cpu"
 
@@ -395,11 +400,32 @@ class NetworkController(Controller):
             )
         self.scales = config.pool_scales or policy_pool_scales(self.size)
         self._mask_key = None
+        self._goal_mask: Tensor | None = None
+        self._links: Tensor | None = None
+
+    @property
+    def hides_links(self) -> bool:
+        """Whether a policy here hides the robot's moving links (``hide_links``, and a policy
+        trained with a self-view mask)."""
+        return self.config.hide_links and any(
+            getattr(m, "config", None) is not None and getattr(m.config, "self_mask", None) is not None
+            for m in self.models.values()
+        )
 
     @property
     def needs_goal_mask(self) -> bool:
-        """With ``mask_robot``, the goal's self-mask is needed at :meth:`reset`."""
-        return self.config.mask_robot
+        """With ``mask_robot`` or hidden links, the goal's self-mask is needed at :meth:`reset`."""
+        return self.config.mask_robot or self.hides_links
+
+    def policy_act(self, role: str, image: Tensor) -> Tensor:
+        """``(N, 6)``: the ``role`` policy's sequence from the preprocessed view and the goal,
+        with the robot's links hidden where :attr:`hides_links` (see :meth:`act`)."""
+        policy = self.models[role]
+        hide = hide_goal = None
+        if self.hides_links and policy.config.self_mask is not None:
+            hide = self._links[None] if self._links is not None else None
+            hide_goal = self._goal_mask[None] if self._goal_mask is not None else None
+        return policy.act(image, self._goal, hide=hide, hide_goal=hide_goal)[0]
 
     # -------------------------------------------------------------- images
     def preprocess(self, image: np.ndarray | Tensor) -> Tensor:
@@ -490,6 +516,8 @@ class NetworkController(Controller):
         if self._goal is None:
             raise ControllerError("call reset(goal_image) before act")
         t0 = time.perf_counter()
+        if self.hides_links:
+            self._links = self._mask_tensor(robot.self_mask())
         x = self._without_robot(self.preprocess(image), robot)
         with torch.no_grad():  # not inference mode: the refinement takes gradients inside
             p = self.propose(x, robot)
@@ -539,7 +567,7 @@ class PolicyController(NetworkController):
         self.name = name
 
     def propose(self, image: Tensor, robot: Robot) -> Proposal:
-        a = self.models[self.name].act(image, self._goal)[0]
+        a = self.policy_act(self.name, image)
         refined, costs = self.refined(a, image, robot)
         return Proposal(self.name, refined, {self.name: a.double().cpu().numpy()}, costs)
 
@@ -550,8 +578,8 @@ class FullController(NetworkController):
     name = "full"
 
     def propose(self, image: Tensor, robot: Robot) -> Proposal:
-        env = self.models["envnet"].act(image, self._goal)[0]
-        obj = self.models["objnet"].act(image, self._goal)[0]
+        env = self.policy_act("envnet", image)
+        obj = self.policy_act("objnet", image)
         proposals = {"envnet": env.double().cpu().numpy(), "objnet": obj.double().cpu().numpy()}
         # One cost (one inverse depth of the view) serves both refinements.
         cost = self.cost_fn(image, robot) if self.config.refine_iters else None

@@ -24,6 +24,7 @@ rectangle of the front lens (normalised lens coordinates), the back lens masked 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -85,6 +86,14 @@ class SampleConfig:
             goal I(0)).
         goal_min_index: 0 lets the current view be its own goal (learning to stop there), else 1.
         goal_max_index: caps the goal's step (near goals only, for fine positioning); ``None``: N.
+        vcr_curriculum: over that many first training steps the VCR's largest angle grows
+            linearly from ``vcr_start_angle`` to ``max_angle`` (pi when ``None``: uniform on
+            SO(3) once it ends); 0: off.
+        vcr_start_angle: the largest VCR angle at step 0 of the curriculum (radians).
+        self_mask_file: policies: the target robot's self-view (a PNG or ``.npy`` ``(h, 2h)``
+            mask, :mod:`exdof.models.masks`; ``exdof sim self-mask`` makes the UR3e's), hidden
+            in the policy's inputs and left out of ``J_i``, in the rotated camera's frame;
+            ``None``: none.
     """
 
     horizon: int = HORIZON
@@ -96,6 +105,9 @@ class SampleConfig:
     reverse_goals: float = 0.0
     goal_min_index: int = 1
     goal_max_index: int | None = None
+    vcr_curriculum: int = 0
+    vcr_start_angle: float = 0.9
+    self_mask_file: str | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -119,6 +131,22 @@ class SampleConfig:
             )
         if not 0.0 <= self.reverse_goals <= 1.0:
             raise ConfigError(f"reverse_goals is a probability in [0, 1], got {self.reverse_goals}")
+        if self.vcr_curriculum < 0:
+            raise ConfigError(f"vcr_curriculum must be >= 0, got {self.vcr_curriculum}")
+        if self.vcr_curriculum and not 0 < self.vcr_start_angle <= (self.max_angle or math.pi):
+            raise ConfigError(
+                f"vcr_start_angle must be in (0, max_angle = {self.max_angle or math.pi:.3f}] radians, "
+                f"got {self.vcr_start_angle}"
+            )
+
+    def at_step(self, step: int | None) -> SampleConfig:
+        """This config as training step ``step`` samples it: with the VCR curriculum's angle
+        (``None``: the final one, as validation uses)."""
+        if not self.vcr_curriculum or step is None or step >= self.vcr_curriculum:
+            return self
+        top = self.max_angle or math.pi
+        angle = self.vcr_start_angle + (top - self.vcr_start_angle) * step / self.vcr_curriculum
+        return dataclasses.replace(self, max_angle=angle)
 
 
 class Windows(torch.utils.data.Dataset):
@@ -164,6 +192,25 @@ class Windows(torch.utils.data.Dataset):
 
     def __len__(self) -> int:
         return len(self.index)
+
+    def step_motion(self, quantile: float = 0.99) -> tuple[float, float]:
+        """The ``quantile`` of the camera's per-step motion over every step of these windows:
+        ``(translation norm m, rotation angle rad)`` of ``C(k)^-1 C(k + stride)``. A virtual
+        rotation changes neither (it conjugates the motion), so it holds for every mode."""
+        from exdof.geometry import rotation_angle
+
+        trans, rot = [], []
+        for e in sorted({e for e, _ in self.index}):
+            C = torch.as_tensor(self.ds.episode(e)["camera_pose"][...], dtype=torch.float64)
+            if C.shape[0] <= self.stride:
+                continue
+            rel = invert_pose(C[: -self.stride]) @ C[self.stride :]
+            trans.append(torch.linalg.vector_norm(rel[:, :3, 3], dim=-1))
+            rot.append(rotation_angle(rel[:, :3, :3]))
+        if not trans:
+            raise DatasetError(f"{self.root}: no step of {self.stride} frames to measure")
+        t, r = torch.cat(trans), torch.cat(rot)
+        return float(torch.quantile(t, quantile)), float(torch.quantile(r, quantile))
 
     def _episode(self, e: int) -> dict:
         """Episode ``e``, opened lazily per worker process: the images stay on disk (read per

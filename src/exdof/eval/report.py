@@ -36,6 +36,7 @@ __all__ = [
     "SUCCESS_E_P",
     "TRIALS_FILE",
     "bootstrap_ci",
+    "failure_summary",
     "load_trials",
     "summarize",
     "write_report",
@@ -449,6 +450,74 @@ def _strict_tables(cols: Mapping[str, np.ndarray], summary: list[dict], protocol
     return lines
 
 
+def failure_summary(cols: Mapping[str, np.ndarray], idx: np.ndarray) -> dict:
+    """Why the trials ``idx`` ended where they did, from their rows' planning columns
+    (:func:`exdof.eval.runner.why_columns`): ``stuck`` (fraction of trials), ``failed_per_trial``
+    (failed planning attempts per trial), the shares of those attempts by reason
+    (``unreachable``, ``collision``, ``limits``, ``other``), the shares of executed control steps
+    that ran step 1 of the sequence (``step_1``) or a later one (``step_later``), and
+    ``stuck_all_unreachable`` (the fraction of stuck trials whose last step failed only for
+    reach). NaN where there is nothing to count."""
+    stuck = np.asarray(cols["stuck"], dtype=bool)[idx]
+    reasons = {k: np.asarray(cols[f"attempts_{k}"], dtype=np.float64)[idx] for k in ("unreachable", "collision")}
+    reasons["limits"] = np.asarray(cols["attempts_limits"], dtype=np.float64)[idx]
+    reasons["other"] = np.asarray(cols["attempts_other"], dtype=np.float64)[idx]
+    failed = sum(r.sum() for r in reasons.values())
+    chosen = np.asarray(cols["chosen"], dtype=np.float64)[idx]
+    executed = chosen[np.isfinite(chosen) & (chosen > 0)]
+    why = np.asarray(cols["stuck_reason"])[idx][stuck]
+    only_reach = [bool(w) and all(part.startswith("unreachable") for part in w.split(", ")) for w in why]
+    return {
+        "n": len(idx),
+        "stuck": _mean(stuck),
+        "failed_per_trial": float(failed / len(idx)) if len(idx) else math.nan,
+        **{k: float(v.sum() / failed) if failed else math.nan for k, v in reasons.items()},
+        "step_1": _mean(executed == 1),
+        "step_later": _mean(executed > 1),
+        "stuck_all_unreachable": _mean(np.asarray(only_reach, dtype=bool)),
+    }
+
+
+def _failure_tables(cols: Mapping[str, np.ndarray], protocols: Sequence[str]) -> list[str]:
+    """The planning outcomes by method (rows written before these columns existed are left out)."""
+    if "chosen" not in cols:
+        return []
+    has = np.asarray([bool(s) for s in cols["step_attempts"]]) | np.isfinite(cols["chosen"]).any(axis=1)
+    lines = [
+        "## Why trials stopped",
+        "",
+        "From each trial's row (`chosen`, `attempts_*`, `stuck_reason`): stuck %, failed planning attempts per "
+        "trial and their reasons (% of the failed attempts), the executed control steps that ran step 1 of the "
+        "proposed sequence or a later one (the receding horizon's fallback), and the stuck trials whose last "
+        "step failed only because no step was reachable.",
+        "",
+    ]
+    header = ["Method", "Data", "Family", "n", "stuck %", "failed / trial", "unreachable %", "collision %"]
+    header += ["limits %", "other %", "ran a(1) %", "ran a(2..N) %", "stuck: all unreachable %"]
+    for proto in protocols:
+        mask = (cols["protocol"] == proto) & has
+        groups: dict[tuple, list[int]] = {}
+        for i in np.flatnonzero(mask):
+            groups.setdefault((cols["method"][i], cols["data"][i], cols["family"][i]), []).append(int(i))
+        if not groups:
+            continue
+        order = sorted(
+            groups,
+            key=lambda g: (_rank(g[0], _METHOD_ORDER), _rank(g[1], _DATA_ORDER), _rank(g[2], _FAMILY_ORDER)),
+        )
+        body = []
+        for g in order:
+            f = failure_summary(cols, np.asarray(groups[g]))
+            body.append(
+                [g[0], _data_label(g[1]), _family_label(g[2]), str(f["n"]), _pct(f["stuck"], 1)]
+                + [_num(f["failed_per_trial"], 1)]
+                + [_pct(f[k], 0) for k in ("unreachable", "collision", "limits", "other", "step_1", "step_later")]
+                + [_pct(f["stuck_all_unreachable"], 0)]
+            )
+        lines += [f"### {proto}", "", *_table(header, body), ""]
+    return lines
+
+
 def _header(cols: Mapping[str, np.ndarray], run_dir: Path, protocols: Sequence[str]) -> list[str]:
     n = len(cols["protocol"])
     lines = ["# Evaluation report", "", f"Run: `{run_dir}`; {n} trials.", ""]
@@ -708,6 +777,7 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, preamble: S
     if OBJECT in protocols:
         lines += _table_ii(cols, stats)
     lines += _strict_tables(cols, summary, protocols)
+    lines += _failure_tables(cols, protocols)
     lines += _figures(cols, run_dir, fig_dir, fig_dir.name, protocols)
     out.write_text("\n".join(lines).rstrip() + "\n")
     return out

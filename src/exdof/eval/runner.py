@@ -58,6 +58,7 @@ __all__ = [
     "row_id",
     "run_evaluation",
     "run_job",
+    "why_columns",
     "write_parquet",
 ]
 
@@ -66,7 +67,12 @@ _FIXED = ("protocol", "seed", "steps", "period", "threads")
 
 
 #: The columns of ``trials.parquet`` in order, with their types (units: m, rad, s): the one
-#: definition of a trial row (:func:`run_job`'s keys). ``floats``: a list of float64.
+#: definition of a trial row (:func:`run_job`'s keys). ``floats``: a list of float64; ``ints``:
+#: a list of int64. Why a trial ended where it did is in its row (:func:`why_columns`): the
+#: step of the sequence planned at each control step (``chosen``, 0: none planned, stuck), the
+#: failed planning attempts by reason, the reasons of the last step's attempts when it was
+#: stuck (``stuck_reason``, e.g. ``"unreachable x8"``), and every step's attempts in order
+#: (``step_attempts``: steps joined by ``;``, a step's attempts by ``,``).
 TRIAL_FIELDS: tuple[tuple[str, str], ...] = (
     ("key", "str"),
     ("protocol", "str"),
@@ -96,7 +102,18 @@ TRIAL_FIELDS: tuple[tuple[str, str], ...] = (
     ("dx", "float"),
     ("dy", "float"),
     ("recording", "str"),
+    ("chosen", "ints"),
+    ("attempts_unreachable", "int"),
+    ("attempts_collision", "int"),
+    ("attempts_limits", "int"),
+    ("attempts_other", "int"),
+    ("stuck_reason", "str"),
+    ("step_attempts", "str"),
 )
+#: The planner's failure reasons counted in their own ``attempts_*`` column (any other reason,
+#: e.g. ``planner timeout``, counts in ``attempts_other``).
+ATTEMPT_REASONS = {"unreachable": "attempts_unreachable", "collision": "attempts_collision"}
+ATTEMPT_REASONS["joint limits"] = "attempts_limits"
 #: The columns of ``trials.parquet``, in order.
 COLUMNS = [name for name, _ in TRIAL_FIELDS]
 
@@ -107,6 +124,7 @@ def _schema():
 
     types = {"str": pa.string(), "int": pa.int64(), "float": pa.float64(), "bool": pa.bool_()}
     types["floats"] = pa.list_(pa.float64())
+    types["ints"] = pa.list_(pa.int64())
     return pa.schema([(name, types[kind]) for name, kind in TRIAL_FIELDS])
 
 
@@ -307,7 +325,34 @@ def _trial_row(trial: Trial, spec: MethodSpec, ep, recording: str, seconds: floa
         "dx": trial.displacement[0],
         "dy": trial.displacement[1],
         "recording": recording,
+        **why_columns(ep.records),
     }
+
+
+def why_columns(records: list[dict]) -> dict:
+    """The columns of a trial row that say why it ended where it did (see
+    :data:`TRIAL_FIELDS`), from its episode records (the control steps' decisions)."""
+    out: dict = {name: 0 for name in (*ATTEMPT_REASONS.values(), "attempts_other")}
+    chosen, steps, last = [], [], []
+    for rec in records:
+        if "attempts" not in rec:
+            continue  # the start record: no decision
+        reasons = [str(reason) for _, reason in rec["attempts"]]
+        chosen.append(int(rec["index"]) if rec.get("index") is not None else 0)
+        steps.append(",".join(reasons))
+        for reason in reasons:
+            if reason != "ok":
+                out[ATTEMPT_REASONS.get(reason, "attempts_other")] += 1
+        last = reasons if rec.get("stuck") else []
+    counts: dict[str, int] = {}
+    for reason in last:
+        counts[reason] = counts.get(reason, 0) + 1
+    out.update(
+        chosen=chosen,
+        stuck_reason=", ".join(f"{r} x{n}" for r, n in sorted(counts.items(), key=lambda kv: -kv[1])),
+        step_attempts=";".join(steps),
+    )
+    return out
 
 
 # ---------------------------------------------------------------------- storage

@@ -3,10 +3,23 @@
 
 One network for all three: the two dual-fisheye images lens-stacked into 12 channels (current
 front, current back, goal front, goal back), the VUNet encoder's first conv and stride-2 blocks
-down to ``2 x 2``, then a 4x4 stride-2 conv to ``6 N`` outputs at ``1 x 1``, tanh-bounded with
-separate scales for translation (metres) and rotation (radians). EnvNet and ObjNet differ only
-in the loss masks they are trained with (ObjNet: the RoI); IL in its loss (MSE to the dataset's
-actions).
+down to ``2 x 2``, then a 4x4 stride-2 conv to ``6 N`` outputs at ``1 x 1``. EnvNet and ObjNet
+differ only in the loss masks they are trained with (ObjNet: the RoI); IL in its loss (MSE to
+the dataset's actions).
+
+Two output forms (:attr:`PolicyConfig.step_bound`):
+
+- absolute (``None``, the first recipe): each a(i) tanh-bounded on its own at
+  ``max_translation`` / ``max_rotation``;
+- increments (the predecessors' per-step velocities): N per-step motions ``d(k)``, each element
+  tanh-bounded at the per-step bound ``(m, rad)``, composed in the camera body frame,
+  ``P(i) = P(i - 1) T(d(i))`` with ``P(0) = I``, and ``a(i) = P(i)`` as an action. So a(i)
+  reaches farther with i, and the receding horizon's later steps are real alternatives.
+
+With a self-view mask (:attr:`PolicyConfig.self_mask`, :mod:`exdof.models.masks`) the pixels where
+the target robot shows in its own camera are set to 0 (grey, as outside the image circles) in
+both inputs, here in ``forward``, so training and run time hide the same pixels; callers may
+hide more per image (a robot's moving links).
 """
 
 from __future__ import annotations
@@ -18,9 +31,11 @@ from torch import Tensor, nn
 
 from exdof.data.samples import HORIZON
 from exdof.errors import ConfigError, ShapeError
+from exdof.geometry import action_to_pose, pose_to_action
+from exdof.models.masks import decode_mask
 from exdof.models.nets import LENS_SIZE, Encoder, check_widths, lenses_to_channels, model_camera
 
-__all__ = ["KINDS", "PolicyConfig", "Policy"]
+__all__ = ["KINDS", "PolicyConfig", "Policy", "compose_increments"]
 
 KINDS = ("envnet", "objnet", "il")
 
@@ -35,9 +50,13 @@ class PolicyConfig:
         horizon: N, the number of actions.
         widths: channels of the first conv and of each stride-2 block down to 2x2
             (``log2(H)`` entries).
-        max_translation: bound on each translation element, metres.
-        max_rotation: bound on each roll, pitch, yaw element, radians.
+        max_translation: bound on each translation element, metres (absolute outputs).
+        max_rotation: bound on each roll, pitch, yaw element, radians (absolute outputs).
         camera: the camera model entry (for the circle mask); ``None``: equidistant 180 deg.
+        step_bound: ``(m, rad)``: output per-step increments, each element bounded by these,
+            composed into a(1..N); ``None``: absolute outputs (see the module docstring).
+        self_mask: the target robot's self-view, hidden in both inputs (the text of
+            :func:`exdof.models.masks.encode_mask`, ``(size, 2 size)``); ``None``: none.
     """
 
     kind: str = "envnet"
@@ -47,6 +66,8 @@ class PolicyConfig:
     max_translation: float = 1.0
     max_rotation: float = 1.0
     camera: dict | None = None
+    step_bound: tuple[float, float] | None = None
+    self_mask: str | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -57,6 +78,19 @@ class PolicyConfig:
             raise ConfigError(
                 "PolicyConfig max_translation and max_rotation must be > 0, "
                 f"got {self.max_translation}, {self.max_rotation}"
+            )
+        if self.step_bound is not None:
+            try:
+                bound = tuple(float(v) for v in self.step_bound)
+            except (TypeError, ValueError):
+                raise ConfigError(f"PolicyConfig step_bound is (m, rad), got {self.step_bound!r}") from None
+            if len(bound) != 2 or not min(bound) > 0:
+                raise ConfigError(f"PolicyConfig step_bound is (m, rad), both > 0, got {self.step_bound}")
+            object.__setattr__(self, "step_bound", bound)
+        if self.self_mask is not None and decode_mask(self.self_mask).shape != (self.size, 2 * self.size):
+            raise ConfigError(
+                f"PolicyConfig self_mask is {decode_mask(self.self_mask).shape}, the policy's images "
+                f"({self.size}, {2 * self.size})"
             )
 
     def to_dict(self) -> dict:
@@ -70,28 +104,43 @@ class Policy(nn.Module):
         super().__init__()
         self.config = config
         self.camera = model_camera(config.camera, config.size)
-        self.register_buffer("circle", self.camera.circle_mask(), persistent=False)
+        circle = self.camera.circle_mask()
+        self.register_buffer("circle", circle, persistent=False)
+        shown = (
+            torch.zeros_like(circle) if config.self_mask is None else torch.from_numpy(decode_mask(config.self_mask))
+        )
+        #: ``(H, 2H)`` bool: the target robot's self-view (all False without a self mask).
+        self.register_buffer("self_region", shown, persistent=False)
+        self.register_buffer("keep", circle & ~shown, persistent=False)
         self.encoder = Encoder(12, config.widths)
         self.out = nn.Conv2d(config.widths[-1], 6 * config.horizon, 4, 2, 1)
-        scale = torch.tensor([config.max_translation] * 3 + [config.max_rotation] * 3)
+        if config.step_bound is None:
+            scale = torch.tensor([config.max_translation] * 3 + [config.max_rotation] * 3)
+        else:
+            scale = torch.tensor([config.step_bound[0]] * 3 + [config.step_bound[1]] * 3)
         self.register_buffer("scale", scale, persistent=False)
 
     @property
     def image_size(self) -> int:
         return self.config.size
 
-    def forward(self, image: Tensor, goal: Tensor) -> Tensor:
-        x = torch.cat(
-            [
-                lenses_to_channels((2.0 * image - 1.0) * self.circle),
-                lenses_to_channels((2.0 * goal - 1.0) * self.circle),
-            ],
-            1,
-        )
-        raw = self.out(self.encoder(x)).float().view(image.shape[0], self.config.horizon, 6)  # float32 under autocast
-        return torch.tanh(raw) * self.scale
+    def _input(self, image: Tensor, hide: Tensor | None) -> Tensor:
+        keep = self.keep if hide is None else self.keep & ~hide[:, None]
+        return lenses_to_channels((2.0 * image - 1.0) * keep)
 
-    def act(self, image: Tensor, goal: Tensor) -> Tensor:
+    def forward(
+        self, image: Tensor, goal: Tensor, hide: Tensor | None = None, hide_goal: Tensor | None = None
+    ) -> Tensor:
+        """``(B, N, 6)`` actions; ``hide`` / ``hide_goal`` ``(B, H, 2H)`` bool: more pixels to
+        hide in the image / the goal (beside the self mask), e.g. the robot's moving links."""
+        x = torch.cat([self._input(image, hide), self._input(goal, hide_goal)], 1)
+        raw = self.out(self.encoder(x)).float().view(image.shape[0], self.config.horizon, 6)  # float32 under autocast
+        bounded = torch.tanh(raw) * self.scale
+        if self.config.step_bound is None:
+            return bounded
+        return compose_increments(bounded)
+
+    def act(self, image: Tensor, goal: Tensor, hide: Tensor | None = None, hide_goal: Tensor | None = None) -> Tensor:
         """Checked :meth:`forward`."""
         H = self.config.size
         for name, x in (("image", image), ("goal", goal)):
@@ -100,4 +149,23 @@ class Policy(nn.Module):
                 raise ShapeError(f"{name} must be (B, 3, {H}, {2 * H}) float in [0, 1] for this policy, got {got}")
         if image.shape[0] != goal.shape[0]:
             raise ShapeError(f"image batch {image.shape[0]} != goal batch {goal.shape[0]}")
-        return self(image, goal)
+        for name, m in (("hide", hide), ("hide_goal", hide_goal)):
+            if m is not None and (m.dtype != torch.bool or tuple(m.shape) != (image.shape[0], H, 2 * H)):
+                raise ShapeError(
+                    f"{name} must be ({image.shape[0]}, {H}, {2 * H}) bool, got {tuple(m.shape)} {m.dtype}"
+                )
+        return self(image, goal, hide, hide_goal)
+
+
+def compose_increments(increments: Tensor) -> Tensor:
+    """Per-step motions ``(..., N, 6)`` -> the actions ``(..., N, 6)`` they compose to: step k's
+    motion is the camera body frame at k in its frame at k - 1, so ``P(i) = d(1) ... d(i)``
+    (4x4 poses, in float32 or wider, outside any autocast) and ``a(i) = P(i)``."""
+    with torch.autocast(increments.device.type, enabled=False):
+        steps = action_to_pose(
+            increments.float() if increments.dtype in (torch.float16, torch.bfloat16) else increments
+        )
+        poses = [steps[..., 0, :, :]]
+        for k in range(1, steps.shape[-3]):
+            poses.append(poses[-1] @ steps[..., k, :, :])
+        return pose_to_action(torch.stack(poses, -3))

@@ -44,6 +44,7 @@ from exdof.models.vunet import ARCHS, VUNetConfig
 __all__ = [
     "DEFAULT_PRESET",
     "MODELS",
+    "STEP_BOUND_MARGIN",
     "TRAIN_PRESETS",
     "NetConfig",
     "OptimConfig",
@@ -62,6 +63,10 @@ PRECISIONS = ("auto", "fp32", "bf16")
 #: The preset of :func:`resolve` and ``exdof train`` when none is named.
 DEFAULT_PRESET = "cpu"
 
+#: ``step_bound = "auto"``: this factor times the 99th percentile of the data's per-step motion
+#: (headroom, so that the tanh is not saturated at the data's own motions).
+STEP_BOUND_MARGIN = 1.25
+
 #: The ObjNet RoI in the front lens (normalised lens coordinates u0, v0, u1, v1; x right, y
 #: down): a rectangle around the gripper's region below the lens centre.
 DEFAULT_ROI = (-0.45, -0.05, 0.45, 0.75)
@@ -76,7 +81,12 @@ class NetConfig:
         arch: the VUNet's architecture, ``flow`` or ``depth`` (VUNet runs only).
         size: pixels per lens H (the data's; a power of two).
         widths: channels of the first conv and of each stride-2 block (the presets give them).
-        max_translation, max_rotation: policies: the bound on each action element (m, rad).
+        max_translation, max_rotation: policies: the bound on each action element (m, rad),
+            absolute outputs.
+        step_bound: policies: output per-step increments composed into a(1..N), each element
+            bounded by ``(m, rad)``, or ``"auto"``: :data:`STEP_BOUND_MARGIN` times the 99th
+            percentile of the training data's per-step motion (translation norm, rotation
+            angle; recorded in ``model.json``); ``None``: absolute outputs.
         action_scale, depth_downsample, max_inverse_depth, refine: VUNet: see
             :class:`~exdof.models.VUNetConfig`.
     """
@@ -86,6 +96,7 @@ class NetConfig:
     widths: tuple[int, ...] = ()
     max_translation: float = PolicyConfig.max_translation
     max_rotation: float = PolicyConfig.max_rotation
+    step_bound: tuple[float, float] | str | None = None
     action_scale: tuple[float, float] = VUNetConfig.action_scale
     depth_downsample: int = VUNetConfig.depth_downsample
     max_inverse_depth: float = VUNetConfig.max_inverse_depth
@@ -96,6 +107,14 @@ class NetConfig:
             raise ConfigError(f"arch must be one of {ARCHS}, got {self.arch!r}")
         object.__setattr__(self, "widths", tuple(self.widths))
         object.__setattr__(self, "action_scale", tuple(self.action_scale))
+        if self.step_bound is not None and self.step_bound != "auto":
+            try:
+                bound = tuple(float(v) for v in self.step_bound)
+            except (TypeError, ValueError):
+                bound = ()
+            if len(bound) != 2 or not min(bound) > 0:
+                raise ConfigError(f"step_bound is (m, rad), both > 0, or 'auto', got {self.step_bound!r}")
+            object.__setattr__(self, "step_bound", bound)
 
 
 @dataclass(frozen=True)
@@ -202,6 +221,8 @@ class TrainConfig:
             raise ConfigError(f"{self.model} trains through a frozen VUNet: pass --vunet RUN")
         if self.model == "objnet" and self.sample.roi is None:
             raise ConfigError("objnet needs an RoI (roi)")
+        if self.model == "vunet" and (self.sample.self_mask_file or self.net.step_bound is not None):
+            raise ConfigError("self_mask_file and step_bound are settings of the policies, not of a VUNet run")
         for name in ("checkpoint_every", "val_every", "log_every", "val_batches", "keep"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -215,10 +236,17 @@ class TrainConfig:
             if k < 2 or self.net.size % k:
                 raise ConfigError(f"pool scale {k} must be >= 2 and divide the lens size {self.net.size}")
 
-    def model_config(self, camera: dict | None = None) -> VUNetConfig | PolicyConfig:
+    def model_config(
+        self,
+        camera: dict | None = None,
+        step_bound: tuple[float, float] | None = None,
+        self_mask: str | None = None,
+    ) -> VUNetConfig | PolicyConfig:
         """The network's config: a :class:`~exdof.models.VUNetConfig` for a VUNet run, else a
         :class:`~exdof.models.PolicyConfig`; ``camera``: the data's camera entry
-        (:func:`~exdof.data.store.camera_meta`)."""
+        (:func:`~exdof.data.store.camera_meta`). ``step_bound`` and ``self_mask`` (the encoded
+        mask) are what the run resolved from ``net.step_bound`` (when ``"auto"``) and
+        ``sample.self_mask_file``, which need the data and the file (``train`` resolves them)."""
         n, horizon = self.net, self.sample.horizon
         if self.model == "vunet":
             return VUNetConfig(
@@ -240,6 +268,8 @@ class TrainConfig:
             max_translation=n.max_translation,
             max_rotation=n.max_rotation,
             camera=camera,
+            step_bound=step_bound if n.step_bound == "auto" else n.step_bound,
+            self_mask=self_mask,
         )
 
     def to_dict(self) -> dict[str, Any]:

@@ -44,9 +44,10 @@ from exdof.data.samples import Windows, augment, goal_pairs
 from exdof.data.store import camera_meta
 from exdof.errors import ExdofError, TrainError
 from exdof.models import Policy, make_vunet
-from exdof.models.io import checkpoint_dir, load, load_optimizer, load_weights, save_checkpoint
+from exdof.models.io import checkpoint_dir, load, load_optimizer, load_weights, read_model_json, save_checkpoint
 from exdof.models.losses import action_regulariser, image_loss
-from exdof.train.configs import TrainConfig, autocast_dtype, run_config
+from exdof.models.masks import encode_mask, read_mask_file
+from exdof.train.configs import STEP_BOUND_MARGIN, TrainConfig, autocast_dtype, run_config
 from exdof.train.validation import (
     evaluate_vunet,
     fixed_batches,
@@ -61,6 +62,7 @@ __all__ = [
     "build_model",
     "goal_limit",
     "make_optimizer",
+    "policy_extras",
     "precision_context",
     "step_loss",
     "train",
@@ -138,10 +140,38 @@ def _camera_of(ds) -> Any:
 
 
 # ----------------------------------------------------------------------------- models
-def build_model(config: TrainConfig, camera) -> nn.Module:
-    """The untrained model of ``config`` (seeded by the caller)."""
-    net = config.model_config(camera_meta(camera))
+def build_model(
+    config: TrainConfig, camera, step_bound: tuple[float, float] | None = None, self_mask: str | None = None
+) -> nn.Module:
+    """The untrained model of ``config`` (seeded by the caller); ``step_bound`` and
+    ``self_mask``: see :meth:`TrainConfig.model_config` (:func:`policy_extras` resolves them)."""
+    net = config.model_config(camera_meta(camera), step_bound=step_bound, self_mask=self_mask)
     return make_vunet(net) if config.model == "vunet" else Policy(net)
+
+
+def policy_extras(config: TrainConfig, train_ds) -> tuple[tuple[float, float] | None, str | None, dict[str, Any]]:
+    """What a policy run resolves from its data and files: the per-step bound of
+    ``net.step_bound = "auto"`` (from ``train_ds``'s per-step motion), the encoded self-view
+    mask of ``sample.self_mask_file`` at the run's size, and a record of both for
+    ``config.json`` (``{}`` for a VUNet run)."""
+    if config.model == "vunet":
+        return None, None, {}
+    record: dict[str, Any] = {}
+    bound = None
+    parts = train_ds.datasets if isinstance(train_ds, torch.utils.data.ConcatDataset) else [train_ds]
+    if config.net.step_bound is not None:
+        motion = [w.step_motion(0.99) for w in parts]
+        t99, r99 = max(m[0] for m in motion), max(m[1] for m in motion)
+        record["data_step_motion_p99"] = {"translation_m": t99, "rotation_rad": r99}
+        if config.net.step_bound == "auto":
+            bound = (STEP_BOUND_MARGIN * t99, STEP_BOUND_MARGIN * r99)
+            record["step_bound"] = list(bound)
+    mask = None
+    if config.sample.self_mask_file:
+        m = read_mask_file(config.sample.self_mask_file, config.net.size)
+        mask = encode_mask(m)
+        record["self_mask"] = {"file": str(config.sample.self_mask_file), "fraction": float(m.mean())}
+    return bound, mask, record
 
 
 def _frozen_vunet(config: TrainConfig, device, checkpoint: Path) -> nn.Module:
@@ -213,11 +243,19 @@ def step_loss(
         return loss, {"loss": loss.item(), "mse": loss.item()}
     if config.model == "objnet":
         mask = sample["roi"][ar, pairs.goal_index]
+    mask = _without_self_view(model, mask)
     pred = vunet(I0, actions)
     J_i, _ = image_loss(pred, IG[:, None], mask[:, None], scales)
     J_r = action_regulariser(actions)
     loss = J_i + config.optim.k_r * J_r
     return loss, {"loss": loss.item(), "J_i": J_i.item(), "J_r": J_r.item()}
+
+
+def _without_self_view(model: nn.Module, mask: Tensor) -> Tensor:
+    """The loss mask ``(B, H, 2H)`` minus the policy's self-view (the target robot's pixels in
+    its own camera: the policy never sees them, and J_i does not compare them)."""
+    policy = getattr(model, "module", model)  # DDP
+    return mask & ~policy.self_region
 
 
 # ----------------------------------------------------------------------------- the run
@@ -366,8 +404,28 @@ def _restore(config: TrainConfig, run: Path, model: nn.Module, opt: torch.optim.
     return 0
 
 
+def _check_same_model(run: Path, model: nn.Module) -> None:
+    """A resumed run must rebuild the model its checkpoint holds: a self-view mask file or data
+    that changed since (so another mask or ``"auto"`` step bound) is refused, not trained on."""
+    saved = read_model_json(checkpoint_dir(run))["config"]
+    now = model.config.to_dict()
+    diff = sorted(k for k in now if k in saved and json.dumps(saved[k]) != json.dumps(now[k]))
+    if diff:
+        raise TrainError(
+            f"{run}'s checkpoint holds a model with other {diff} than this config now resolves to "
+            "(the self-view mask file or the data changed?); use a new --out folder"
+        )
+
+
 def _write_config(
-    run: Path, config: TrainConfig, world: int, before: dict, start: int, vunet_ckpt: Path | None, device: torch.device
+    run: Path,
+    config: TrainConfig,
+    world: int,
+    before: dict,
+    start: int,
+    vunet_ckpt: Path | None,
+    device: torch.device,
+    extras: dict | None = None,
 ) -> None:
     """``RUN/config.json``. ``provenance`` is the run's first segment's; each resume that trains
     appends its own (step it resumed from, revision, versions), so a run made across revisions
@@ -384,6 +442,7 @@ def _write_config(
                 "config": config.to_dict(),
                 "world_size": world,
                 "autocast": str(autocast_dtype(config.optim.precision, device) or "off").replace("torch.", ""),
+                **({"resolved": extras} if extras else {}),
                 "provenance": before.get("provenance") or now,
                 **({"resumed": resumed} if resumed else {}),
                 **({"vunet_checkpoint": str(vunet_ckpt.resolve())} if vunet_ckpt is not None else {}),
@@ -401,8 +460,9 @@ def _setup(config: TrainConfig, device: torch.device, rank: int, world: int) -> 
     if rank == 0:
         run.mkdir(parents=True, exist_ok=True)
     train_ds, val_ds, camera = _datasets(config)
+    step_bound, self_mask, extras = policy_extras(config, train_ds)
     torch.manual_seed(config.seed)
-    model = build_model(config, camera).to(device)
+    model = build_model(config, camera, step_bound, self_mask).to(device)
     if config.optim.channels_last:
         model = model.to(memory_format=torch.channels_last)
     # A folder whose run was stopped before its first checkpoint holds a config.json but nothing
@@ -412,8 +472,10 @@ def _setup(config: TrainConfig, device: torch.device, rank: int, world: int) -> 
     vunet_ckpt, vunet = _pinned_vunet(config, device, camera, before)
     opt = make_optimizer(config, model)
     start = _restore(config, run, model, opt, trained)
+    if trained:
+        _check_same_model(run, model)
     if rank == 0:
-        _write_config(run, config, world, before, start, vunet_ckpt, device)
+        _write_config(run, config, world, before, start, vunet_ckpt, device, extras)
     net = model
     if world > 1:
         net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
@@ -437,7 +499,7 @@ def _step(s: _Session, batch: dict, step: int, metrics: _Metrics) -> dict[str, f
     """One optimizer step on the batch of ``step``; returns the logged terms. Stops the run (on
     every rank together, rather than one waiting in an all-reduce) when the loss is not finite."""
     gen = step_generator(s.config.seed, step, s.rank)
-    sample = augment(batch, s.config.sample, None, gen, device=s.device, camera=s.camera)
+    sample = augment(batch, s.config.sample.at_step(step), None, gen, device=s.device, camera=s.camera)
     with precision_context(s.config, s.device):
         loss, logged = step_loss(s.config, s.net, s.vunet, sample, gen, step)
     finite = math.isfinite(logged["loss"])
@@ -544,6 +606,7 @@ def _policy_J_i(config: TrainConfig, model: nn.Module, vunet: nn.Module, batches
         I0, IG, i, mask, *_ = goal_pairs(sample, gen)
         if config.model == "objnet":
             mask = sample["roi"][torch.arange(I0.shape[0]), i]
+        mask = _without_self_view(model, mask)
         tot += float(image_loss(vunet(I0, model(I0, IG)), IG[:, None], mask[:, None])[0])
     return tot / len(batches)
 

@@ -1,0 +1,167 @@
+"""The policy's self-view mask and per-step increments (issue 23): masks round-trip through the
+configs, hidden pixels cannot reach the output, and increments compose as poses, bounded."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from exdof.errors import ConfigError, ShapeError
+from exdof.geometry import action_to_pose, invert_pose, pose_to_action
+from exdof.models import Policy, PolicyConfig
+from exdof.models.io import save_checkpoint
+from exdof.models.masks import decode_mask, encode_mask, read_mask_file, resize_mask, write_mask_file
+from exdof.models.policy import compose_increments
+
+H = 16
+WIDTHS = (4, 8, 8, 8)
+
+
+@settings(max_examples=40, deadline=None)
+@given(arrays(np.bool_, st.tuples(st.integers(1, 12), st.integers(1, 30))))
+def test_masks_round_trip_through_text(mask):
+    assert np.array_equal(decode_mask(encode_mask(mask)), mask)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    st.integers(2, 20).flatmap(lambda h: arrays(np.bool_, (h, 2 * h))),
+    st.sampled_from([2, 3, 4, 5, 8, 16]),
+)
+def test_resized_masks_never_lose_a_shown_pixel(mask, size):
+    """Any source pixel that shows the robot lies in a target pixel that is hidden."""
+    out = resize_mask(mask, size)
+    assert out.shape == (size, 2 * size)
+    h = mask.shape[0]
+    for y, x in zip(*np.nonzero(mask), strict=True):
+        # The source pixel's centre, in the target's pixel grid.
+        ty, tx = int((y + 0.5) * size / h), int((x + 0.5) * size / h)
+        assert out[ty, tx], (y, x)
+    if not mask.any():
+        assert not out.any()
+
+
+def test_mask_files_and_errors(tmp_path):
+    m = np.zeros((8, 16), bool)
+    m[6:, 2:5] = True
+    for name in ("m.png", "m.npy"):
+        assert np.array_equal(read_mask_file(write_mask_file(m, tmp_path / name)), m)
+    assert read_mask_file(tmp_path / "m.png", 4).shape == (4, 8)
+    with pytest.raises(ConfigError, match="does not exist"):
+        read_mask_file(tmp_path / "missing.png")
+    np.save(tmp_path / "square.npy", np.zeros((8, 8)))
+    with pytest.raises(ConfigError, match=r"\(h, 2h\)"):
+        read_mask_file(tmp_path / "square.npy")
+    with pytest.raises(ConfigError, match="not an encoded"):
+        decode_mask("8 16 !!!")
+
+
+def _mask() -> np.ndarray:
+    m = np.zeros((H, 2 * H), bool)
+    m[11:, 4:12] = True  # a gripper-like patch at the bottom of the front lens
+    m[12:, H + 2 : H + 14] = True
+    return m
+
+
+def _policy(**kw) -> Policy:
+    torch.manual_seed(0)
+    return Policy(PolicyConfig(size=H, widths=WIDTHS, **kw)).eval()
+
+
+def test_hidden_pixels_do_not_reach_the_actions():
+    mask = _mask()
+    p = _policy(self_mask=encode_mask(mask))
+    img, goal = torch.rand(2, 1, 3, H, 2 * H)
+    noisy_img, noisy_goal = img.clone(), goal.clone()
+    sel = torch.from_numpy(mask)
+    noisy_img[..., sel] = torch.rand_like(noisy_img[..., sel])
+    noisy_goal[..., sel] = torch.rand_like(noisy_goal[..., sel])
+    with torch.no_grad():
+        a = p.act(img, goal)
+        assert torch.equal(a, p.act(noisy_img, noisy_goal))
+        # Without the mask the same change does show (the test can fail).
+        q = _policy()
+        assert not torch.allclose(q.act(img, goal), q.act(noisy_img, noisy_goal))
+        # Extra pixels hidden per image (the moving links) behave the same way.
+        links = torch.zeros(1, H, 2 * H, dtype=torch.bool)
+        links[:, :3, :8] = True
+        moved = img.clone()
+        moved[..., links[0]] = 0.123
+        assert torch.equal(p.act(img, goal, hide=links), p.act(moved, goal, hide=links))
+        assert not torch.equal(p.act(img, goal), p.act(moved, goal))
+    with pytest.raises(ShapeError, match="hide"):
+        p.act(img, goal, hide=links[0])
+
+
+def test_policy_config_checks_its_mask_and_bound():
+    with pytest.raises(ConfigError, match="self_mask"):
+        PolicyConfig(size=H, widths=WIDTHS, self_mask=encode_mask(np.zeros((8, 16), bool)))
+    for bad in ((0.1,), (0.1, 0.0), ("a", 1)):
+        with pytest.raises(ConfigError, match="step_bound"):
+            PolicyConfig(size=H, widths=WIDTHS, step_bound=bad)
+    assert PolicyConfig(size=H, widths=WIDTHS, step_bound=[0.05, 0.1]).step_bound == (0.05, 0.1)
+
+
+def _compose_reference(inc: np.ndarray) -> np.ndarray:
+    """Sequential float64 composition, one step at a time."""
+    P = np.eye(4)
+    out = []
+    for d in inc:
+        P = P @ action_to_pose(torch.as_tensor(d, dtype=torch.float64)).numpy()
+        out.append(pose_to_action(torch.as_tensor(P)).numpy())
+    return np.stack(out)
+
+
+@settings(max_examples=25, deadline=None)
+@given(arrays(np.float64, (5, 6), elements=st.floats(-0.3, 0.3)))
+def test_increments_compose_as_poses(inc):
+    got = compose_increments(torch.as_tensor(inc)[None])[0].numpy()
+    ref = _compose_reference(inc)
+    # Compare poses (rpy may wrap): the composed transforms are equal.
+    Pg = action_to_pose(torch.as_tensor(got)).numpy()
+    Pr = action_to_pose(torch.as_tensor(ref)).numpy()
+    np.testing.assert_allclose(Pg, Pr, atol=1e-9)
+
+
+def test_increment_outputs_are_bounded_per_step_and_reach_farther():
+    bound = (0.05, 0.1)
+    p = _policy(step_bound=bound)
+    with torch.no_grad():
+        p.out.bias.fill_(3.0)  # saturate: every increment near its bound, in one direction
+        a = p.act(torch.rand(4, 3, H, 2 * H), torch.rand(4, 3, H, 2 * H)).double()
+    P = action_to_pose(a)
+    prev = torch.cat([torch.eye(4, dtype=P.dtype).expand(4, 1, 4, 4), P[:, :-1]], 1)
+    step = pose_to_action(invert_pose(prev) @ P)  # each step's own motion
+    lim = torch.tensor([bound[0]] * 3 + [bound[1]] * 3, dtype=step.dtype)
+    assert (step.abs() <= lim + 1e-5).all()
+    reach = torch.linalg.vector_norm(a[..., :3], dim=-1)
+    assert (reach[:, 1:] > reach[:, :-1]).all()  # a(i) grows with i: a real horizon
+    assert float(reach[0, -1]) > 8 * 0.9 * bound[0]
+
+
+def test_increment_policy_gradients_are_finite_and_flow():
+    p = _policy(step_bound=(0.07, 0.15)).train()
+    a = p(torch.rand(2, 3, H, 2 * H), torch.rand(2, 3, H, 2 * H))
+    a.square().sum().backward()
+    g = p.out.weight.grad
+    assert torch.isfinite(g).all() and g.abs().sum() > 0
+
+
+def test_mask_and_bound_survive_a_checkpoint(tmp_path):
+    from exdof.models import load
+
+    p = _policy(self_mask=encode_mask(_mask()), step_bound=(0.07, 0.15))
+    save_checkpoint(tmp_path / "ckpt", p, torch.optim.Adam(p.parameters()), {"step": 1})
+    q = load(tmp_path / "ckpt")
+    assert q.config == p.config
+    assert torch.equal(q.self_region, p.self_region)
+    x = torch.rand(2, 1, 3, H, 2 * H)
+    with torch.no_grad():
+        torch.testing.assert_close(q.act(x[0], x[1]), p.act(x[0], x[1]))
+    assert math.isclose(q.config.step_bound[1], 0.15)
