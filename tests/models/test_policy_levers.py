@@ -165,3 +165,15 @@ def test_mask_and_bound_survive_a_checkpoint(tmp_path):
     with torch.no_grad():
         torch.testing.assert_close(q.act(x[0], x[1]), p.act(x[0], x[1]))
     assert math.isclose(q.config.step_bound[1], 0.15)
+
+
+def test_the_shipped_ur3e_mask_is_the_simulated_arms_self_view():
+    """``"ur3e"`` names the shipped file, which equals SimArm's static mask rendered now."""
+    from exdof.assets import SELF_MASK_SIZE, render_self_mask
+    from exdof.models.masks import mask_path
+
+    shipped = read_mask_file("ur3e")
+    assert mask_path("ur3e").is_file() and shipped.shape == (SELF_MASK_SIZE, 2 * SELF_MASK_SIZE)
+    rendered = render_self_mask()
+    assert np.mean(shipped != rendered) < 1e-3  # regenerate with `python -m exdof.assets` if the arm changed
+    assert 0.05 < shipped.mean() < 0.3 and shipped[:, :SELF_MASK_SIZE].any() and shipped[:, SELF_MASK_SIZE:].any()

@@ -69,3 +69,30 @@ def test_explorer_is_deterministic():
     a, b = explore(lay, 200, seed=3), explore(lay, 200, seed=3)
     np.testing.assert_array_equal(a.base, b.base)
     assert not np.array_equal(a.base, explore(lay, 200, seed=4).base)
+
+
+def test_goals_near_obstacles_bring_the_robot_closer_to_surfaces():
+    """With ``near_obstacles`` the explorer spends more of its frames next to walls and
+    furniture (distance to the nearest blocked cell, from the free-space grid), still never
+    through anything; at 0 it draws exactly what it drew before the option existed."""
+    from exdof.sim.wheeled import ExplorerConfig, free_edge
+
+    world = make_world("wheeled/3")
+    free = FreeSpace(world.layout)
+    edge = free_edge(free.grid)
+    assert edge.any() and not (edge & ~free.grid).any()
+    blocked = np.argwhere(~free.grid)
+
+    def near_share(traj) -> float:
+        cells = np.array([free.cell_of(x, y) for x, y, _ in traj.base])
+        d = np.min(np.linalg.norm(cells[:, None, :] - blocked[None, :: max(1, len(blocked) // 4000)], axis=-1), 1)
+        return float(np.mean(d * free.cell < 0.15))
+
+    plain = explore(world.layout, 3000, seed=2, free=free)
+    same = explore(world.layout, 3000, seed=2, free=free, config=ExplorerConfig(near_obstacles=0.0))
+    np.testing.assert_array_equal(plain.base, same.base)
+    near = explore(world.layout, 3000, seed=2, free=free, config=ExplorerConfig(near_obstacles=0.8))
+    assert near_share(near) > 1.3 * near_share(plain)
+    assert free.free(near.base[:, 0], near.base[:, 1], clearance=0.0).all()
+    with pytest.raises(ValueError, match="near_obstacles"):
+        ExplorerConfig(near_obstacles=1.5)

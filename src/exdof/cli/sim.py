@@ -39,6 +39,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     co.add_argument("--rate", type=float, default=RATE_HZ, help=f"recording rate, Hz (default {RATE_HZ:g}, like GS4)")
     co.add_argument("--camera-height", type=float, help=f"wheeled: camera above the floor, m (default {CAMERA_HEIGHT})")
     co.add_argument("--camera-pitch", type=float, help="wheeled: camera pitched down, rad (default 0)")
+    co.add_argument(
+        "--near-obstacles",
+        type=float,
+        default=0.0,
+        help="wheeled: the share of the explorer's goals next to walls and furniture (default 0)",
+    )
     co.set_defaults(func=run_collect)
     sm = ssub.add_parser(
         "self-mask",
@@ -63,7 +69,16 @@ def run_collect(args: argparse.Namespace) -> int:
         height = CAMERA_HEIGHT if args.camera_height is None else args.camera_height
         T_c = camera_mount(height, args.camera_pitch or 0.0) if mount else None
         results = collect(
-            args.robot, args.worlds, args.frames, args.out, args.size, args.seed, args.workers, args.rate, T_c
+            args.robot,
+            args.worlds,
+            args.frames,
+            args.out,
+            args.size,
+            args.seed,
+            args.workers,
+            args.rate,
+            T_c,
+            args.near_obstacles,
         )
     except ValueError as exc:  # the ValueError-kind ExdofErrors (ConfigError, WorldError, ...); others reach main
         raise SystemExit(f"exdof sim collect: error: {exc}") from None

@@ -69,9 +69,8 @@ def _config_arguments() -> list[tuple[str, dict]]:
         (
             "--self-mask-file",
             {
-                "type": Path,
-                "help": "policies: the target robot's self-view mask (PNG/.npy), hidden in the inputs and "
-                "left out of J_i (`exdof sim self-mask` makes the UR3e's)",
+                "help": "policies: the target robot's self-view mask (PNG/.npy, or 'ur3e': the shipped one of "
+                "the simulated UR3e), hidden in the inputs and left out of J_i (`exdof sim self-mask` makes it)",
             },
         ),
         (

@@ -91,7 +91,8 @@ class SampleConfig:
             SO(3) once it ends); 0: off.
         vcr_start_angle: the largest VCR angle at step 0 of the curriculum (radians).
         self_mask_file: policies: the target robot's self-view (a PNG or ``.npy`` ``(h, 2h)``
-            mask, :mod:`exdof.models.masks`; ``exdof sim self-mask`` makes the UR3e's), hidden
+            mask, or a shipped mask's name such as ``"ur3e"``: :mod:`exdof.models.masks`;
+            ``exdof sim self-mask`` makes the UR3e's), hidden
             in the policy's inputs and left out of ``J_i``, in the rotated camera's frame;
             ``None``: none.
     """

@@ -14,7 +14,9 @@ was trained with and old runs read as ``None``.
 
 Files (:func:`read_mask_file`): a PNG (nonzero: the robot) or a ``.npy`` bool/number array of
 shape ``(h, 2h)`` at any size; it is resized to the model's lens size by area, a pixel hidden
-when any part of it shows the robot (a conservative mask).
+when any part of it shows the robot (a conservative mask). The name of a shipped mask
+(:data:`SHIPPED`: ``"ur3e"``, the simulated UR3e's) stands for its file, so a config that names
+it means the same on every machine.
 """
 
 from __future__ import annotations
@@ -28,7 +30,20 @@ import torch.nn.functional as F
 
 from exdof.errors import ConfigError
 
-__all__ = ["decode_mask", "encode_mask", "read_mask_file", "resize_mask", "write_mask_file"]
+__all__ = ["SHIPPED", "decode_mask", "encode_mask", "mask_path", "read_mask_file", "resize_mask", "write_mask_file"]
+
+
+#: Shipped self-view masks by name (files in :mod:`exdof.assets`).
+SHIPPED = {"ur3e": "ur3e_self_mask.png"}
+
+
+def mask_path(name: str | Path) -> Path:
+    """The file of a self-view mask: a shipped mask's name (:data:`SHIPPED`) or a path."""
+    if str(name) in SHIPPED:
+        from exdof.assets import ASSETS
+
+        return ASSETS / SHIPPED[str(name)]
+    return Path(name)
 
 
 def encode_mask(mask: np.ndarray) -> str:
@@ -72,8 +87,9 @@ def resize_mask(mask: np.ndarray, size: int) -> np.ndarray:
 
 def read_mask_file(path: str | Path, size: int | None = None) -> np.ndarray:
     """The self-view mask in ``path`` (PNG: nonzero pixels; ``.npy``: nonzero values), ``(h,
-    2h)`` bool, resized to ``size`` px per lens when given."""
-    path = Path(path)
+    2h)`` bool, resized to ``size`` px per lens when given; ``path`` may name a shipped mask
+    (:data:`SHIPPED`)."""
+    path = mask_path(path)
     if not path.is_file():
         raise ConfigError(f"self-view mask {path} does not exist (make one with `exdof sim self-mask --out FILE`)")
     if path.suffix.lower() == ".npy":

@@ -52,10 +52,13 @@ def collect_world(
     position: int = 0,
     rate_hz: float = RATE_HZ,
     T_c: np.ndarray | None = None,
+    near_obstacles: float = 0.0,
 ) -> str:
     """Collect one episode of ``frames`` frames of ``robot`` in ``world_name`` at ``rate_hz`` into
     dataset ``out``; returns what happened (``"written"`` or ``"skipped"``). ``T_c``: the wheeled
-    robot's camera mount (:func:`~exdof.sim.wheeled.camera_mount`; default 0.9 m, level)."""
+    robot's camera mount (:func:`~exdof.sim.wheeled.camera_mount`; default 0.9 m, level);
+    ``near_obstacles``: the wheeled explorer's share of goals next to walls and furniture
+    (:class:`~exdof.sim.wheeled.ExplorerConfig`)."""
     from exdof.sim import make_world
     from exdof.sim.arm_explorer import collect_arm
     from exdof.sim.wheeled import ExplorerConfig, explore
@@ -68,7 +71,8 @@ def collect_world(
     cam = DualFisheye(size)
     bar = tqdm(total=frames, desc=f"{world_name:>12}", position=position, leave=False, unit="frame")
     if robot == "wheeled":
-        traj = explore(world.layout, frames, seed=seed, config=ExplorerConfig(rate_hz=rate_hz), T_c=T_c)
+        config = ExplorerConfig(rate_hz=rate_hz, near_obstacles=near_obstacles)
+        traj = explore(world.layout, frames, seed=seed, config=config, T_c=T_c)
         ep = writer.episode(name, ("images", "t", "camera_pose", "commands", "base_pose"), world=world_name, seed=seed)
         for k in range(frames):
             x, y, yaw = traj.base[k]
@@ -110,10 +114,12 @@ def collect(
     workers: int = 1,
     rate_hz: float = RATE_HZ,
     T_c: np.ndarray | None = None,
+    near_obstacles: float = 0.0,
 ) -> dict[str, str]:
     """Collect ``frames`` frames per world (one episode each) at ``rate_hz`` into ``out``;
     resumable. A higher rate gives smaller steps between frames (finer goals for policies).
-    ``T_c``: the wheeled robot's camera mount (one per dataset, kept in its metadata)."""
+    ``T_c``: the wheeled robot's camera mount (one per dataset, kept in its metadata);
+    ``near_obstacles``: the wheeled explorer's share of goals next to walls and furniture."""
     from exdof.sim.worlds import parse_world_name
 
     for w in worlds:
@@ -126,16 +132,24 @@ def collect(
         raise ConfigError(f"rate_hz must be positive, got {rate_hz}")
     if T_c is not None and robot != "wheeled":
         raise ConfigError("a camera mount T_c is for the wheeled robot (the arm's camera is on its flange)")
+    if near_obstacles and robot != "wheeled":
+        raise ConfigError("near_obstacles is for the wheeled robot's explorer")
+    if not 0.0 <= near_obstacles <= 1.0:
+        raise ConfigError(f"near_obstacles is a probability in [0, 1], got {near_obstacles}")
     DatasetWriter(out, _meta(robot, size, " ".join(sys.argv), rate_hz, T_c))  # create (or check) the dataset first
     results: dict[str, str] = {}
     if workers <= 1:
         for i, w in enumerate(worlds):
-            results[w] = collect_world(robot, w, frames, str(out), size, seed + i, rate_hz=rate_hz, T_c=T_c)
+            results[w] = collect_world(
+                robot, w, frames, str(out), size, seed + i, rate_hz=rate_hz, T_c=T_c, near_obstacles=near_obstacles
+            )
         return results
     # Spawned, not forked: every worker makes its own OpenGL context.
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
         futures = {
-            pool.submit(collect_world, robot, w, frames, str(out), size, seed + i, i % workers, rate_hz, T_c): w
+            pool.submit(
+                collect_world, robot, w, frames, str(out), size, seed + i, i % workers, rate_hz, T_c, near_obstacles
+            ): w
             for i, w in enumerate(worlds)
         }
         for f in tqdm(as_completed(futures), total=len(futures), desc="worlds", unit="world"):

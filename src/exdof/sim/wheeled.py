@@ -32,6 +32,7 @@ __all__ = [
     "camera_mount",
     "default_T_c",
     "explore",
+    "free_edge",
     "mast_geometry",
 ]
 
@@ -185,6 +186,15 @@ class ExplorerConfig:
     lookahead: float = 0.35  # m along the path the robot steers to
     substeps: int = 10  # collision checks per control period
     patience: int = 6  # blocked periods in a row before choosing another goal
+    # The probability that a new goal lies on the edge of the free floor (next to a wall or
+    # furniture), so that more views are taken close to surfaces, as the arm's camera is near
+    # its desk; 0: goals anywhere (and the draws of earlier data, unchanged).
+    near_obstacles: float = 0.0
+    near_dwell: int = 10  # periods spent turning in place at a goal next to an obstacle
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.near_obstacles <= 1.0:
+            raise ConfigError(f"near_obstacles is a probability in [0, 1], got {self.near_obstacles}")
 
 
 @dataclass
@@ -232,17 +242,35 @@ def explore(
     cells = np.argwhere(free.grid)
     if len(cells) == 0:
         raise WorldError(f"world {layout.name!r} has no free floor for a robot of radius {free.radius} m")
+    edge = np.argwhere(free_edge(free.grid)) if cfg.near_obstacles > 0 else cells
+
+    def goal_cell() -> tuple[tuple[int, int], bool]:
+        """A new goal cell, and whether it is next to an obstacle (then the robot dwells there)."""
+        at_edge = cfg.near_obstacles > 0 and len(edge) > 0 and rng.random() < cfg.near_obstacles
+        pool = edge if at_edge else cells
+        return tuple(pool[rng.integers(len(pool))]), at_edge
+
     dt = 1.0 / cfg.rate_hz
     start = free.center_of(tuple(cells[rng.integers(len(cells))]))
     pose = np.array([start[0], start[1], rng.uniform(-math.pi, math.pi)])
     base, commands = np.zeros((frames, 3)), np.zeros((frames, 2))
     v, w = 0.0, 0.0
     path: list[tuple[float, float]] = []
-    blocked, stuck = 0, 0
+    blocked, stuck, dwell, to_edge = 0, 0, 0, False
     for k in range(frames):
         base[k] = pose
+        if dwell > 0:  # next to a wall or furniture: look around there, turning in place
+            dwell -= 1
+            v, w = 0.0, float(np.clip(w if abs(w) > 0.2 else 0.5 * cfg.omega_max, -cfg.omega_max, cfg.omega_max))
+            nxt = _step(pose, v, w, dt, cfg.substeps, free)
+            commands[k] = (v, w) if nxt is not None else (0.0, 0.0)
+            pose = nxt if nxt is not None else pose
+            continue
         if len(path) < 2 or stuck >= cfg.patience:
-            path = free.path((pose[0], pose[1]), tuple(cells[rng.integers(len(cells))])) or []
+            if to_edge and len(path) < 2 and stuck < cfg.patience:
+                to_edge, dwell = False, cfg.near_dwell  # arrived: dwell from the next period
+            goal, to_edge = goal_cell()
+            path = free.path((pose[0], pose[1]), goal) or []
             stuck = 0
         # Drop waypoints already reached; steer at the first one beyond the lookahead distance.
         while len(path) > 1 and math.hypot(path[0][0] - pose[0], path[0][1] - pose[1]) < cfg.lookahead:
@@ -269,6 +297,14 @@ def explore(
         pose = nxt
     t = np.arange(frames) * dt
     return Trajectory(t=t, commands=commands, base=base, T_c=default_T_c() if T_c is None else T_c, blocked=blocked)
+
+
+def free_edge(grid: np.ndarray) -> np.ndarray:
+    """``(H, W)`` bool: the free cells of ``grid`` with a blocked (or off-grid) 4-neighbour, the
+    floor next to walls and furniture."""
+    blocked = np.pad(~grid, 1, constant_values=True)
+    near = blocked[:-2, 1:-1] | blocked[2:, 1:-1] | blocked[1:-1, :-2] | blocked[1:-1, 2:]
+    return grid & near
 
 
 def _step(pose: np.ndarray, v: float, w: float, dt: float, substeps: int, free: FreeSpace) -> np.ndarray | None:
