@@ -316,3 +316,24 @@ def test_cli_flags_of_the_recipe(gs, vunet_run, tmp_path):
     c = json.loads((out / "config.json").read_text())["config"]
     assert c["net"]["step_bound"] == [0.05, 0.1] and c["sample"]["vcr_curriculum"] == 5
     assert load(out).config.step_bound == (0.05, 0.1)
+
+
+def test_policy_correlations_score_each_policys_action_at_the_goals_step(gs):
+    """Validation compares a(i) with the goal I(i)'s true pose: a policy whose a(j) is the
+    window's true a(j) scores 1 on every moving DoF (its first action alone would not)."""
+    from exdof.data.samples import SampleConfig, Windows
+    from exdof.train.validation import fixed_batches, policy_correlations
+
+    w = Windows(gs)
+    batches = fixed_batches(w, SampleConfig(mode="gs+"), w.camera, 8, 32, seed=0)
+
+    class Oracle(torch.nn.Module):
+        def forward(self, image, goal):
+            for s, _ in batches:  # the sample whose current images these are
+                if image.shape[0] == s["images"].shape[0] and torch.equal(image, s["images"][:, 0]):
+                    return s["actions"]
+            raise AssertionError("unknown batch")
+
+    res = policy_correlations(Oracle(), batches)
+    assert all(r == pytest.approx(1.0) for r in res["corr"].values())
+    np.testing.assert_allclose(res["pred"], res["truth"])

@@ -2,8 +2,10 @@
 
 Closed-loop trials (:mod:`exdof.eval.runner`) say whether a controller reaches its goals, not
 why it misses. This check feeds a policy (EnvNet, ObjNet, IL) goal pairs ``(I(0), I(i))`` from
-any dataset, e.g. the target robot's own recordings, and compares its first action with the
-recorded relative pose of the goal per DoF:
+any dataset, e.g. the target robot's own recordings, and compares its action at the goal's
+step, a(i) (for a policy with absolute outputs, which all aim at the goal, its first action;
+see :func:`exdof.train.validation.policy_correlations`), with the recorded relative pose of
+the goal per DoF:
 
 - ``corr``: Pearson correlation (does it read the direction of the motion?);
 - ``slope``: least-squares slope of prediction on truth (1: the right scale; < 1 it
@@ -16,7 +18,7 @@ a training failure. Pairs are drawn as in training (:func:`exdof.data.samples.go
 moving goals only) from windows of the policy's horizon; ``max_angle`` and ``max_distance``
 keep only the pairs whose true relative pose is within reach of the policy's training range.
 
-With a VUNet run and ``refine_iters``, each first action is also refined by gradient descent on
+With a VUNet run and ``refine_iters``, each such action is also refined by gradient descent on
 ``J_i`` through the frozen VUNet (:func:`exdof.control.refine`, as the controllers'
 ``refine_iters`` setting does) and scored the same way (``OpenLoop.refined``): what the
 predictor adds to the policy's reading.
@@ -42,7 +44,7 @@ class OpenLoop:
 
     Attributes:
         metrics: per DoF name, ``{"corr", "slope", "rmse", "std_truth", "std_pred"}``.
-        pred, truth: ``(n, 6)`` first actions and true relative poses ``(x, y, z, roll, pitch,
+        pred, truth: ``(n, 6)`` the actions at the goals' steps and true relative poses ``(x, y, z, roll, pitch,
             yaw)`` of the goal in the camera body frame at step 0 (m, rad), after the filter.
         drawn: pairs drawn before the filter.
     """
@@ -109,7 +111,7 @@ def open_loop(
         stride: frames between steps (default: the run's, else 1).
         max_angle: keep pairs whose true |roll|, |pitch|, |yaw| are all below this (rad).
         max_distance: keep pairs whose true translation is shorter than this (m).
-        vunet, refine_iters, refine_lr, refine_radius: refine each first action through this
+        vunet, refine_iters, refine_lr, refine_radius: refine each action through this
             VUNet run (``OpenLoop.refined``); the cost is the controllers' ``J_i`` (masked L1
             plus pooled terms 2..H/2, masks of the goal pairs).
     """
@@ -161,7 +163,7 @@ def open_loop(
 
 
 def _refined(vunet, pred: np.ndarray, batches, states, size: int, iters: int, lr: float, radius) -> np.ndarray:
-    """The first actions ``pred`` ``(n, 6)`` (in the order of ``batches``' pairs) refined
+    """The actions ``pred`` ``(n, 6)`` (in the order of ``batches``' pairs) refined
     through ``vunet`` against each pair's goal; ``states``: each batch generator's state before
     its goal pairs were drawn."""
     import torch

@@ -82,8 +82,13 @@ def vunet_baselines(camera, batches) -> dict[str, np.ndarray]:
 
 @torch.no_grad()
 def policy_correlations(model: nn.Module, batches) -> dict[str, Any]:
-    """Per-DoF Pearson correlation of the first action with the true relative pose of the goal
-    (a(i) of the goal I(i)), and the first actions and truths themselves.
+    """Per-DoF Pearson correlation of the policy's action at the goal's step with the goal's true
+    relative pose: a(i) against the truth a(i) for the goal I(i), and those actions and truths.
+
+    The same target for every recipe: EnvNet's absolute outputs all aim at the goal (so a(i) is
+    a(1)); its per-step increments reach the goal at a(i), which the data's own motion bounds;
+    IL's a(i) is trained to the recorded a(i). (The first action alone, a bounded step, is the
+    wrong target for the last two.)
 
     Returns ``{"corr": {name: r} (in the order of DOF), "pred": (n, 6), "truth": (n, 6)}``
     (m, rad)."""
@@ -91,7 +96,7 @@ def policy_correlations(model: nn.Module, batches) -> dict[str, Any]:
     for sample, gen in batches:
         I0, IG, i, *_ = goal_pairs(sample, gen)
         ar = torch.arange(I0.shape[0])
-        preds.append(model(I0, IG)[:, 0].cpu())
+        preds.append(model(I0, IG)[ar, i - 1].cpu())
         truths.append(sample["actions"][ar, i - 1].cpu())
     p, t = torch.cat(preds).numpy(), torch.cat(truths).numpy()
     corr = {}
