@@ -382,3 +382,34 @@ def test_table_ii_one_row_per_data(tmp_path):
     assert md.count("no recorded episode") == 1  # object reaching has none
     example = tmp_path / "report_figures" / "example_pose-reaching.png"
     assert example.read_bytes() == strip.read_bytes() and "report_figures/example_pose-reaching.png" in md
+
+
+def test_paired_difference_matches_trials_and_bounds_the_effect():
+    from exdof.eval.report import paired_difference
+
+    n = 200
+    rng = np.random.default_rng(0)
+    base = rng.random(n) < 0.3
+    better = base | (rng.random(n) < 0.2)  # b succeeds wherever a did, and on ~20% more
+    cols = {
+        "protocol": np.array(["pose-reaching"] * (2 * n + 1)),
+        "method": np.array(["envnet"] * (2 * n + 1)),
+        "data": np.array(["a"] * n + ["b"] * n + ["b"]),
+        "world": np.array(["arm/0"] * (2 * n) + ["arm/1"]),
+        "family": np.array(["sim"] * (2 * n + 1)),
+        "trial": np.concatenate([np.arange(n), np.arange(n), [0]]),
+        "success": np.concatenate([base, better, [True]]),  # the last row has no pair: left out
+    }
+    r = paired_difference(cols, ("envnet", "a"), ("envnet", "b"))
+    assert r["n"] == n and r["diff"] == pytest.approx(better.mean() - base.mean())
+    assert 0 < r["lo"] < r["diff"] < r["hi"]
+    # Paired, the interval is narrower than the two rates' own intervals would allow.
+    from exdof.eval.report import bootstrap_ci
+
+    lo_a, hi_a = bootstrap_ci(base)
+    assert r["hi"] - r["lo"] < hi_a - lo_a
+    same = paired_difference(cols, ("envnet", "a"), ("envnet", "a"))
+    assert same["diff"] == 0 and same["lo"] == 0 and same["hi"] == 0
+    assert paired_difference(cols, ("envnet", "a"), ("envnet", "b"), family="heldout")["n"] == 0
+    with pytest.raises(Exception, match="no column"):
+        paired_difference(cols, ("envnet", "a"), ("envnet", "b"), metric="stuck")

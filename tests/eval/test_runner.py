@@ -329,3 +329,19 @@ def test_a_trials_row_says_why_it_ended_and_the_report_tables_it(tmp_path, tiny_
     assert main(["eval", "report", str(out), "-o", str(out / "report.md")]) == 0
     text = (out / "report.md").read_text()
     assert "## Why trials stopped" in text and "ran a(2..N) %" in text
+
+
+def test_compare_cli_prints_the_paired_effects(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    methods = [MethodSpec("still"), MethodSpec("oracle")]
+    cfg = EvalConfig(protocol={"name": "pose-reaching"}, methods=methods, worlds=["arm/0"], trials=6, steps=4)
+    run_evaluation(cfg, out, workers=0, progress=False)
+    capsys.readouterr()
+    assert main(["eval", "compare", str(out), "--chain", "still", "oracle"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith("| family | method | vs |") and len(lines) == 3
+    cells = [c.strip() for c in lines[2].split("|")[1:-1]]
+    assert cells[:4] == ["sim", "oracle:", "still:", "6"] and cells[5] == "0.0"
+    assert float(cells[6].split()[0]) == pytest.approx(float(cells[4]))  # still never succeeds: diff = oracle's SR
+    assert main(["eval", "compare", str(out), "--chain", "still", "envnet:gs+"]) == 2
+    assert "no trials of ['envnet:gs+']" in capsys.readouterr().err

@@ -103,6 +103,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     r.add_argument("dirs", nargs="+", type=Path, help="evaluation folders (their trials.parquet are combined)")
     r.add_argument("-o", "--out", type=Path, help="the Markdown file (default: DIR/report.md)")
     r.set_defaults(func=_report)
+    c = esub.add_parser(
+        "compare",
+        help="paired effects of methods on the same trials: an ablation table",
+        description="Each method of --chain against the one before it (or --base), on the trials both ran (same "
+        "start and goal): success and stuck rates and the paired difference with its 95%% bootstrap interval, "
+        "per family (Sim, Held-out). Methods as METHOD:DATA, as in the evaluation's rows.",
+    )
+    c.add_argument("dirs", nargs="+", type=Path, help="evaluation folders (their trials are combined)")
+    c.add_argument("--chain", nargs="+", required=True, metavar="METHOD:DATA", help="methods in ablation order")
+    c.add_argument("--base", metavar="METHOD:DATA", help="compare every method with this one instead")
+    c.set_defaults(func=_compare)
 
 
 def open_loop_defaults() -> dict:
@@ -220,6 +231,40 @@ def _run(args: argparse.Namespace) -> int:
         f"{result['ran']} trials run, {result['skipped']} already done, in {result['seconds']:.0f} s: "
         f"{result['parquet']}\nreport: exdof eval report {args.out}"
     )
+    return 0
+
+
+def _compare(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from exdof.eval.report import load_trials, paired_difference
+
+    def parse(text: str) -> tuple[str, str]:
+        method, _, data = text.partition(":")
+        return method, data
+
+    parts = [load_trials(d) for d in args.dirs]
+    cols = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if all(k in p for p in parts)}
+    chain = [parse(m) for m in args.chain]
+    known = set(zip(cols["method"].tolist(), cols["data"].tolist(), strict=True))
+    missing = [":".join(m) for m in chain + ([parse(args.base)] if args.base else []) if m not in known]
+    if missing:
+        raise ConfigError(f"no trials of {missing} in {[str(d) for d in args.dirs]}; they have {sorted(known)}")
+    print("| family | method | vs | n | SR % | vs SR % | diff [95% CI] | stuck % | diff stuck [95% CI] |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|")
+    for family in sorted(set(cols["family"].tolist())):
+        for k, m in enumerate(chain):
+            ref = parse(args.base) if args.base else (chain[k - 1] if k else None)
+            if ref is None or ref == m:
+                continue
+            s = paired_difference(cols, ref, m, "success", family=family)
+            t = paired_difference(cols, ref, m, "stuck", family=family)
+            pct = lambda x: f"{100 * x:.1f}"  # noqa: E731
+            print(
+                f"| {family} | {':'.join(m)} | {':'.join(ref)} | {s['n']} | {pct(s['b'])} | {pct(s['a'])} | "
+                f"{100 * s['diff']:+.1f} [{100 * s['lo']:+.1f}, {100 * s['hi']:+.1f}] | {pct(t['b'])} | "
+                f"{100 * t['diff']:+.1f} [{100 * t['lo']:+.1f}, {100 * t['hi']:+.1f}] |"
+            )
     return 0
 
 

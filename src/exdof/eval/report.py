@@ -37,6 +37,7 @@ __all__ = [
     "TRIALS_FILE",
     "bootstrap_ci",
     "failure_summary",
+    "paired_difference",
     "load_trials",
     "summarize",
     "write_report",
@@ -180,6 +181,53 @@ def bootstrap_ci(
     alpha = (1.0 - level) / 2.0
     lo, hi = np.quantile(rates, [alpha, 1.0 - alpha])
     return (float(lo), float(hi))
+
+
+def paired_difference(
+    cols: Mapping[str, np.ndarray],
+    a: tuple[str, str],
+    b: tuple[str, str],
+    metric: str = "success",
+    family: str | None = None,
+    protocol: str | None = None,
+    level: float = LEVEL,
+    resamples: int = RESAMPLES,
+    seed: int = 0,
+) -> dict:
+    """The paired effect of method ``b`` over method ``a`` (each ``(method, data)``) on the
+    trials both ran (matched by protocol, world and trial index: the same start and goal):
+    the rates of ``metric`` (a bool column: ``success``, ``stuck``) of each and ``b - a``, with
+    a percentile-bootstrap interval at ``level`` over the matched trials (resampled together,
+    so the pairing's correlation is kept).
+
+    Returns ``{"n", "a", "b", "diff", "lo", "hi"}`` (fractions); NaN without matched trials."""
+    if metric not in cols:
+        raise UnknownKeyError(f"no column {metric!r} in the trials: {sorted(cols)}")
+
+    def rows(m: tuple[str, str]) -> dict[tuple, bool]:
+        sel = (cols["method"] == m[0]) & (cols["data"] == m[1])
+        if family is not None:
+            sel &= cols["family"] == family
+        if protocol is not None:
+            sel &= cols["protocol"] == protocol
+        out = {}
+        for i in np.flatnonzero(sel):
+            out.setdefault((cols["protocol"][i], cols["world"][i], int(cols["trial"][i])), bool(cols[metric][i]))
+        return out
+
+    ra, rb = rows(a), rows(b)
+    keys = sorted(set(ra) & set(rb))
+    if not keys:
+        return {"n": 0, "a": math.nan, "b": math.nan, "diff": math.nan, "lo": math.nan, "hi": math.nan}
+    va = np.array([ra[k] for k in keys], dtype=np.float64)
+    vb = np.array([rb[k] for k in keys], dtype=np.float64)
+    d = vb - va
+    idx = np.random.default_rng(seed).integers(0, len(d), size=(resamples, len(d)))
+    means = d[idx].mean(axis=1)
+    alpha = (1.0 - level) / 2.0
+    lo, hi = np.quantile(means, [alpha, 1.0 - alpha])
+    return {"n": len(keys), "a": float(va.mean()), "b": float(vb.mean()), "diff": float(d.mean()), "lo": float(lo),
+            "hi": float(hi)}  # fmt: skip
 
 
 def _mean(x: np.ndarray) -> float:
