@@ -73,10 +73,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         q.set_defaults(func=_run, protocol=name)
     o = esub.add_parser(
         "open-loop",
-        help="compare policies' first actions with recorded motion of any dataset (a transfer check)",
+        help="compare policies' actions with recorded motion of any dataset (a transfer check)",
         description=(
-            "Feed each policy goal pairs from DATA (e.g. the target robot's own recordings) and compare its first "
-            "action with the recorded relative pose per DoF: correlation, slope (1: right scale) and RMSE. "
+            "Feed each policy goal pairs (I(0), I(i)) from DATA (e.g. the target robot's own recordings) and compare "
+            "its a(i) (for absolute outputs, its first action) with the recorded relative pose per DoF: "
+            "correlation, slope (1: right scale) and RMSE. "
             "A policy that reads its wheeled validation data well and the arm's poorly has a transfer gap."
         ),
     )
@@ -89,7 +90,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     o.add_argument("--max-angle", type=float, default=None, help="keep pairs with every |rotation| below (rad)")
     o.add_argument("--max-distance", type=float, default=None, help="keep pairs with translation below (m)")
     o.add_argument("--seed", type=int, help=f"the seed of the pair draws (default {d['seed']})")
-    o.add_argument("--vunet", type=Path, help="a depth VUNet run: also score each first action refined through it")
+    o.add_argument("--vunet", type=Path, help="a depth VUNet run: also score each action refined through it")
     o.add_argument(
         "--refine-iters",
         type=int,

@@ -81,6 +81,8 @@ class ReproducePreset:
         gs_mounts: the wheeled robot's camera mounts ``(height m, pitch rad)``
             (:func:`~exdof.sim.wheeled.camera_mount`); world ``i`` is recorded with mount
             ``i mod len(gs_mounts)``, into one dataset per mount (``data/gs_0``, ``data/gs_1``...).
+        gs_near_obstacles: the wheeled explorer's share of goals next to walls and furniture in
+            the GS worlds (:class:`~exdof.sim.wheeled.ExplorerConfig`); the validation set keeps 0.
         val_worlds, val_frames: wheeled worlds of the validation set.
         arm_worlds, arm_frames: the arm data.
         rate_hz: the recording rate of both.
@@ -108,6 +110,7 @@ class ReproducePreset:
     arm_frames: int
     rate_hz: float
     gs_mounts: tuple[tuple[float, float], ...] = ((0.9, 0.0),)
+    gs_near_obstacles: float = 0.0
     steps: dict = field(default_factory=dict)
     policy: dict = field(default_factory=dict)
     controller: dict = field(default_factory=lambda: copy.deepcopy(REFINED_VARIANTS))
@@ -245,18 +248,23 @@ def _data(p: ReproducePreset, out: Path, seed: int) -> dict:
 
     d = out / "data"
     made = {}
+    near = p.gs_near_obstacles
     sets = [
-        (f"gs_{k}", "wheeled", p.gs_worlds[k :: len(p.gs_mounts)], p.gs_frames, camera_mount(*mount))
+        (f"gs_{k}", "wheeled", p.gs_worlds[k :: len(p.gs_mounts)], p.gs_frames, camera_mount(*mount), near)
         for k, mount in enumerate(p.gs_mounts)
     ]
-    sets += [("gs_val", "wheeled", p.val_worlds, p.val_frames, None), ("arm", "arm", p.arm_worlds, p.arm_frames, None)]
+    sets += [
+        ("gs_val", "wheeled", p.val_worlds, p.val_frames, None, 0.0),
+        ("arm", "arm", p.arm_worlds, p.arm_frames, None, 0.0),
+    ]
     workers = max(1, p.workers if p.workers is not None else (os.cpu_count() or 1))
-    for name, robot, worlds, frames, T_c in sets:
+    for name, robot, worlds, frames, T_c, near_obstacles in sets:
         # Each world is one episode with its own seed, and episodes are read in name order, so
         # the data does not depend on the number of workers.
         res = collect(
-            robot, list(worlds), frames, d / name, size=p.size, seed=seed, rate_hz=p.rate_hz, T_c=T_c, workers=workers
-        )
+            robot, list(worlds), frames, d / name, size=p.size, seed=seed, rate_hz=p.rate_hz, T_c=T_c,
+            workers=workers, near_obstacles=near_obstacles,
+        )  # fmt: skip
         made[name] = {
             "path": str(d / name),
             "worlds": len(worlds),
