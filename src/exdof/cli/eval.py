@@ -104,6 +104,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     r.add_argument("dirs", nargs="+", type=Path, help="evaluation folders (their trials.parquet are combined)")
     r.add_argument("-o", "--out", type=Path, help="the Markdown file (default: DIR/report.md)")
     r.set_defaults(func=_report)
+    _add_compare(esub)
+
+
+def _add_compare(esub: argparse._SubParsersAction) -> None:
     c = esub.add_parser(
         "compare",
         help="paired effects of methods on the same trials: an ablation table",

@@ -33,17 +33,15 @@ from exdof.errors import ConfigError
 __all__ = ["SHIPPED", "decode_mask", "encode_mask", "mask_path", "read_mask_file", "resize_mask", "write_mask_file"]
 
 
-#: Shipped self-view masks by name (files in :mod:`exdof.assets`).
+#: Shipped self-view masks by name: files in the package's ``assets`` folder (made by
+#: :mod:`exdof.assets`, which sits above this layer: located by path, not imported).
 SHIPPED = {"ur3e": "ur3e_self_mask.png"}
+_ASSETS = Path(__file__).resolve().parent.parent / "assets"
 
 
 def mask_path(name: str | Path) -> Path:
     """The file of a self-view mask: a shipped mask's name (:data:`SHIPPED`) or a path."""
-    if str(name) in SHIPPED:
-        from exdof.assets import ASSETS
-
-        return ASSETS / SHIPPED[str(name)]
-    return Path(name)
+    return _ASSETS / SHIPPED[str(name)] if str(name) in SHIPPED else Path(name)
 
 
 def encode_mask(mask: np.ndarray) -> str:
