@@ -337,3 +337,28 @@ def test_policy_correlations_score_each_policys_action_at_the_goals_step(gs):
     res = policy_correlations(Oracle(), batches)
     assert all(r == pytest.approx(1.0) for r in res["corr"].values())
     np.testing.assert_allclose(res["pred"], res["truth"])
+
+
+def test_the_recorded_motion_term_adds_to_j_i(gs, vunet_run, tmp_path):
+    """k_a adds k_a * J_a, J_a the L1 of the sequence to IL's targets for the same goal pairs."""
+    from exdof.data.samples import Windows, augment, goal_pairs
+    from exdof.models.io import load as load_model
+    from exdof.train.run import build_model, step_loss
+    from exdof.train.validation import step_generator
+
+    w = Windows(gs)
+    batch = torch.utils.data.default_collate([w[i] for i in range(4)])
+    vunet = load_model(vunet_run)
+    out = {}
+    for k_a in (0.0, 2.0):
+        cfg = resolve("envnet", "tiny", data=(str(gs),), out=str(tmp_path / "r"), vunet=str(vunet_run), k_a=k_a)
+        torch.manual_seed(0)
+        policy = build_model(cfg, w.camera).eval()
+        sample = augment(batch, cfg.sample, None, step_generator(0, 0), camera=w.camera)
+        with torch.no_grad():
+            loss, logged = step_loss(cfg, policy, vunet, sample, step_generator(0, 1))
+            pairs = goal_pairs(sample, step_generator(0, 1))
+            want = (policy(pairs.current, pairs.goal) - pairs.sequence_targets(sample["actions"])).abs().mean()
+        out[k_a] = (float(loss), logged)
+    assert "J_a" not in out[0.0][1] and out[2.0][1]["J_a"] == pytest.approx(float(want), rel=1e-5)
+    assert out[2.0][0] == pytest.approx(out[0.0][0] + 2.0 * float(want), rel=1e-5)

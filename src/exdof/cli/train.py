@@ -87,6 +87,10 @@ def _config_arguments() -> list[tuple[str, dict]]:
         ("--steps", {"type": int, "help": "total optimizer steps"}),
         ("--batch", {"type": int, "help": "global batch"}),
         ("--lr", {"type": float}),
+        (
+            "--k-a",
+            {"type": float, "help": "envnet/objnet: weight of J_a, the L1 to the recorded motion (default 0: off)"},
+        ),
         ("--seed", {"type": int}),
         ("--size", {"type": int, "help": "pixels per lens (the data's)"}),
         ("--widths", {"type": int, "nargs": "+", "help": "network widths (first conv, then each block)"}),

@@ -126,6 +126,10 @@ class OptimConfig:
         steps: the total optimizer steps; raising it and rerunning continues a finished run.
         lr: Adam's step size.
         k_r: the weight of the action regulariser in the policies' loss ``J_i + k_r J_r``.
+        k_a: EnvNet / ObjNet: the weight of ``J_a``, the mean absolute difference (m, rad) of the
+            sequence from the recorded motion toward the goal (IL's targets,
+            :meth:`~exdof.data.samples.GoalPairs.sequence_targets`), added to ``J_i``: beyond
+            the paper, which trains them through the predictor alone (0: off).
         pool_scales: the pooled L1 terms of the image losses (each >= 2, dividing the lens size;
             :func:`resolve` gives policies coarser ones).
         precision: the networks' convolutions and linear layers in ``"fp32"`` or ``"bf16"``
@@ -140,6 +144,7 @@ class OptimConfig:
     steps: int = 3000
     lr: float = 1e-3
     k_r: float = 0.1
+    k_a: float = 0.0
     pool_scales: tuple[int, ...] = (2, 4, 8)
     precision: str = "auto"
     channels_last: bool = True
@@ -155,6 +160,8 @@ class OptimConfig:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
         if self.k_r < 0:
             raise ConfigError(f"k_r must be >= 0, got {self.k_r}")
+        if self.k_a < 0:
+            raise ConfigError(f"k_a must be >= 0, got {self.k_a}")
 
 
 #: The parts of a :class:`TrainConfig`: field name -> dataclass.

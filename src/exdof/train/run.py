@@ -248,7 +248,12 @@ def step_loss(
     J_i, _ = image_loss(pred, IG[:, None], mask[:, None], scales)
     J_r = action_regulariser(actions)
     loss = J_i + config.optim.k_r * J_r
-    return loss, {"loss": loss.item(), "J_i": J_i.item(), "J_r": J_r.item()}
+    logged = {"J_i": J_i.item(), "J_r": J_r.item()}
+    if config.optim.k_a:
+        J_a = (actions - pairs.sequence_targets(sample["actions"])).abs().mean()
+        loss = loss + config.optim.k_a * J_a
+        logged["J_a"] = J_a.item()
+    return loss, {"loss": loss.item(), **logged}
 
 
 def _without_self_view(model: nn.Module, mask: Tensor) -> Tensor:
