@@ -47,8 +47,12 @@ def test_the_shipped_model_configs_follow_from_the_train_configs():
     for prov in sorted((PACKAGE / "assets" / "pretrained").glob("*/provenance.json")):
         for role, rec in json.loads(prov.read_text())["roles"].items():
             model = read_model_json(prov.parent / role)["config"]
-            made = TrainConfig.from_dict(rec["config"]).model_config(model["camera"]).to_dict()
-            assert json.loads(json.dumps(made)) == model, role
+            made = TrainConfig.from_dict(rec["config"]).model_config(model["camera"])
+            # The shipped model.json read through its config class: a field added since reads as
+            # its default (as loading the weights does).
+            shipped = json.loads(json.dumps(type(made)(**model).to_dict()))
+            assert json.loads(json.dumps(made.to_dict())) == shipped, role
+            assert {k: shipped[k] for k in model} == model, role
 
 
 def test_run_config_reads_a_run_folder(tmp_path):
