@@ -60,6 +60,8 @@ def test_mask_files_and_errors(tmp_path):
         read_mask_file(tmp_path / "square.npy")
     with pytest.raises(ConfigError, match="not an encoded"):
         decode_mask("8 16 !!!")
+    with pytest.raises(ConfigError, match="16 bits for 8 x 16"):
+        decode_mask("8 16 AAA=")  # two bytes where 128 bits are needed
 
 
 def _mask() -> np.ndarray:

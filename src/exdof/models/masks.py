@@ -59,11 +59,11 @@ def decode_mask(text: str) -> np.ndarray:
         h, w, data = text.split(" ", 2)
         H, W = int(h), int(w)
         bits = np.frombuffer(base64.b64decode(data.encode("ascii"), validate=True), dtype=np.uint8)
-        flat = np.unpackbits(bits)[: H * W]
-        if flat.size != H * W:
-            raise ValueError(f"{flat.size} bits for {H} x {W}")
-    except (ValueError, TypeError) as exc:
+    except (ValueError, TypeError) as exc:  # binascii.Error is a ValueError
         raise ConfigError(f"not an encoded self-view mask ({exc}): {text[:40]!r}...") from None
+    flat = np.unpackbits(bits)[: H * W]
+    if flat.size != H * W:
+        raise ConfigError(f"not an encoded self-view mask ({flat.size} bits for {H} x {W}): {text[:40]!r}...")
     return flat.reshape(H, W).astype(bool)
 
 
