@@ -18,20 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from exdof.eval.report import bootstrap_ci, failure_summary, load_trials, paired_difference
-
-
-def _cols(dirs: list[Path]) -> dict[str, np.ndarray]:
-    parts = [load_trials(d) for d in dirs]
-    keys = [k for k in parts[0] if all(k in p for p in parts)]
-    out = {}
-    for k in keys:
-        arrays = [p[k] for p in parts]
-        if arrays[0].ndim == 2:  # list columns: pad to one width
-            width = max(a.shape[1] for a in arrays)
-            arrays = [np.pad(a, ((0, 0), (0, width - a.shape[1])), constant_values=np.nan) for a in arrays]
-        out[k] = np.concatenate(arrays)
-    return out
+from exdof.eval.report import bootstrap_ci, failure_summary, load_trials_of, paired_difference
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--labels", nargs="+", help="a label per chain entry")
     ap.add_argument("--figure", type=Path)
     args = ap.parse_args(argv)
-    cols = _cols(args.dirs)
+    cols = load_trials_of(args.dirs)
     chain = [tuple(m.partition(":")[::2]) for m in args.chain]
     labels = args.labels or args.chain
     if len(labels) != len(chain):
@@ -67,8 +54,8 @@ def main(argv: list[str] | None = None) -> int:
                 tdiff = f"{100 * t['diff']:+.1f} [{100 * t['lo']:+.1f}, {100 * t['hi']:+.1f}]"
             else:
                 diff = tdiff = "-"
-            other = f["collision"] if np.isfinite(f["collision"]) else np.nan
-            reasons = f"{100 * f['unreachable']:.0f} / {100 * other:.0f} / {100 * (f['limits'] + f['other']):.0f}"
+            shares = (f["unreachable"], f["collision"], f["limits"] + f["other"])
+            reasons = " / ".join(f"{100 * v:.0f}" for v in shares)
             print(
                 f"| {label} | {len(idx)} | {100 * s.mean():.1f} [{100 * lo:.1f}, {100 * hi:.1f}] | {diff} | "
                 f"{100 * f['stuck']:.1f} | {tdiff} | {reasons} | {100 * f['step_later']:.0f} |"

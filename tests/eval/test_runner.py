@@ -345,3 +345,18 @@ def test_compare_cli_prints_the_paired_effects(tmp_path, capsys):
     assert float(cells[6].split()[0]) == pytest.approx(float(cells[4]))  # still never succeeds: diff = oracle's SR
     assert main(["eval", "compare", str(out), "--chain", "still", "envnet:gs+"]) == 2
     assert "no trials of ['envnet:gs+']" in capsys.readouterr().err
+
+
+def test_trials_of_several_folders_combine_with_list_columns_of_other_widths(tmp_path):
+    from exdof.eval.report import load_trials, load_trials_of
+
+    for name, steps in (("a", 2), ("b", 4)):
+        cfg = EvalConfig(
+            protocol={"name": "pose-reaching"}, methods=[MethodSpec("oracle")], worlds=["arm/0"], trials=2, steps=steps
+        )
+        run_evaluation(cfg, tmp_path / name, workers=0, progress=False)
+    a, b = load_trials(tmp_path / "a"), load_trials(tmp_path / "b")
+    both = load_trials_of([tmp_path / "a", tmp_path / "b"])
+    assert a["chosen"].shape == (2, 2) and b["chosen"].shape == (2, 4) and both["chosen"].shape == (4, 4)
+    assert np.isnan(both["chosen"][:2, 2:]).all() and np.array_equal(both["chosen"][2:], b["chosen"])
+    assert list(both["steps"]) == [*a["steps"], *b["steps"]]

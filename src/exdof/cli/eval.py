@@ -240,16 +240,13 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _compare(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from exdof.eval.report import load_trials, paired_difference
+    from exdof.eval.report import load_trials_of, paired_difference
 
     def parse(text: str) -> tuple[str, str]:
         method, _, data = text.partition(":")
         return method, data
 
-    parts = [load_trials(d) for d in args.dirs]
-    cols = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if all(k in p for p in parts)}
+    cols = load_trials_of(args.dirs)
     chain = [parse(m) for m in args.chain]
     known = set(zip(cols["method"].tolist(), cols["data"].tolist(), strict=True))
     missing = [":".join(m) for m in chain + ([parse(args.base)] if args.base else []) if m not in known]

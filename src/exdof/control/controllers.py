@@ -54,6 +54,7 @@ from exdof.control.robot import Robot
 from exdof.errors import ControllerError
 from exdof.geometry import DualFisheye, action_to_pose
 from exdof.models.losses import policy_pool_scales
+from exdof.models.masks import resize_mask
 
 __all__ = [
     "CONTROLLERS",
@@ -448,10 +449,9 @@ class NetworkController(Controller):
         self.generator.manual_seed(self.config.seed if seed is None else seed)
 
     def _mask_tensor(self, mask: np.ndarray) -> Tensor:
-        m = torch.as_tensor(np.asarray(mask), dtype=torch.float32, device=self.device)[None, None]
-        if m.shape[-2] != self.size:
-            m = F.interpolate(m, size=(self.size, 2 * self.size), mode="area")
-        return m[0, 0] > 0
+        """A robot mask ``(h, 2h)`` at the models' size, on their device (a pixel hidden where any
+        part of it shows the robot: :func:`exdof.models.masks.resize_mask`)."""
+        return torch.from_numpy(resize_mask(np.asarray(mask, dtype=bool), self.size)).to(self.device)
 
     def _without_robot(self, x: Tensor, robot: Robot) -> Tensor:
         """With ``mask_robot``: where the robot shows in the view or in the goal, the view and the

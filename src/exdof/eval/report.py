@@ -39,6 +39,7 @@ __all__ = [
     "failure_summary",
     "paired_difference",
     "load_trials",
+    "load_trials_of",
     "summarize",
     "write_report",
 ]
@@ -156,6 +157,20 @@ def load_trials(path: str | Path) -> dict[str, np.ndarray]:
         )
     table = pq.read_table(file)
     return {name: _column_to_numpy(table.column(name)) for name in table.column_names}
+
+
+def load_trials_of(paths: Sequence[str | Path]) -> dict[str, np.ndarray]:
+    """:func:`load_trials` of several run directories, concatenated: the columns all of them
+    have, list columns NaN-padded to the widest."""
+    parts = [load_trials(p) for p in paths]
+    out = {}
+    for k in (k for k in parts[0] if all(k in p for p in parts)):
+        arrays = [p[k] for p in parts]
+        if arrays[0].ndim == 2:
+            width = max(a.shape[1] for a in arrays)
+            arrays = [np.pad(a, ((0, 0), (0, width - a.shape[1])), constant_values=np.nan) for a in arrays]
+        out[k] = np.concatenate(arrays)
+    return out
 
 
 def bootstrap_ci(
@@ -507,9 +522,8 @@ def failure_summary(cols: Mapping[str, np.ndarray], idx: np.ndarray) -> dict:
     ``stuck_all_unreachable`` (the fraction of stuck trials whose last step failed only for
     reach). NaN where there is nothing to count."""
     stuck = np.asarray(cols["stuck"], dtype=bool)[idx]
-    reasons = {k: np.asarray(cols[f"attempts_{k}"], dtype=np.float64)[idx] for k in ("unreachable", "collision")}
-    reasons["limits"] = np.asarray(cols["attempts_limits"], dtype=np.float64)[idx]
-    reasons["other"] = np.asarray(cols["attempts_other"], dtype=np.float64)[idx]
+    kinds = ("unreachable", "collision", "limits", "other")
+    reasons = {k: np.asarray(cols[f"attempts_{k}"], dtype=np.float64)[idx] for k in kinds}
     failed = sum(r.sum() for r in reasons.values())
     chosen = np.asarray(cols["chosen"], dtype=np.float64)[idx]
     executed = chosen[np.isfinite(chosen) & (chosen > 0)]

@@ -27,6 +27,7 @@ Layout of ``out``::
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import os
@@ -112,8 +113,11 @@ TRIAL_FIELDS: tuple[tuple[str, str], ...] = (
 )
 #: The planner's failure reasons counted in their own ``attempts_*`` column (any other reason,
 #: e.g. ``planner timeout``, counts in ``attempts_other``).
-ATTEMPT_REASONS = {"unreachable": "attempts_unreachable", "collision": "attempts_collision"}
-ATTEMPT_REASONS["joint limits"] = "attempts_limits"
+ATTEMPT_REASONS = {
+    "unreachable": "attempts_unreachable",
+    "collision": "attempts_collision",
+    "joint limits": "attempts_limits",
+}
 #: The columns of ``trials.parquet``, in order.
 COLUMNS = [name for name, _ in TRIAL_FIELDS]
 
@@ -344,12 +348,9 @@ def why_columns(records: list[dict]) -> dict:
             if reason != "ok":
                 out[ATTEMPT_REASONS.get(reason, "attempts_other")] += 1
         last = reasons if rec.get("stuck") else []
-    counts: dict[str, int] = {}
-    for reason in last:
-        counts[reason] = counts.get(reason, 0) + 1
     out.update(
         chosen=chosen,
-        stuck_reason=", ".join(f"{r} x{n}" for r, n in sorted(counts.items(), key=lambda kv: -kv[1])),
+        stuck_reason=", ".join(f"{r} x{n}" for r, n in collections.Counter(last).most_common()),
         step_attempts=";".join(steps),
     )
     return out

@@ -69,18 +69,14 @@ def decode_mask(text: str) -> np.ndarray:
 
 def resize_mask(mask: np.ndarray, size: int) -> np.ndarray:
     """``(h, 2h)`` bool -> ``(size, 2 size)`` bool: a pixel is True where any of its area is
-    (area resampling, then > 0), so the mask never shrinks."""
+    (area resampling, then > 0), so the mask never shrinks. Any size up or down."""
     m = np.asarray(mask, dtype=bool)
     if m.ndim != 2 or m.shape[1] != 2 * m.shape[0]:
         raise ConfigError(f"a self-view mask is a dual-fisheye (h, 2h) array, got shape {m.shape}")
     if m.shape[0] == size:
         return m.copy()
     t = torch.from_numpy(m.astype(np.float32))[None, None]
-    if m.shape[0] % size == 0:
-        out = F.avg_pool2d(t, m.shape[0] // size)
-    else:
-        out = F.adaptive_max_pool2d(t, (size, 2 * size))
-    return (out[0, 0] > 0).numpy()
+    return (F.interpolate(t, size=(size, 2 * size), mode="area")[0, 0] > 0).numpy()
 
 
 def read_mask_file(path: str | Path, size: int | None = None) -> np.ndarray:
