@@ -35,7 +35,7 @@ from exdof.geometry import action_to_pose, pose_to_action
 from exdof.models.masks import decode_mask
 from exdof.models.nets import LENS_SIZE, Encoder, check_widths, lenses_to_channels, model_camera
 
-__all__ = ["KINDS", "PolicyConfig", "Policy", "compose_increments"]
+__all__ = ["KINDS", "PolicyConfig", "Policy", "check_step_bound", "compose_increments"]
 
 KINDS = ("envnet", "objnet", "il")
 
@@ -80,18 +80,13 @@ class PolicyConfig:
                 f"got {self.max_translation}, {self.max_rotation}"
             )
         if self.step_bound is not None:
-            try:
-                bound = tuple(float(v) for v in self.step_bound)
-            except (TypeError, ValueError):
-                raise ConfigError(f"PolicyConfig step_bound is (m, rad), got {self.step_bound!r}") from None
-            if len(bound) != 2 or not min(bound) > 0:
-                raise ConfigError(f"PolicyConfig step_bound is (m, rad), both > 0, got {self.step_bound}")
-            object.__setattr__(self, "step_bound", bound)
-        if self.self_mask is not None and decode_mask(self.self_mask).shape != (self.size, 2 * self.size):
-            raise ConfigError(
-                f"PolicyConfig self_mask is {decode_mask(self.self_mask).shape}, the policy's images "
-                f"({self.size}, {2 * self.size})"
-            )
+            object.__setattr__(self, "step_bound", check_step_bound(self.step_bound, "PolicyConfig step_bound"))
+        if self.self_mask is not None:
+            shape = decode_mask(self.self_mask).shape
+            if shape != (self.size, 2 * self.size):
+                raise ConfigError(
+                    f"PolicyConfig self_mask is {shape}, the policy's images ({self.size}, {2 * self.size})"
+                )
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -155,6 +150,18 @@ class Policy(nn.Module):
                     f"{name} must be ({image.shape[0]}, {H}, {2 * H}) bool, got {tuple(m.shape)} {m.dtype}"
                 )
         return self(image, goal, hide, hide_goal)
+
+
+def check_step_bound(value, name: str = "step_bound") -> tuple[float, float]:
+    """``value`` as a per-step bound ``(m, rad)``, both > 0; a :class:`ConfigError` naming
+    ``name`` otherwise."""
+    try:
+        bound = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} is (m, rad), got {value!r}") from None
+    if len(bound) != 2 or not min(bound) > 0:
+        raise ConfigError(f"{name} is (m, rad), both > 0, got {value}")
+    return bound
 
 
 def compose_increments(increments: Tensor) -> Tensor:

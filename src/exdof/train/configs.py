@@ -38,7 +38,7 @@ from exdof.data.samples import VAL_FRACTION, SampleConfig
 from exdof.errors import ConfigError
 from exdof.models.losses import policy_pool_scales
 from exdof.models.nets import LENS_SIZE
-from exdof.models.policy import PolicyConfig
+from exdof.models.policy import PolicyConfig, check_step_bound
 from exdof.models.vunet import ARCHS, VUNetConfig
 
 __all__ = [
@@ -108,13 +108,7 @@ class NetConfig:
         object.__setattr__(self, "widths", tuple(self.widths))
         object.__setattr__(self, "action_scale", tuple(self.action_scale))
         if self.step_bound is not None and self.step_bound != "auto":
-            try:
-                bound = tuple(float(v) for v in self.step_bound)
-            except (TypeError, ValueError):
-                bound = ()
-            if len(bound) != 2 or not min(bound) > 0:
-                raise ConfigError(f"step_bound is (m, rad), both > 0, or 'auto', got {self.step_bound!r}")
-            object.__setattr__(self, "step_bound", bound)
+            object.__setattr__(self, "step_bound", check_step_bound(self.step_bound, "step_bound (or 'auto')"))
 
 
 @dataclass(frozen=True)
