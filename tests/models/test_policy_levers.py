@@ -179,3 +179,61 @@ def test_the_shipped_ur3e_mask_is_the_simulated_arms_self_view():
     rendered = render_self_mask()
     assert np.mean(shipped != rendered) < 1e-3  # regenerate with `python -m exdof.assets` if the arm changed
     assert 0.05 < shipped.mean() < 0.3 and shipped[:, :SELF_MASK_SIZE].any() and shipped[:, SELF_MASK_SIZE:].any()
+
+
+# ------------------------------------------------------------------ self de-rotation (derotate)
+def test_the_derotated_goal_has_the_current_views_orientation():
+    """Against an analytic render: a goal taken by the camera turned by R, de-rotated by R, is
+    the current view (a scene at infinity, so rotation only); de-rotating the other way is not."""
+    from exdof.geometry import random_rotation
+    from exdof.geometry.analytic import render_dualfisheye
+
+    p = _policy(derotate=1)
+    cam = p.camera
+    g = torch.Generator().manual_seed(3)
+    R0 = random_rotation(3, generator=g, dtype=torch.float64)
+    R = random_rotation(3, generator=g, max_angle=1.0, dtype=torch.float64)
+    current = render_dualfisheye(cam, R0, supersample=2).float()
+    goal = render_dualfisheye(cam, R0 @ R, supersample=2).float()
+    none = torch.zeros(3, H, 2 * H, dtype=torch.bool)
+    seen, hidden = p.derotated_goal(goal, none, R)
+    wrong, _ = p.derotated_goal(goal, none, R.transpose(1, 2))
+    inside = cam.circle_mask()
+    err = (seen - current).abs()[..., inside].mean()
+    assert err < 0.01, err  # 0.003 here; the wrong direction 0.18, no de-rotation 0.11
+    assert (wrong - current).abs()[..., inside].mean() > 10 * err
+    assert not hidden.any()
+
+
+def test_derotate_takes_translations_from_the_derotated_look():
+    mask = _mask()
+    p = _policy(derotate=1, step_bound=(0.05, 0.2), self_mask=encode_mask(mask))
+    plain = _policy(step_bound=(0.05, 0.2), self_mask=encode_mask(mask))
+    img, goal = torch.rand(2, 2, 3, H, 2 * H)
+    with torch.no_grad():
+        first = plain.act(img, goal)  # the same weights (same seed), one look
+        R_hat = action_to_pose(first[:, -1].double())[:, :3, :3]
+        hidden = torch.from_numpy(mask).expand(2, -1, -1)
+        seen, seen_hidden = p.derotated_goal(goal, hidden, R_hat)
+        second = plain._look(img, seen, None, seen_hidden)
+        out = p.act(img, goal)
+    assert torch.allclose(out[..., 3:], first[..., 3:])
+    assert torch.allclose(out[..., :3], second[..., :3], atol=1e-6)
+    assert not torch.allclose(out[..., :3], first[..., :3])
+    # The goal's hidden pixels are hidden in every look, wherever the rotation moves them.
+    noisy = goal.clone()
+    sel = torch.from_numpy(mask)
+    noisy[..., sel] = torch.rand_like(noisy[..., sel])
+    with torch.no_grad():
+        assert torch.equal(p.act(img, noisy), out)
+
+
+def test_derotate_trains_and_is_checked():
+    p = Policy(PolicyConfig(size=H, widths=WIDTHS, derotate=2, step_bound=(0.05, 0.2))).train()
+    img, goal = torch.rand(2, 2, 3, H, 2 * H)
+    p(img, goal).abs().sum().backward()
+    grads = [q.grad for q in p.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    for bad in (-1, 1.5, True, "2"):
+        with pytest.raises(ConfigError, match="derotate"):
+            PolicyConfig(size=H, widths=WIDTHS, derotate=bad)

@@ -83,6 +83,15 @@ def _config_arguments() -> list[tuple[str, dict]]:
                 "(from the data's per-step motion)",
             },
         ),
+        (
+            "--derotate",
+            {
+                "type": int,
+                "metavar": "K",
+                "help": "policies: K more looks at the goal de-rotated by the policy's own rotation estimate "
+                "(translations from the last look; default 0)",
+            },
+        ),
         ("--init", {"help": "start a fresh run from this run's weights (fine-tuning)"}),
         ("--steps", {"type": int, "help": "total optimizer steps"}),
         ("--batch", {"type": int, "help": "global batch"}),

@@ -16,6 +16,16 @@ Two output forms (:attr:`PolicyConfig.step_bound`):
   ``P(i) = P(i - 1) T(d(i))`` with ``P(0) = I``, and ``a(i) = P(i)`` as an action. So a(i)
   reaches farther with i, and the receding horizon's later steps are real alternatives.
 
+With :attr:`PolicyConfig.derotate` K > 0 the network looks K more times, each time at the goal
+virtually rotated (VCR) by the inverse of its rotation estimate so far, so that the goal seen again
+has about the current view's orientation: ``R_hat = R(a(N))`` of the first look; look k sees
+``rotate(goal, R_hat^T)`` and refines ``R_hat <- R(a_k(N)) R_hat``. A large rotation hides the
+small parallax that tells the translation (on the arm's views the translation's corr is 0.2-0.4
+as is and 0.8-0.9 with the goal de-rotated by the true rotation, docs/ablation.md), so the
+output keeps the first look's rotations and takes the translations of the last look. The
+estimates are detached between looks (the warp is not differentiated in ``R_hat``); the pixels
+hidden in the goal are rotated with it.
+
 With a self-view mask (:attr:`PolicyConfig.self_mask`, :mod:`exdof.models.masks`) the pixels where
 the target robot shows in its own camera are set to 0 (grey, as outside the image circles) in
 both inputs, here in ``forward``, so training and run time hide the same pixels; callers may
@@ -57,6 +67,8 @@ class PolicyConfig:
             composed into a(1..N); ``None``: absolute outputs (see the module docstring).
         self_mask: the target robot's self-view, hidden in both inputs (the text of
             :func:`exdof.models.masks.encode_mask`, ``(size, 2 size)``); ``None``: none.
+        derotate: K, the extra looks at the goal de-rotated by the rotation estimate (see the
+            module docstring); 0: one look.
     """
 
     kind: str = "envnet"
@@ -68,6 +80,7 @@ class PolicyConfig:
     camera: dict | None = None
     step_bound: tuple[float, float] | None = None
     self_mask: str | None = None
+    derotate: int = 0
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -79,6 +92,8 @@ class PolicyConfig:
                 "PolicyConfig max_translation and max_rotation must be > 0, "
                 f"got {self.max_translation}, {self.max_rotation}"
             )
+        if isinstance(self.derotate, bool) or not isinstance(self.derotate, int) or self.derotate < 0:
+            raise ConfigError(f"PolicyConfig derotate is an int >= 0 (extra looks), got {self.derotate!r}")
         if self.step_bound is not None:
             object.__setattr__(self, "step_bound", check_step_bound(self.step_bound, "PolicyConfig step_bound"))
         if self.self_mask is not None:
@@ -128,12 +143,39 @@ class Policy(nn.Module):
     ) -> Tensor:
         """``(B, N, 6)`` actions; ``hide`` / ``hide_goal`` ``(B, H, 2H)`` bool: more pixels to
         hide in the image / the goal (beside the self mask), e.g. the robot's moving links."""
+        first = self._look(image, goal, hide, hide_goal)
+        if not self.config.derotate:
+            return first
+        hidden = self.self_region.expand(goal.shape[0], -1, -1)
+        hidden = hidden if hide_goal is None else hidden | hide_goal
+        R_hat = action_to_pose(first[:, -1].detach().double())[:, :3, :3]
+        for k in range(self.config.derotate):
+            seen, seen_hidden = self.derotated_goal(goal, hidden, R_hat)
+            last = self.config.derotate - 1
+            with torch.set_grad_enabled(torch.is_grad_enabled() and k == last):
+                look = self._look(image, seen, hide, seen_hidden)
+            R_hat = action_to_pose(look[:, -1].detach().double())[:, :3, :3] @ R_hat
+        return torch.cat([look[..., :3], first[..., 3:]], -1)
+
+    def _look(self, image: Tensor, goal: Tensor, hide: Tensor | None, hide_goal: Tensor | None) -> Tensor:
+        """One pass of the network: ``(B, N, 6)`` actions."""
         x = torch.cat([self._input(image, hide), self._input(goal, hide_goal)], 1)
         raw = self.out(self.encoder(x)).float().view(image.shape[0], self.config.horizon, 6)  # float32 under autocast
         bounded = torch.tanh(raw) * self.scale
         if self.config.step_bound is None:
             return bounded
         return compose_increments(bounded)
+
+    def derotated_goal(self, goal: Tensor, hidden: Tensor, R_hat: Tensor) -> tuple[Tensor, Tensor]:
+        """The goal ``(B, 3, H, 2H)`` seen by a camera at its place turned by ``R_hat^T``
+        (``R_hat`` ``(B, 3, 3)``: the goal camera's estimated orientation in the current camera's
+        frame), so with about the current view's orientation; and its hidden pixels ``(B, H, 2H)``
+        bool (``hidden``, rotated with it: a pixel is hidden if it samples any hidden one)."""
+        with torch.autocast(goal.device.type, enabled=False):
+            warp = self.camera.rotation_warp(R_hat.transpose(1, 2).float(), device=goal.device)
+            seen = self.camera.warp(goal.float(), warp)
+            moved = self.camera.warp(hidden[:, None].float(), warp)[:, 0] > 0
+        return seen.to(goal.dtype), moved
 
     def act(self, image: Tensor, goal: Tensor, hide: Tensor | None = None, hide_goal: Tensor | None = None) -> Tensor:
         """Checked :meth:`forward`."""

@@ -87,6 +87,8 @@ class NetConfig:
             bounded by ``(m, rad)``, or ``"auto"``: :data:`STEP_BOUND_MARGIN` times the 99th
             percentile of the training data's per-step motion (translation norm, rotation
             angle; recorded in ``model.json``); ``None``: absolute outputs.
+        derotate: policies: extra looks at the goal de-rotated by the policy's own rotation
+            estimate (:class:`~exdof.models.PolicyConfig`); 0: one look.
         action_scale, depth_downsample, max_inverse_depth, refine: VUNet: see
             :class:`~exdof.models.VUNetConfig`.
     """
@@ -97,6 +99,7 @@ class NetConfig:
     max_translation: float = PolicyConfig.max_translation
     max_rotation: float = PolicyConfig.max_rotation
     step_bound: tuple[float, float] | str | None = None
+    derotate: int = PolicyConfig.derotate
     action_scale: tuple[float, float] = VUNetConfig.action_scale
     depth_downsample: int = VUNetConfig.depth_downsample
     max_inverse_depth: float = VUNetConfig.max_inverse_depth
@@ -222,8 +225,12 @@ class TrainConfig:
             raise ConfigError(f"{self.model} trains through a frozen VUNet: pass --vunet RUN")
         if self.model == "objnet" and self.sample.roi is None:
             raise ConfigError("objnet needs an RoI (roi)")
-        if self.model == "vunet" and (self.sample.self_mask_file or self.net.step_bound is not None):
-            raise ConfigError("self_mask_file and step_bound are settings of the policies, not of a VUNet run")
+        if self.model == "vunet" and (
+            self.sample.self_mask_file or self.net.step_bound is not None or self.net.derotate
+        ):
+            raise ConfigError(
+                "self_mask_file, step_bound and derotate are settings of the policies, not of a VUNet run"
+            )
         for name in ("checkpoint_every", "val_every", "log_every", "val_batches", "keep"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -271,6 +278,7 @@ class TrainConfig:
             camera=camera,
             step_bound=step_bound if n.step_bound == "auto" else n.step_bound,
             self_mask=self_mask,
+            derotate=n.derotate,
         )
 
     def to_dict(self) -> dict[str, Any]:
