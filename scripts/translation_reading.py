@@ -26,14 +26,14 @@ The vertical is the world's z seen in the camera body frame at the pair's first 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 
 import numpy as np
 import torch
 
 from exdof.data.samples import SampleConfig, Windows, augment, goal_pairs
 from exdof.geometry import action_to_pose
-from exdof.models import Policy, load
+from exdof.models import load
+from exdof.models.policy import with_derotate
 from exdof.train.validation import step_generator
 
 
@@ -42,7 +42,7 @@ def pairs(run: str, data: str, mode: str, count: int, seed: int, batch: int = 32
     is, ``oracle``, ``derotate 1``, ``derotate 2``), the recorded a(i), and the world's up
     direction in the camera body frame at the pair's first frame."""
     model = load(run).eval()
-    looks = {k: _with_derotate(model, k) for k in (1, 2)}
+    looks = {k: with_derotate(model, k).eval() for k in (1, 2)}
     windows = Windows(data, horizon=model.config.horizon, stride=1)
     config = SampleConfig(horizon=model.config.horizon, stride=1, mode=mode)
     rng = np.random.default_rng([seed, 99])  # the draws of train.validation.fixed_batches
@@ -69,13 +69,6 @@ def pairs(run: str, data: str, mode: str, count: int, seed: int, batch: int = 32
             ups.append(torch.einsum("bji,bj->bi", sample["rotation"].double().cpu(), up))
     pred = {k: torch.cat(v).double().numpy() for k, v in preds.items()}
     return pred, torch.cat(truths).double().numpy(), torch.cat(ups).numpy()
-
-
-def _with_derotate(model, k: int):
-    """The same weights with ``k`` de-rotated looks."""
-    other = Policy(dataclasses.replace(model.config, derotate=k)).eval()
-    other.load_state_dict(model.state_dict())
-    return other
 
 
 def _fit(p: np.ndarray, t: np.ndarray) -> str:

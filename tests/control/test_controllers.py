@@ -457,3 +457,37 @@ def test_a_policy_with_a_self_view_gets_the_arms_links_hidden_too(arm):
     # Through the episode loop: the goal's mask is taken at the goal.
     ep = run_episode(arm, ctrl, goal_joints=READY, start_joints=READY, steps=1)
     assert len(ep.records) == 2  # the start and one step
+
+
+def test_derotate_at_run_time_uses_the_same_weights_with_more_looks(arm):
+    """ControllerConfig.derotate runs the policies with that many de-rotated looks; their
+    proposals are those of the policy built with it (hidden links rotated with the goal)."""
+    from exdof.models.masks import encode_mask
+    from exdof.models.policy import with_derotate
+
+    torch.manual_seed(0)
+    cfg = PolicyConfig(size=SIZE, widths=WIDTHS, self_mask=encode_mask(arm.static_mask()), step_bound=(0.05, 0.1))
+    policy = Policy(cfg).eval().requires_grad_(False)
+    with torch.no_grad():
+        policy.out.weight.mul_(300.0)  # outputs near the bounds: rotations of ~0.5 rad to take back
+    arm.reset(READY)
+    goal, goal_mask = arm.image(), arm.self_mask()
+    arm.reset(READY + np.array([0.2, -0.1, 0.1, 0.3, 0.1, -0.2]))
+    view = arm.image()
+    proposals = {}
+    for k in (None, 0, 2):
+        ctrl = make_controller("envnet", models={"envnet": policy}, derotate=k)
+        assert ctrl.models["envnet"].config.derotate == (k or 0)
+        ctrl.reset(goal, goal_mask)
+        proposals[k] = ctrl.act(view, arm).proposals["envnet"]
+    np.testing.assert_allclose(proposals[None], proposals[0])
+    twice = with_derotate(policy, 2)
+    assert twice.config.derotate == 2 and policy.config.derotate == 0 and with_derotate(policy, 0) is policy
+    ctrl = make_controller("envnet", models={"envnet": twice})
+    ctrl.reset(goal, goal_mask)
+    np.testing.assert_allclose(ctrl.act(view, arm).proposals["envnet"], proposals[2], atol=1e-6)
+    assert not np.allclose(proposals[2][:, :3], proposals[0][:, :3], atol=1e-4)
+    np.testing.assert_allclose(proposals[2][:, 3:], proposals[0][:, 3:], atol=1e-6)  # the first look's rotations
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ControllerError, match="derotate"):
+            ControllerConfig(derotate=bad)

@@ -55,6 +55,7 @@ from exdof.errors import ControllerError
 from exdof.geometry import DualFisheye, action_to_pose
 from exdof.models.losses import policy_pool_scales
 from exdof.models.masks import resize_mask
+from exdof.models.policy import Policy, with_derotate
 
 __all__ = [
     "CONTROLLERS",
@@ -118,6 +119,8 @@ class ControllerConfig:
             also hide the robot's other links where they show, in the view
             (``robot.self_mask()``) and in the goal (its mask at ``reset``), the way the policy
             learned to read a view with its self-view hidden.
+        derotate: the policies' de-rotated looks at the goal (:class:`~exdof.models.PolicyConfig`
+            ``derotate``) at run time; ``None``: as each policy was trained.
         other_before_stuck: ``full`` only: when no step of the selected policy's sequence plans,
             try the other policy's sequence (EnvNet's as refined, ObjNet's as proposed) before
             the system is stuck (False: the paper's system, stuck after the selected N steps).
@@ -140,6 +143,7 @@ class ControllerConfig:
     refine_radius: tuple[float, float] = REFINE_RADIUS
     other_before_stuck: bool = False
     hide_links: bool = True
+    derotate: int | None = None
     seed: int = 0
     device: str = "cpu"
 
@@ -173,6 +177,10 @@ class ControllerConfig:
             raise ControllerError(f"refine_iters must be an integer, got {self.refine_iters!r}")
         if len(self.refine_radius) != 2 or min(self.refine_radius) <= 0:
             raise ControllerError(f"refine_radius is (translation, rotation), both > 0, got {self.refine_radius}")
+        if self.derotate is not None and (
+            isinstance(self.derotate, bool) or not isinstance(self.derotate, int) or self.derotate < 0
+        ):
+            raise ControllerError(f"derotate must be None or an int >= 0, got {self.derotate!r}")
         if self.refine_iters < 0 or self.refine_lr <= 0:
             raise ControllerError(
                 f"refine_iters must be >= 0 and refine_lr > 0, got {self.refine_iters} and {self.refine_lr}"
@@ -380,6 +388,8 @@ class NetworkController(Controller):
     name = "base"
 
     def __init__(self, models: dict[str, torch.nn.Module], config: ControllerConfig, planner_options=None) -> None:
+        if config.derotate is not None:
+            models = {k: with_derotate(m, config.derotate) if isinstance(m, Policy) else m for k, m in models.items()}
         self.models, self.config = models, config
         self.device = torch.device(config.device)
         first = next(iter(models.values()))

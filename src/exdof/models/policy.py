@@ -34,7 +34,7 @@ hide more per image (a robot's moving links).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import torch
 from torch import Tensor, nn
@@ -45,7 +45,7 @@ from exdof.geometry import action_to_pose, pose_to_action
 from exdof.models.masks import decode_mask
 from exdof.models.nets import LENS_SIZE, Encoder, check_widths, lenses_to_channels, model_camera
 
-__all__ = ["KINDS", "PolicyConfig", "Policy", "check_step_bound", "compose_increments"]
+__all__ = ["KINDS", "PolicyConfig", "Policy", "check_step_bound", "compose_increments", "with_derotate"]
 
 KINDS = ("envnet", "objnet", "il")
 
@@ -174,7 +174,10 @@ class Policy(nn.Module):
         with torch.autocast(goal.device.type, enabled=False):
             warp = self.camera.rotation_warp(R_hat.transpose(1, 2).float(), device=goal.device)
             seen = self.camera.warp(goal.float(), warp)
-            moved = self.camera.warp(hidden[:, None].float(), warp)[:, 0] > 0
+            if hidden.any():
+                moved = self.camera.warp(hidden[:, None].float(), warp)[:, 0] > 0
+            else:
+                moved = torch.zeros_like(hidden)
         return seen.to(goal.dtype), moved
 
     def act(self, image: Tensor, goal: Tensor, hide: Tensor | None = None, hide_goal: Tensor | None = None) -> Tensor:
@@ -192,6 +195,17 @@ class Policy(nn.Module):
                     f"{name} must be ({image.shape[0]}, {H}, {2 * H}) bool, got {tuple(m.shape)} {m.dtype}"
                 )
         return self(image, goal, hide, hide_goal)
+
+
+def with_derotate(policy: Policy, derotate: int) -> Policy:
+    """``policy`` with ``derotate`` de-rotated looks (the same weights, in a new module on the
+    same device and in its mode); ``policy`` itself when it already has them."""
+    if policy.config.derotate == derotate:
+        return policy
+    other = Policy(replace(policy.config, derotate=derotate))
+    other.load_state_dict(policy.state_dict())
+    ref = next(policy.parameters())
+    return other.to(device=ref.device).train(policy.training)
 
 
 def check_step_bound(value, name: str = "step_bound") -> tuple[float, float]:
