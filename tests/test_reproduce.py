@@ -38,7 +38,8 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     # pose: (envnet, il) x 3 cells + envnet+refine + oracle + still = 9 methods; RO: 3; object:
     # envnet, full, full+refine, oracle, still = 5; 2 worlds, 1 trial
     assert (ev["pose"]["rows"], ev["pose_ro"]["rows"], ev["object"]["rows"]) == (18, 6, 10)
-    assert manifest["settings"]["envnet+refine"] == {"refine_iters": 40} and "vunet" in manifest["full"]["gs+"]
+    assert manifest["settings"]["envnet+refine"] == {"refine_iters": 40, "derotate": 2}
+    assert manifest["settings"]["envnet"] == {"derotate": 2} and "vunet" in manifest["full"]["gs+"]
     report = (out / "report.md").read_text()
     assert "Table I" in report and "Table II" in report and "GS⁻" in report and "Arm" in report
     # The reproduction's summary: data sizes, one training row per run with its validation
@@ -162,6 +163,12 @@ def test_bad_input_is_refused(tmp_path):
         reproduce("cpu", tmp_path, ())
     assert PRESETS["cpu"].gs_worlds[0].startswith("wheeled/") and len(PRESETS["cpu"].gs_worlds) >= 50
     assert not set(PRESETS["cpu"].gs_worlds) & set(PRESETS["cpu"].val_worlds)
+    from dataclasses import replace
+
+    from exdof.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="gs_mounts: one to 2 mounts"):
+        replace(PRESETS["smoke"], gs_mounts=((0.9, 0.0),) * 3)
 
 
 def test_periodic_bundle_write_while_a_job_runs(tmp_path):

@@ -124,21 +124,49 @@ class ReproducePreset:
     def __post_init__(self) -> None:
         if self.train_preset not in TRAIN_PRESETS:
             raise ConfigError(f"train_preset must be one of {sorted(TRAIN_PRESETS)}, got {self.train_preset!r}")
+        if not 1 <= len(self.gs_mounts) <= len(self.gs_worlds):
+            raise ConfigError(
+                f"gs_mounts: one to {len(self.gs_worlds)} mounts (world i takes mount i mod the count), "
+                f"got {len(self.gs_mounts)}"
+            )
         object.__setattr__(self, "size", TRAIN_PRESETS[self.train_preset]["size"])
 
 
-#: The policies' goals (docs/control.md): half the pairs played backwards (a wheeled robot only
-#: drives forward), and the current view sometimes its own goal ("still goals": without them a
-#: policy never learns to stop and, in closed loop, hovers 5-15 cm from the goal).
-_POLICY = {"reverse_goals": 0.5, "max_angle": 0.9, "goal_min_index": 0}
+#: The policies' recipe (docs/ablation.md, chosen on Sim worlds only):
+#: - goals (docs/control.md): half the pairs played backwards (a wheeled robot only drives
+#:   forward), and the current view sometimes its own goal ("still goals": without them a policy
+#:   never learns to stop and, in closed loop, hovers 5-15 cm from the goal);
+#: - the UR3e's self-view hidden in the inputs and left out of J_i;
+#: - per-step increments bounded by the data's per-step motion;
+#: - VCR up to uniform SO(3), grown from 0.9 rad over the first 4,000 steps;
+#: - J_a toward the recorded motion (k_a = 5: stuck -18 points in the calibration; IL has its own
+#:   loss and no J_a).
+_POLICY = {
+    "reverse_goals": 0.5,
+    "goal_min_index": 0,
+    "self_mask_file": "ur3e",
+    "step_bound": "auto",
+    "vcr_curriculum": 4000,
+    "k_a": 5.0,
+}
+#: Every evaluated policy looks again at the goal de-rotated by its own estimate, twice
+#: (``ControllerConfig.derotate``: +10 points in the calibration, docs/ablation.md).
+_LOOKS = {"derotate": 2}
 #: The refined variants of the evaluation (docs/control.md, "Refinement through the predictor"):
 #: the shipped weights' settings.
 REFINED_VARIANTS = {
     "envnet+refine": {"refine_iters": REFINE_ITERS},
     "full+refine": {"refine_iters": REFINE_ITERS, "eta_p": 0.08, "eta_r": 0.1, "other_before_stuck": True},
 }
-#: GS4's mast (0.9 m, level) and a lower camera pitched down, as the arm's is over a desk.
-_MOUNTS = ((0.9, 0.0), (0.6, 0.4))
+#: The controllers' settings of the `cpu` reproduction: the recipe's looks everywhere.
+_CONTROLLERS = {
+    **{name: dict(_LOOKS) for name in ("envnet", "full", "il")},
+    **{name: {**settings, **_LOOKS} for name, settings in REFINED_VARIANTS.items()},
+}
+#: The wheeled camera mounts (height m, pitch rad): GS4's mast (0.9 m, level), a lower camera
+#: pitched down as the arm's is over a desk, and two higher ones: the arm's camera heights
+#: span 0.6-1.3 m. (Under uniform SO(3) VCR a mount's pitch matters little; its height does.)
+_MOUNTS = ((0.9, 0.0), (0.6, 0.4), (1.1, 0.2), (1.3, 0.0))
 
 #: The CPU reproduction (the shipped weights' preset); ``paper`` is it at the paper's sizes.
 _CPU = ReproducePreset(
@@ -153,8 +181,10 @@ _CPU = ReproducePreset(
     rate_hz=9.0,
     # EnvNet at 6,000 steps plateaus 5-12 cm from goals in closed loop (validation action
     # correlation ~0.5); the longer run is what reached 3-4 cm before (docs/control.md).
-    steps={"vunet": 6000, "envnet": 12000, "objnet": 3000, "il": 3000},
+    # IL and ObjNet train as long as EnvNet (the same budget, issue 23).
+    steps={"vunet": 6000, "envnet": 12000, "objnet": 12000, "il": 12000},
     policy=_POLICY,
+    controller=copy.deepcopy(_CONTROLLERS),
 )
 
 REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
@@ -162,7 +192,7 @@ REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
         train_preset="tiny",
         gs_worlds=("wheeled/0", "wheeled/1"),
         gs_frames=40,
-        gs_mounts=_MOUNTS,
+        gs_mounts=_MOUNTS[:2],
         val_worlds=("wheeled/100",),
         val_frames=30,
         arm_worlds=("arm/0",),
@@ -170,6 +200,7 @@ REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
         rate_hz=3.0,
         steps={"vunet": 4, "envnet": 4, "objnet": 4, "il": 4},
         policy=_POLICY,
+        controller=copy.deepcopy(_CONTROLLERS),
         eval_worlds=("arm/0", "heldout/0"),
         pose_trials=1,
         ro_trials=1,
@@ -311,6 +342,8 @@ def _train(
                 raise EvalError(f"{name} trains from {Path(dep).name}, which is not trained: train it first")
         made[name] = str(r / name)
         opts = dict(p.policy) if model != "vunet" else {}
+        if model == "il":
+            opts.pop("k_a", None)  # IL's loss is its own (MSE to the recorded motion)
         opts.update(extra)
         cfg = resolve(
             model,
