@@ -35,9 +35,9 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     manifest = json.loads((out / "manifest.json").read_text())
     assert set(manifest["envnet"]) == {"gs-", "gs+", "arm"} and set(manifest["full"]) == {"gs+"}
     ev = doc["stages"]["eval"]["made"]
-    # pose: (envnet, il) x 3 cells + envnet+refine + oracle + still = 9 methods; RO: 3; object:
-    # envnet, full, full+refine, oracle, still = 5; 2 worlds, 1 trial
-    assert (ev["pose"]["rows"], ev["pose_ro"]["rows"], ev["object"]["rows"]) == (18, 6, 10)
+    # pose: (envnet, il) x 3 cells + envnet+refine + envnet+onelook + oracle + still = 10 methods;
+    # RO: 3; object: envnet, full, full+refine, oracle, still = 5; 2 worlds, 1 trial
+    assert (ev["pose"]["rows"], ev["pose_ro"]["rows"], ev["object"]["rows"]) == (20, 6, 10)
     assert manifest["settings"]["envnet+refine"] == {"refine_iters": 40, "derotate": 2}
     assert manifest["settings"]["envnet"] == {"derotate": 2} and "vunet" in manifest["full"]["gs+"]
     report = (out / "report.md").read_text()

@@ -158,10 +158,13 @@ REFINED_VARIANTS = {
     "envnet+refine": {"refine_iters": REFINE_ITERS},
     "full+refine": {"refine_iters": REFINE_ITERS, "eta_p": 0.08, "eta_r": 0.1, "other_before_stuck": True},
 }
-#: The controllers' settings of the `cpu` reproduction: the recipe's looks everywhere.
+#: The controllers' settings of the `cpu` reproduction: the recipe's looks everywhere, and
+#: ``envnet+onelook`` (MPC + GS+ with one look, as trained), which measures the looks on the
+#: reproduction's own weights and trials (in the calibration: Sim +10 points, held-out -1).
 _CONTROLLERS = {
     **{name: dict(_LOOKS) for name in ("envnet", "full", "il")},
     **{name: {**settings, **_LOOKS} for name, settings in REFINED_VARIANTS.items()},
+    "envnet+onelook": {"derotate": 0},
 }
 #: The wheeled camera mounts (height m, pitch rad): GS4's mast (0.9 m, level), a lower camera
 #: pitched down as the arm's is over a desk, and two higher ones: the arm's camera heights
@@ -409,7 +412,8 @@ def _eval(
         (
             "pose",
             "pose-reaching",
-            [f"{m}:{c}" for m in ("envnet", "il") for c in cells] + ["envnet+refine:gs+", "oracle", "still"],
+            [f"{m}:{c}" for m in ("envnet", "il") for c in cells]
+            + ["envnet+refine:gs+", "envnet+onelook:gs+", "oracle", "still"],
         ),
         ("pose_ro", "pose-reaching", [f"ro:{c}" for c in cells]),
         ("object", "object-reaching", ["envnet:gs+", "full:gs+", "full+refine:gs+", "oracle", "still"]),
