@@ -149,9 +149,9 @@ class Policy(nn.Module):
         hidden = self.self_region.expand(goal.shape[0], -1, -1)
         hidden = hidden if hide_goal is None else hidden | hide_goal
         R_hat = action_to_pose(first[:, -1].detach().double())[:, :3, :3]
+        last = self.config.derotate - 1  # only the last look's translations are output
         for k in range(self.config.derotate):
             seen, seen_hidden = self.derotated_goal(goal, hidden, R_hat)
-            last = self.config.derotate - 1
             with torch.set_grad_enabled(torch.is_grad_enabled() and k == last):
                 look = self._look(image, seen, hide, seen_hidden)
             R_hat = action_to_pose(look[:, -1].detach().double())[:, :3, :3] @ R_hat
