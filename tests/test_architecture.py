@@ -28,12 +28,14 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("exdof.models",),  # networks, checkpoints, the shipped weights
     ("exdof.train",),
     ("exdof.control",),
+    ("exdof.hardware",),  # a real UR arm over RTDE, its safety limits, cameras (a Robot for control)
     ("exdof.eval",),
     ("exdof.reproduce",),  # data -> train -> eval -> report, and its bundle
     ("exdof.cli", "exdof.assets"),  # commands; assets' __main__ is a script
 )
 #: Imports the layers would allow but the design forbids: (importer, imported) package prefixes.
-FORBIDDEN = (("exdof.control", "exdof.train"),)  # a controller runs without the training code
+#: A controller, and the hardware it drives, runs without the training code.
+FORBIDDEN = (("exdof.control", "exdof.train"), ("exdof.hardware", "exdof.train"))
 #: Functions that may be longer than MAX_LINES: declarative model builders, one statement per part.
 LONG_ALLOWED = {"exdof.sim.ur3e:add_ur3e"}
 MAX_LINES = 80

@@ -14,6 +14,7 @@ So do the errors it raises (:mod:`exdof.errors`): ``except exdof.ExdofError`` ca
 
 from exdof import errors
 from exdof._version import __version__
+from exdof.errors import CameraError as CameraError
 from exdof.errors import CheckpointError as CheckpointError
 from exdof.errors import ConfigError as ConfigError
 from exdof.errors import ControllerError as ControllerError
@@ -25,7 +26,9 @@ from exdof.errors import LensModelError as LensModelError
 from exdof.errors import MissingFileError as MissingFileError
 from exdof.errors import RenderError as RenderError
 from exdof.errors import RobotError as RobotError
+from exdof.errors import RobotStopped as RobotStopped
 from exdof.errors import RotationError as RotationError
+from exdof.errors import SafetyViolation as SafetyViolation
 from exdof.errors import ShapeError as ShapeError
 from exdof.errors import TrainError as TrainError
 from exdof.errors import UnknownKeyError as UnknownKeyError

@@ -28,6 +28,14 @@ Which error for what (class, builtin base: raised for); take the first that fits
   of it (an arm, a desk, free floor).
 - :class:`RobotError`, ``ValueError``: a robot asked what it cannot do (joints outside the
   limits or in collision, a trajectory that leaves the limits or starts elsewhere).
+- :class:`SafetyViolation`, a :class:`RobotError`: a motion a real arm's safety limits refuse
+  before any command leaves (joint limits, speed or acceleration caps, the workspace box, a
+  keep-out plane, self-collision); ``reason`` names which, ``index`` the first offending command.
+- :class:`RobotStopped`, ``RuntimeError``: a real arm that stopped or was lost while in use
+  (protective or emergency stop, a safety fault, the watchdog, a lost connection, Ctrl-C);
+  ``reason`` names which. An episode ends with it.
+- :class:`CameraError`, ``OSError``: a camera or video source that cannot be opened or read, or
+  whose frames do not match its camera file.
 - :class:`ControllerError`, ``ValueError``: a controller that cannot be built or used as asked
   (missing runs, mismatched models, images).
 - :class:`EvalError`, ``ValueError``: an evaluation, report or reproduction that cannot go on
@@ -46,6 +54,7 @@ A programming error (a wrong type passed, a broken internal invariant) stays a b
 from __future__ import annotations
 
 __all__ = [
+    "CameraError",
     "CheckpointError",
     "ConfigError",
     "ControllerError",
@@ -57,7 +66,9 @@ __all__ = [
     "MissingFileError",
     "RenderError",
     "RobotError",
+    "RobotStopped",
     "RotationError",
+    "SafetyViolation",
     "ShapeError",
     "TrainError",
     "UnknownKeyError",
@@ -106,6 +117,29 @@ class WorldError(ExdofError, ValueError):
 
 class RobotError(ExdofError, ValueError):
     """A robot is asked what it cannot do: joints outside the limits or in collision, a bad trajectory."""
+
+
+class SafetyViolation(RobotError):
+    """A motion the safety limits refuse; nothing was sent. ``reason``: which limit (one of
+    :data:`exdof.hardware.safety.VIOLATIONS`); ``index``: the first offending command (or None)."""
+
+    def __init__(self, message: str, reason: str, index: int | None = None) -> None:
+        super().__init__(message)
+        self.reason, self.index = reason, index
+
+
+class RobotStopped(ExdofError, RuntimeError):
+    """A real arm stopped, or was lost, while in use. ``reason``: ``protective stop``,
+    ``emergency stop``, ``safeguard stop``, ``safety fault``, ``watchdog``, ``connection lost``,
+    ``interrupted`` (Ctrl-C) or ``not ready``."""
+
+    def __init__(self, message: str, reason: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+class CameraError(ExdofError, OSError):
+    """A camera or video source cannot be opened or read, or its frames do not match its camera file."""
 
 
 class ControllerError(ExdofError, ValueError):

@@ -13,7 +13,7 @@ import sys
 from collections.abc import Sequence
 
 from exdof._version import __version__
-from exdof.cli import control, data, demo, eval, reproduce, sim, train, vcr
+from exdof.cli import control, data, demo, eval, reproduce, robot, sim, train, vcr
 from exdof.errors import ExdofError
 
 COMMANDS = {
@@ -22,6 +22,7 @@ COMMANDS = {
     "data": data,
     "train": train,
     "control": control,
+    "robot": robot,  # capture-goal, record, calibrate-camera
     "eval": eval,
     "reproduce": reproduce,
     "demo": demo,

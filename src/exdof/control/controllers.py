@@ -58,6 +58,7 @@ from exdof.models.masks import resize_mask
 from exdof.models.policy import Policy, with_derotate
 
 __all__ = [
+    "camera_key",
     "CONTROLLERS",
     "ControllerConfig",
     "ControllerError",
@@ -621,7 +622,7 @@ def _horizon(models: dict) -> int:
     return next(iter(hs.values()))
 
 
-def _camera_key(cam: DualFisheye) -> dict:
+def camera_key(cam: DualFisheye) -> dict:
     """The camera model up to its size (:meth:`DualFisheye.to_dict` without ``size``): runs
     trained at different sizes of one camera may serve one controller."""
     key = cam.to_dict()
@@ -682,7 +683,7 @@ def make_controller(
     sizes = {k: m.config.size for k, m in have.items()}
     if len(set(sizes.values())) != 1:
         raise ControllerError(f"the runs use different image sizes: {sizes}")
-    cams = {k: _camera_key(m.camera) for k, m in have.items()}
+    cams = {k: camera_key(m.camera) for k, m in have.items()}
     if any(c != next(iter(cams.values())) for c in cams.values()):
         raise ControllerError(f"the runs were trained for different camera models: {cams}")
     order = [r for r in (*NEEDS[name], *OPTIONAL[name]) if r in have]

@@ -23,7 +23,7 @@ import torch
 
 from exdof.control.interface import Controller, Decision, PrivilegedController
 from exdof.control.robot import Robot
-from exdof.errors import RobotError, ShapeError
+from exdof.errors import ConfigError, ControllerError, RobotError, RobotStopped, ShapeError
 from exdof.geometry import action_to_pose, random_rotation
 
 __all__ = [
@@ -116,9 +116,9 @@ def sample_start(
     )
 
 
-def _record(k: int, robot: Robot, goal_pose: np.ndarray, decision: Decision | None, t_sim: float) -> dict:
+def _record(k: int, robot: Robot, goal_pose: np.ndarray | None, decision: Decision | None, t_sim: float) -> dict:
     pose = robot.camera_pose
-    e_p, e_r = pose_errors(pose, goal_pose)
+    e_p, e_r = pose_errors(pose, goal_pose) if goal_pose is not None else (math.nan, math.nan)
     rec: dict = {
         "step": k,
         "time": t_sim,
@@ -147,35 +147,49 @@ def _record(k: int, robot: Robot, goal_pose: np.ndarray, decision: Decision | No
 
 def _arm_points(robot: Robot) -> np.ndarray:
     """``(8, 3)``: the origins of the DH frames {0}..{6} and the camera, in the world (m)."""
-    from exdof.geometry.kinematics import dh_frames
-
-    F = robot.T_world_from_base @ dh_frames(robot.joints)
+    F = robot.T_world_from_base @ robot.model.frames(robot.joints)
     return np.concatenate([F[:, :3, 3], (robot.camera_pose[:3, 3])[None]])
 
 
 def _start(
     robot: Robot,
     controller: Controller,
-    goal_joints: np.ndarray,
-    start_joints: np.ndarray,
+    goal_joints: np.ndarray | None,
+    start_joints: np.ndarray | None,
     target_pose: np.ndarray | None,
     after_goal: Callable[[], None] | None,
     seed: int | None,
+    goal_image: np.ndarray | None = None,
 ) -> Episode:
-    """Set-up: take the goal view at ``goal_joints``, call ``after_goal``, move to
-    ``start_joints`` and start the controller (the target pose only to a privileged one)."""
-    robot.reset(np.asarray(goal_joints, dtype=np.float64))
-    goal_image, goal_pose = robot.image(), robot.camera_pose
-    goal_mask = robot.self_mask() if controller.needs_goal_mask else None
+    """Set-up: take the goal view at ``goal_joints`` (or use ``goal_image``), call
+    ``after_goal``, move to ``start_joints`` (``None``: start where the arm is) and start the
+    controller (the target pose only to a privileged one)."""
+    if goal_image is None:
+        if goal_joints is None:
+            raise ConfigError("an episode needs goal_joints (its view is taken there) or a goal_image")
+        robot.reset(np.asarray(goal_joints, dtype=np.float64))
+        goal_image, goal_pose = robot.image(), robot.camera_pose
+        goal_mask = robot.self_mask() if controller.needs_goal_mask else None
+    else:
+        H = robot.camera.size
+        if np.shape(goal_image) != (H, 2 * H, 3):
+            raise ShapeError(
+                f"the goal image must be ({H}, {2 * H}, 3) uint8 (the robot's camera), got {np.shape(goal_image)}"
+            )
+        goal_pose = None
+        goal_mask = robot.static_mask() if controller.needs_goal_mask else None
     if after_goal is not None:
         after_goal()
     if target_pose is not None:
         goal_pose = np.asarray(target_pose, dtype=np.float64)
-    robot.reset(np.asarray(start_joints, dtype=np.float64))
+    if start_joints is not None:
+        robot.reset(np.asarray(start_joints, dtype=np.float64))
     controller.reset(goal_image, goal_mask, seed=seed)
     if isinstance(controller, PrivilegedController):
+        if goal_pose is None:
+            raise ControllerError(f"{controller.name} needs the goal's camera pose (target_pose)")
         controller.set_target(goal_pose)
-    return Episode(records=[], frames=[], goal_image=goal_image, goal_pose=goal_pose)
+    return Episode(records=[], frames=[], goal_image=np.asarray(goal_image), goal_pose=goal_pose)
 
 
 def _step(ep: Episode, robot: Robot, controller: Controller, k: int, t_sim: float, period: float, predict: bool):
@@ -190,48 +204,67 @@ def _step(ep: Episode, robot: Robot, controller: Controller, k: int, t_sim: floa
     ep.predictions.append(controller.predict(view, decision.actions) if predict else None)
     if decision.stuck:
         return decision, t_sim
-    ex = robot.execute(decision.plan.trajectory)
-    if period > ex.duration:
-        robot.wait(period - ex.duration)
+    try:
+        ex = robot.execute(decision.plan.trajectory)
+        if period > ex.duration:
+            robot.wait(period - ex.duration)
+    except RobotStopped as exc:
+        ep.records[-1].update(stopped=exc.reason, stopped_message=str(exc))
+        raise
     t_sim += max(period, ex.duration)
     ep.records[-1].update(executed=ex.duration, tracking_error=ex.tracking_error, contact=ex.contact)
     return decision, t_sim
 
 
-def _finish(ep: Episode, robot: Robot, name: str, t_sim: float, stuck: bool, t0: float) -> None:
+def _final_view(ep: Episode, robot: Robot, t_sim: float) -> tuple[dict, np.ndarray, np.ndarray]:
+    """The final record, view and arm points; after a lost connection, the last step's."""
+    try:
+        final = _record(len(ep.records), robot, ep.goal_pose, None, t_sim)
+        return final, robot.image(), _arm_points(robot)
+    except RobotStopped:
+        last = ep.records[-1]
+        final = {k: last[k] for k in ("joints", "camera_pose", "e_p", "e_r")}
+        final.update(step=len(ep.records), time=t_sim, measured=False)
+        return final, ep.frames[-1], ep.arm[-1]
+
+
+def _finish(ep: Episode, robot: Robot, name: str, t_sim: float, stuck: bool, t0: float, stopped: str | None) -> None:
     """The final record and view after the last step, and the episode's summary (``t0``: the
-    ``perf_counter`` at the loop's start)."""
-    final = _record(len(ep.records), robot, ep.goal_pose, None, t_sim)
+    ``perf_counter`` at the loop's start; ``stopped``: the reason a real arm stopped, if it did)."""
+    final, view, arm = _final_view(ep, robot, t_sim)
     final["final"] = True
     ep.records.append(final)
-    ep.frames.append(robot.image())
-    ep.arm.append(_arm_points(robot))
+    ep.frames.append(view)
+    ep.arm.append(arm)
     ep.predictions.append(None)
     act_s = [r["seconds"].get("total", 0.0) for r in ep.records if "seconds" in r]
-    k_best = best_step(np.array([r["e_p"] for r in ep.records]), np.array([r["e_r"] for r in ep.records]))
-    best = ep.records[k_best]
     ep.summary = {
         "controller": name,
         "steps": len(ep.records) - 1,
         "stuck": stuck,
+        "stopped": stopped,
         "start_e_p": ep.records[0]["e_p"],
         "start_e_r": ep.records[0]["e_r"],
         "final_e_p": final["e_p"],
         "final_e_r": final["e_r"],
-        "best_step": k_best,
-        "best_e_p": best["e_p"],
-        "best_e_r": best["e_r"],
+        "best_step": None,
+        "best_e_p": None,
+        "best_e_r": None,
         "sim_seconds": t_sim,
         "wall_seconds": time.perf_counter() - t0,
         "act_ms_median": 1e3 * float(np.median(act_s or [0.0])),
     }
+    if ep.goal_pose is not None:  # errors are known only toward a known goal pose
+        k_best = best_step(np.array([r["e_p"] for r in ep.records]), np.array([r["e_r"] for r in ep.records]))
+        best = ep.records[k_best]
+        ep.summary.update(best_step=k_best, best_e_p=best["e_p"], best_e_r=best["e_r"])
 
 
 def run_episode(
     robot: Robot,
     controller: Controller,
-    goal_joints: np.ndarray,
-    start_joints: np.ndarray,
+    goal_joints: np.ndarray | None,
+    start_joints: np.ndarray | None,
     steps: int = EPISODE_STEPS,
     period: float = CONTROL_PERIOD,
     predict: bool = False,
@@ -239,11 +272,16 @@ def run_episode(
     target_pose: np.ndarray | None = None,
     after_goal: Callable[[], None] | None = None,
     seed: int | None = None,
+    goal_image: np.ndarray | None = None,
 ) -> Episode:
     """Drive ``robot`` (e.g. :class:`~exdof.control.SimArm`) from
     ``start_joints`` toward the view at ``goal_joints`` for at most ``steps`` control periods.
 
     Args:
+        goal_joints: where the goal view is taken; ``None`` with ``goal_image``.
+        start_joints: where the episode starts; ``None``: where the arm is.
+        goal_image: the goal view ``(H, 2H, 3)`` uint8 (e.g. captured before on a real arm);
+            the errors are then measured only toward ``target_pose``, when given.
         target_pose: the camera pose ``T_world_from_camera`` ``(4, 4)`` the errors are measured to;
             default: the pose where the goal image is taken. Object reaching moves the object
             after the goal image is taken, and the target with it. A
@@ -254,21 +292,27 @@ def run_episode(
         predict: also keep VUNet's predicted views of each chosen sequence (for recordings).
 
     The episode's ``summary`` has ``final_e_p``, ``final_e_r``, the best step by ``e_p + 0.1 e_r``
-    (``best_step``, ``best_e_p``, ``best_e_r``), ``steps`` taken, ``stuck`` and wall times.
+    (``best_step``, ``best_e_p``, ``best_e_r``; ``None`` without a goal pose), ``steps`` taken,
+    ``stuck``, ``stopped`` (a real arm's :class:`~exdof.errors.RobotStopped` reason, which ends
+    the episode, or ``None``) and wall times.
     """
-    ep = _start(robot, controller, goal_joints, start_joints, target_pose, after_goal, seed)
-    t_sim, stuck, t0 = 0.0, False, time.perf_counter()
+    ep = _start(robot, controller, goal_joints, start_joints, target_pose, after_goal, seed, goal_image)
+    t_sim, stuck, stopped, t0 = 0.0, False, None, time.perf_counter()
     bar = range(steps)
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(bar, desc=f"episode ({controller.name})", unit="step")
     for k in bar:
-        decision, t_sim = _step(ep, robot, controller, k, t_sim, period, predict)
+        try:
+            decision, t_sim = _step(ep, robot, controller, k, t_sim, period, predict)
+        except RobotStopped as exc:
+            stopped = exc.reason
+            break
         if decision.stuck:
             stuck = True
             break
-    _finish(ep, robot, controller.name, t_sim, stuck, t0)
+    _finish(ep, robot, controller.name, t_sim, stuck, t0, stopped)
     return ep
 
 
@@ -284,7 +328,12 @@ def write_episode(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"json": out / "episode.json", "csv": out / "steps.csv"}
-    doc = {"summary": ep.summary, "meta": meta or {}, "goal_pose": ep.goal_pose.tolist(), "records": ep.records}
+    doc = {
+        "summary": ep.summary,
+        "meta": meta or {},
+        "goal_pose": None if ep.goal_pose is None else ep.goal_pose.tolist(),
+        "records": ep.records,
+    }
     tmp = paths["json"].with_suffix(".json.tmp")
     tmp.write_text(json.dumps(doc, indent=1))
     tmp.replace(paths["json"])
@@ -364,7 +413,8 @@ def write_rerun(ep: Episode, path: str | Path) -> Path:
     rec.save(str(path))
     rec.log("goal/image", rr.Image(ep.goal_image), static=True)
     G = ep.goal_pose
-    rec.log("world/goal", rr.Transform3D(translation=G[:3, 3], mat3x3=G[:3, :3]), static=True)
+    if G is not None:  # unknown for a goal image taken elsewhere
+        rec.log("world/goal", rr.Transform3D(translation=G[:3, 3], mat3x3=G[:3, :3]), static=True)
     path_pts = []
     for k, r in enumerate(ep.records):
         rec.set_time("step", sequence=k)

@@ -90,10 +90,12 @@ class Robot(abc.ABC):
     Subclasses set ``camera`` (the :class:`~exdof.geometry.DualFisheye` model of the camera),
     ``T_world_from_base`` ``(4, 4)``, ``T_flange_from_camera`` ``(4, 4)``, ``joint_limits`` ``(6, 2)`` rad,
     ``velocity_limits`` and ``acceleration_limits`` ``(6,)`` (rad/s, rad/s^2), and implement the
-    abstract methods. The kinematics default to the UR3e's (:mod:`exdof.geometry.kinematics`).
+    abstract methods. The kinematics are ``model``'s (a :class:`~exdof.geometry.kinematics.URModel`,
+    the UR3e by default).
     """
 
     camera: DualFisheye
+    model: ur3e.URModel = ur3e.UR3E
     T_world_from_base: np.ndarray
     T_flange_from_camera: np.ndarray = ur3e.T_FLANGE_FROM_CAMERA
     joint_limits: np.ndarray = np.array(ur3e.JOINT_LIMITS)
@@ -146,12 +148,12 @@ class Robot(abc.ABC):
     # ------------------------------------------------------------------ kinematics
     def forward_kinematics(self, q: np.ndarray) -> np.ndarray:
         """``T_base_from_flange`` ``(..., 4, 4)`` of joints ``(..., 6)``."""
-        return ur3e.dh_forward(q)
+        return self.model.forward(q)
 
     def inverse_kinematics(self, T_base_from_flange: np.ndarray) -> np.ndarray:
         """Every analytic solution ``(n, 6)`` of flange pose ``T_base_from_flange`` (each joint in
         (-pi, pi]; the planner chooses among their 2 pi equivalents)."""
-        return ur3e.inverse_kinematics(T_base_from_flange)
+        return self.model.inverse(T_base_from_flange)
 
     def camera_pose_at(self, q: np.ndarray) -> np.ndarray:
         """``T_world_from_camera`` ``(..., 4, 4)`` that joints ``q`` ``(..., 6)`` put the camera at."""

@@ -1,5 +1,6 @@
-"""UR3e kinematics without a simulator: the DH table, joint limits, the camera mount, forward
-kinematics (the standard DH product) and all analytic inverse solutions (``ur_analytic_ik``).
+"""UR kinematics without a simulator: the DH tables of the UR e-series (:data:`UR_MODELS`, the UR3e
+the default everywhere), joint limits, the camera mount, forward kinematics (the standard DH
+product) and all analytic inverse solutions (``ur_analytic_ik``).
 
 The simulator (:mod:`exdof.sim.ur3e`) builds its model from these numbers, and the control
 system (:mod:`exdof.control`) plans with them, so a real UR3e and the simulated one share one
@@ -11,10 +12,11 @@ z up) sits at :data:`T_FLANGE_FROM_CAMERA` in the flange frame.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
-from exdof.errors import ShapeError
+from exdof.errors import ConfigError, ShapeError
 
 __all__ = [
     "DH_A",
@@ -27,10 +29,14 @@ __all__ = [
     "JOINT_VELOCITY_LIMITS",
     "READY",
     "T_FLANGE_FROM_CAMERA",
+    "UR3E",
+    "UR_MODELS",
+    "URModel",
     "dh_forward",
     "dh_frames",
     "dh_transform",
     "inverse_kinematics",
+    "ur_model",
 ]
 
 # UR3e standard DH parameters (metres, radians).
@@ -76,36 +82,141 @@ def dh_transform(theta: np.ndarray, d: float, a: float, alpha: float) -> np.ndar
     return T
 
 
-def dh_forward(q: np.ndarray) -> np.ndarray:
-    """Joint angles ``(..., 6)`` (rad) -> flange pose in the base frame ``(..., 4, 4)`` (m)."""
+def _check_q(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
     if q.shape[-1:] != (6,):
         raise ShapeError(f"q must have shape (..., 6) (six joint angles, rad), got {q.shape}")
-    T = np.broadcast_to(np.eye(4), (*q.shape[:-1], 4, 4)).copy()
-    for i in range(6):
-        T = T @ dh_transform(q[..., i], DH_D[i], DH_A[i], DH_ALPHA[i])
-    return T
+    return q
+
+
+@dataclass(frozen=True)
+class URModel:
+    """One UR arm's kinematics: its standard DH table (m, rad) and joint limits.
+
+    Attributes:
+        name: the model's name, as ``ur_analytic_ik`` spells it (``ur3e``, ``ur5e``, ...).
+        d, a, alpha: the DH table, six entries each (metres, radians).
+        joint_limits: ``(6, 2)`` rad; velocity_limits: ``(6,)`` rad/s, the arm's maxima (UR's data
+            sheets).
+        link_radii: ``(6,)`` m, a capsule radius per link for self-collision and workspace checks
+            (the simulated UR3e's geometry for the UR3e, scaled with the arm for the others).
+    """
+
+    name: str
+    d: tuple[float, ...]
+    a: tuple[float, ...]
+    velocity_limits: tuple[float, ...]
+    link_radii: tuple[float, ...]
+    alpha: tuple[float, ...] = DH_ALPHA
+    joint_limits: tuple[tuple[float, float], ...] = JOINT_LIMITS
+
+    def __post_init__(self) -> None:
+        for field_name in ("d", "a", "alpha", "velocity_limits", "link_radii"):
+            if len(getattr(self, field_name)) != 6:
+                raise ConfigError(f"URModel {self.name}: {field_name} needs 6 entries, got {getattr(self, field_name)}")
+        if np.asarray(self.joint_limits).shape != (6, 2):
+            raise ConfigError(f"URModel {self.name}: joint_limits must be (6, 2) rad, got {self.joint_limits}")
+
+    def frames(self, q: np.ndarray) -> np.ndarray:
+        """The DH frames {0}..{6} of joints ``q`` ``(..., 6)`` in the base frame: ``(..., 7, 4, 4)``
+        (their origins are the joint centres; {6} is the flange)."""
+        q = _check_q(q)
+        T = np.broadcast_to(np.eye(4), (*q.shape[:-1], 4, 4)).copy()
+        out = [T]
+        for i in range(6):
+            T = T @ dh_transform(q[..., i], self.d[i], self.a[i], self.alpha[i])
+            out.append(T)
+        return np.stack(out, axis=-3)
+
+    def forward(self, q: np.ndarray) -> np.ndarray:
+        """Joint angles ``(..., 6)`` (rad) -> flange pose in the base frame ``(..., 4, 4)`` (m)."""
+        q = _check_q(q)
+        T = np.broadcast_to(np.eye(4), (*q.shape[:-1], 4, 4)).copy()
+        for i in range(6):
+            T = T @ dh_transform(q[..., i], self.d[i], self.a[i], self.alpha[i])
+        return T
+
+    def link_points(self, q: np.ndarray) -> np.ndarray:
+        """``(..., 13, 3)``: the arm's skeleton in the base frame (m): the origin of each frame
+        {i-1}, the point ``d_i`` along its z axis (where the link's offset ``a_i`` starts), ...,
+        and the flange; consecutive points bound link segments (a DH link is a ``Tz(d) Tx(a)``
+        polyline)."""
+        F = self.frames(q)
+        pts = []
+        for i in range(6):
+            o, z = F[..., i, :3, 3], F[..., i, :3, 2]
+            pts += [o, o + self.d[i] * z]
+        pts.append(F[..., 6, :3, 3])
+        return np.stack(pts, axis=-2)
+
+    def inverse(self, T_base_from_flange: np.ndarray) -> np.ndarray:
+        """All analytic inverse solutions ``(n, 6)`` (rad, each joint in (-pi, pi]; ``n`` <= 8, 0
+        when the flange pose ``(4, 4)`` in the base frame is out of reach)."""
+        import ur_analytic_ik
+
+        T = np.asarray(T_base_from_flange, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            got = f"shape {T.shape}" if T.shape != (4, 4) else f"non-finite entries {T.tolist()}"
+            raise ShapeError(f"T_base_from_flange must be a finite 4x4 pose (m), got {got}")
+        solver = getattr(ur_analytic_ik, self.name)
+        sols = [np.asarray(q, dtype=np.float64) for q in solver.inverse_kinematics(T)]
+        sols = [q for q in sols if np.isfinite(q).all()]
+        return np.stack(sols) if sols else np.zeros((0, 6))
+
+
+_DEG = math.pi / 180.0
+#: The UR3e: the simulated arm's, the paper's.
+UR3E = URModel(
+    "ur3e", d=DH_D, a=DH_A, velocity_limits=JOINT_VELOCITY_LIMITS, link_radii=(0.06, 0.054, 0.045, 0.04, 0.04, 0.035)
+)
+#: The UR e-series by name (DH tables from Universal Robots' published parameters, checked against
+#: ``ur_analytic_ik``'s forward kinematics in the tests; speed limits from the data sheets).
+UR_MODELS: dict[str, URModel] = {
+    "ur3e": UR3E,
+    "ur5e": URModel(
+        "ur5e",
+        d=(0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996),
+        a=(0.0, -0.425, -0.3922, 0.0, 0.0, 0.0),
+        velocity_limits=(180 * _DEG,) * 6,
+        link_radii=(0.075, 0.068, 0.056, 0.045, 0.045, 0.04),
+    ),
+    "ur10e": URModel(
+        "ur10e",
+        d=(0.1807, 0.0, 0.0, 0.17415, 0.11985, 0.11655),
+        a=(0.0, -0.6127, -0.57155, 0.0, 0.0, 0.0),
+        velocity_limits=(120 * _DEG, 120 * _DEG, 180 * _DEG, 180 * _DEG, 180 * _DEG, 180 * _DEG),
+        link_radii=(0.09, 0.085, 0.07, 0.056, 0.056, 0.05),
+    ),
+    "ur16e": URModel(
+        "ur16e",
+        d=(0.1807, 0.0, 0.0, 0.17415, 0.11985, 0.11655),
+        a=(0.0, -0.4784, -0.36, 0.0, 0.0, 0.0),
+        velocity_limits=(120 * _DEG, 120 * _DEG, 180 * _DEG, 180 * _DEG, 180 * _DEG, 180 * _DEG),
+        link_radii=(0.09, 0.085, 0.07, 0.056, 0.056, 0.05),
+    ),
+}
+
+
+def ur_model(name: str) -> URModel:
+    """The :class:`URModel` called ``name`` (one of :data:`UR_MODELS`)."""
+    try:
+        return UR_MODELS[name.lower()]
+    except KeyError:
+        raise ConfigError(f"unknown UR model {name!r}: one of {sorted(UR_MODELS)}") from None
+
+
+def dh_forward(q: np.ndarray) -> np.ndarray:
+    """UR3e joint angles ``(..., 6)`` (rad) -> flange pose in the base frame ``(..., 4, 4)`` (m)."""
+    return UR3E.forward(q)
 
 
 def dh_frames(q: np.ndarray) -> np.ndarray:
-    """The frames {0}..{6} of joints ``q`` ``(6,)`` in the base frame: ``(7, 4, 4)`` (for drawing
-    the arm: their origins are the joint centres)."""
-    q = np.asarray(q, dtype=np.float64)
-    out = [np.eye(4)]
-    for i in range(6):
-        out.append(out[-1] @ dh_transform(q[i], DH_D[i], DH_A[i], DH_ALPHA[i]))
-    return np.stack(out)
+    """The UR3e's frames {0}..{6} of joints ``q`` ``(6,)`` in the base frame: ``(7, 4, 4)`` (for
+    drawing the arm: their origins are the joint centres)."""
+    return UR3E.frames(q)
 
 
 def inverse_kinematics(T_base_from_flange: np.ndarray) -> np.ndarray:
-    """All analytic inverse solutions ``(n, 6)`` (rad, each joint in (-pi, pi]; ``n`` <= 8, 0 when
-    the flange pose ``(4, 4)`` in the base frame is out of reach)."""
-    import ur_analytic_ik
-
-    T = np.asarray(T_base_from_flange, dtype=np.float64)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        got = f"shape {T.shape}" if T.shape != (4, 4) else f"non-finite entries {T.tolist()}"
-        raise ShapeError(f"T_base_from_flange must be a finite 4x4 pose (m), got {got}")
-    sols = [np.asarray(q, dtype=np.float64) for q in ur_analytic_ik.ur3e.inverse_kinematics(T)]
-    sols = [q for q in sols if np.isfinite(q).all()]
-    return np.stack(sols) if sols else np.zeros((0, 6))
+    """All analytic UR3e inverse solutions ``(n, 6)`` (rad, each joint in (-pi, pi]; ``n`` <= 8, 0
+    when the flange pose ``(4, 4)`` in the base frame is out of reach)."""
+    return UR3E.inverse(T_base_from_flange)

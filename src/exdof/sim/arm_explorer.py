@@ -23,7 +23,7 @@ import ur_analytic_ik
 from exdof.geometry import random_rotation, rotation_angle
 from exdof.sim.ur3e import JOINT_LIMITS, JOINT_NAMES, JOINT_VELOCITY_LIMITS, T_FLANGE_FROM_CAMERA
 
-__all__ = ["ArmRun", "collect_arm"]
+__all__ = ["ArmRun", "collect_arm", "sample_camera_target"]
 
 
 @dataclass
@@ -39,7 +39,7 @@ class ArmRun:
     targets_reached: int
 
 
-def _sample_target(rng: np.random.Generator, gen: torch.Generator, T_base: np.ndarray) -> np.ndarray:
+def sample_camera_target(rng: np.random.Generator, gen: torch.Generator, T_base: np.ndarray) -> np.ndarray:
     """A camera pose in the world: in front of the arm, looking roughly into the room."""
     # In the base frame the arm reaches along -x; the home camera looks along base -x.
     r, phi, h = rng.uniform(0.2, 0.5), rng.uniform(-0.9, 0.9), rng.uniform(0.15, 0.6)
@@ -93,7 +93,7 @@ def collect_arm(world, frames: int, seed: int = 0, rate_hz: float = 3.0, speed: 
     while k < frames:
         if not plan:
             tried += 1
-            target_cam = _sample_target(rng, gen, T_base)
+            target_cam = sample_camera_target(rng, gen, T_base)
             T_flange = np.linalg.inv(T_base) @ target_cam @ T_camera_from_flange
             q_now = d.qpos[idx].copy()
             candidates = (_wrap_near(np.asarray(q), q_now) for q in ur_analytic_ik.ur3e.inverse_kinematics(T_flange))
