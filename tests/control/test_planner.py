@@ -207,3 +207,23 @@ def test_ik_wraps_are_chosen_within_the_limits():
     tight = limits.copy()
     tight[0] = (-0.1, 0.1)
     assert _wrap_within(q + 3.0, ref, tight) is None  # no equivalent of 2.7 rad within +-0.1
+
+
+@pytest.mark.parametrize("name", ["ur3e", "ur5e", "ur10e", "ur16e"])
+def test_ur_models_match_ur_analytic_ik(name):
+    """Each DH table against ur_analytic_ik's own forward kinematics, and IK round trips."""
+    import ur_analytic_ik
+
+    from exdof.geometry.kinematics import ur_model
+
+    model = ur_model(name)
+    rng = np.random.default_rng(0)
+    for q in rng.uniform(-3.0, 3.0, (20, 6)):
+        ref = np.asarray(getattr(ur_analytic_ik, name).forward_kinematics(*q))
+        assert np.abs(model.forward(q) - ref).max() < 1e-12
+        sols = model.inverse(model.forward(q))
+        assert len(sols) and min(np.abs(model.forward(s) - model.forward(q)).max() for s in sols) < 1e-9
+    q = rng.uniform(-3, 3, (4, 6))
+    F = model.frames(q)
+    assert F.shape == (4, 7, 4, 4) and np.allclose(F[:, -1], model.forward(q))
+    assert np.allclose(model.link_points(q)[:, -1], F[:, -1, :3, 3])

@@ -4,9 +4,9 @@ its safety limits, and the view, the camera pose and the joints are recorded at 
 Targets are drawn as in simulation (:func:`~exdof.sim.arm_explorer.sample_camera_target`: the
 camera 0.2-0.5 m out in front of the base, 0.15-0.6 m up, looking out within 60 deg), planned by
 the :class:`~exdof.control.MotionPlanner` (which checks them against the safety limits and the
-collision model) and driven stop-and-go: each trajectory is cut into pieces of ``1 / rate_hz`` s,
-and the arm settles at the end of each before its view is taken, so no frame is blurred and
-each frame's pose is the measured one. The episode is written to the dataset format
+collision model) and driven stop-and-go: the arm stops where the plan is every ``1 / rate_hz`` s
+of its motion (each piece a rest-to-rest move, checked again) and its view is taken there, so no
+frame is blurred and each frame's pose is the measured one. The episode is written to the dataset format
 (:mod:`exdof.data.store`) as the simulated Arm data is, and committed even when the arm stops
 or Ctrl-C ends the run early (no recorded frame is lost).
 """
@@ -41,16 +41,9 @@ class RecordResult:
     stopped: str | None
 
 
-def _pieces(traj: Trajectory, period: float) -> list[Trajectory]:
-    """``traj`` cut into consecutive pieces of ``period`` s (the last may be shorter)."""
-    cuts = np.append(np.arange(period, traj.duration, period), traj.duration)
-    out, t0 = [], 0.0
-    for t1 in cuts:
-        inner = traj.t[(traj.t > t0) & (traj.t < t1)]
-        t = np.concatenate([[t0], inner, [t1]])
-        out.append(Trajectory(t - t0, traj.at(t)))
-        t0 = t1
-    return out
+def _waypoints(traj: Trajectory, period: float) -> np.ndarray:
+    """``(n, 6)``: where ``traj`` is every ``period`` s, and its end."""
+    return traj.at(np.append(np.arange(period, traj.duration, period), traj.duration))
 
 
 def record_arm(arm, out: str, frames: int, name: str, rate_hz: float = 3.0, seed: int = 0, max_tries: int = 200):
@@ -91,10 +84,13 @@ def record_arm(arm, out: str, frames: int, name: str, rate_hz: float = 3.0, seed
                 misses += 1
                 continue
             misses = 0
-            for piece in _pieces(plan.trajectory, 1.0 / rate_hz):
+            for q in _waypoints(plan.trajectory, 1.0 / rate_hz):
                 if k >= frames:
                     break
-                arm.execute(piece)
+                step = planner.plan_to_joints(q)  # from rest to rest, checked again
+                if not step.ok:
+                    break
+                arm.execute(step.trajectory)
                 take()
             else:
                 reached += 1
