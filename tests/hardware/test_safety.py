@@ -55,11 +55,13 @@ def test_segment_distance_matches_brute_force(xs, point_a, point_b):
     if point_b:
         P[3] = P[2]
     d = float(segment_distances(*P))
-    s = np.linspace(0, 1, 801)[:, None]
+    n = 201
+    s = np.linspace(0, 1, n)[:, None]
     A, B = P[0] + (P[1] - P[0]) * s, P[2] + (P[3] - P[2]) * s
     brute = float(np.linalg.norm(A[:, None] - B[None], axis=-1).min())
+    half_steps = (np.linalg.norm(P[1] - P[0]) + np.linalg.norm(P[3] - P[2])) / (2 * (n - 1))
     assert d <= brute + 1e-6  # the exact minimum is never above a sampled one (segments under 1 um are points)
-    assert d >= brute - 2 * np.abs(P).max() / 800 - 1e-9  # and within the sampling's step
+    assert d >= brute - half_steps - 1e-9  # and within the samples' spacing of it
 
 
 def test_home_and_ready_are_safe_and_the_checks_find_each_kind():
@@ -93,7 +95,7 @@ def test_joint_limits_refused(joint, over):
     arm, fake = _arm(SafetyLimits(joint_limits=lim))
     q1 = Q0.copy()
     q1[joint] += 0.3 + over
-    assert _refused(arm, fake, _line(Q0, q1, duration=20.0)) == "joint limits"
+    assert _refused(arm, fake, _line(Q0, q1, duration=2.5)) == "joint limits"  # under every cap
 
 
 @given(dq=st.lists(st.floats(-0.4, 0.4), min_size=6, max_size=6), factor=st.floats(1.2, 20.0))
@@ -135,7 +137,7 @@ def test_box_and_planes_refused(dq):
     if not reasons or reasons[0][1] not in ("workspace", "keep-out"):
         q1 = Q0 + np.array([0, 0.9, 0, 0, 0, 0])  # the tool into the desk
     arm, fake = _arm(safety)
-    assert _refused(arm, fake, _line(Q0, q1, duration=30.0, n=400)) in ("workspace", "keep-out", "self-collision")
+    assert _refused(arm, fake, _line(Q0, q1, duration=1.0, n=100)) in ("workspace", "keep-out", "self-collision")
 
 
 @given(dq=st.lists(st.floats(-0.3, 0.3), min_size=6, max_size=6))

@@ -111,7 +111,10 @@ def test_the_real_ur_rtde_path_fails_at_once_naming_the_address():
     assert time.perf_counter() - t0 < 5.0  # refused at once (no timeout is waited for)
 
 
-def test_an_episode_ends_with_the_stop_reason(tmp_path):
+@pytest.mark.parametrize(
+    ("fault", "reason"), [("protective stop", "protective stop"), ("disconnect", "connection lost")]
+)
+def test_an_episode_ends_with_the_stop_reason(tmp_path, fault, reason):
     from exdof.control.episode import run_episode, write_episode
     from exdof.control.interface import Controller, Decision
     from exdof.control.planner import MotionPlanner
@@ -131,10 +134,12 @@ def test_an_episode_ends_with_the_stop_reason(tmp_path):
             return Decision(np.array([[0.03, 0, 0, 0, 0, 0]]), 1, "forward", plan, stuck=not plan.ok)
 
     arm, fake = _arm()
-    fake.inject("protective stop", after=700)
+    fake.inject(fault, after=700)
     ep = run_episode(arm, Forward(), None, None, steps=10, goal_image=np.zeros((8, 16, 3), np.uint8))
-    assert ep.summary["stopped"] == "protective stop" and 1 <= ep.summary["steps"] < 10
-    assert ep.records[-2]["stopped"] == "protective stop" and math.isnan(ep.records[0]["e_p"])
+    assert ep.summary["stopped"] == reason and 1 <= ep.summary["steps"] < 10
+    assert ep.records[-2]["stopped"] == reason and math.isnan(ep.records[0]["e_p"])
+    # The final record: measured after a stop; the last measured one after a lost connection.
+    assert ep.records[-1].get("measured", True) == (reason != "connection lost")
     assert ep.summary["best_step"] is None  # no goal pose, no errors
     paths = write_episode(ep, tmp_path)
     assert all(p.exists() for p in paths.values()) and set(paths) == {"json", "csv", "mp4", "rrd"}

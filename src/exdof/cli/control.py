@@ -13,7 +13,8 @@ from exdof.cli.common import parse_runs
 from exdof.errors import ConfigError, RobotError
 
 
-def _joints(text: str | None, name: str) -> np.ndarray | None:
+def parse_joints(text: str | None, name: str) -> np.ndarray | None:
+    """``--NAME a,b,c,d,e,f`` (rad) as ``(6,)``, or ``None``."""
     if text is None:
         return None
     try:
@@ -170,9 +171,9 @@ def _run_sim(args: argparse.Namespace) -> int:
     ctrl, runs = _controller(args)
     world = make_world(args.world)
     robot = SimArm(world, camera=ctrl.camera)
-    goal = _joints(args.goal_joints, "goal-joints")
+    goal = parse_joints(args.goal_joints, "goal-joints")
     goal = np.array(READY) if goal is None else goal
-    start = _joints(args.start_joints, "start-joints")
+    start = parse_joints(args.start_joints, "start-joints")
     start = sample_start(robot, goal, seed=args.seed) if start is None else start
     for name, q in (("goal", goal), ("start", start)):
         if not robot.within_limits(q) or robot.in_collision(q):
@@ -216,13 +217,18 @@ def _run_real(args: argparse.Namespace) -> int:
         raise ConfigError(f"--steps must be >= 1 and --period > 0, got --steps {args.steps} --period {args.period}")
     if (args.goal is None) == (args.goal_joints is None):
         raise ConfigError("--robot ur needs one goal: --goal IMAGE (exdof capture-goal) or --goal-joints")
+    if args.dry_run and (args.goal_joints is not None or (args.start_joints is not None and args.host != "fake")):
+        raise ConfigError(
+            "--dry-run moves nothing, so the arm cannot go to --goal-joints or --start-joints: give --goal IMAGE "
+            "and start where the arm is"
+        )
     if args.threads:
         torch.set_num_threads(args.threads)
     runs = parse_runs(args.runs) if args.runs else pretrained_runs()
     cfg = read_model_json(next(iter(runs.values())))["config"]
     size = int((cfg.get("camera") or {}).get("size", cfg["size"]))
-    start = _joints(args.start_joints, "start-joints")
-    goal_joints = _joints(args.goal_joints, "goal-joints")
+    start = parse_joints(args.start_joints, "start-joints")
+    goal_joints = parse_joints(args.goal_joints, "goal-joints")
     goal = read_goal(args.goal, size) if args.goal is not None else None
     # The arm first: a wrong address fails at once, before the networks load.
     arm = arm_from_args(args, size, start=start if args.host == "fake" else None)

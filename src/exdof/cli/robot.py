@@ -7,7 +7,7 @@ import argparse
 import json
 from pathlib import Path
 
-from exdof.cli.control import _joints, add_arm_arguments, arm_from_args
+from exdof.cli.control import add_arm_arguments, arm_from_args, parse_joints
 from exdof.errors import ConfigError
 
 
@@ -60,7 +60,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 def run_capture_goal(args: argparse.Namespace) -> int:
     from exdof.hardware.goals import Goal, write_goal
 
-    q = _joints(args.joints, "joints")
+    q = parse_joints(args.joints, "joints")
     arm = arm_from_args(args, args.size)
     try:
         if q is not None:
