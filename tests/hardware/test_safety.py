@@ -118,8 +118,34 @@ def test_acceleration_caps_refused(dq, joint):
     q1 = Q0.copy()
     q1[joint] += dq
     T = dq / 0.9  # 0.9 rad/s, under the 1 rad/s cap; the start from rest needs 1.8 / T rad/s^2
-    arm, fake = _arm(SafetyLimits(tool_speed=2.0))
+    arm, fake = _arm(SafetyLimits(tool_speed=1.5))
     assert _refused(arm, fake, Trajectory(np.array([0.0, T]), np.stack([Q0, q1]))) == "joint acceleration"
+
+
+@given(dq=st.floats(0.3, 3.0), T=st.floats(0.5, 3.0), joint=st.integers(0, 5))
+@settings(max_examples=50, deadline=None)
+def test_a_coarse_trajectory_cannot_hide_its_acceleration(dq, T, joint):
+    """Two samples far apart: each knot's estimate is small, but the streamed commands (linear
+    interpolation) jump from rest to dq / T within one servo period."""
+    q1 = Q0.copy()
+    step = min(dq, 0.95 * T)  # under the 1 rad/s cap throughout
+    q1[joint] += step if Q0[joint] + step < UR3E.joint_limits[joint][1] else -step
+    arm, fake = _arm(SafetyLimits(tool_speed=1.5))
+    assert _refused(arm, fake, Trajectory(np.array([0.0, T]), np.stack([Q0, q1]))) == "joint acceleration"
+
+
+def test_the_base_column_and_the_link_offsets_are_in_the_model():
+    safe = SafetyLimits()
+    # The tool beside the base column: its axis 0.111 m from the column's, radii 0.06 + 0.06.
+    q = np.array([-5.544, 5.515, 2.254, 1.116, -4.85, -2.161])
+    assert safe.configuration_reason(q, T_FLANGE_FROM_CAMERA) == "self-collision"
+    # The upper arm runs 0.12 m off the DH line (UR3e's shoulder offset): a side wall 0.1 m from
+    # the base's axis on that side is crossed by the upper arm though the DH line is clear of it.
+    a = safe.capsules(np.array([READY]), T_FLANGE_FROM_CAMERA)[0]
+    assert abs(a[0, 2, 1] - (-0.1198)) < 1e-3 and abs(a[0, 4, 1] - (-0.0273)) < 1e-3
+    wall = SafetyLimits(planes=(Plane((0, 0, 1), 0.0, "desk"), Plane((0, 1, 0), -0.15, "side")))
+    assert wall.configuration_reason(np.array(READY), T_FLANGE_FROM_CAMERA) == "keep-out"
+    assert safe.configuration_reason(np.full(6, np.nan), T_FLANGE_FROM_CAMERA) == "not finite"
 
 
 @given(dq=st.lists(st.floats(-1.2, 1.2), min_size=6, max_size=6))
@@ -130,7 +156,7 @@ def test_box_and_planes_refused(dq):
         planes=(Plane((0, 0, 1), 0.0, "desk"), Plane((0, -1, 0), -0.25, "side")),
         joint_speed=(3.0, 3.0, 3.0, 3.0, 3.0, 3.0),
         joint_acceleration=(100.0,) * 6,
-        tool_speed=100.0,
+        tool_speed=1.5,
     )
     q1 = Q0 + np.array(dq)
     reasons = safety.configuration_reasons(np.array([q1]), T_FLANGE_FROM_CAMERA)

@@ -1,7 +1,8 @@
 """URArm on the fake RTDE controller: stops, faults, a lost connection, the watchdog and Ctrl-C
 end the motion (and an episode) with their reason; dry runs and unconfirmed motions send
-nothing; the real ``ur_rtde`` path fails at once with the address; an episode through URArm on
-the fake matches SimArm's on the same seed."""
+nothing; the watchdog is armed only at the first motion; the fake has ``ur_rtde``'s signatures;
+the real ``ur_rtde`` path fails at once with the address. (An episode through URArm on the fake
+against SimArm's: tests/hardware/test_real_arm_cli.py.)"""
 
 from __future__ import annotations
 
@@ -11,13 +12,15 @@ import time
 import numpy as np
 import pytest
 
+from exdof.control.interface import Controller, Decision
+from exdof.control.planner import MotionPlanner
 from exdof.control.robot import Trajectory
 from exdof.errors import RobotError, RobotStopped
 from exdof.geometry import DualFisheye
 from exdof.geometry.kinematics import READY
 from exdof.hardware.cameras import Camera
 from exdof.hardware.rtde import CONTROL_METHODS, RECEIVE_METHODS, FakeUR, connect
-from exdof.hardware.ur import URArm
+from exdof.hardware.ur import ServoSettings, URArm
 
 Q0 = np.array(READY)
 
@@ -34,14 +37,79 @@ def _move(duration: float = 2.0) -> Trajectory:
     return Trajectory(t, Q0 + np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.2]) * s[:, None])
 
 
-def test_the_fake_has_every_method_urarm_calls_with_ur_rtde_names():
+class Forward(Controller):
+    """Always 3 cm forward."""
+
+    name, horizon = "forward", 1
+
+    def reset(self, goal_image, goal_mask=None, seed=None):
+        pass
+
+    def act(self, image, robot):
+        T = np.eye(4)
+        T[0, 3] = 0.03
+        plan = MotionPlanner(robot).plan(T)
+        return Decision(np.array([[0.03, 0, 0, 0, 0, 0]]), 1, "forward", plan, stuck=not plan.ok)
+
+
+def test_the_fake_has_ur_rtde_s_methods_and_signatures_and_urarm_calls_no_other():
+    import ast
+    import inspect
+    import re
+
     rtde_control = pytest.importorskip("rtde_control")
     rtde_receive = pytest.importorskip("rtde_receive")
     fake = FakeUR()
-    for name in RECEIVE_METHODS:
-        assert hasattr(rtde_receive.RTDEReceiveInterface, name) and callable(getattr(fake.receive, name))
-    for name in CONTROL_METHODS:
-        assert hasattr(rtde_control.RTDEControlInterface, name) and callable(getattr(fake.control, name))
+    for iface, names, ours in (
+        (rtde_receive.RTDEReceiveInterface, RECEIVE_METHODS, fake.receive),
+        (rtde_control.RTDEControlInterface, CONTROL_METHODS, fake.control),
+    ):
+        for name in names:
+            doc = getattr(iface, name).__doc__.strip().splitlines()[0]  # pybind11: name(self: T, a: x, ...) -> R
+            params = [p for p in re.match(r"\w+\((.*)\) -> (.*)$", doc).group(1).split(", ")[1:] if p]
+            sig = inspect.signature(getattr(ours, name))
+            assert len(sig.parameters) == len(params), (name, doc, sig)
+            returns = doc.rsplit(" -> ", 1)[1]
+            assert str(sig.return_annotation) == returns, (name, returns, sig.return_annotation)
+    # URArm calls only those methods on the interfaces.
+    tree = ast.parse(inspect.getsource(URArm))
+    called = {
+        n.attr
+        for n in ast.walk(tree)
+        if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Attribute) and n.value.attr in ("_rx", "_ctl")
+    }
+    assert called <= set(RECEIVE_METHODS) | set(CONTROL_METHODS), called - set(RECEIVE_METHODS) - set(CONTROL_METHODS)
+
+
+def test_the_watchdog_is_armed_at_the_first_motion_not_before():
+    """Loading the networks and the operator's answer take real time before the first motion:
+    the watchdog (here 20 ms) must not run during them."""
+    fake = FakeUR(q=Q0.copy(), real_time=True)
+    cam = Camera("sim", lambda: np.zeros((8, 16, 3), np.uint8), DualFisheye(8))
+    arm = URArm(
+        fake.receive,
+        fake.control,
+        cam,
+        servo=ServoSettings(watchdog_hz=50.0),
+        confirm=lambda _: time.sleep(0.1) or True,
+    )
+    time.sleep(0.1)
+    arm.image()
+    arm.execute(_move(1.5))
+    assert fake.watchdog_hz == 50.0 and fake.running and len(fake.commands) >= 750
+    time.sleep(0.1)  # now armed: a stall longer than 20 ms stops the script
+    with pytest.raises(RobotStopped) as info:
+        arm.execute(Trajectory.hold(fake.q))
+    assert info.value.reason == "watchdog"
+
+
+def test_lost_before_the_first_step_is_an_error_not_an_empty_episode():
+    from exdof.control.episode import run_episode
+
+    arm, fake = _arm()
+    fake.inject("disconnect")
+    with pytest.raises(RobotStopped, match="lost"):
+        run_episode(arm, Forward(), None, None, steps=3, goal_image=np.zeros((8, 16, 3), np.uint8))
 
 
 @pytest.mark.parametrize(
@@ -116,22 +184,6 @@ def test_the_real_ur_rtde_path_fails_at_once_naming_the_address():
 )
 def test_an_episode_ends_with_the_stop_reason(tmp_path, fault, reason):
     from exdof.control.episode import run_episode, write_episode
-    from exdof.control.interface import Controller, Decision
-    from exdof.control.planner import MotionPlanner
-
-    class Forward(Controller):
-        """Always 3 cm forward."""
-
-        name, horizon = "forward", 1
-
-        def reset(self, goal_image, goal_mask=None, seed=None):
-            pass
-
-        def act(self, image, robot):
-            T = np.eye(4)
-            T[0, 3] = 0.03
-            plan = MotionPlanner(robot).plan(T)
-            return Decision(np.array([[0.03, 0, 0, 0, 0, 0]]), 1, "forward", plan, stuck=not plan.ok)
 
     arm, fake = _arm()
     fake.inject(fault, after=700)

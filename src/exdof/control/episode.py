@@ -162,11 +162,13 @@ def _start(
     goal_image: np.ndarray | None = None,
 ) -> Episode:
     """Set-up: take the goal view at ``goal_joints`` (or use ``goal_image``), call
-    ``after_goal``, move to ``start_joints`` (``None``: start where the arm is) and start the
-    controller (the target pose only to a privileged one)."""
+    ``after_goal``, move to ``start_joints`` (``None``: start where the arm was before the goal
+    view) and start the controller (the target pose only to a privileged one)."""
     if goal_image is None:
         if goal_joints is None:
             raise ConfigError("an episode needs goal_joints (its view is taken there) or a goal_image")
+        if start_joints is None:  # start where the arm was, not at the goal it goes to first
+            start_joints = robot.joints
         robot.reset(np.asarray(goal_joints, dtype=np.float64))
         goal_image, goal_pose = robot.image(), robot.camera_pose
         goal_mask = robot.self_mask() if controller.needs_goal_mask else None
@@ -279,7 +281,8 @@ def run_episode(
 
     Args:
         goal_joints: where the goal view is taken; ``None`` with ``goal_image``.
-        start_joints: where the episode starts; ``None``: where the arm is.
+        start_joints: where the episode starts; ``None``: where the arm is (was, before it went to
+            ``goal_joints`` for the goal view).
         goal_image: the goal view ``(H, 2H, 3)`` uint8 (e.g. captured before on a real arm);
             the errors are then measured only toward ``target_pose``, when given.
         target_pose: the camera pose ``T_world_from_camera`` ``(4, 4)`` the errors are measured to;
@@ -307,6 +310,8 @@ def run_episode(
         try:
             decision, t_sim = _step(ep, robot, controller, k, t_sim, period, predict)
         except RobotStopped as exc:
+            if not ep.records:  # stopped before the first step: nothing to record
+                raise
             stopped = exc.reason
             break
         if decision.stuck:

@@ -100,6 +100,9 @@ class URModel:
             sheets).
         link_radii: ``(6,)`` m, a capsule radius per link for self-collision and workspace checks
             (the simulated UR3e's geometry for the UR3e, scaled with the arm for the others).
+        shoulder_offset, elbow_offset: m, how far the real upper arm and forearm tubes sit off the
+            DH line along the (parallel) axes of joints 2-4 (ur_description's
+            ``physical_parameters.yaml``; the DH table's ``d4`` is their sum plus wrist 1's offset).
     """
 
     name: str
@@ -107,6 +110,8 @@ class URModel:
     a: tuple[float, ...]
     velocity_limits: tuple[float, ...]
     link_radii: tuple[float, ...]
+    shoulder_offset: float = 0.0
+    elbow_offset: float = 0.0
     alpha: tuple[float, ...] = DH_ALPHA
     joint_limits: tuple[tuple[float, float], ...] = JOINT_LIMITS
 
@@ -137,7 +142,7 @@ class URModel:
         return T
 
     def link_points(self, q: np.ndarray) -> np.ndarray:
-        """``(..., 13, 3)``: the arm's skeleton in the base frame (m): the origin of each frame
+        """``(..., 13, 3)``: the arm's DH skeleton in the base frame (m): the origin of each frame
         {i-1}, the point ``d_i`` along its z axis (where the link's offset ``a_i`` starts), ...,
         and the flange; consecutive points bound link segments (a DH link is a ``Tz(d) Tx(a)``
         polyline)."""
@@ -148,6 +153,22 @@ class URModel:
             pts += [o, o + self.d[i] * z]
         pts.append(F[..., 6, :3, 3])
         return np.stack(pts, axis=-2)
+
+    def link_capsules(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The links as capsules at joints ``q`` ``(..., 6)``: segment ends ``a``, ``b``
+        ``(..., 8, 3)`` in the base frame (m) and radii ``(8,)``: the base column, the shoulder
+        housing, the upper arm, the elbow housing, the forearm, wrist 1, wrist 2, wrist 3 (to the
+        flange). The upper arm and forearm sit ``shoulder_offset`` and ``shoulder_offset +
+        elbow_offset`` off the DH line along the joint axes, as the real links do."""
+        F = self.frames(q)
+        o = [F[..., i, :3, 3] for i in range(7)]
+        z = [F[..., i, :3, 2] for i in range(7)]
+        so, se = self.shoulder_offset, self.shoulder_offset + self.elbow_offset
+        a = [o[0], o[1], o[1] + so * z[1], o[2] + so * z[2], o[2] + se * z[2], o[3] + se * z[3], o[4], o[5]]
+        b = [o[1], o[1] + so * z[1], o[2] + so * z[2], o[2] + se * z[2], o[3] + se * z[3], o[4], o[5], o[6]]
+        r = self.link_radii
+        radii = np.array([r[0], r[1], r[1], r[2], r[2], r[3], r[4], r[5]])
+        return np.stack(a, axis=-2), np.stack(b, axis=-2), radii
 
     def inverse(self, T_base_from_flange: np.ndarray) -> np.ndarray:
         """All analytic inverse solutions ``(n, 6)`` (rad, each joint in (-pi, pi]; ``n`` <= 8, 0
@@ -167,7 +188,13 @@ class URModel:
 _DEG = math.pi / 180.0
 #: The UR3e: the simulated arm's, the paper's.
 UR3E = URModel(
-    "ur3e", d=DH_D, a=DH_A, velocity_limits=JOINT_VELOCITY_LIMITS, link_radii=(0.06, 0.054, 0.045, 0.04, 0.04, 0.035)
+    "ur3e",
+    d=DH_D,
+    a=DH_A,
+    velocity_limits=JOINT_VELOCITY_LIMITS,
+    link_radii=(0.06, 0.054, 0.045, 0.04, 0.04, 0.035),
+    shoulder_offset=0.1198,
+    elbow_offset=-0.0925,
 )
 #: The UR e-series by name (DH tables from Universal Robots' published parameters, checked against
 #: ``ur_analytic_ik``'s forward kinematics in the tests; speed limits from the data sheets).
@@ -179,6 +206,8 @@ UR_MODELS: dict[str, URModel] = {
         a=(0.0, -0.425, -0.3922, 0.0, 0.0, 0.0),
         velocity_limits=(180 * _DEG,) * 6,
         link_radii=(0.075, 0.068, 0.056, 0.045, 0.045, 0.04),
+        shoulder_offset=0.138,
+        elbow_offset=-0.131,
     ),
     "ur10e": URModel(
         "ur10e",
@@ -186,6 +215,8 @@ UR_MODELS: dict[str, URModel] = {
         a=(0.0, -0.6127, -0.57155, 0.0, 0.0, 0.0),
         velocity_limits=(120 * _DEG, 120 * _DEG, 180 * _DEG, 180 * _DEG, 180 * _DEG, 180 * _DEG),
         link_radii=(0.09, 0.085, 0.07, 0.056, 0.056, 0.05),
+        shoulder_offset=0.176,
+        elbow_offset=-0.137,
     ),
     "ur16e": URModel(
         "ur16e",
@@ -193,6 +224,8 @@ UR_MODELS: dict[str, URModel] = {
         a=(0.0, -0.4784, -0.36, 0.0, 0.0, 0.0),
         velocity_limits=(120 * _DEG, 120 * _DEG, 180 * _DEG, 180 * _DEG, 180 * _DEG, 180 * _DEG),
         link_radii=(0.09, 0.085, 0.07, 0.056, 0.056, 0.05),
+        shoulder_offset=0.176,
+        elbow_offset=-0.137,
     ),
 }
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
@@ -65,29 +66,67 @@ THETA_FOV_DEG = 202.0
 
 
 class VideoSource:
-    """Raw RGB frames ``(Hf, Wf, 3)`` uint8 from a V4L2 device, a device index or a video file."""
+    """Raw RGB frames ``(Hf, Wf, 3)`` uint8 from a V4L2 device, a device index or a video file.
 
-    def __init__(self, source: str | int) -> None:
+    A device (``live``, the default for ``/dev/...`` and indices) is read continuously by a
+    background thread that keeps only the newest frame, and ``read()`` returns the second frame
+    that arrives after it is called: its exposure started after the call, so a view taken after
+    a motion never shows the arm before it (a device queues a few old frames otherwise). A file
+    is read frame by frame.
+    """
+
+    def __init__(self, source: str | int, live: bool | None = None, timeout: float = 2.0) -> None:
         try:
             import cv2
         except ImportError as exc:
             raise CameraError("cameras need OpenCV: pip install 'exdof[robot]'") from exc
         self._cv2 = cv2
-        self.source = source
+        self.source, self.timeout = source, timeout
         src = int(source) if isinstance(source, str) and source.isdigit() else source
         if isinstance(src, str) and not src.startswith("/dev/") and not Path(src).exists():
             raise CameraError(f"no video file or device {src!r}")
+        self.live = (isinstance(src, int) or str(src).startswith("/dev/")) if live is None else live
         self._cap = cv2.VideoCapture(src)
         if not self._cap.isOpened():
             raise CameraError(f"cannot open the camera or video {source!r} (is it in use, or not a video?)")
+        if self.live:
+            self._cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
+            self._cond = threading.Condition()
+            self._frame, self._seq, self._done = None, 0, False
+            self._thread = threading.Thread(target=self._run, name=f"camera {source}", daemon=True)
+            self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            ok, frame = self._cap.read()
+            with self._cond:
+                if self._done or not ok or frame is None:
+                    self._done = True
+                    self._cond.notify_all()
+                    return
+                self._frame, self._seq = frame, self._seq + 1
+                self._cond.notify_all()
 
     def read(self) -> np.ndarray:
-        ok, frame = self._cap.read()
-        if not ok or frame is None:
-            raise CameraError(f"no frame from {self.source!r} (the device stopped, or the video ended)")
+        if not self.live:
+            ok, frame = self._cap.read()
+            if not ok or frame is None:
+                raise CameraError(f"no frame from {self.source!r} (the video ended)")
+            return self._cv2.cvtColor(frame, self._cv2.COLOR_BGR2RGB)
+        with self._cond:
+            want = self._seq + 2
+            if not self._cond.wait_for(lambda: self._seq >= want or self._done, timeout=self.timeout):
+                raise CameraError(f"no new frame from {self.source!r} in {self.timeout} s (is the camera on?)")
+            if self._seq < want:
+                raise CameraError(f"no frame from {self.source!r} (the device stopped, or the video ended)")
+            frame = self._frame
         return self._cv2.cvtColor(frame, self._cv2.COLOR_BGR2RGB)
 
     def close(self) -> None:
+        if self.live:
+            with self._cond:
+                self._done = True
+            self._thread.join(timeout=self.timeout)
         self._cap.release()
 
 
@@ -138,7 +177,7 @@ class Camera:
                 try:
                     self.layout = base.scaled(raw.shape[1], raw.shape[0])
                 except ShapeError as exc:
-                    raise CameraError(f"{exc} (calibrate this camera: exdof camera calibrate)") from exc
+                    raise CameraError(f"{exc} (calibrate this camera: exdof calibrate-camera)") from exc
             out = crop_dual_fisheye(x, H, self.layout)
         return out.permute(1, 2, 0).contiguous().numpy()
 
@@ -262,7 +301,7 @@ def load_camera_file(path: str | Path) -> dict:
         doc = json.loads(path.read_text())
         kind, lens = doc["kind"], doc["lens"]
     except FileNotFoundError:
-        raise CameraError(f"no camera file {path}: make one with exdof camera calibrate") from None
+        raise CameraError(f"no camera file {path}: make one with exdof calibrate-camera") from None
     except (json.JSONDecodeError, KeyError, TypeError) as exc:
         raise CameraError(f"{path} is not a camera file (needs kind and lens): {exc}") from exc
     if kind not in ("dualfisheye", "equirect"):

@@ -16,6 +16,8 @@ arm may move in.
 
 from __future__ import annotations
 
+import datetime
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -122,6 +124,8 @@ class FakeUR:
             most at ``model``'s joint speeds.
         frequency: the control rate, Hz (one period per ``initPeriod``/``waitPeriod``).
         t: the virtual time, s.
+        real_time: also let the wall-clock time between calls pass on the virtual clock (so the
+            watchdog sees the caller's thinking time, as a real controller does).
         commands: every ``servoJ`` target that reached the fake, ``(t, q)``.
     """
 
@@ -136,7 +140,9 @@ class FakeUR:
     watchdog_hz: float | None = None
     last_kick: float = 0.0
     stops: list[str] = field(default_factory=list)
+    real_time: bool = False
     _faults: list[_Fault] = field(default_factory=list)
+    _wall: float | None = None
 
     def __post_init__(self) -> None:
         self.q = np.asarray(self.q, dtype=np.float64).copy()
@@ -175,7 +181,17 @@ class FakeUR:
             self.running = False
             self.stops.append("watchdog")
 
+    def _tick(self) -> None:
+        """With ``real_time``, let the wall-clock time since the last call pass."""
+        if self.real_time:
+            now = time.perf_counter()
+            if self._wall is not None:
+                self.t += now - self._wall
+            self._wall = now
+            self._check_watchdog()
+
     def _alive(self) -> None:
+        self._tick()
         if not self.connected:
             raise RuntimeError("RTDE: the connection to the fake controller was lost")
 
@@ -188,6 +204,7 @@ class FakeUR:
         if target.shape != (6,) or not np.isfinite(target).all():
             return False
         self.commands.append((self.t, target.copy()))
+        self.last_kick = self.t  # a command updates the watched input register, as a kick does
         step = np.asarray(self.model.velocity_limits) * max(time_s, self.dt)
         self.q = self.q + np.clip(target - self.q, -step, step)
         self._trigger()
@@ -239,12 +256,13 @@ class _Control:
         self._arm._alive()
         self._arm.stops.append("stopJ")
 
-    def initPeriod(self) -> float:
-        return self._arm.t
+    def initPeriod(self) -> datetime.timedelta:
+        self._arm._tick()
+        return datetime.timedelta(seconds=self._arm.t)
 
-    def waitPeriod(self, t_cycle_start: float) -> None:
+    def waitPeriod(self, t_cycle_start: datetime.timedelta) -> None:
         arm = self._arm
-        arm.t = max(arm.t, t_cycle_start + arm.dt)
+        arm.t = max(arm.t, t_cycle_start.total_seconds() + arm.dt)
         arm._check_watchdog()
 
     def setWatchdog(self, min_frequency: float = 10.0) -> bool:
@@ -259,6 +277,7 @@ class _Control:
         return True
 
     def isProgramRunning(self) -> bool:
+        self._arm._tick()
         return self._arm.connected and self._arm.running
 
     def isConnected(self) -> bool:

@@ -8,11 +8,12 @@ speed and acceleration caps, a cap on the camera's speed, a workspace box and ke
 one; :meth:`SafetyLimits.configuration_reason` checks one configuration (the planner's collision
 query on a real arm).
 
-The arm's geometry is its DH skeleton (:meth:`~exdof.geometry.kinematics.URModel.link_points`):
-capsules along the link segments with the model's radii, and the tool (flange to camera) as a
-capsule of ``tool_radius``. Frames: everything is in the arm's base frame (DH frame {0}: z up,
-on the mounting surface), metres, radians, seconds. The base column (frame {0} up to the
-shoulder) cannot move and is exempt from the box and planes.
+The arm's geometry is a capsule per link (:meth:`~exdof.geometry.kinematics.URModel.link_capsules`:
+the DH chain with the upper arm's and forearm's sideways offsets, the model's radii) and the tool
+(flange to camera) as a capsule of ``tool_radius``. Frames: everything is in the arm's base frame
+(DH frame {0}: z up, on the mounting surface), metres, radians, seconds. The base column (frame
+{0} up to the shoulder) cannot move: it is exempt from the box and planes and checked for
+self-collision.
 
 A box and planes are convex, so a capsule is inside them exactly when both ends of its segment
 are inside by its radius: checking the segment ends at every command is exact, and the commands
@@ -29,8 +30,19 @@ import numpy as np
 from exdof.errors import ConfigError, SafetyViolation, ShapeError
 from exdof.geometry.kinematics import HOME, READY, UR3E, URModel
 
-__all__ = ["VIOLATIONS", "Plane", "SafetyLimits", "segment_distances"]
+__all__ = [
+    "ACCEL_WINDOW",
+    "VIOLATIONS",
+    "Plane",
+    "SafetyLimits",
+    "accel_window_periods",
+    "segment_distances",
+    "streamed_accelerations",
+]
 
+#: The highest camera speed a safety file may allow (m/s): a UR e-series' TCP speed limit range
+#: tops out at 5 m/s, its collaborative defaults are 0.25-1.5.
+MAX_TOOL_SPEED = 1.5
 #: The reasons a :class:`~exdof.errors.SafetyViolation` gives.
 VIOLATIONS = (
     "not finite",
@@ -49,7 +61,8 @@ VIOLATIONS = (
 class Plane:
     """A keep-out half-space: every part of the arm keeps ``normal . p >= offset`` (base frame, m)
     plus its radius and the margin. ``normal`` is normalised. The desk the arm stands on is
-    ``Plane((0, 0, 1), 0.0)``; a wall 0.4 m behind the base is ``Plane((1, 0, 0), -0.4)``."""
+    ``Plane((0, 0, 1), 0.0)``; a wall 0.4 m in front of the base (the arm reaches along the base's
+    -x) is ``Plane((1, 0, 0), -0.4)``."""
 
     normal: tuple[float, float, float]
     offset: float
@@ -135,24 +148,21 @@ class SafetyLimits:
         for name in ("tool_speed", "tool_radius", "start_tolerance"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
-        if not (self.margin >= 0 and self.rate_tolerance >= 0):
-            raise ConfigError(f"margin and rate_tolerance must be >= 0, got {self.margin}, {self.rate_tolerance}")
+        if not (self.margin >= 0 and 0 <= self.rate_tolerance <= 0.1):
+            raise ConfigError(
+                f"margin must be >= 0 and rate_tolerance in [0, 0.1], got {self.margin}, {self.rate_tolerance}"
+            )
+        if self.tool_speed > MAX_TOOL_SPEED:
+            raise ConfigError(f"tool_speed {self.tool_speed} m/s exceeds {MAX_TOOL_SPEED} m/s (a UR's TCP speed limit)")
 
     # ------------------------------------------------------------------ geometry
     def capsules(self, q: np.ndarray, T_flange_from_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The arm's moving capsules at joints ``q`` ``(K, 6)``: segment ends ``a``, ``b``
-        ``(K, S, 3)`` in the base frame (m) and radii ``(S,)``; the last is the tool (flange to
-        camera). Zero-length DH segments are dropped; the base column is not included."""
+        """The arm's capsules at joints ``q`` ``(K, 6)``: segment ends ``a``, ``b`` ``(K, 9, 3)``
+        in the base frame (m) and radii ``(9,)``: the links
+        (:meth:`~exdof.geometry.kinematics.URModel.link_capsules`, the fixed base column first)
+        and the tool (flange to camera) last."""
         q = np.atleast_2d(np.asarray(q, dtype=np.float64))
-        pts = self.model.link_points(q)  # (K, 13, 3)
-        keep, radii = [], []
-        for k in range(1, 12):  # segment k joins points k and k + 1; k = 0 is the base column
-            i = k // 2
-            length = abs(self.model.d[i]) if k % 2 == 0 else abs(self.model.a[i])
-            if length > 1e-9:
-                keep.append(k)
-                radii.append(self.model.link_radii[i])
-        a, b = pts[:, keep], pts[:, [k + 1 for k in keep]]
+        a, b, radii = self.model.link_capsules(q)
         F = self.model.forward(q)
         cam = (F @ np.asarray(T_flange_from_camera, dtype=np.float64))[:, :3, 3]
         a = np.concatenate([a, F[:, None, :3, 3]], axis=1)
@@ -176,14 +186,16 @@ class SafetyLimits:
         """``(k, reason)`` of every configuration ``q`` ``(K, 6)`` that breaks a limit, the box,
         a plane or collides with itself (the first reason each; ``[]`` when all are safe)."""
         q = np.atleast_2d(np.asarray(q, dtype=np.float64))
-        bad: dict[int, str] = {}
+        bad: dict[int, str] = {int(k): "not finite" for k in np.flatnonzero(~np.isfinite(q).all(axis=1))}
+        q = np.where(np.isfinite(q), q, 0.0)
         lim = np.asarray(self.joint_limits)
         out = ((q < lim[:, 0]) | (q > lim[:, 1])).any(axis=1)
         for k in np.flatnonzero(out):
-            bad[int(k)] = "joint limits"
+            bad.setdefault(int(k), "joint limits")
         a, b, r = self.capsules(q, T_flange_from_camera)
-        ends = np.concatenate([a, b], axis=1)  # (K, 2S, 3)
-        rr = np.concatenate([r, r]) + self.margin
+        # The box and the planes: every capsule but the base column (it stands on the desk).
+        ends = np.concatenate([a[:, 1:], b[:, 1:]], axis=1)  # (K, 2 (S - 1), 3)
+        rr = np.concatenate([r[1:], r[1:]]) + self.margin
         lo, hi = (np.asarray(v) for v in self.workspace)
         outside = ((ends - rr[None, :, None] < lo) | (ends + rr[None, :, None] > hi)).any(axis=(1, 2))
         for k in np.flatnonzero(outside):
@@ -223,11 +235,11 @@ class SafetyLimits:
         """Check joint commands ``q`` ``(K, 6)`` (rad) to be sent one every ``dt`` s from the
         measured joints ``q_now`` ``(6,)``, the arm at rest before and after.
 
-        ``knots`` ``(t (M,), q (M, 6))`` is the trajectory the commands were sampled from: it must
-        start within ``start_tolerance`` of ``q_now``, and acceleration is checked on it (its
-        piecewise-linear velocities, from rest and back to rest); without it, on the commands
-        themselves (the step from ``q_now`` to the first command is checked against the speed
-        caps either way).
+        Speeds are checked per period (the step from ``q_now`` to the first command included),
+        accelerations over :data:`ACCEL_WINDOW` on the same path (:func:`streamed_accelerations`),
+        the camera's speed per period. ``knots`` ``(t (M,), q (M, 6))``, the trajectory the
+        commands were sampled from, must be finite and start within ``start_tolerance`` of
+        ``q_now``.
 
         Raises:
             SafetyViolation: on the first command (in the order of :data:`VIOLATIONS`) that
@@ -239,15 +251,18 @@ class SafetyLimits:
             raise ShapeError(f"commands must be (K, 6) and q_now (6,), got {q.shape} and {q_now.shape}")
         if not (np.isfinite(q).all() and np.isfinite(q_now).all() and math.isfinite(dt) and dt > 0):
             raise SafetyViolation("commands, joints and period must be finite (period > 0)", "not finite")
-        first = q[0] if knots is None else np.asarray(knots[1], dtype=np.float64)[0]
-        jump = float(np.abs(first - q_now).max())
-        if knots is not None and jump > self.start_tolerance:
-            raise SafetyViolation(
-                f"the trajectory starts {jump:.4f} rad from the measured joints (at most {self.start_tolerance}): "
-                "the arm would jump",
-                "start",
-                0,
-            )
+        if knots is not None:
+            t_k, q_k = (np.asarray(v, dtype=np.float64) for v in knots)
+            if not (np.isfinite(t_k).all() and np.isfinite(q_k).all()) or len(t_k) != len(q_k) or len(t_k) < 1:
+                raise SafetyViolation("the trajectory's samples must be finite, one time per sample", "not finite")
+            jump = float(np.abs(q_k[0] - q_now).max())
+            if jump > self.start_tolerance:
+                raise SafetyViolation(
+                    f"the trajectory starts {jump:.4f} rad from the measured joints (at most "
+                    f"{self.start_tolerance}): the arm would jump",
+                    "start",
+                    0,
+                )
         bad = self.configuration_reasons(q, T_flange_from_camera)
         firsts = {reason: k for k, reason in reversed(bad)}
         if "joint limits" in firsts:
@@ -258,13 +273,15 @@ class SafetyLimits:
                 "joint limits",
                 k,
             )
-        self._check_rates(q, dt, q_now, T_flange_from_camera, knots)
+        self._check_rates(q, dt, q_now, T_flange_from_camera)
         for reason in ("workspace", "keep-out", "self-collision"):
             if reason in firsts:
                 k = firsts[reason]
                 raise SafetyViolation(f"command {k} {np.round(q[k], 4).tolist()}: {_WHAT[reason]}", reason, k)
 
-    def _check_rates(self, q, dt, q_now, T_flange_from_camera, knots) -> None:
+    def _check_rates(self, q: np.ndarray, dt: float, q_now: np.ndarray, T_flange_from_camera: np.ndarray) -> None:
+        """Speed and acceleration caps on the streamed path ``q_now, q...`` (at rest before and
+        after), and the camera's speed."""
         v_cap = np.asarray(self.joint_speed) * (1 + self.rate_tolerance)
         a_cap = np.asarray(self.joint_acceleration) * (1 + self.rate_tolerance)
         path = np.concatenate([q_now[None], q])
@@ -278,17 +295,16 @@ class SafetyLimits:
                 "joint speed",
                 k,
             )
-        t_k, q_k = (np.arange(len(path)) * dt, path) if knots is None else (np.asarray(knots[0]), np.asarray(knots[1]))
-        acc = _knot_accelerations(t_k, q_k)
+        acc = streamed_accelerations(path, dt)
         over = (np.abs(acc) > a_cap).any(axis=1)
         if over.any():
-            k = int(np.argmax(over))
-            where = int(np.searchsorted(np.arange(len(q)) * dt, t_k[min(k, len(t_k) - 1)]))
+            j = int(np.argmax(over))
+            k = min(max(j - accel_window_periods(dt), 0), len(q) - 1)
             raise SafetyViolation(
-                f"the motion accelerates the joints at {np.round(np.abs(acc[k]), 3).tolist()} rad/s^2 near "
-                f"t = {t_k[min(k, len(t_k) - 1)]:.3f} s, over the caps {list(self.joint_acceleration)}",
+                f"the motion accelerates the joints at {np.round(np.abs(acc[j]), 3).tolist()} rad/s^2 near command "
+                f"{k}, over the caps {list(self.joint_acceleration)}",
                 "joint acceleration",
-                min(where, len(q) - 1),
+                k,
             )
         F = self.model.forward(path) @ np.asarray(T_flange_from_camera, dtype=np.float64)
         speed = np.linalg.norm(np.diff(F[:, :3, 3], axis=0), axis=1) / dt
@@ -302,25 +318,33 @@ class SafetyLimits:
             )
 
 
+#: The window (s) over which accelerations of a streamed path are measured: a velocity change
+#: within it counts in full (the arm is commanded by linear interpolation, so a trajectory's
+#: velocity jumps happen within one servo period; averaging over 20 ms keeps a finely sampled
+#: smooth plan's estimate at its true value).
+ACCEL_WINDOW = 0.02
+
+
+def accel_window_periods(dt: float) -> int:
+    """The acceleration window in servo periods of ``dt`` s (at least 1)."""
+    return max(1, round(ACCEL_WINDOW / dt))
+
+
+def streamed_accelerations(path: np.ndarray, dt: float) -> np.ndarray:
+    """``(K + 2m - 1, 6)``: the accelerations (rad/s^2) of the joint path ``path`` ``(K, 6)`` (one
+    command every ``dt`` s), at rest before and after: the second difference at a step of ``m =``
+    :func:`accel_window_periods` periods, ``(q[j + 2m] - 2 q[j + m] + q[j]) / (m dt)^2``, at every
+    offset ``j`` (so a velocity jump anywhere is seen at its full size over the window)."""
+    m = accel_window_periods(dt)
+    p = np.concatenate([np.repeat(path[:1], m, axis=0), path, np.repeat(path[-1:], m, axis=0)])
+    return (p[2 * m :] - 2 * p[m:-m] + p[: -2 * m]) / (m * dt) ** 2
+
+
 _WHAT = {
     "workspace": "a part of the arm leaves the workspace box (with its radius and the margin)",
     "keep-out": "a part of the arm enters a keep-out plane (the desk?) with its radius and the margin",
     "self-collision": "the arm would touch itself",
 }
-
-
-def _knot_accelerations(t: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """``(M, 6)``: the accelerations (rad/s^2) at the knots of the piecewise-linear path ``q``
-    ``(M, 6)`` at times ``t`` ``(M,)``, at rest before the first knot and after the last: the
-    change of segment velocity over the mean of the two segments' durations (at the ends, over
-    half the segment)."""
-    if len(t) < 2:
-        return np.zeros((1, 6))
-    dt = np.diff(t)
-    v = np.diff(q, axis=0) / dt[:, None]  # (M-1, 6)
-    vv = np.concatenate([np.zeros((1, 6)), v, np.zeros((1, 6))])
-    span = np.concatenate([[dt[0] / 2], (dt[:-1] + dt[1:]) / 2, [dt[-1] / 2]])
-    return np.diff(vv, axis=0) / span[:, None]
 
 
 def segment_distances(p1: np.ndarray, q1: np.ndarray, p2: np.ndarray, q2: np.ndarray) -> np.ndarray:

@@ -37,15 +37,18 @@ __all__ = ["ServoSettings", "URArm", "stop_reason"]
 @dataclass(frozen=True)
 class ServoSettings:
     """How trajectories are streamed: ``servoJ`` at ``frequency`` Hz with its ``lookahead``
-    (s, 0.03-0.2) and ``gain`` (100-2000); the watchdog's minimum kick rate ``watchdog_hz``
-    (the arm stops when a stalled process leaves it unkicked for longer than ``1 / watchdog_hz``
-    s; the controller's thinking time between steps must fit in it); settling after a trajectory:
-    until every joint is within ``settle_tol`` rad of the goal, at most ``settle_max`` s."""
+    (s, 0.03-0.2) and ``gain`` (100-2000); the RTDE watchdog's minimum update rate
+    ``watchdog_hz``, armed at the first motion (after its confirmation): the control script stops
+    the arm when no command or kick arrives for ``1 / watchdog_hz`` s (10 s by default: the
+    controller's thinking and planning between two steps must fit in it; while streaming every
+    period's ``servoJ`` counts, and a stalled stream ends at its last target anyway); settling
+    after a trajectory: until every joint is within ``settle_tol`` rad of the goal, at most
+    ``settle_max`` s."""
 
     frequency: float = 500.0
     lookahead: float = 0.1
     gain: float = 300.0
-    watchdog_hz: float = 0.5
+    watchdog_hz: float = 0.1
     settle_tol: float = 5e-4
     settle_max: float = 1.0
 
@@ -122,8 +125,8 @@ class URArm(Robot):
         self.trajectories: list[Trajectory] = []
         self.time = 0.0
         self._confirmed = confirm is None
+        self._armed = False  # the watchdog, armed at the first motion
         self._last_q = np.asarray(self._call(self._rx.getActualQ), dtype=np.float64)
-        self._call(self._ctl.setWatchdog, self.servo.watchdog_hz)
 
     @classmethod
     def connect(cls, host: str, camera, servo: ServoSettings | None = None, **kwargs) -> URArm:
@@ -178,8 +181,12 @@ class URArm(Robot):
     def camera_pose(self) -> np.ndarray:
         return self.camera_pose_at(self.joints)
 
+    def _kick(self) -> None:
+        if self._armed:
+            self._call(self._ctl.kickWatchdog)
+
     def image(self) -> np.ndarray:
-        self._call(self._ctl.kickWatchdog)
+        self._kick()
         return self.source.read()
 
     def static_mask(self) -> np.ndarray:
@@ -221,6 +228,7 @@ class URArm(Robot):
             RobotStopped: the arm stopped or was lost on the way, or Ctrl-C (the arm is stopped).
         """
         dt = 1.0 / self.servo.frequency
+        self._kick()
         q_now = self.joints
         cmds = self.commands(trajectory)
         self.safety.check_commands(cmds, dt, q_now, self.T_flange_from_camera, knots=(trajectory.t, trajectory.q))
@@ -237,6 +245,9 @@ class URArm(Robot):
             if not self.confirm(text):
                 raise RobotStopped("the first motion was not confirmed", "not confirmed")
             self._confirmed = True
+        if not self._armed:
+            self._call(self._ctl.setWatchdog, self.servo.watchdog_hz)
+            self._armed = True
         try:
             err, periods = self._stream(cmds, dt)
         except KeyboardInterrupt:
@@ -258,8 +269,9 @@ class URArm(Robot):
         for k in range(len(cmds) + settle):
             q_cmd = cmds[min(k, len(cmds) - 1)]
             t0 = self._call(self._ctl.initPeriod)
+            # servoJ updates the register the watchdog watches: no kick while streaming (a kick
+            # in the same cycle could replace the servo command in that register).
             ok = self._call(self._ctl.servoJ, q_cmd.tolist(), 0.0, 0.0, dt, s.lookahead, s.gain)
-            self._call(self._ctl.kickWatchdog)
             if not ok:
                 self._check_state()
                 raise RobotStopped("the arm refused a servo command", "not ready")
@@ -279,7 +291,7 @@ class URArm(Robot):
             return
         for _ in range(max(0, round(seconds / dt))):
             t0 = self._call(self._ctl.initPeriod)
-            self._call(self._ctl.kickWatchdog)
+            self._kick()
             self._call(self._ctl.waitPeriod, t0)
             self._check_state()
         self.time += max(0.0, seconds)
