@@ -1,9 +1,12 @@
-"""``exdof data``: dataset commands (``check``, ``import``, ``info``, ``preview``)."""
+"""``exdof data``: dataset commands (``check``, ``import``, ``export``, ``info``, ``preview``)."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
+#: ``--size``'s default (the importers'); ``lerobot`` then keeps the video's size.
+IMPORT_SIZE_DEFAULT = 128
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -42,7 +45,7 @@ def add_import_parser(dsub: argparse._SubParsersAction) -> None:
     from exdof.data.importers import IMPORT_RATE_HZ, IMPORT_SIZE
 
     im = dsub.add_parser("import", help="import gnm folders, raw theta video/frames, or equirect images/video")
-    im.add_argument("kind", choices=("gnm", "theta", "equirect"))
+    im.add_argument("kind", choices=("gnm", "theta", "equirect", "lerobot"))
     im.add_argument("src", type=Path, help="source folder or video")
     im.add_argument("--out", type=Path, required=True, help="dataset folder")
     im.add_argument("--csv", type=Path, default=None, help="theta/equirect: 'timestamp, v, omega' per frame")
@@ -56,19 +59,62 @@ def add_import_parser(dsub: argparse._SubParsersAction) -> None:
     im.add_argument(
         "--layout", default="dualfisheye", choices=("dualfisheye", "theta", "equirect"), help="gnm: the images' layout"
     )
+    lr = im.add_argument_group("lerobot (a LeRobot v3.0 dataset of a wheeled robot with a 360 camera)")
+    lr.add_argument("--camera", default=None, help="the video feature of the 360 view (default: exdof's key)")
+    lr.add_argument("--projection", choices=("dualfisheye", "equirect"), default="dualfisheye")
+    lr.add_argument("--odometry", default=None, help="a feature of planar poses (x, y, yaw)")
+    lr.add_argument("--base-velocity", default=None, help="a feature of (v, omega), integrated from the origin")
+    lr.add_argument("--camera-height", type=float, default=0.9, help="the camera's height above the floor, m")
     im.set_defaults(func=run_import)
+    ex = dsub.add_parser("export", help="export a dataset in another format (lerobot: LeRobot v3.0)")
+    ex.add_argument("kind", choices=("lerobot",))
+    ex.add_argument("src", type=Path, help="exdof dataset folder")
+    ex.add_argument("--out", type=Path, required=True, help="the LeRobot dataset folder (new)")
+    ex.add_argument(
+        "--mode",
+        choices=("gs-", "gs+", "arm"),
+        default=None,
+        help="gs- (as recorded), gs+ (VCR), arm (default: by robot)",
+    )
+    ex.add_argument("--repo-id", default=None, help="the dataset's name on the Hub (recorded in meta/exdof.json)")
+    ex.add_argument("--seed", type=int, default=0, help="gs+: seed of the episodes' virtual rotations")
+    ex.set_defaults(func=run_export)
 
 
 def run_import(args: argparse.Namespace) -> int:
     from exdof.data.importers import import_equirect, import_gnm, import_theta
 
-    if args.kind == "gnm":
+    if args.kind == "lerobot":
+        from exdof.data.lerobot import IMAGE_KEY, import_lerobot
+
+        names = import_lerobot(
+            args.src,
+            args.out,
+            camera=args.camera or IMAGE_KEY,
+            projection=args.projection,
+            odometry=args.odometry,
+            base_velocity=args.base_velocity,
+            size=args.size if args.size != IMPORT_SIZE_DEFAULT else None,
+            camera_height=args.camera_height,
+        )
+    elif args.kind == "gnm":
         names = import_gnm(args.src, args.out, size=args.size, rate_hz=args.rate, layout=args.layout)
     elif args.kind == "theta":
         names = import_theta(args.src, args.out, args.csv, size=args.size, rate_hz=args.rate)
     else:
         names = import_equirect(args.src, args.out, args.csv, size=args.size, rate_hz=args.rate)
     print(f"{args.out}: {len(names)} episodes imported" + (f" ({', '.join(names)})" if names else ""))
+    return 0
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from exdof.data import Dataset
+    from exdof.data.lerobot import export_lerobot
+
+    mode = args.mode or ("arm" if Dataset(args.src).meta.get("robot") == "arm" else "gs-")
+    info = export_lerobot(args.src, args.out, mode=mode, repo_id=args.repo_id, seed=args.seed)
+    n, frames = info["total_episodes"], info["total_frames"]
+    print(f"{args.out}: LeRobot {info['codebase_version']}, {n} episodes, {frames} frames ({mode})")
     return 0
 
 

@@ -35,7 +35,16 @@ from exdof.geometry.theta import THETA_S_1280x720, ThetaLayout, crop_dual_fishey
 from exdof.images import read_image
 from exdof.provenance import provenance
 
-__all__ = ["RestrictedUnpickler", "import_equirect", "import_gnm", "import_theta", "load_pickle"]
+__all__ = [
+    "RestrictedUnpickler",
+    "commands_from_poses",
+    "import_equirect",
+    "import_gnm",
+    "import_theta",
+    "load_pickle",
+    "planar_camera_pose",
+    "to_dualfisheye",
+]
 
 #: The importers' defaults: pixels per lens, the frame rate in Hz when the source has no times,
 #: and the camera's height above the base in m (``T_c``).
@@ -96,7 +105,7 @@ def _numbered_images(folder: Path) -> list[Path]:
     return sorted(files, key=lambda p: int(p.stem))
 
 
-def _to_dualfisheye(img: torch.Tensor, size: int, source: str, layout: ThetaLayout | None = None) -> np.ndarray:
+def to_dualfisheye(img: torch.Tensor, size: int, source: str, layout: ThetaLayout | None = None) -> np.ndarray:
     """A ``(3, h, w)`` uint8 frame in layout ``source`` -> ``(size, 2 size, 3)`` uint8."""
     x = img[None].float()
     if source == "dualfisheye":
@@ -118,12 +127,12 @@ def _to_dualfisheye(img: torch.Tensor, size: int, source: str, layout: ThetaLayo
     return out[0].round().clamp(0, 255).to(torch.uint8).permute(1, 2, 0).numpy()
 
 
-def _planar_camera_pose(base: np.ndarray, T_c: np.ndarray) -> np.ndarray:
+def planar_camera_pose(base: np.ndarray, T_c: np.ndarray) -> np.ndarray:
     """Planar base poses ``(T, 3)`` and the camera mount -> ``T_world_from_camera`` ``(T, 4, 4)``."""
     return planar_to_pose(torch.from_numpy(np.asarray(base, dtype=np.float64))).numpy() @ T_c
 
 
-def _commands_from_poses(base: np.ndarray, dt: np.ndarray) -> np.ndarray:
+def commands_from_poses(base: np.ndarray, dt: np.ndarray) -> np.ndarray:
     """(v, omega) that carry each planar pose to the next (the last repeats), from exact arcs."""
     d = np.diff(base, axis=0)
     dyaw = (d[:, 2] + math.pi) % (2 * math.pi) - math.pi
@@ -238,12 +247,12 @@ def import_gnm(
             raise DatasetError(f"{folder / 'traj_data.pkl'}: position or yaw is not finite")
         base = np.concatenate([pos, yaw[:, None]], 1)
         t = np.arange(len(base)) / rate_hz
-        commands = _commands_from_poses(base, np.full(max(1, len(base) - 1), 1.0 / rate_hz))
-        cams = _planar_camera_pose(base, T_c)
+        commands = commands_from_poses(base, np.full(max(1, len(base) - 1), 1.0 / rate_hz))
+        cams = planar_camera_pose(base, T_c)
         ep = writer.episode(name, ("images", "t", "camera_pose", "commands", "base_pose"), source=str(folder))
         for k, p in enumerate(images):
             ep.append(
-                images=_to_dualfisheye(read_image(p), size, layout),
+                images=to_dualfisheye(read_image(p), size, layout),
                 t=t[k],
                 camera_pose=cams[k],
                 commands=commands[k],
@@ -279,7 +288,7 @@ def _import_video_like(
             raise DatasetError(f"{csv_path}: timestamps must increase (row {int(np.argmax(dt <= 0)) + 2})")
         v, w = torch.from_numpy(commands[:-1, 0]), torch.from_numpy(commands[:-1, 1])
         base = integrate_unicycle(v, w, torch.from_numpy(dt)).numpy() if len(t) > 1 else np.zeros((1, 3))
-        cams = _planar_camera_pose(base, T_c)
+        cams = planar_camera_pose(base, T_c)
     ep = writer.episode(name, arrays, source=str(src))
     n = 0
     for k, frame in enumerate(_frames(src)):
@@ -288,7 +297,7 @@ def _import_video_like(
         extra = {"commands": commands[k], "base_pose": base[k]} if csv_path else {}
         pose = cams[k] if csv_path else T_c
         ep.append(
-            images=_to_dualfisheye(frame, size, kind, theta_layout),
+            images=to_dualfisheye(frame, size, kind, theta_layout),
             t=t[k] if csv_path else k / rate_hz,
             camera_pose=pose,
             **extra,
