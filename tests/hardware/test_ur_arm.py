@@ -194,4 +194,4 @@ def test_an_episode_ends_with_the_stop_reason(tmp_path, fault, reason):
     assert ep.records[-1].get("measured", True) == (reason != "connection lost")
     assert ep.summary["best_step"] is None  # no goal pose, no errors
     paths = write_episode(ep, tmp_path)
-    assert all(p.exists() for p in paths.values()) and set(paths) == {"json", "csv", "mp4", "rrd"}
+    assert all(p.exists() for p in paths.values()) and set(paths) == {"json", "csv", "views", "mp4", "rrd"}

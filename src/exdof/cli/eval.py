@@ -105,6 +105,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     r.add_argument("-o", "--out", type=Path, help="the Markdown file (default: DIR/report.md)")
     r.set_defaults(func=_report)
     _add_compare(esub)
+    x = esub.add_parser(
+        "export",
+        help="an evaluation's recorded trials as a LeRobot v3.0 dataset (for LeRobot's viewer)",
+        description="One episode per recorded trial (exdof eval ... --record N): the views as seen, the camera "
+        "pose as state, the executed motion as action, the errors and joints per step.",
+    )
+    x.add_argument("kind", choices=("lerobot",))
+    x.add_argument("dir", type=Path, help="the evaluation folder")
+    x.add_argument("--out", type=Path, required=True, help="the LeRobot dataset folder (new)")
+    x.set_defaults(func=_export)
 
 
 def _add_compare(esub: argparse._SubParsersAction) -> None:
@@ -119,6 +129,16 @@ def _add_compare(esub: argparse._SubParsersAction) -> None:
     c.add_argument("--chain", nargs="+", required=True, metavar="METHOD:DATA", help="methods in ablation order")
     c.add_argument("--base", metavar="METHOD:DATA", help="compare every method with this one instead")
     c.set_defaults(func=_compare)
+
+
+def _export(args: argparse.Namespace) -> int:
+    from exdof.eval.export import export_trials_lerobot
+
+    info = export_trials_lerobot(args.dir, args.out)
+    print(
+        f"{args.out}: LeRobot {info['codebase_version']}, {info['total_episodes']} trials, {info['total_frames']} steps"
+    )
+    return 0
 
 
 def open_loop_defaults() -> dict:

@@ -328,11 +328,14 @@ _CSV_FIELDS = ("step", "time", "policy", "index", "stuck", "plan_method", "e_p",
 def write_episode(
     ep: Episode, out: str | Path, video: bool = True, rerun: bool = True, meta: dict | None = None
 ) -> dict[str, Path]:
-    """Write ``episode.json`` (summary, meta, every record), ``steps.csv``, ``episode.mp4`` and
-    ``episode.rrd`` under ``out``; returns the paths written."""
+    """Write ``episode.json`` (summary, meta, every record), ``steps.csv``, ``views.npz`` (the
+    views as seen, ``views`` ``(K, H, 2H, 3)`` uint8 one per record, and ``goal`` ``(H, 2H, 3)``:
+    what ``exdof eval export lerobot`` reads), ``episode.mp4`` and ``episode.rrd`` under ``out``;
+    returns the paths written."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {"json": out / "episode.json", "csv": out / "steps.csv"}
+    paths = {"json": out / "episode.json", "csv": out / "steps.csv", "views": out / "views.npz"}
+    np.savez_compressed(paths["views"], views=np.stack(ep.frames), goal=ep.goal_image)
     doc = {
         "summary": ep.summary,
         "meta": meta or {},

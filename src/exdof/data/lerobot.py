@@ -55,11 +55,14 @@ from exdof.provenance import provenance
 
 __all__ = [
     "CODEBASE_VERSION",
+    "actions_of",
     "IMAGE_KEY",
     "MODES",
     "TASK",
     "export_lerobot",
     "import_lerobot",
+    "pose_to_state",
+    "state_to_pose",
     "write_lerobot",
 ]
 
@@ -110,8 +113,9 @@ def state_to_pose(s: np.ndarray) -> np.ndarray:
     return T.numpy()
 
 
-def _actions(T: np.ndarray) -> np.ndarray:
-    """``(T, 6)``: each frame's next camera pose in its own frame (zeros on the last)."""
+def actions_of(T: np.ndarray) -> np.ndarray:
+    """``(T, 6)``: each frame's next camera pose ``T_world_from_camera`` ``(T, 4, 4)`` in its own
+    frame, as a 6-DoF action (zeros on the last)."""
     T = torch.as_tensor(T)
     rel = torch.linalg.inv(T[:-1]) @ T[1:]
     out = torch.zeros(len(T), 6, dtype=torch.float64)
@@ -334,7 +338,7 @@ def export_lerobot(
                 T = T.copy()
                 T[:, :3, :3] = T[:, :3, :3] @ R.numpy()  # the virtual camera's body frame
                 meta["vcr_rotation"] = R.numpy().tolist()
-            out_ep = {"images": images, "state": pose_to_state(T), "action": _actions(T), "meta": meta}
+            out_ep = {"images": images, "state": pose_to_state(T), "action": actions_of(T), "meta": meta}
             if "base_pose" in ep.keys():
                 out_ep["observation.base_pose"] = np.asarray(ep["base_pose"][:], dtype=np.float64)
             if "joints" in ep.keys():
