@@ -68,7 +68,7 @@ def test_gs_plus_actions_are_the_expanded_ones_and_its_video_is_rotated(data, tm
     table = pq.read_table(tmp_path / "lr/data/chunk-000/file-000.parquet").to_pydict()
     src = Dataset(data / "gs")
     T_c = torch.tensor(src.meta["T_c"], dtype=torch.float64)
-    back = Dataset(_imported(tmp_path / "lr", tmp_path / "back"))
+    back = Dataset(_imported(tmp_path / "lr", tmp_path / "back", odometry="observation.base_pose"))
     cam = DualFisheye(SIZE)
     for i in range(2):
         R = torch.tensor(ours["episodes"][i]["vcr_rotation"], dtype=torch.float64)
@@ -84,16 +84,23 @@ def test_gs_plus_actions_are_the_expanded_ones_and_its_video_is_rotated(data, tm
         assert _psnr(rotated, _images(back, i)) >= 35.0
         assert _psnr(_images(src, i), _images(back, i)) < 25.0  # it was rotated
     assert len({json.dumps(e["vcr_rotation"]) for e in ours["episodes"]}) == 2  # one rotation per episode
+    with pytest.raises(ConfigError, match="already virtually rotated"):
+        import_lerobot(tmp_path / "lr", tmp_path / "again")
 
 
-def _imported(src: Path, out: Path) -> Path:
-    import_lerobot(src, out)
+def _imported(src: Path, out: Path, **kw) -> Path:
+    import_lerobot(src, out, **kw)
     return out
 
 
 def test_arm_export_has_joints_and_refuses_the_wrong_mode(data, tmp_path):
     info = export_lerobot(data / "arm", tmp_path / "lr", mode="arm")
     assert info["features"]["observation.joints"]["shape"] == [6] and info["robot_type"] == "arm"
+    a, b = Dataset(data / "arm"), Dataset(_imported(tmp_path / "lr", tmp_path / "back"))
+    assert b.meta["robot"] == "arm" and b.meta["T_flange_camera"] == a.meta["T_flange_camera"]
+    for key in ("joints", "camera_pose"):
+        assert np.abs(np.asarray(a.episode(0)[key][:]) - np.asarray(b.episode(0)[key][:])).max() < 1e-6
+    assert _psnr(_images(a, 0), _images(b, 0)) >= 35.0
     with pytest.raises(ConfigError, match="arm data"):
         export_lerobot(data / "arm", tmp_path / "x", mode="gs+")
     with pytest.raises(ConfigError, match="not empty"):

@@ -105,6 +105,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     r.add_argument("-o", "--out", type=Path, help="the Markdown file (default: DIR/report.md)")
     r.set_defaults(func=_report)
     _add_compare(esub)
+    _add_export(esub)
+
+
+def _add_export(esub: argparse._SubParsersAction) -> None:
     x = esub.add_parser(
         "export",
         help="an evaluation's recorded trials as a LeRobot v3.0 dataset (for LeRobot's viewer)",

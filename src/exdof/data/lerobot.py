@@ -390,7 +390,9 @@ def import_lerobot(
     size: int | None = None,
     camera_height: float = 0.9,
 ) -> list[str]:
-    """Import a wheeled robot's LeRobot v3.0 dataset with a 360 camera into exdof's store ``out``.
+    """Import a wheeled robot's LeRobot v3.0 dataset with a 360 camera into exdof's store ``out``
+    (or an ``arm`` export of exdof's, as Arm data; a ``gs+`` export is refused: its views are
+    already rotated).
 
     Args:
         camera: the video feature with the 360 view (``--camera KEY``).
@@ -407,22 +409,17 @@ def import_lerobot(
     src = Path(src)
     info, ours = _check_source(src, camera, projection, odometry, base_velocity)
     own = ours is not None and odometry is None and base_velocity is None  # an export of exdof's
+    mode = ours.get("mode") if own else "gs-"
+    if mode == "gs+":
+        raise ConfigError(
+            f"{src} is a gs+ export: its views are already virtually rotated. Import its gs- export (training "
+            "applies VCR itself), or pass --odometry/--base-velocity to take it as a plain wheeled dataset"
+        )
     fps = float(info["fps"])
     table = _read_parquets(src / "data")
     size = size or (info["features"][camera]["shape"][0] if projection == "dualfisheye" else 64)
-    if own:
-        cam_meta, T_c = ours["camera"], (np.asarray(ours["T_c"]) if ours.get("T_c") else None)
-    else:
-        cam_meta, T_c = camera_meta(DualFisheye(size)), np.eye(4)
-        T_c[2, 3] = camera_height
-    meta = {
-        "robot": "wheeled",
-        "camera": {**cam_meta, "size": size},
-        "T_c": None if T_c is None else T_c.tolist(),
-        "T_flange_camera": None,
-        "rate_hz": fps,
-        "provenance": provenance(source=f"lerobot:{src}"),
-    }
+    arm = mode in ("arm", "eval")
+    meta, T_c = _store_meta(src, ours if own else None, arm, size, camera_height, fps)
     writer = DatasetWriter(out, meta)
     names, cache = [], {}
     circle = DualFisheye(size).circle_mask().numpy()[..., None]
@@ -439,17 +436,38 @@ def import_lerobot(
         if not (np.isfinite(cam_pose).all() and np.isfinite(t).all()):
             raise DatasetError(f"{src}: episode {e} has non-finite poses or timestamps")
         name = f"lerobot-ep{e:06d}"
-        arrays = ("images", "t", "camera_pose", "commands") + (("base_pose",) if base is not None else ())
-        ep = writer.episode(name, arrays, source=str(src), episode_index=e)
-        for k in range(n):
-            frame = {"images": _view(frames[k], size, projection, circle), "t": t[k]}
-            frame.update(camera_pose=cam_pose[k], commands=cmds[k])
+        per = {"camera_pose": cam_pose}
+        if arm:
+            per["joints"] = _column(table, "observation.joints", sel, 6)
+        else:
+            per["commands"] = cmds
             if base is not None:
-                frame["base_pose"] = base[k]
-            ep.append(**frame)
+                per["base_pose"] = base
+        ep = writer.episode(name, ("images", "t", *per), source=str(src), episode_index=e)
+        for k in range(n):
+            ep.append(images=_view(frames[k], size, projection, circle), t=t[k], **{a: v[k] for a, v in per.items()})
         ep.commit()
         names.append(name)
     return names
+
+
+def _store_meta(src: Path, ours: dict | None, arm: bool, size: int, camera_height: float, fps: float):
+    """``(dataset.json, T_c)`` of the import: an export's own camera and mounts, or a camera
+    ``camera_height`` m up on the base."""
+    if ours is not None:
+        cam_meta, T_c = ours["camera"], (np.asarray(ours["T_c"]) if ours.get("T_c") else None)
+    else:
+        cam_meta, T_c = camera_meta(DualFisheye(size)), np.eye(4)
+        T_c[2, 3] = camera_height
+    meta = {
+        "robot": "arm" if arm else "wheeled",
+        "camera": {**cam_meta, "size": size},
+        "T_c": None if T_c is None or arm else T_c.tolist(),
+        "T_flange_camera": ours.get("T_flange_camera") if arm and ours else None,
+        "rate_hz": fps,
+        "provenance": provenance(source=f"lerobot:{src}"),
+    }
+    return meta, T_c
 
 
 def _check_source(src: Path, camera: str, projection: str, odometry: str | None, velocity: str | None):
