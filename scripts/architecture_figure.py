@@ -33,6 +33,7 @@ OWNS = {
     "exdof.models": "VUNet, EnvNet/ObjNet/IL, checkpoints",
     "exdof.train": "configs, the training loop, validation",
     "exdof.control": "Robot, planner, controllers, 2 Hz loop",
+    "exdof.hardware": "URArm over RTDE, safety limits, cameras",
     "exdof.eval": "protocols, methods, runner, report",
     "exdof.reproduce": "data -> train -> eval -> report, bundle",
     "exdof.cli": "the exdof command",
