@@ -68,7 +68,7 @@ def test_gs_plus_actions_are_the_expanded_ones_and_its_video_is_rotated(data, tm
     table = pq.read_table(tmp_path / "lr/data/chunk-000/file-000.parquet").to_pydict()
     src = Dataset(data / "gs")
     T_c = torch.tensor(src.meta["T_c"], dtype=torch.float64)
-    back = Dataset(_imported(tmp_path / "lr", tmp_path / "back", odometry="observation.base_pose"))
+    video = _video(tmp_path / "lr")
     cam = DualFisheye(SIZE)
     for i in range(2):
         R = torch.tensor(ours["episodes"][i]["vcr_rotation"], dtype=torch.float64)
@@ -81,11 +81,13 @@ def test_gs_plus_actions_are_the_expanded_ones_and_its_video_is_rotated(data, tm
         assert np.abs(got[:-1] - want).max() < 1e-9 and np.abs(got[-1]).max() == 0.0
         rotated = cam.rotate(torch.from_numpy(_images(src, i)).permute(0, 3, 1, 2), R.float().expand(20, 3, 3))
         rotated = rotated.permute(0, 2, 3, 1).numpy()
-        assert _psnr(rotated, _images(back, i)) >= 35.0
-        assert _psnr(_images(src, i), _images(back, i)) < 25.0  # it was rotated
+        mine = video[rows]
+        assert _psnr(rotated, mine) >= 35.0
+        assert _psnr(_images(src, i), mine) < 25.0  # it was rotated
     assert len({json.dumps(e["vcr_rotation"]) for e in ours["episodes"]}) == 2  # one rotation per episode
-    with pytest.raises(ConfigError, match="already virtually rotated"):
-        import_lerobot(tmp_path / "lr", tmp_path / "again")
+    for kw in ({}, {"odometry": "observation.base_pose"}):  # rotated views, unrotated base poses: refused
+        with pytest.raises(ConfigError, match="already virtually rotated"):
+            import_lerobot(tmp_path / "lr", tmp_path / "again", **kw)
 
 
 def _imported(src: Path, out: Path, **kw) -> Path:
@@ -153,6 +155,57 @@ def test_a_foreign_dataset_imports_by_velocity_or_odometry(tmp_path):
 def _import(src: Path, out: Path, **kw) -> Path:
     import_lerobot(src, out, camera="observation.images.pano", **kw)
     return out
+
+
+FIXTURE = Path(__file__).parent / "fixtures/lerobot_foreign"
+
+
+def test_a_dataset_lerobot_wrote_imports(tmp_path):
+    """Written by lerobot's own API (scripts/make_lerobot_fixture.py): AV1 video, three data and
+    three video files, two tasks, float32 odometry."""
+    src = np.load(FIXTURE / "source.npz")
+    names = import_lerobot(FIXTURE, tmp_path / "in", camera="observation.images.front", odometry="observation.odom")
+    ds = Dataset(tmp_path / "in")
+    assert len(names) == 3 and [len(ds.episode(i)) for i in range(3)] == [7, 5, 9]
+    views = np.concatenate([_images(ds, i) for i in range(3)])
+    mask = DualFisheye(32).circle_mask().numpy()[None, ..., None]
+    assert _psnr(views, src["frames"] * mask) >= 28.0  # AV1 at lerobot's crf 30, 32 px
+    # each view is its own frame: nearer it than its neighbours
+    errs = [[((views[k].astype(float) - src["frames"][j] * mask[0]) ** 2).mean() for j in range(21)] for k in range(21)]
+    assert (np.argmin(errs, axis=1) == np.arange(21)).all()
+    base = np.concatenate([np.asarray(ds.episode(i)["base_pose"][:]) for i in range(3)])
+    assert np.abs(base - src["odom"]).max() < 1e-6
+    # the same by its (v, omega) commands
+    by_v = Dataset(_import_front(tmp_path / "by_v", base_velocity="action"))
+    assert np.abs(np.asarray(by_v.episode(2)["base_pose"][:]) - src["odom"][12:]).max() < 1e-5
+
+
+def _import_front(out: Path, **kw) -> Path:
+    import_lerobot(FIXTURE, out, camera="observation.images.front", **kw)
+    return out
+
+
+def test_odd_sizes_are_refused_and_channel_first_features_sized_right(data, tmp_path):
+    ds = Dataset(data / "gs")
+    with pytest.raises(ConfigError, match="even"):
+        write_lerobot(
+            tmp_path / "odd",
+            iter(
+                [{"images": np.zeros((2, 15, 30, 3), np.uint8), "state": np.zeros((2, 6)), "action": np.zeros((2, 6))}]
+            ),
+            3,
+            15,
+            "wheeled",
+            {},
+        )
+    export_lerobot(data / "gs", tmp_path / "lr", mode="gs-")
+    info = json.loads((tmp_path / "lr/meta/info.json").read_text())
+    feat = info["features"][IMAGE_KEY]
+    feat.pop("info")
+    feat["shape"], feat["names"] = [3, SIZE, 2 * SIZE], ["channels", "height", "width"]
+    (tmp_path / "lr/meta/info.json").write_text(json.dumps(info))
+    import_lerobot(tmp_path / "lr", tmp_path / "back")
+    assert Dataset(tmp_path / "back").meta["camera"]["size"] == SIZE == ds.meta["camera"]["size"]
 
 
 def test_import_errors_name_what_is_wrong(tmp_path):
@@ -233,7 +286,7 @@ def test_lerobot_opens_every_export(data, tmp_path):
     got = json.loads(res.stdout.strip().splitlines()[-1])
     for root in roots:
         g = got[root]
-        assert g["fps"] == 9 or g["fps"] == 3
+        assert g["fps"] == 3  # the collection's rate
         assert g["shapes"][IMAGE_KEY] == [3, SIZE, 2 * SIZE] and g["shapes"]["observation.state"] == [6]
         assert g["shapes"]["action"] == [6] and g["task"] == "reach the goal view"
         extra = "observation.joints" if root.endswith("arm") else "observation.base_pose"
@@ -244,7 +297,11 @@ def test_lerobot_opens_every_export(data, tmp_path):
     assert got[roots[0]]["episodes"] == 2 and got[roots[0]]["len"] == 40
 
 
-def _last_frame(root: Path) -> np.ndarray:
+def _video(root: Path) -> np.ndarray:
     import imageio.v3 as iio
 
-    return np.stack(list(iio.imiter(root / f"videos/{IMAGE_KEY}/chunk-000/file-000.mp4")))[-1][..., :3]
+    return np.stack(list(iio.imiter(root / f"videos/{IMAGE_KEY}/chunk-000/file-000.mp4")))[..., :3]
+
+
+def _last_frame(root: Path) -> np.ndarray:
+    return _video(root)[-1]

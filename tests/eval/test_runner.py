@@ -121,19 +121,26 @@ def test_parallel_and_serial_runs_give_identical_rows(tmp_path, tiny_runs):
     rec = [r for r in read_rows(tmp_path / "parallel") if r["recording"]]
     assert rec and all((tmp_path / "parallel" / r["recording"] / "strip.png").is_file() for r in rec)
     # The recorded trials as a LeRobot dataset: one episode each, a frame per step.
-    import pyarrow.parquet as pq
-
     assert main(["eval", "export", "lerobot", str(tmp_path / "parallel"), "--out", str(tmp_path / "lr")]) == 0
     info = json.loads((tmp_path / "lr/meta/info.json").read_text())
-    steps = sum(
-        len(json.loads((tmp_path / "parallel" / r["recording"] / "episode.json").read_text())["records"]) for r in rec
-    )
+    docs = [json.loads((tmp_path / "parallel" / r["recording"] / "episode.json").read_text()) for r in rec]
+    steps = sum(len(d["records"]) for d in docs)
     assert info["total_episodes"] == len(rec) and info["total_frames"] == steps
     assert info["features"]["observation.errors"]["shape"] == [2]
     ours = json.loads((tmp_path / "lr/meta/exdof.json").read_text())
     assert sorted(e["key"] + e["method"] for e in ours["episodes"]) == sorted(r["key"] + r["method"] for r in rec)
     data = pq.read_table(tmp_path / "lr/data/chunk-000/file-000.parquet").to_pydict()
-    assert len(data["observation.state"]) == steps
+    assert len(data["observation.state"]) == steps and info["fps"] == 2
+    # ... and back as Arm data, the camera poses and joints as recorded.
+    from exdof.data import Dataset
+    from exdof.data.lerobot import import_lerobot
+
+    import_lerobot(tmp_path / "lr", tmp_path / "back")
+    back = Dataset(tmp_path / "back")
+    assert back.meta["robot"] == "arm" and len(back) == len(rec)
+    poses = np.concatenate([np.asarray(back.episode(i)["camera_pose"][:]) for i in range(len(back))])
+    recorded = np.concatenate([[r["camera_pose"] for r in d["records"]] for d in docs])
+    assert sorted(np.round(poses[:, :3, 3].sum(1), 6)) == sorted(np.round(recorded[:, :3, 3].sum(1), 6))
 
 
 def test_a_resumed_run_must_keep_the_seed(tmp_path):

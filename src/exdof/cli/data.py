@@ -5,9 +5,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-#: ``--size``'s default (the importers'); ``lerobot`` then keeps the video's size.
-IMPORT_SIZE_DEFAULT = 128
-
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("data", help="datasets: check checksums, import other formats")
@@ -49,7 +46,9 @@ def add_import_parser(dsub: argparse._SubParsersAction) -> None:
     im.add_argument("src", type=Path, help="source folder or video")
     im.add_argument("--out", type=Path, required=True, help="dataset folder")
     im.add_argument("--csv", type=Path, default=None, help="theta/equirect: 'timestamp, v, omega' per frame")
-    im.add_argument("--size", type=int, default=IMPORT_SIZE, help=f"pixels per lens (default {IMPORT_SIZE})")
+    im.add_argument(
+        "--size", type=int, default=None, help=f"pixels per lens (default {IMPORT_SIZE}; lerobot: the video's)"
+    )
     im.add_argument(
         "--rate",
         type=float,
@@ -82,7 +81,7 @@ def add_import_parser(dsub: argparse._SubParsersAction) -> None:
 
 
 def run_import(args: argparse.Namespace) -> int:
-    from exdof.data.importers import import_equirect, import_gnm, import_theta
+    from exdof.data.importers import IMPORT_SIZE, import_equirect, import_gnm, import_theta
 
     if args.kind == "lerobot":
         from exdof.data.lerobot import IMAGE_KEY, import_lerobot
@@ -94,15 +93,15 @@ def run_import(args: argparse.Namespace) -> int:
             projection=args.projection,
             odometry=args.odometry,
             base_velocity=args.base_velocity,
-            size=args.size if args.size != IMPORT_SIZE_DEFAULT else None,
+            size=args.size,
             camera_height=args.camera_height,
         )
     elif args.kind == "gnm":
-        names = import_gnm(args.src, args.out, size=args.size, rate_hz=args.rate, layout=args.layout)
+        names = import_gnm(args.src, args.out, size=args.size or IMPORT_SIZE, rate_hz=args.rate, layout=args.layout)
     elif args.kind == "theta":
-        names = import_theta(args.src, args.out, args.csv, size=args.size, rate_hz=args.rate)
+        names = import_theta(args.src, args.out, args.csv, size=args.size or IMPORT_SIZE, rate_hz=args.rate)
     else:
-        names = import_equirect(args.src, args.out, args.csv, size=args.size, rate_hz=args.rate)
+        names = import_equirect(args.src, args.out, args.csv, size=args.size or IMPORT_SIZE, rate_hz=args.rate)
     print(f"{args.out}: {len(names)} episodes imported" + (f" ({', '.join(names)})" if names else ""))
     return 0
 

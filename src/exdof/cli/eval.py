@@ -111,7 +111,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def _add_export(esub: argparse._SubParsersAction) -> None:
     x = esub.add_parser(
         "export",
-        help="an evaluation's recorded trials as a LeRobot v3.0 dataset (for LeRobot's viewer)",
+        help="an evaluation's recorded trials as a LeRobot v3.0 dataset (for LeRobot's tools and viewer)",
         description="One episode per recorded trial (exdof eval ... --record N): the views as seen, the camera "
         "pose as state, the executed motion as action, the errors and joints per step.",
     )

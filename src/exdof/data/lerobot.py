@@ -203,7 +203,8 @@ def _episode_row(e: int, images: np.ndarray, columns: dict, first: int, fps: int
     }
     for k, v in columns.items():
         row.update({f"stats/{k}/{stat}": val for stat, val in _stats(v).items()})
-    row.update({f"stats/{IMAGE_KEY}/{stat}": val for stat, val in _stats(images, image=True).items()})
+    image_stats = {**_stats(images[:: max(1, T // 20)], image=True), "count": [T]}  # on a subsample, as lerobot
+    row.update({f"stats/{IMAGE_KEY}/{stat}": val for stat, val in image_stats.items()})
     row["meta/episodes/chunk_index"], row["meta/episodes/file_index"] = 0, 0
     return row
 
@@ -268,7 +269,9 @@ def write_lerobot(
     cols: dict[str, list] = {}
     rows, metas, sample = [], [], []
     n_total = 0
-    opts = {"fps": fps, "codec": "libx264", "pixelformat": pix_fmt, "macro_block_size": 16}
+    if size % 2:
+        raise ConfigError(f"H.264 needs an even frame height: views of {size} px per lens cannot be exported")
+    opts = {"fps": fps, "codec": "libx264", "pixelformat": pix_fmt, "macro_block_size": 2}
     with imageio.get_writer(video, output_params=["-crf", str(crf), "-g", "2"], **opts) as writer:
         for e, ep in enumerate(episodes):
             images = np.asarray(ep["images"])
@@ -372,14 +375,6 @@ def _read_info(src: Path) -> dict:
     return info
 
 
-def _video_frames(path: Path) -> np.ndarray:
-    import imageio.v3 as iio
-
-    if not path.exists():
-        raise MissingFileError(f"the LeRobot dataset's video {path} is missing")
-    return np.stack([f[..., :3] for f in iio.imiter(path)])
-
-
 def import_lerobot(
     src: str | Path,
     out: str | Path,
@@ -410,28 +405,25 @@ def import_lerobot(
     info, ours = _check_source(src, camera, projection, odometry, base_velocity)
     own = ours is not None and odometry is None and base_velocity is None  # an export of exdof's
     mode = ours.get("mode") if own else "gs-"
-    if mode == "gs+":
-        raise ConfigError(
-            f"{src} is a gs+ export: its views are already virtually rotated. Import its gs- export (training "
-            "applies VCR itself), or pass --odometry/--base-velocity to take it as a plain wheeled dataset"
-        )
     fps = float(info["fps"])
-    table = _read_parquets(src / "data")
-    size = size or (info["features"][camera]["shape"][0] if projection == "dualfisheye" else 64)
+    keys = ("observation.state", "observation.base_pose") if own else (odometry, base_velocity)
     arm = mode in ("arm", "eval")
+    wanted = ["episode_index", "timestamp", *(k for k in keys if k), *(["observation.joints"] if arm else [])]
+    table = _read_parquets(src / "data", columns=[k for k in wanted if k in info["features"] or k in _INDEX_COLS])
+    size = size or (_video_height(info["features"][camera]) if projection == "dualfisheye" else 64)
     meta, T_c = _store_meta(src, ours if own else None, arm, size, camera_height, fps)
     writer = DatasetWriter(out, meta)
-    names, cache = [], {}
     circle = DualFisheye(size).circle_mask().numpy()[..., None]
-    for row in _read_parquets(src / "meta/episodes"):
+    groups = _episode_groups(np.asarray(table["episode_index"]))
+    rows = _read_parquets(src / "meta/episodes")
+    names = []
+    for row, views in _episode_views(
+        src, info, rows, camera, table, groups, lambda f: _view(f, size, projection, circle)
+    ):
         e, n = int(row["episode_index"]), int(row["length"])
-        sel = np.flatnonzero(np.asarray(table["episode_index"]) == e)
-        if len(sel) != n:
-            raise DatasetError(f"{src}: episode {e} has {len(sel)} frames in data/, {n} in its metadata")
-        frames = _episode_frames(src, info, row, camera, n, cache)
+        sel = groups[e]
         t = np.asarray(table["timestamp"], dtype=np.float64)[sel]
         t = t - t[0]
-        keys = ("observation.state", "observation.base_pose") if own else (odometry, base_velocity)
         cam_pose, base, cmds = _episode_motion(table, sel, t, keys, own, T_c)
         if not (np.isfinite(cam_pose).all() and np.isfinite(t).all()):
             raise DatasetError(f"{src}: episode {e} has non-finite poses or timestamps")
@@ -445,10 +437,65 @@ def import_lerobot(
                 per["base_pose"] = base
         ep = writer.episode(name, ("images", "t", *per), source=str(src), episode_index=e)
         for k in range(n):
-            ep.append(images=_view(frames[k], size, projection, circle), t=t[k], **{a: v[k] for a, v in per.items()})
+            ep.append(images=views[k], t=t[k], **{a: v[k] for a, v in per.items()})
         ep.commit()
         names.append(name)
     return names
+
+
+#: The per-frame columns every LeRobot dataset has.
+_INDEX_COLS = ("episode_index", "timestamp", "frame_index", "index", "task_index")
+
+
+def _video_height(feature: dict) -> int:
+    """A video feature's frame height: its ``video.height``, else by its ``names``, else ``shape[0]``."""
+    info = feature.get("info") or {}
+    if "video.height" in info:
+        return int(info["video.height"])
+    names = feature.get("names") or []
+    return int(feature["shape"][list(names).index("height")] if "height" in names else feature["shape"][0])
+
+
+def _episode_groups(episode_index: np.ndarray) -> dict[int, np.ndarray]:
+    """Rows of each episode, in file order (one pass)."""
+    order = np.argsort(episode_index, kind="stable")
+    eps, starts = np.unique(episode_index[order], return_index=True)
+    return {int(e): rows for e, rows in zip(eps, np.split(order, starts[1:]), strict=True)}
+
+
+def _episode_views(src: Path, info: dict, rows: list[dict], camera: str, table: dict, groups: dict, convert):
+    """``(row, views)`` of every episode, each video file decoded once in a stream (one episode's
+    views in memory at a time, converted by ``convert`` as they are decoded)."""
+    import imageio.v3 as iio
+
+    fps = float(info["fps"])
+    spans = []
+    for row in rows:
+        e, n = int(row["episode_index"]), int(row["length"])
+        sel = groups.get(e, np.zeros(0, dtype=int))
+        if len(sel) != n:
+            raise DatasetError(f"{src}: episode {e} has {len(sel)} frames in data/, {n} in its metadata")
+        key = (int(row[f"videos/{camera}/chunk_index"]), int(row[f"videos/{camera}/file_index"]))
+        t0 = float(np.asarray(table["timestamp"])[sel[0]]) if n else 0.0  # a video frame's time: from + t
+        spans.append((key, round((row[f"videos/{camera}/from_timestamp"] + t0) * fps), n, row))
+    spans.sort(key=lambda s: (s[0], s[1]))
+    for key in dict.fromkeys(s[0] for s in spans):
+        vid = src / info["video_path"].format(video_key=camera, chunk_index=key[0], file_index=key[1])
+        if not vid.exists():
+            raise MissingFileError(f"the LeRobot dataset's video {vid} is missing")
+        todo = [s for s in spans if s[0] == key]
+        frames = enumerate(iio.imiter(vid))
+        k = -1
+        for _, first, n, row in todo:
+            views = []
+            while len(views) < n:
+                k, f = next(frames, (None, None))
+                if k is None:
+                    e = row["episode_index"]
+                    raise DatasetError(f"{vid}: episode {e} needs frames {first}-{first + n}, the video ended")
+                if k >= first:
+                    views.append(convert(f[..., :3]))
+            yield row, views
 
 
 def _store_meta(src: Path, ours: dict | None, arm: bool, size: int, camera_height: float, fps: float):
@@ -471,7 +518,8 @@ def _store_meta(src: Path, ours: dict | None, arm: bool, size: int, camera_heigh
 
 
 def _check_source(src: Path, camera: str, projection: str, odometry: str | None, velocity: str | None):
-    """``(info, exdof.json or None)`` of a LeRobot dataset to import, after the checks."""
+    """``(info, exdof.json or None)`` of a LeRobot dataset to import, after the checks (a ``gs+``
+    export is refused: its views are rotated, its base poses are not the camera's)."""
     info = _read_info(src)
     feats = info["features"]
     if camera not in feats or feats[camera]["dtype"] != "video":
@@ -485,22 +533,20 @@ def _check_source(src: Path, camera: str, projection: str, odometry: str | None,
             raise DatasetError(f"{src}: no feature {key!r}; its features: {sorted(feats)}")
     if odometry is None and velocity is None and ours is None:
         raise ConfigError("give the base's motion: --odometry KEY (x, y, yaw) or --base-velocity KEY (v, omega)")
+    if ours is not None and ours.get("mode") == "gs+":
+        raise ConfigError(
+            f"{src} is a gs+ export: its views are already virtually rotated (its base poses are not the virtual "
+            "camera's). Import its gs- export: training applies VCR itself"
+        )
+    if (
+        ours is not None
+        and ours.get("mode") == "eval"
+        and odometry is None
+        and velocity is None
+        and "camera" not in ours
+    ):
+        raise ConfigError(f"{src} is an evaluation export of an older exdof: it does not record its camera model")
     return info, ours
-
-
-def _episode_frames(src: Path, info: dict, row: dict, camera: str, n: int, cache: dict) -> np.ndarray:
-    """The episode's ``n`` frames of video ``camera`` (its file decoded once, kept in ``cache``)."""
-    chunk, file = row[f"videos/{camera}/chunk_index"], row[f"videos/{camera}/file_index"]
-    vid = src / info["video_path"].format(video_key=camera, chunk_index=chunk, file_index=file)
-    if vid not in cache:
-        cache.clear()
-        cache[vid] = _video_frames(vid)
-    first = round(row[f"videos/{camera}/from_timestamp"] * float(info["fps"]))
-    frames = cache[vid][first : first + n]
-    if len(frames) != n:
-        e = row["episode_index"]
-        raise DatasetError(f"{vid}: episode {e} needs frames {first}-{first + n}, the video has {len(cache[vid])}")
-    return frames
 
 
 def _episode_motion(table: dict, sel: np.ndarray, t: np.ndarray, keys: tuple, own: bool, T_c: np.ndarray | None):
@@ -533,17 +579,20 @@ def _view(img: np.ndarray, size: int, projection: str, circle: np.ndarray) -> np
     return img * circle  # black outside the image circles, as exdof stores views (the codec rings there)
 
 
-def _read_parquets(folder: Path) -> dict | list[dict]:
+def _read_parquets(folder: Path, columns: list[str] | None = None) -> dict | list[dict]:
+    """The parquet files of ``folder`` (``chunk-XXX/file-XXX.parquet``): ``data/`` as columns
+    (only ``columns`` when given), ``meta/episodes/`` as rows without their stats."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     paths = sorted(folder.glob("*/*.parquet"))
     if not paths:
         raise MissingFileError(f"{folder}: no parquet files (chunk-XXX/file-XXX.parquet)")
-    table = pa.concat_tables([pq.read_table(p) for p in paths])
     if folder.name == "episodes":
-        cols = [c for c in table.column_names if not c.startswith("stats/")]
-        return table.select(cols).to_pylist()
+        tables = [pq.read_table(p) for p in paths]
+        tables = [t.select([c for c in t.column_names if not c.startswith("stats/")]) for t in tables]
+        return pa.concat_tables(tables).to_pylist()
+    table = pa.concat_tables([pq.read_table(p, columns=columns) for p in paths])
     return {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
 
 

@@ -14,8 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from exdof.data.lerobot import actions_of, pose_to_state, write_lerobot
-from exdof.errors import EvalError, MissingFileError
+from exdof.data.store import camera_meta
+from exdof.errors import EvalError
 from exdof.eval.report import load_trials
+from exdof.geometry import DualFisheye
+from exdof.geometry.kinematics import T_FLANGE_FROM_CAMERA
 from exdof.provenance import provenance
 
 __all__ = ["export_trials_lerobot"]
@@ -24,11 +27,17 @@ __all__ = ["export_trials_lerobot"]
 _TRIAL_KEYS = ("key", "method", "data", "world", "trial", "success", "e_p", "e_r")
 
 
-def export_trials_lerobot(run: str | Path, out: str | Path, fps: int = 2) -> dict:
+def export_trials_lerobot(run: str | Path, out: str | Path) -> dict:
     """Write the recorded trials of the evaluation folder ``run`` to ``out``; returns
-    ``info.json``'s contents. ``fps``: the control rate (2 Hz)."""
+    ``info.json``'s contents. The frame rate is the evaluation's control rate (its ``period``);
+    a step that took longer than a period keeps its own time in ``observation.time``."""
     run = Path(run)
     trials = load_trials(run)
+    config = json.loads((run / "config.json").read_text()) if (run / "config.json").exists() else {}
+    period = float(config.get("config", {}).get("period", 0.5))
+    fps = round(1.0 / period)
+    if abs(fps * period - 1.0) > 1e-6:
+        raise EvalError(f"{run}: LeRobot needs an integer frame rate; the control period is {period} s")
     rec = [i for i, r in enumerate(trials["recording"]) if r and (run / r / "views.npz").exists()]
     if not rec:
         have = sum(1 for r in trials["recording"] if r)
@@ -55,15 +64,21 @@ def export_trials_lerobot(run: str | Path, out: str | Path, fps: int = 2) -> dic
                 "action": actions_of(T),
                 "observation.errors": np.asarray([[r["e_p"], r["e_r"]] for r in records], dtype=np.float64),
                 "observation.joints": np.asarray([r["joints"] for r in records], dtype=np.float64),
+                "observation.time": np.asarray([[r["time"]] for r in records], dtype=np.float64),
                 "meta": {**meta, "recording": str(folder.relative_to(run))},
             }
 
     # Methods may see the world at different sizes (an oracle at the renderer's default): one size.
     sizes = [int(np.load(run / trials["recording"][i] / "views.npz")["goal"].shape[0]) for i in rec]
     size = max(set(sizes), key=sizes.count)
-    meta = {"mode": "eval", "source": str(run.resolve()), "provenance": provenance(command="exdof eval export lerobot")}
-    if not (run / "trials.parquet").exists() and not (run / "trials.jsonl").exists():
-        raise MissingFileError(f"{run}: no trials")
+    meta = {
+        "mode": "eval",
+        "camera": camera_meta(DualFisheye(size)),
+        "T_c": None,
+        "T_flange_camera": T_FLANGE_FROM_CAMERA.tolist(),
+        "source": str(run.resolve()),
+        "provenance": provenance(command="exdof eval export lerobot"),
+    }
     return write_lerobot(out, episodes(), fps, size, "ur3e", meta)
 
 
