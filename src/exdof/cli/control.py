@@ -159,7 +159,7 @@ def _run_sim(args: argparse.Namespace) -> int:
 
     import exdof.sim  # noqa: F401  (headless GL before MuJoCo)
     from exdof.control import SimArm
-    from exdof.control.episode import run_episode, sample_start, write_episode
+    from exdof.control.episode import run_episode, sample_start
     from exdof.geometry.kinematics import READY
     from exdof.provenance import provenance
     from exdof.sim import make_world
@@ -193,12 +193,20 @@ def _run_sim(args: argparse.Namespace) -> int:
         period=args.period,
         config=ctrl.config.__dict__,
     )
+    _write(ep, args, meta)
+    return 0
+
+
+def _write(ep, args: argparse.Namespace, meta: dict) -> dict:
+    """Write the episode's files to ``--out`` and print its summary and paths; returns the summary."""
+    from exdof.control.episode import write_episode
+
     paths = write_episode(ep, args.out, video=not args.no_video, rerun=not args.no_rerun, meta=meta)
     s = ep.summary
     print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in s.items()}))
     for kind, path in paths.items():
         print(f"{kind}: {path}")
-    return 0
+    return s
 
 
 def _run_real(args: argparse.Namespace) -> int:
@@ -206,7 +214,7 @@ def _run_real(args: argparse.Namespace) -> int:
     the arm goes there to take it), the start where the arm is (or ``--start-joints``)."""
     import torch
 
-    from exdof.control.episode import run_episode, write_episode
+    from exdof.control.episode import run_episode
     from exdof.hardware.cameras import check_camera
     from exdof.hardware.goals import read_goal
     from exdof.models.io import read_model_json
@@ -267,11 +275,7 @@ def _run_real(args: argparse.Namespace) -> int:
         trajectories=len(arm.trajectories),
         config=ctrl.config.__dict__,
     )
-    paths = write_episode(ep, args.out, video=not args.no_video, rerun=not args.no_rerun, meta=meta)
-    s = ep.summary
-    print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in s.items()}))
-    for kind, path in paths.items():
-        print(f"{kind}: {path}")
+    s = _write(ep, args, meta)
     if s["stopped"]:
         print(f"the episode ended: {s['stopped']}")
     return 0 if not s["stopped"] else 1

@@ -12,7 +12,7 @@ z up) sits at :data:`T_FLANGE_FROM_CAMERA` in the flange frame.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -218,16 +218,11 @@ UR_MODELS: dict[str, URModel] = {
         shoulder_offset=0.176,
         elbow_offset=-0.137,
     ),
-    "ur16e": URModel(
-        "ur16e",
-        d=(0.1807, 0.0, 0.0, 0.17415, 0.11985, 0.11655),
-        a=(0.0, -0.4784, -0.36, 0.0, 0.0, 0.0),
-        velocity_limits=(120 * _DEG, 120 * _DEG, 180 * _DEG, 180 * _DEG, 180 * _DEG, 180 * _DEG),
-        link_radii=(0.09, 0.085, 0.07, 0.056, 0.056, 0.05),
-        shoulder_offset=0.176,
-        elbow_offset=-0.137,
-    ),
 }
+
+
+#: The UR16e: the UR10e's base, wrist and offsets, shorter arms.
+UR_MODELS["ur16e"] = replace(UR_MODELS["ur10e"], name="ur16e", a=(0.0, -0.4784, -0.36, 0.0, 0.0, 0.0))
 
 
 def ur_model(name: str) -> URModel:
