@@ -33,23 +33,47 @@ from exdof.errors import ShapeError as ShapeError
 from exdof.errors import TrainError as TrainError
 from exdof.errors import UnknownKeyError as UnknownKeyError
 from exdof.errors import WorldError as WorldError
-from exdof.geometry import (
-    DualFisheye,
-    KannalaBrandt,
-    LensModel,
-    Warp,
-    action_to_pose,
-    expand_action,
-    get_lens,
-    integrate_unicycle,
-    matrix_to_rpy,
-    planar_to_pose,
-    pose_to_action,
-    random_rotation,
-    rotation_angle,
-    rpy_to_matrix,
-)
-from exdof.models.pretrained import pretrained_runs
+
+#: The geometry API and the shipped weights, imported on first use (``exdof.DualFisheye``): the
+#: ``exdof`` command starts without torch, so a command that fails early (a wrong address, a
+#: missing file) fails at once.
+_LAZY = {
+    **{
+        name: "exdof.geometry"
+        for name in (
+            "DualFisheye",
+            "KannalaBrandt",
+            "LensModel",
+            "Warp",
+            "action_to_pose",
+            "expand_action",
+            "get_lens",
+            "integrate_unicycle",
+            "matrix_to_rpy",
+            "planar_to_pose",
+            "pose_to_action",
+            "random_rotation",
+            "rotation_angle",
+            "rpy_to_matrix",
+        )
+    },
+    "pretrained_runs": "exdof.models.pretrained",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'exdof' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
+
 
 __all__ = [
     *errors.__all__,  # every error class

@@ -60,3 +60,24 @@ def test_bad_angles_exit_nonzero():
         [sys.executable, "-m", "exdof.cli.main", "vcr", "--fov", "45", "-o", "x.png"], capture_output=True, text=True
     )
     assert proc.returncode == 2 and "fov must be between" in proc.stderr
+
+
+def test_the_command_line_starts_without_torch_and_its_copies_agree():
+    """The ``exdof`` command imports no torch before a command runs (so a wrong address fails at
+    once), and the constants it keeps for that are the library's."""
+    import subprocess
+    import sys
+
+    from exdof.assets import EXAMPLE_IMAGE as LIBRARY_EXAMPLE
+    from exdof.cli import demo, vcr
+    from exdof.models.pretrained import PRETRAINED_PRESET
+
+    code = "import sys, exdof, exdof.cli.main; print('torch' in sys.modules)"
+    assert (
+        subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+        == "False"
+    )
+    assert vcr.EXAMPLE_IMAGE == LIBRARY_EXAMPLE and demo.SHIPPED == PRETRAINED_PRESET
+    import exdof
+
+    assert exdof.DualFisheye(8).size == 8 and "DualFisheye" in dir(exdof)

@@ -87,6 +87,31 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_control)
 
 
+#: The UR controller's RTDE port.
+RTDE_PORT = 30004
+
+
+def preflight(argv: list[str]) -> str | None:
+    """Before anything heavy loads: with ``--robot ur --host IP`` (not ``fake``), whether the
+    address answers on the RTDE port within a second; the one-line error when it does not."""
+    import socket
+
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--robot", default="ur" if argv[:1] != ["control"] else "sim")
+    p.add_argument("--host", default=None)
+    known, _ = p.parse_known_args(argv[1:])
+    if known.robot != "ur" or not known.host or known.host == "fake":
+        return None
+    try:
+        socket.create_connection((known.host, RTDE_PORT), timeout=1.0).close()
+    except OSError as exc:
+        return (
+            f"no UR controller answers at {known.host} (RTDE port {RTDE_PORT}): {exc.strerror or exc}. Check the "
+            "address, the network and that the arm is powered on and in remote control."
+        )
+    return None
+
+
 def add_arm_arguments(p: argparse.ArgumentParser) -> None:
     """The real arm's flags (``--robot ur``), shared by ``control`` and the ``robot`` commands."""
     g = p.add_argument_group("real arm (--robot ur)")

@@ -9,7 +9,10 @@ import time
 from pathlib import Path
 
 from exdof.errors import ConfigError, WorldError
-from exdof.models.pretrained import PRETRAINED_PRESET
+
+#: The shipped weights' preset (exdof.models.pretrained.PRETRAINED_PRESET, which a test holds equal;
+#: not imported here, so that the command line starts without torch).
+SHIPPED = "cpu"
 
 #: The demo's defaults: a start 15-25 cm and <= 0.3 rad from the goal in ``arm/0``; it runs an
 #: evaluation episode's length (:data:`~exdof.control.episode.EPISODE_STEPS` at 2 Hz).
@@ -39,7 +42,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scene", choices=SCENES, default="grasp", help="goal: over an object on the desk (grasp) or READY")
     p.add_argument("--object", default="can", help="grasp: which object (exdof.sim.objects.OBJECTS)")
     p.add_argument("--steps", type=int, default=EPISODE_STEPS, help=f"control periods (default {EPISODE_STEPS})")
-    p.add_argument("--preset", default=PRETRAINED_PRESET, help=f"which shipped weights (default {PRETRAINED_PRESET})")
+    p.add_argument("--preset", default=SHIPPED, help=f"which shipped weights (default {SHIPPED})")
     p.add_argument(
         "--threads",
         type=int,
@@ -60,7 +63,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     q = sub.add_parser("pretrained", help="the weights shipped with exdof: list them, or export trained runs")
     qs = q.add_subparsers(dest="action", required=True, metavar="ACTION")
     ls = qs.add_parser("list", help="print the shipped runs and their provenance")
-    ls.add_argument("--preset", default=PRETRAINED_PRESET)
+    ls.add_argument("--preset", default=SHIPPED)
     ls.set_defaults(func=run_list)
     ex = qs.add_parser("export", help="write trained runs as shipped weights (float16 safetensors + provenance)")
     ex.add_argument(

@@ -41,6 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Commands that may drive a real arm: the address is tried first (:func:`control.preflight`).
+ARM_COMMANDS = ("control", "capture-goal", "record")
 #: The exit status of a command stopped by an error (argparse's for bad flags).
 ERROR_STATUS = 2
 
@@ -53,6 +55,10 @@ def error_line(command: str, exc: BaseException) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``exdof`` command line ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] and argv[0] in ARM_COMMANDS and (problem := control.preflight(argv)):
+        print(f"exdof {argv[0]}: error: {problem}", file=sys.stderr)  # before torch and the networks load
+        return ERROR_STATUS
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -6,12 +6,9 @@ import argparse
 import math
 from pathlib import Path
 
-import torch
-
-from exdof.assets import EXAMPLE_IMAGE
-from exdof.geometry import DualFisheye, rpy_to_matrix
-from exdof.images import check_dual_fisheye_shape, read_image, write_image
-from exdof.viz import vcr_grid_figure
+#: The shipped example image (exdof.assets.EXAMPLE_IMAGE; not imported here, so that the command
+#: line starts without torch).
+EXAMPLE_IMAGE = Path(__file__).resolve().parents[1] / "assets" / "example_dualfisheye.png"
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -53,6 +50,12 @@ def _fov(text: str) -> float:
 
 
 def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from exdof.geometry import DualFisheye, rpy_to_matrix
+    from exdof.images import check_dual_fisheye_shape, read_image, write_image
+    from exdof.viz import vcr_grid_figure
+
     image = read_image(args.image)
     size = check_dual_fisheye_shape(image, source=str(args.image))
     cam = DualFisheye(size, fov=math.radians(args.fov), lens=args.lens)

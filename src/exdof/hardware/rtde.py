@@ -32,6 +32,7 @@ __all__ = [
     "RECEIVE_METHODS",
     "SAFETY_MODES",
     "FakeUR",
+    "RTDELost",
     "connect",
 ]
 
@@ -107,6 +108,12 @@ def connect(host: str, frequency: float = 500.0):
             "Put the arm in remote control mode (e-series: the teach pendant's mode switch)."
         ) from exc
     return receive, control
+
+
+class RTDELost(RuntimeError):
+    """What ``ur_rtde``'s interfaces raise on a lost connection (a ``RuntimeError``); the fake
+    raises it the same way, and :class:`~exdof.hardware.ur.URArm` turns it into
+    :class:`~exdof.errors.RobotStopped`."""
 
 
 @dataclass
@@ -193,7 +200,7 @@ class FakeUR:
     def _alive(self) -> None:
         self._tick()
         if not self.connected:
-            raise RuntimeError("RTDE: the connection to the fake controller was lost")
+            raise RTDELost("RTDE: the connection to the fake controller was lost")
 
     # what ur_rtde's servoJ does, for the fake
     def _servo(self, q: Sequence[float], time_s: float) -> bool:
