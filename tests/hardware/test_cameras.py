@@ -135,3 +135,18 @@ def test_bad_camera_specs_say_what_to_give():
         open_camera("theta-s:/no/such.mp4")
     with pytest.raises(ConfigError, match="--host fake"):
         open_camera("sim")
+
+
+def test_a_live_source_returns_frames_that_arrive_after_the_call(tmp_path):
+    """A device is read by a thread that keeps the newest frame; each read waits for the second
+    frame after it (here on a file read as if live), and the end of the stream is an error."""
+    from exdof.hardware.cameras import VideoSource
+
+    frames = [np.full((32, 64, 3), 40 * k, np.uint8) for k in range(6)]
+    src = VideoSource(_mp4(tmp_path / "live.mp4", frames), live=True, timeout=5.0)
+    got = src.read()
+    assert got.shape == (32, 64, 3) and got.mean() > 20  # never the first frame: the second to arrive
+    with pytest.raises(CameraError):
+        for _ in range(10):
+            src.read()
+    src.close()

@@ -77,6 +77,12 @@ def add_import_parser(dsub: argparse._SubParsersAction) -> None:
     )
     ex.add_argument("--repo-id", default=None, help="the dataset's name on the Hub (recorded in meta/exdof.json)")
     ex.add_argument("--seed", type=int, default=0, help="gs+: seed of the episodes' virtual rotations")
+    ex.add_argument(
+        "--pix-fmt",
+        choices=("yuv444p", "yuv420p"),
+        default="yuv444p",
+        help="video colour: yuv444p (full, default) or yuv420p (plays in browsers, half the colour resolution)",
+    )
     ex.set_defaults(func=run_export)
 
 
@@ -111,7 +117,7 @@ def run_export(args: argparse.Namespace) -> int:
     from exdof.data.lerobot import export_lerobot
 
     mode = args.mode or ("arm" if Dataset(args.src).meta.get("robot") == "arm" else "gs-")
-    info = export_lerobot(args.src, args.out, mode=mode, repo_id=args.repo_id, seed=args.seed)
+    info = export_lerobot(args.src, args.out, mode=mode, repo_id=args.repo_id, seed=args.seed, pix_fmt=args.pix_fmt)
     n, frames = info["total_episodes"], info["total_frames"]
     print(f"{args.out}: LeRobot {info['codebase_version']}, {n} episodes, {frames} frames ({mode})")
     return 0
