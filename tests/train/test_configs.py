@@ -38,7 +38,10 @@ def test_there_are_recorded_configs():
 def test_a_flat_config_reads_the_same_and_round_trips(name, raw):
     cfg = TrainConfig.from_dict(raw)
     flat = cfg.flat()
-    assert {k: v for k, v in raw.items() if k != "extra"} == {k: flat[k] for k in raw if k != "extra"}
+    if "sample" in raw:  # written nested (TrainConfig.to_dict), as runs are now
+        assert json.loads(json.dumps(cfg.to_dict())) == raw
+    else:  # written flat, as runs were before the composed configs
+        assert {k: v for k, v in raw.items() if k != "extra"} == {k: flat[k] for k in raw if k != "extra"}
     assert TrainConfig.from_dict(cfg.to_dict()) == cfg == TrainConfig.from_dict(flat)
     assert json.loads(json.dumps(cfg.to_dict())) == cfg.to_dict()
 
