@@ -75,22 +75,4 @@ def __dir__() -> list[str]:
     return sorted(set(globals()) | set(_LAZY))
 
 
-__all__ = [
-    *errors.__all__,  # every error class
-    "DualFisheye",
-    "KannalaBrandt",
-    "LensModel",
-    "Warp",
-    "__version__",
-    "action_to_pose",
-    "expand_action",
-    "get_lens",
-    "integrate_unicycle",
-    "matrix_to_rpy",
-    "planar_to_pose",
-    "pose_to_action",
-    "pretrained_runs",
-    "random_rotation",
-    "rotation_angle",
-    "rpy_to_matrix",
-]
+__all__ = [*errors.__all__, "__version__", *sorted(_LAZY)]  # the errors, the version, the lazy API
