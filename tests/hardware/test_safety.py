@@ -163,7 +163,8 @@ def test_box_and_planes_refused(dq):
     if not reasons or reasons[0][1] not in ("workspace", "keep-out"):
         q1 = Q0 + np.array([0, 0.9, 0, 0, 0, 0])  # the tool into the desk
     arm, fake = _arm(safety)
-    assert _refused(arm, fake, _line(Q0, q1, duration=1.0, n=100)) in ("workspace", "keep-out", "self-collision")
+    # slow enough that no speed cap comes first (the camera under 1.5 m/s)
+    assert _refused(arm, fake, _line(Q0, q1, duration=4.0, n=200)) in ("workspace", "keep-out", "self-collision")
 
 
 @given(dq=st.lists(st.floats(-0.3, 0.3), min_size=6, max_size=6))
