@@ -130,10 +130,9 @@ def open_arm(settings: ArmSettings, size: int = 64, confirm=None) -> URArm:
 
     sim = SimArm(make_world(s.world), camera=DualFisheye(size))
     fake = FakeUR(q=np.array(s.joints if s.joints is not None else READY), frequency=s.frequency)
-    holder: dict[str, URArm] = {}
 
     def render() -> np.ndarray:  # the world seen from the fake's joints
-        sim.reset(holder["arm"].last_joints)
+        sim.reset(fake.q)
         return sim.image()
 
     if s.camera.split(":")[0] == "sim":
@@ -145,5 +144,4 @@ def open_arm(settings: ArmSettings, size: int = 64, confirm=None) -> URArm:
     kw["T_world_from_base"] = sim.T_world_from_base
     arm = URArm(fake.receive, fake.control, camera, collision=sim.in_collision, **kw)
     arm.fake, arm.sim = fake, sim
-    holder["arm"] = arm
     return arm
