@@ -171,7 +171,10 @@ def test_box_and_planes_refused(dq):
 @CASES
 def test_start_elsewhere_refused(dq):
     arm, fake = _arm()
-    q_start = Q0 + np.array(dq) + 0.05
+    # at least 0.05 rad off on the first joint, whatever the rest: beyond the 0.01 rad tolerance
+    off = np.array(dq)
+    off[0] = np.copysign(0.05 + abs(off[0]), off[0])
+    q_start = Q0 + off
     assert _refused(arm, fake, _line(q_start, q_start + 0.01, duration=5.0)) == "start"
 
 

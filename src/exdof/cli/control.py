@@ -155,20 +155,26 @@ def _ask(text: str) -> bool:
     return reply.strip().lower() in ("y", "yes")
 
 
-def _controller(args: argparse.Namespace):
-    from exdof.control import make_controller
+def _runs(args: argparse.Namespace) -> dict:
+    """The runs ``--runs`` names, or the shipped weights that ``--controller`` uses."""
     from exdof.control.controllers import NEEDS, OPTIONAL
     from exdof.models.pretrained import pretrained_runs
+
+    if args.runs:
+        return parse_runs(args.runs)
+    return {r: d for r, d in pretrained_runs().items() if r in NEEDS[args.controller] + OPTIONAL[args.controller]}
+
+
+def _controller(args: argparse.Namespace, runs: dict | None = None):
+    """The controller of ``args`` on ``runs`` (default :func:`_runs`); returns it and its runs."""
+    from exdof.control import make_controller
 
     overrides = {k: v for k, v in (("eta_p", args.eta_p), ("eta_r", args.eta_r)) if v is not None}
     if args.mask_robot:
         overrides["mask_robot"] = True
     if args.gain is not None:
         overrides["gain"] = tuple(args.gain)
-    if args.runs:
-        runs = parse_runs(args.runs)
-    else:  # the shipped weights this controller uses
-        runs = {r: d for r, d in pretrained_runs().items() if r in NEEDS[args.controller] + OPTIONAL[args.controller]}
+    runs = _runs(args) if runs is None else runs
     ctrl = make_controller(args.controller, runs=runs, seed=args.seed, device=args.device, **overrides)
     return ctrl, runs
 
@@ -243,7 +249,6 @@ def _run_real(args: argparse.Namespace) -> int:
     from exdof.hardware.cameras import check_camera
     from exdof.hardware.goals import read_goal
     from exdof.models.io import read_model_json
-    from exdof.models.pretrained import pretrained_runs
     from exdof.provenance import provenance
 
     if args.steps < 1 or args.period <= 0:
@@ -257,7 +262,7 @@ def _run_real(args: argparse.Namespace) -> int:
         )
     if args.threads:
         torch.set_num_threads(args.threads)
-    runs = parse_runs(args.runs) if args.runs else pretrained_runs()
+    runs = _runs(args)
     cfg = read_model_json(next(iter(runs.values())))["config"]
     size = int((cfg.get("camera") or {}).get("size", cfg["size"]))
     start = parse_joints(args.start_joints, "start-joints")
@@ -266,7 +271,7 @@ def _run_real(args: argparse.Namespace) -> int:
     # The arm first: a wrong address fails at once, before the networks load.
     arm = arm_from_args(args, size, start=start if args.host == "fake" else None)
     try:
-        ctrl, runs = _controller(args)
+        ctrl, runs = _controller(args, runs)
         check_camera(arm.camera, ctrl.camera)
         ep = run_episode(
             arm,

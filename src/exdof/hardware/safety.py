@@ -118,6 +118,8 @@ class SafetyLimits:
     tool_radius: float = 0.06
     start_tolerance: float = 0.01
     rate_tolerance: float = 0.02
+    #: The self-collision pairs per camera mount (filled on first use; not a setting).
+    _pairs_cache: dict[bytes, np.ndarray] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         model_limits = np.asarray(self.model.joint_limits, dtype=np.float64)
@@ -214,10 +216,9 @@ class SafetyLimits:
 
     def _self_pairs_cached(self, T_flange_from_camera: np.ndarray) -> np.ndarray:
         key = np.asarray(T_flange_from_camera, dtype=np.float64).round(9).tobytes()
-        cache = self.__dict__.setdefault("_pairs_cache", {})
-        if key not in cache:
-            cache[key] = self._self_pairs(T_flange_from_camera)
-        return cache[key]
+        if key not in self._pairs_cache:
+            self._pairs_cache[key] = self._self_pairs(T_flange_from_camera)
+        return self._pairs_cache[key]
 
     def configuration_reason(self, q: np.ndarray, T_flange_from_camera: np.ndarray) -> str | None:
         """Why configuration ``q`` ``(6,)`` is unsafe, or ``None`` when it is safe."""

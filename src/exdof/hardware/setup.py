@@ -65,7 +65,7 @@ def load_safety(path: str | Path | None, model: str = "ur3e") -> SafetyLimits:
     if path is None:
         return SafetyLimits(model=ur_model(model))
     doc = _read_json(path, "safety")
-    known = {f.name for f in fields(SafetyLimits)} - {"model"}
+    known = {f.name for f in fields(SafetyLimits) if f.init} - {"model"}
     unknown = sorted(set(doc) - known)
     if unknown:
         raise ConfigError(f"{path}: unknown safety settings {unknown}; known: {sorted(known)}")
