@@ -215,7 +215,7 @@ def test_derotate_takes_translations_from_the_derotated_look():
         R_hat = action_to_pose(first[:, -1].double())[:, :3, :3]
         hidden = torch.from_numpy(mask).expand(2, -1, -1)
         seen, seen_hidden = p.derotated_goal(goal, hidden, R_hat)
-        second = plain._look(img, seen, None, seen_hidden)
+        second = plain._look(img, seen, None, seen_hidden, plain.keep)
         out = p.act(img, goal)
     assert torch.allclose(out[..., 3:], first[..., 3:])
     assert torch.allclose(out[..., :3], second[..., :3], atol=1e-6)
@@ -237,3 +237,48 @@ def test_derotate_trains_and_is_checked():
     for bad in (-1, 1.5, True, "2"):
         with pytest.raises(ConfigError, match="derotate"):
             PolicyConfig(size=H, widths=WIDTHS, derotate=bad)
+
+
+ROI = (-0.45, -0.05, 0.45, 0.75)
+
+
+@pytest.mark.parametrize("derotate", [0, 2])
+def test_the_goal_roi_is_all_the_goal_shows(derotate):
+    """With a goal RoI, the goal's pixels outside it cannot reach the actions (in every look,
+    wherever a de-rotation moves them); those inside do, and so does the whole current view."""
+    from exdof.data.samples import roi_mask
+
+    p = _policy(goal_roi=ROI, derotate=derotate, step_bound=(0.05, 0.2))
+    region = roi_mask(p.camera, ROI)
+    assert region.any() and not region[:, H:].any()  # the front lens only
+    assert torch.equal(p.goal_keep, region)
+    img, goal, other = torch.rand(3, 2, 3, H, 2 * H)
+    outside = ~region
+    with torch.no_grad():
+        out = p.act(img, goal)
+        changed = goal.clone()
+        changed[..., outside] = other[..., outside]
+        assert torch.equal(p.act(img, changed), out)
+        inside = goal.clone()
+        inside[..., region] = other[..., region]
+        assert not torch.allclose(p.act(img, inside), out)
+        now = img.clone()
+        now[..., outside] = other[..., outside]
+        assert not torch.allclose(p.act(now, goal), out)
+    whole = _policy(derotate=derotate, step_bound=(0.05, 0.2))
+    with torch.no_grad():
+        assert not torch.allclose(whole.act(img, changed), whole.act(img, goal))
+
+
+def test_the_goal_roi_is_checked_and_survives_a_checkpoint(tmp_path):
+    from exdof.models import load
+
+    for bad in ((0.5, 0, 0.2, 1), (-2, 0, 0, 1), (0, 0, 1), "roi"):
+        with pytest.raises(ConfigError, match="goal_roi"):
+            PolicyConfig(size=H, widths=WIDTHS, goal_roi=bad)
+    p = _policy(goal_roi=ROI, self_mask=encode_mask(_mask()))
+    save_checkpoint(tmp_path / "ckpt", p, torch.optim.Adam(p.parameters()), {"step": 1})
+    q = load(tmp_path / "ckpt")
+    assert q.config == p.config and q.config.goal_roi == ROI
+    assert torch.equal(q.goal_keep, p.goal_keep)
+    assert not (q.goal_keep & q.self_region).any()

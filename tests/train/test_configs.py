@@ -39,7 +39,9 @@ def test_a_flat_config_reads_the_same_and_round_trips(name, raw):
     cfg = TrainConfig.from_dict(raw)
     flat = cfg.flat()
     if "sample" in raw:  # written nested (TrainConfig.to_dict), as runs are now
-        assert json.loads(json.dumps(cfg.to_dict())) == raw
+        now = json.loads(json.dumps(cfg.to_dict()))
+        # every recorded field reads back as written; a field added since takes its default
+        assert {k: ({f: now[k][f] for f in v} if isinstance(v, dict) else now[k]) for k, v in raw.items()} == raw
     else:  # written flat, as runs were before the composed configs
         assert {k: v for k, v in raw.items() if k != "extra"} == {k: flat[k] for k in raw if k != "extra"}
     assert TrainConfig.from_dict(cfg.to_dict()) == cfg == TrainConfig.from_dict(flat)
@@ -144,3 +146,19 @@ def test_precision_resolves_per_device():
     old = resolve("vunet", "tiny", data=("d",), out="o").to_dict()
     del old["optim"]["precision"], old["optim"]["channels_last"]
     assert TrainConfig.from_dict(old).optim == OptimConfig(**{**old["optim"]})
+
+
+def test_goal_roi_is_objnets_and_reaches_its_network():
+    from exdof.cli.main import build_parser
+    from exdof.cli.train import config_from_args
+    from exdof.train.configs import DEFAULT_ROI
+
+    cfg = resolve("objnet", "tiny", data=("d",), out="o", vunet="v", goal_roi=True)
+    assert cfg.net.goal_roi and cfg.model_config().goal_roi == DEFAULT_ROI
+    assert resolve("objnet", "tiny", data=("d",), out="o", vunet="v").model_config().goal_roi is None
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+    for model in ("envnet", "il"):
+        with pytest.raises(ConfigError, match="goal_roi"):
+            resolve(model, "tiny", data=("d",), out="o", vunet="v", goal_roi=True)
+    argv = ["train", "objnet", "--data", "d", "--out", "o", "--vunet", "v", "--preset", "tiny", "--goal-roi"]
+    assert config_from_args(build_parser().parse_args(argv)).net.goal_roi

@@ -92,6 +92,13 @@ def _config_arguments() -> list[tuple[str, dict]]:
                 "(translations from the last look; default 0)",
             },
         ),
+        (
+            "--goal-roi",
+            {
+                "action": "store_true",
+                "help": "objnet: the goal input shows only the RoI (as the paper's masked target image)",
+            },
+        ),
         ("--init", {"help": "start a fresh run from this run's weights (fine-tuning)"}),
         ("--steps", {"type": int, "help": "total optimizer steps"}),
         ("--batch", {"type": int, "help": "global batch"}),

@@ -30,6 +30,11 @@ With a self-view mask (:attr:`PolicyConfig.self_mask`, :mod:`exdof.models.masks`
 the target robot shows in its own camera are set to 0 (grey, as outside the image circles) in
 both inputs, here in ``forward``, so training and run time hide the same pixels; callers may
 hide more per image (a robot's moving links).
+
+With a goal RoI (:attr:`PolicyConfig.goal_roi`, ObjNet) the goal input shows only that rectangle of
+the front lens, as the paper's ObjNet sees its target image masked outside the RoI: the current
+view stays whole, so the network has to find the RoI's content in it, and follows the object
+rather than the scene around it when the two disagree.
 """
 
 from __future__ import annotations
@@ -39,13 +44,13 @@ from dataclasses import asdict, dataclass, replace
 import torch
 from torch import Tensor, nn
 
-from exdof.data.samples import HORIZON
+from exdof.data.samples import HORIZON, roi_mask
 from exdof.errors import ConfigError, ShapeError
 from exdof.geometry import action_to_pose, pose_to_action
 from exdof.models.masks import decode_mask
 from exdof.models.nets import LENS_SIZE, Encoder, check_widths, lenses_to_channels, model_camera
 
-__all__ = ["KINDS", "PolicyConfig", "Policy", "check_step_bound", "compose_increments", "with_derotate"]
+__all__ = ["KINDS", "PolicyConfig", "Policy", "check_roi", "check_step_bound", "compose_increments", "with_derotate"]
 
 KINDS = ("envnet", "objnet", "il")
 
@@ -69,6 +74,9 @@ class PolicyConfig:
             :func:`exdof.models.masks.encode_mask`, ``(size, 2 size)``); ``None``: none.
         derotate: K, the extra looks at the goal de-rotated by the rotation estimate (see the
             module docstring); 0: one look.
+        goal_roi: ``(u0, v0, u1, v1)`` normalised front-lens coordinates (x right, y down): the
+            goal input shows only this rectangle (ObjNet, see the module docstring); ``None``:
+            the whole goal.
     """
 
     kind: str = "envnet"
@@ -81,6 +89,7 @@ class PolicyConfig:
     step_bound: tuple[float, float] | None = None
     self_mask: str | None = None
     derotate: int = 0
+    goal_roi: tuple[float, float, float, float] | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -96,6 +105,8 @@ class PolicyConfig:
             raise ConfigError(f"PolicyConfig derotate is an int >= 0 (extra looks), got {self.derotate!r}")
         if self.step_bound is not None:
             object.__setattr__(self, "step_bound", check_step_bound(self.step_bound, "PolicyConfig step_bound"))
+        if self.goal_roi is not None:
+            object.__setattr__(self, "goal_roi", check_roi(self.goal_roi, "PolicyConfig goal_roi"))
         if self.self_mask is not None:
             shape = decode_mask(self.self_mask).shape
             if shape != (self.size, 2 * self.size):
@@ -122,6 +133,11 @@ class Policy(nn.Module):
         #: ``(H, 2H)`` bool: the target robot's self-view (all False without a self mask).
         self.register_buffer("self_region", shown, persistent=False)
         self.register_buffer("keep", circle & ~shown, persistent=False)
+        region = circle if config.goal_roi is None else roi_mask(self.camera, config.goal_roi)
+        #: ``(H, 2H)`` bool: the goal pixels shown to the network (its RoI, minus the self-view).
+        self.register_buffer("goal_keep", region & ~shown, persistent=False)
+        #: ``(H, 2H)`` bool: the goal's pixels in the image circles but outside its RoI.
+        self.register_buffer("goal_outside", circle & ~region, persistent=False)
         self.encoder = Encoder(12, config.widths)
         self.out = nn.Conv2d(config.widths[-1], 6 * config.horizon, 4, 2, 1)
         if config.step_bound is None:
@@ -134,8 +150,8 @@ class Policy(nn.Module):
     def image_size(self) -> int:
         return self.config.size
 
-    def _input(self, image: Tensor, hide: Tensor | None) -> Tensor:
-        keep = self.keep if hide is None else self.keep & ~hide[:, None]
+    def _input(self, image: Tensor, hide: Tensor | None, keep: Tensor) -> Tensor:
+        keep = keep if hide is None else keep & ~hide[:, None]
         return lenses_to_channels((2.0 * image - 1.0) * keep)
 
     def forward(
@@ -143,23 +159,27 @@ class Policy(nn.Module):
     ) -> Tensor:
         """``(B, N, 6)`` actions; ``hide`` / ``hide_goal`` ``(B, H, 2H)`` bool: more pixels to
         hide in the image / the goal (beside the self mask), e.g. the robot's moving links."""
-        first = self._look(image, goal, hide, hide_goal)
+        first = self._look(image, goal, hide, hide_goal, self.goal_keep)
         if not self.config.derotate:
             return first
-        hidden = self.self_region.expand(goal.shape[0], -1, -1)
+        # What the goal does not show (its self-view, and outside its RoI), rotated with it.
+        hidden = (self.self_region | self.goal_outside).expand(goal.shape[0], -1, -1)
         hidden = hidden if hide_goal is None else hidden | hide_goal
         R_hat = action_to_pose(first[:, -1].detach().double())[:, :3, :3]
         last = self.config.derotate - 1  # only the last look's translations are output
         for k in range(self.config.derotate):
             seen, seen_hidden = self.derotated_goal(goal, hidden, R_hat)
             with torch.set_grad_enabled(torch.is_grad_enabled() and k == last):
-                look = self._look(image, seen, hide, seen_hidden)
+                look = self._look(image, seen, hide, seen_hidden, self.keep)
             R_hat = action_to_pose(look[:, -1].detach().double())[:, :3, :3] @ R_hat
         return torch.cat([look[..., :3], first[..., 3:]], -1)
 
-    def _look(self, image: Tensor, goal: Tensor, hide: Tensor | None, hide_goal: Tensor | None) -> Tensor:
-        """One pass of the network: ``(B, N, 6)`` actions."""
-        x = torch.cat([self._input(image, hide), self._input(goal, hide_goal)], 1)
+    def _look(
+        self, image: Tensor, goal: Tensor, hide: Tensor | None, hide_goal: Tensor | None, goal_keep: Tensor
+    ) -> Tensor:
+        """One pass of the network: ``(B, N, 6)`` actions; ``goal_keep`` ``(H, 2H)``: the goal
+        pixels it may see (before ``hide_goal``)."""
+        x = torch.cat([self._input(image, hide, self.keep), self._input(goal, hide_goal, goal_keep)], 1)
         raw = self.out(self.encoder(x)).float().view(image.shape[0], self.config.horizon, 6)  # float32 under autocast
         bounded = torch.tanh(raw) * self.scale
         if self.config.step_bound is None:
@@ -206,6 +226,18 @@ def with_derotate(policy: Policy, derotate: int) -> Policy:
     other.load_state_dict(policy.state_dict())
     ref = next(policy.parameters())
     return other.to(device=ref.device).train(policy.training)
+
+
+def check_roi(value, name: str = "roi") -> tuple[float, float, float, float]:
+    """``value`` as an RoI ``(u0, v0, u1, v1)`` in normalised lens coordinates, ``-1 <= u0 < u1
+    <= 1`` and the same for v; a :class:`ConfigError` naming ``name`` otherwise."""
+    try:
+        roi = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} is (u0, v0, u1, v1), got {value!r}") from None
+    if len(roi) != 4 or not (-1 <= roi[0] < roi[2] <= 1 and -1 <= roi[1] < roi[3] <= 1):
+        raise ConfigError(f"{name} is (u0, v0, u1, v1) with -1 <= u0 < u1 <= 1 and -1 <= v0 < v1 <= 1, got {value}")
+    return roi
 
 
 def check_step_bound(value, name: str = "step_bound") -> tuple[float, float]:

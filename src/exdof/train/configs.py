@@ -89,6 +89,8 @@ class NetConfig:
             angle; recorded in ``model.json``); ``None``: absolute outputs.
         derotate: policies: extra looks at the goal de-rotated by the policy's own rotation
             estimate (:class:`~exdof.models.PolicyConfig`); 0: one look.
+        goal_roi: ObjNet: the goal input shows only the RoI (``sample.roi``), as the paper's
+            ObjNet sees its target image masked outside it; ``False``: the whole goal.
         action_scale, depth_downsample, max_inverse_depth, refine: VUNet: see
             :class:`~exdof.models.VUNetConfig`.
     """
@@ -100,6 +102,7 @@ class NetConfig:
     max_rotation: float = PolicyConfig.max_rotation
     step_bound: tuple[float, float] | str | None = None
     derotate: int = PolicyConfig.derotate
+    goal_roi: bool = False
     action_scale: tuple[float, float] = VUNetConfig.action_scale
     depth_downsample: int = VUNetConfig.depth_downsample
     max_inverse_depth: float = VUNetConfig.max_inverse_depth
@@ -225,6 +228,8 @@ class TrainConfig:
             raise ConfigError(f"{self.model} trains through a frozen VUNet: pass --vunet RUN")
         if self.model == "objnet" and self.sample.roi is None:
             raise ConfigError("objnet needs an RoI (roi)")
+        if self.net.goal_roi and (self.model != "objnet" or self.sample.roi is None):
+            raise ConfigError(f"goal_roi shows the goal only in ObjNet's RoI: a setting of objnet, not {self.model}")
         if self.model == "vunet" and (
             self.sample.self_mask_file or self.net.step_bound is not None or self.net.derotate
         ):
@@ -279,6 +284,7 @@ class TrainConfig:
             step_bound=step_bound if n.step_bound == "auto" else n.step_bound,
             self_mask=self_mask,
             derotate=n.derotate,
+            goal_roi=self.sample.roi if n.goal_roi else None,
         )
 
     def to_dict(self) -> dict[str, Any]:
