@@ -491,3 +491,12 @@ def test_derotate_at_run_time_uses_the_same_weights_with_more_looks(arm):
     for bad in (-1, 1.5, True):
         with pytest.raises(ControllerError, match="derotate"):
             ControllerConfig(derotate=bad)
+    # rotation_from_looks: the same translations, the rotations corrected by the looks
+    ctrl = make_controller("envnet", models={"envnet": policy}, derotate=2, rotation_from_looks=True)
+    assert ctrl.models["envnet"].config.rotation_from_looks and not policy.config.rotation_from_looks
+    ctrl.reset(goal, goal_mask)
+    spread = ctrl.act(view, arm).proposals["envnet"]
+    np.testing.assert_allclose(spread[:, :3], proposals[2][:, :3], atol=1e-6)
+    assert not np.allclose(spread[:, 3:], proposals[2][:, 3:], atol=1e-4)
+    with pytest.raises(ControllerError, match="rotation_from_looks"):
+        ControllerConfig(rotation_from_looks="yes")

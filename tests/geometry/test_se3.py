@@ -26,6 +26,7 @@ from exdof.geometry.se3 import (
     integrate_unicycle,
     invert_pose,
     make_pose,
+    matrix_to_axis_angle,
     matrix_to_rpy,
     planar_to_pose,
     pose_to_action,
@@ -746,3 +747,30 @@ def test_expand_action_expands_planar_motion_to_six_dof():
     a0 = pose_to_action(expand_action(T_ad, torch.eye(3, dtype=F64), T_c))
     assert int(torch.linalg.matrix_rank(a0, atol=1e-9)) == 3
     assert float(a0[:, 2:5].abs().max()) < 1e-12
+
+
+@pytest.mark.parametrize("angle", ANGLES)
+def test_matrix_to_axis_angle_inverts_rodrigues(angle):
+    """Against the independent Rodrigues matrix: the vector comes back (at pi, up to its sign)
+    and maps to the same rotation, at every angle including the series and near-pi branches."""
+    gen = torch.Generator().manual_seed(3)
+    axis = torch.randn(16, 3, generator=gen, dtype=F64)
+    axis = axis / axis.norm(dim=-1, keepdim=True)
+    ref = torch.from_numpy(np.stack([rodrigues_np(v.numpy()) for v in axis * angle]))
+    got = matrix_to_axis_angle(ref)
+    if angle < math.pi - 1e-6:
+        torch.testing.assert_close(got, axis * angle, atol=1e-7, rtol=1e-6)
+    else:  # v and -v are the same rotation at pi
+        err = torch.minimum((got - axis * angle).norm(dim=-1), (got + axis * angle).norm(dim=-1))
+        assert (err < 1e-6).all(), err
+    torch.testing.assert_close(axis_angle_to_matrix(got), ref, atol=1e-9, rtol=0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_matrix_to_axis_angle_round_trips_random_rotations(seed):
+    R = random_rotation(8, generator=torch.Generator().manual_seed(seed), dtype=F64)
+    v = matrix_to_axis_angle(R)
+    assert (v.norm(dim=-1) <= math.pi + 1e-12).all()
+    torch.testing.assert_close(axis_angle_to_matrix(v), R, atol=1e-9, rtol=0)
+    torch.testing.assert_close(v.norm(dim=-1), rotation_angle(R), atol=1e-9, rtol=0)

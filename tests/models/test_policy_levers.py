@@ -282,3 +282,35 @@ def test_the_goal_roi_is_checked_and_survives_a_checkpoint(tmp_path):
     assert q.config == p.config and q.config.goal_roi == ROI
     assert torch.equal(q.goal_keep, p.goal_keep)
     assert not (q.goal_keep & q.self_region).any()
+
+
+def test_rotation_from_looks_ends_at_the_looks_estimate():
+    """a(N)'s rotation is the looks' final estimate R_hat; a(i)'s is C^(i/N) R(a_1(i)) with
+    C = R_hat R(a_1(N))^T; the translations are those of the plain de-rotated policy."""
+    from exdof.geometry import axis_angle_to_matrix, matrix_to_axis_angle
+
+    kw = {"step_bound": (0.05, 0.2), "self_mask": encode_mask(_mask())}
+    p = _policy(derotate=1, rotation_from_looks=True, **kw)
+    looks = _policy(derotate=1, **kw)
+    plain = _policy(**kw)
+    img, goal = torch.rand(2, 2, 3, H, 2 * H)
+    with torch.no_grad():
+        first = plain.act(img, goal)
+        R0 = action_to_pose(first.double())[..., :3, :3]
+        hidden = torch.from_numpy(_mask()).expand(2, -1, -1)
+        seen, seen_hidden = p.derotated_goal(goal, hidden, R0[:, -1])
+        look = plain._look(img, seen, None, seen_hidden, plain.keep)
+        R_hat = action_to_pose(look[:, -1].double())[:, :3, :3] @ R0[:, -1]
+        out = p.act(img, goal)
+        torch.testing.assert_close(out[..., :3], looks.act(img, goal)[..., :3])
+    R = action_to_pose(out.double())[..., :3, :3]
+    torch.testing.assert_close(R[:, -1], R_hat, atol=2e-6, rtol=0)
+    C = matrix_to_axis_angle(R_hat @ R0[:, -1].transpose(-1, -2))
+    assert (C.norm(dim=-1) > 1e-3).all()  # the looks do correct the rotation here
+    for i in range(first.shape[1]):
+        expect = axis_angle_to_matrix(C * (i + 1) / first.shape[1]) @ R0[:, i]
+        torch.testing.assert_close(R[:, i], expect, atol=2e-6, rtol=0)
+    # gradients reach the weights through the spread rotations
+    p.train()
+    p(img, goal)[..., 3:].square().sum().backward()
+    assert p.out.weight.grad is not None and p.out.weight.grad.abs().sum() > 0

@@ -122,6 +122,9 @@ class ControllerConfig:
             learned to read a view with its self-view hidden.
         derotate: the policies' de-rotated looks at the goal (:class:`~exdof.models.PolicyConfig`
             ``derotate``) at run time; ``None``: as each policy was trained.
+        rotation_from_looks: whether the looks' rotation estimate corrects the output's
+            rotations (:class:`~exdof.models.PolicyConfig` ``rotation_from_looks``); ``None``:
+            as each policy was trained.
         other_before_stuck: ``full`` only: when no step of the selected policy's sequence plans,
             try the other policy's sequence (EnvNet's as refined, ObjNet's as proposed) before
             the system is stuck (False: the paper's system, stuck after the selected N steps).
@@ -145,6 +148,7 @@ class ControllerConfig:
     other_before_stuck: bool = False
     hide_links: bool = True
     derotate: int | None = None
+    rotation_from_looks: bool | None = None
     seed: int = 0
     device: str = "cpu"
 
@@ -182,6 +186,8 @@ class ControllerConfig:
             isinstance(self.derotate, bool) or not isinstance(self.derotate, int) or self.derotate < 0
         ):
             raise ControllerError(f"derotate must be None or an int >= 0, got {self.derotate!r}")
+        if self.rotation_from_looks is not None and not isinstance(self.rotation_from_looks, bool):
+            raise ControllerError(f"rotation_from_looks must be None or a bool, got {self.rotation_from_looks!r}")
         if self.refine_iters < 0 or self.refine_lr <= 0:
             raise ControllerError(
                 f"refine_iters must be >= 0 and refine_lr > 0, got {self.refine_iters} and {self.refine_lr}"
@@ -389,8 +395,11 @@ class NetworkController(Controller):
     name = "base"
 
     def __init__(self, models: dict[str, torch.nn.Module], config: ControllerConfig, planner_options=None) -> None:
-        if config.derotate is not None:
-            models = {k: with_derotate(m, config.derotate) if isinstance(m, Policy) else m for k, m in models.items()}
+        if config.derotate is not None or config.rotation_from_looks is not None:
+            models = {
+                k: with_derotate(m, config.derotate, config.rotation_from_looks) if isinstance(m, Policy) else m
+                for k, m in models.items()
+            }
         self.models, self.config = models, config
         self.device = torch.device(config.device)
         first = next(iter(models.values()))

@@ -34,6 +34,7 @@ __all__ = [
     "integrate_unicycle",
     "invert_pose",
     "make_pose",
+    "matrix_to_axis_angle",
     "matrix_to_rpy",
     "planar_to_pose",
     "pose_to_action",
@@ -190,6 +191,31 @@ def axis_angle_to_matrix(rotvec: Tensor) -> Tensor:
     )
     eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device)
     return eye + a * K + b * (K @ K)
+
+
+def matrix_to_axis_angle(R: Tensor) -> Tensor:
+    """Rotation ``(..., 3, 3)`` -> rotation vector ``(..., 3)`` (axis times angle, the angle in
+    [0, pi]): the inverse of :func:`axis_angle_to_matrix`. Accurate near 0 (a series for
+    ``angle / sin``) and near pi, where the axis comes from the symmetric part (at exactly pi
+    either of the two opposite vectors is returned)."""
+    _check_last(R, (3, 3), "R")
+    angle = rotation_angle(R)[..., None]
+    skew = 0.5 * torch.stack(
+        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], dim=-1
+    )  # axis * sin(angle)
+    small = angle < 1e-3
+    sin = torch.where(small, torch.ones_like(angle), torch.sin(angle))
+    ratio = torch.where(small, 1.0 + angle * angle / 6.0, angle / sin)
+    near_pi = angle > math.pi - 1e-2
+    # n n^T = (R + R^T - 2 cos I) / (2 (1 - cos)): the column with the largest diagonal, normalised.
+    cos = torch.cos(angle)[..., None]
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)
+    nn = (R + R.transpose(-1, -2) - 2.0 * cos * eye) / (2.0 * (1.0 - cos)).clamp_min(1e-12)
+    k = torch.diagonal(nn, dim1=-2, dim2=-1).argmax(-1)
+    col = torch.take_along_dim(nn, k[..., None, None].expand(*k.shape, 3, 1), dim=-1)[..., 0]
+    axis = col / torch.linalg.vector_norm(col, dim=-1, keepdim=True).clamp_min(1e-12)
+    sign = torch.where((axis * skew).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(R.dtype)
+    return torch.where(near_pi, sign * axis * angle, skew * ratio)
 
 
 def _w_minus_sin(w: Tensor) -> Tensor:

@@ -24,7 +24,10 @@ small parallax that tells the translation (on the arm's views the translation's 
 as is and 0.8-0.9 with the goal de-rotated by the true rotation, docs/ablation.md), so the
 output keeps the first look's rotations and takes the translations of the last look. The
 estimates are detached between looks (the warp is not differentiated in ``R_hat``); the pixels
-hidden in the goal are rotated with it.
+hidden in the goal are rotated with it. With :attr:`PolicyConfig.rotation_from_looks` the output
+takes the looks' rotation estimate too: the correction ``C = R_hat R(a_1(N))^T`` of the first
+look's a(N) is spread along the sequence, ``R(a(i)) <- C^(i/N) R(a_1(i))`` (a geodesic share), so
+a(N)'s rotation is the final ``R_hat``.
 
 With a self-view mask (:attr:`PolicyConfig.self_mask`, :mod:`exdof.models.masks`) the pixels where
 the target robot shows in its own camera are set to 0 (grey, as outside the image circles) in
@@ -46,7 +49,7 @@ from torch import Tensor, nn
 
 from exdof.data.samples import HORIZON, roi_mask
 from exdof.errors import ConfigError, ShapeError
-from exdof.geometry import action_to_pose, pose_to_action
+from exdof.geometry import action_to_pose, axis_angle_to_matrix, matrix_to_axis_angle, matrix_to_rpy, pose_to_action
 from exdof.models.masks import decode_mask
 from exdof.models.nets import LENS_SIZE, Encoder, check_widths, lenses_to_channels, model_camera
 
@@ -74,6 +77,8 @@ class PolicyConfig:
             :func:`exdof.models.masks.encode_mask`, ``(size, 2 size)``); ``None``: none.
         derotate: K, the extra looks at the goal de-rotated by the rotation estimate (see the
             module docstring); 0: one look.
+        rotation_from_looks: with ``derotate``: the rotations take the looks' refined estimate
+            (see the module docstring); ``False``: the first look's.
         goal_roi: ``(u0, v0, u1, v1)`` normalised front-lens coordinates (x right, y down): the
             goal input shows only this rectangle (ObjNet, see the module docstring); ``None``:
             the whole goal.
@@ -89,6 +94,7 @@ class PolicyConfig:
     step_bound: tuple[float, float] | None = None
     self_mask: str | None = None
     derotate: int = 0
+    rotation_from_looks: bool = False
     goal_roi: tuple[float, float, float, float] | None = None
 
     def __post_init__(self) -> None:
@@ -172,7 +178,22 @@ class Policy(nn.Module):
             with torch.set_grad_enabled(torch.is_grad_enabled() and k == last):
                 look = self._look(image, seen, hide, seen_hidden, self.keep)
             R_hat = action_to_pose(look[:, -1].detach().double())[:, :3, :3] @ R_hat
-        return torch.cat([look[..., :3], first[..., 3:]], -1)
+        rotations = first[..., 3:]
+        if self.config.rotation_from_looks:
+            rotations = self._spread_rotation(first, R_hat)
+        return torch.cat([look[..., :3], rotations], -1)
+
+    @staticmethod
+    def _spread_rotation(first: Tensor, R_hat: Tensor) -> Tensor:
+        """The rotations ``(B, N, 3)`` (roll, pitch, yaw) of ``first`` ``(B, N, 6)`` corrected
+        toward the estimate ``R_hat`` ``(B, 3, 3)`` of a(N)'s rotation: ``C^(i/N) R(a(i))``."""
+        with torch.autocast(first.device.type, enabled=False):
+            R = action_to_pose(first.double())[..., :3, :3]  # (B, N, 3, 3)
+            C = matrix_to_axis_angle(R_hat @ R[:, -1].detach().transpose(-1, -2))  # (B, 3)
+            N = first.shape[1]
+            share = torch.arange(1, N + 1, dtype=C.dtype, device=C.device) / N
+            Ci = axis_angle_to_matrix(C[:, None] * share[None, :, None])  # (B, N, 3, 3)
+            return matrix_to_rpy(Ci @ R).to(first.dtype)
 
     def _look(
         self, image: Tensor, goal: Tensor, hide: Tensor | None, hide_goal: Tensor | None, goal_keep: Tensor
@@ -217,12 +238,14 @@ class Policy(nn.Module):
         return self(image, goal, hide, hide_goal)
 
 
-def with_derotate(policy: Policy, derotate: int) -> Policy:
-    """``policy`` with ``derotate`` de-rotated looks (the same weights, in a new module on the
-    same device and in its mode); ``policy`` itself when it already has them."""
-    if policy.config.derotate == derotate:
+def with_derotate(policy: Policy, derotate: int | None, rotation_from_looks: bool | None = None) -> Policy:
+    """``policy`` with ``derotate`` de-rotated looks and ``rotation_from_looks`` (``None``: as it
+    is; the same weights, in a new module on the same device and in its mode); ``policy`` itself
+    when it already has them."""
+    changes = {k: v for k, v in (("derotate", derotate), ("rotation_from_looks", rotation_from_looks)) if v is not None}
+    if all(getattr(policy.config, k) == v for k, v in changes.items()):
         return policy
-    other = Policy(replace(policy.config, derotate=derotate))
+    other = Policy(replace(policy.config, **changes))
     other.load_state_dict(policy.state_dict())
     ref = next(policy.parameters())
     return other.to(device=ref.device).train(policy.training)
