@@ -3,6 +3,7 @@ written now, the flat one of every run written before), read with the same meani
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -11,7 +12,7 @@ import pytest
 import exdof
 from exdof.errors import ConfigError
 from exdof.models.io import read_model_json
-from exdof.train.configs import FLAT_NAMES, PARTS, TrainConfig, flat_config, resolve, run_config
+from exdof.train.configs import FLAT_NAMES, PARTS, OptimConfig, TrainConfig, flat_config, lr_at, resolve, run_config
 
 ROOT = Path(exdof.__file__).resolve().parents[2]
 PACKAGE = Path(exdof.__file__).resolve().parent
@@ -162,3 +163,15 @@ def test_goal_roi_is_objnets_and_reaches_its_network():
             resolve(model, "tiny", data=("d",), out="o", vunet="v", goal_roi=True)
     argv = ["train", "objnet", "--data", "d", "--out", "o", "--vunet", "v", "--preset", "tiny", "--goal-roi"]
     assert config_from_args(build_parser().parse_args(argv)).net.goal_roi
+
+
+def test_lr_at_is_constant_then_a_half_cosine():
+    const = OptimConfig(steps=100, lr=1e-3)
+    assert all(lr_at(const, s) == 1e-3 for s in range(100))
+    o = OptimConfig(steps=100, lr=1e-3, lr_decay=40)
+    lrs = [lr_at(o, s) for s in range(100)]
+    assert lrs[:61] == [1e-3] * 61  # steps 0..60: constant (60 is the decay's first, at lr)
+    assert all(b < a for a, b in itertools.pairwise(lrs[60:]))  # then strictly down
+    assert lrs[80] == pytest.approx(0.5e-3) and 0 < lrs[99] < 2e-6
+    with pytest.raises(ConfigError, match="lr_decay"):
+        OptimConfig(steps=10, lr_decay=11)

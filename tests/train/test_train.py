@@ -362,3 +362,25 @@ def test_the_recorded_motion_term_adds_to_j_i(gs, vunet_run, tmp_path):
         out[k_a] = (float(loss), logged)
     assert "J_a" not in out[0.0][1] and out[2.0][1]["J_a"] == pytest.approx(float(want), rel=1e-5)
     assert out[2.0][0] == pytest.approx(out[0.0][0] + 2.0 * float(want), rel=1e-5)
+
+
+def test_an_lr_decay_resumes_from_a_constant_run_and_refuses_another_schedule(gs, tmp_path):
+    """A checkpoint taken before the decay resumes into it to the weights of a run trained so from
+    the start; a run that has begun to anneal is not continued on another schedule."""
+
+    def cfg(out: Path, steps: int, lr_decay: int) -> TrainConfig:
+        return resolve("vunet", "tiny", data=(str(gs),), out=str(out), steps=steps, lr_decay=lr_decay,
+                       checkpoint_every=3, val_every=100)  # fmt: skip
+
+    straight = tmp_path / "straight"
+    train(cfg(straight, 9, 3), progress=False)
+    staged = tmp_path / "staged"
+    train(cfg(staged, 6, 0), progress=False)  # constant lr: the first 6 steps of the schedule
+    train(cfg(staged, 9, 3), progress=False)
+    a, b = _weights(straight), _weights(staged)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    rows = [r.split(",") for r in (straight / "metrics.csv").read_text().splitlines()[1:]]
+    lrs = {int(r[0]): float(r[3]) for r in rows if r[1] == "train" and r[2] == "lr"}
+    assert lrs[9] < 0.5 * cfg(straight, 9, 3).optim.lr  # the last step anneals
+    with pytest.raises(TrainError, match="--init"):
+        train(cfg(straight, 12, 3), progress=False)  # steps 6..8 annealed; now they would not be

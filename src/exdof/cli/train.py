@@ -104,6 +104,14 @@ def _config_arguments() -> list[tuple[str, dict]]:
         ("--batch", {"type": int, "help": "global batch"}),
         ("--lr", {"type": float}),
         (
+            "--lr-decay",
+            {
+                "type": int,
+                "metavar": "STEPS",
+                "help": "anneal the lr to 0 on a half cosine over the last STEPS steps (default 0: constant)",
+            },
+        ),
+        (
             "--k-a",
             {"type": float, "help": "envnet/objnet: weight of J_a, the L1 to the recorded motion (default 0: off)"},
         ),

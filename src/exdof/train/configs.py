@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +53,7 @@ __all__ = [
     "TrainConfig",
     "autocast_dtype",
     "flat_config",
+    "lr_at",
     "resolve",
     "run_config",
 ]
@@ -125,6 +127,10 @@ class OptimConfig:
         batch: the global batch (split over DDP ranks).
         steps: the total optimizer steps; raising it and rerunning continues a finished run.
         lr: Adam's step size.
+        lr_decay: the last ``lr_decay`` of the ``steps`` anneal the step size from ``lr`` toward 0
+            on a half cosine (a warmup-free "warmup-stable-decay" schedule; :func:`lr_at`); 0: a
+            constant ``lr``. The steps before the decay are those of a constant-``lr`` run, so a
+            checkpoint from before the decay resumes into it (raise ``steps`` and set it).
         k_r: the weight of the action regulariser in the policies' loss ``J_i + k_r J_r``.
         k_a: EnvNet / ObjNet: the weight of ``J_a``, the mean absolute difference (m, rad) of the
             sequence from the recorded motion toward the goal (IL's targets,
@@ -143,6 +149,7 @@ class OptimConfig:
     batch: int = 16
     steps: int = 3000
     lr: float = 1e-3
+    lr_decay: int = 0
     k_r: float = 0.1
     k_a: float = 0.0
     pool_scales: tuple[int, ...] = (2, 4, 8)
@@ -158,10 +165,22 @@ class OptimConfig:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.lr > 0:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
+        if not 0 <= self.lr_decay <= self.steps:
+            raise ConfigError(f"lr_decay must be within 0..steps ({self.steps}), got {self.lr_decay}")
         if self.k_r < 0:
             raise ConfigError(f"k_r must be >= 0, got {self.k_r}")
         if self.k_a < 0:
             raise ConfigError(f"k_a must be >= 0, got {self.k_a}")
+
+
+def lr_at(optim: OptimConfig, step: int) -> float:
+    """The step size of optimizer step ``step`` (0-based): ``optim.lr`` until the last
+    ``optim.lr_decay`` steps, then ``lr * (1 + cos(pi k / lr_decay)) / 2`` at the decay's k-th step
+    (``lr`` at its first, above 0 at its last)."""
+    k = step - (optim.steps - optim.lr_decay)
+    if optim.lr_decay == 0 or k < 0:
+        return optim.lr
+    return optim.lr * 0.5 * (1.0 + math.cos(math.pi * min(k, optim.lr_decay) / optim.lr_decay))
 
 
 #: The parts of a :class:`TrainConfig`: field name -> dataclass.

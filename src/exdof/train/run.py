@@ -47,7 +47,7 @@ from exdof.models import Policy, make_vunet
 from exdof.models.io import checkpoint_dir, load, load_optimizer, load_weights, read_model_json, save_checkpoint
 from exdof.models.losses import action_regulariser, image_loss
 from exdof.models.masks import encode_mask, read_mask_file
-from exdof.train.configs import STEP_BOUND_MARGIN, TrainConfig, autocast_dtype, run_config
+from exdof.train.configs import STEP_BOUND_MARGIN, OptimConfig, TrainConfig, autocast_dtype, lr_at, run_config
 from exdof.train.validation import (
     evaluate_vunet,
     fixed_batches,
@@ -318,11 +318,26 @@ def _check_resumable(run: Path, config: TrainConfig) -> None:
     # Either layout; a setting added after the run was made reads as its default there.
     old = run_config(run).flat()
     new = config.flat()
-    free = {"steps", "out", "workers", "val_every", "log_every", "keep", "checkpoint_every", "val_batches"}
+    free = {"steps", "lr_decay", "out", "workers", "val_every", "log_every", "keep", "checkpoint_every", "val_batches"}
     diff = sorted(k for k in new if k not in free and old[k] != new[k])
     if diff:
         changes = ", ".join(f"{k}: {old[k]!r} -> {new[k]!r}" for k in diff)
         raise TrainError(f"{run} holds a run with another configuration ({changes}); use a new --out folder")
+    _check_same_schedule(run, run_config(run).optim, config.optim)
+
+
+def _check_same_schedule(run: Path, old: OptimConfig, new: OptimConfig) -> None:
+    """``steps`` and ``lr_decay`` may change on resumption only where the steps already taken
+    keep their step sizes: a run that has begun to anneal is not continued on another schedule."""
+    latest = run / "latest.json"
+    done = int(json.loads(latest.read_text())["step"]) if latest.exists() else 0
+    for step in range(done):
+        if lr_at(old, step) != lr_at(new, step):
+            raise TrainError(
+                f"{run} took step {step} at lr {lr_at(old, step):.3g} (steps {old.steps}, lr_decay {old.lr_decay}); "
+                f"steps {new.steps} with lr_decay {new.lr_decay} would have taken it at {lr_at(new, step):.3g}: "
+                "start a new run from its weights (--init) instead"
+            )
 
 
 @dataclasses.dataclass
@@ -515,9 +530,13 @@ def _step(s: _Session, batch: dict, step: int, metrics: _Metrics) -> dict[str, f
     if not finite:
         metrics.close()
         raise TrainError(f"the loss became {logged['loss']} at step {step}; lower --lr or check the data")
+    lr = lr_at(s.config.optim, step)
+    for group in s.opt.param_groups:
+        group["lr"] = lr
     s.opt.zero_grad(set_to_none=True)
     loss.backward()
     s.opt.step()
+    logged["lr"] = lr
     return logged
 
 
