@@ -151,3 +151,57 @@ def test_augment_on_cuda_equals_cpu(wheeled):
     gpu = augment(batch, cfg, T_c, torch.Generator().manual_seed(3), device="cuda")
     torch.testing.assert_close(gpu["images"].cpu(), cpu["images"], atol=1e-4, rtol=0)
     torch.testing.assert_close(gpu["actions"].cpu(), cpu["actions"], atol=1e-5, rtol=0)
+
+
+def test_rotated_goals_match_a_really_rotated_camera_and_their_labels():
+    """The goal's extra rotation (``rotate_goals``): its image is what the goal camera, really
+    rotated by the recorded rotvec about its centre, sees (an analytic render), and
+    ``relative_pose`` / ``sequence_targets`` carry that rotation."""
+    from exdof import random_rotation
+    from exdof.data.samples import GoalPairs, rotate_goals
+    from exdof.geometry import axis_angle_to_matrix, pose_to_action
+    from exdof.geometry.analytic import render_dualfisheye
+
+    cam, B, N = DualFisheye(128), 6, 8
+    g = torch.Generator().manual_seed(3)
+    R0 = random_rotation(B, generator=g, dtype=torch.float64)
+    R1 = random_rotation(B, generator=g, max_angle=0.5, dtype=torch.float64)  # the recorded goal, in frame 0
+    P1 = torch.eye(4, dtype=torch.float64).repeat(B, 1, 1)
+    P1[:, :3, :3], P1[:, :3, 3] = R1, torch.randn(B, 3, generator=g, dtype=torch.float64) * 0.1
+    actions = pose_to_action(P1)[:, None].repeat(1, N, 1).float()  # a(1..N): the goal reached at step 1
+    pairs = GoalPairs(
+        current=render_dualfisheye(cam, R0).float(),
+        goal=render_dualfisheye(cam, R0 @ R1).float(),
+        index=torch.full((B,), 4),  # the goal is frame 4 (a(4) = a(1): it moved in the first step)
+        mask=cam.circle_mask().expand(B, -1, -1).clone(),
+        reversed=torch.zeros(B, dtype=torch.bool),
+        goal_index=torch.full((B,), 4),
+    )
+    out = rotate_goals(pairs, cam, 0.6, torch.Generator().manual_seed(5))
+    angle = torch.linalg.vector_norm(out.goal_rotvec, dim=-1)
+    assert bool((angle <= 0.6).all()) and float(angle.max()) > 0.1
+    Rg = axis_angle_to_matrix(out.goal_rotvec)
+    truth = render_dualfisheye(cam, R0 @ R1 @ Rg)
+    inside = out.mask & cam.circle_mask()
+    assert inside.float().mean() > 0.6  # the loss still sees most of the circles
+    err = (out.goal.double() - truth).abs().permute(1, 0, 2, 3)[:, inside]
+    assert float(10 * torch.log10(1.0 / (err**2).mean())) > 35.0
+    rel = out.relative_pose(actions)
+    torch.testing.assert_close(rel[:, :3, :3], R1 @ Rg, atol=1e-5, rtol=0)
+    torch.testing.assert_close(rel[:, :3, 3], P1[:, :3, 3], atol=1e-5, rtol=0)  # the centre stays
+    targets = action_to_pose(out.sequence_targets(actions).double())
+    torch.testing.assert_close(targets[:, 3:], rel[:, None].expand(B, N - 3, 4, 4), atol=1e-4, rtol=0)
+    half = axis_angle_to_matrix(out.goal_rotvec * 0.5)  # step 2 of 4: half the extra rotation
+    torch.testing.assert_close(targets[:, 1, :3, :3], R1 @ half, atol=1e-4, rtol=0)
+    assert torch.equal(out.current, pairs.current)
+
+
+def test_goal_rotation_is_an_envnet_and_il_setting():
+    from exdof.errors import ConfigError
+    from exdof.train import resolve
+
+    assert resolve("envnet", "tiny", data=("d",), out="o", vunet="v", goal_rotation=0.5).sample.goal_rotation == 0.5
+    with pytest.raises(ConfigError, match="goal_rotation"):
+        resolve("objnet", "tiny", data=("d",), out="o", vunet="v", goal_rotation=0.5)
+    with pytest.raises(ConfigError, match="goal_rotation"):
+        SampleConfig(goal_rotation=4.0)

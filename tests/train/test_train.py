@@ -384,3 +384,13 @@ def test_an_lr_decay_resumes_from_a_constant_run_and_refuses_another_schedule(gs
     assert lrs[9] < 0.5 * cfg(straight, 9, 3).optim.lr  # the last step anneals
     with pytest.raises(TrainError, match="--init"):
         train(cfg(straight, 12, 3), progress=False)  # steps 6..8 annealed; now they would not be
+
+
+def test_an_envnet_trains_with_rotated_goals_and_records_it(gs, vunet_run, tmp_path):
+    run = tmp_path / "rot"
+    train(resolve("envnet", "tiny", data=(str(gs),), out=str(run), steps=2, vunet=str(vunet_run), goal_rotation=0.5),
+          progress=False)  # fmt: skip
+    cfg = json.loads((run / "config.json").read_text())["config"]
+    assert cfg["sample"]["goal_rotation"] == 0.5
+    rows = (run / "metrics.csv").read_text()
+    assert ",train,J_i," in rows

@@ -67,6 +67,14 @@ def _config_arguments() -> list[tuple[str, dict]]:
         ("--vcr-curriculum", {"type": int, "help": "steps over which the VCR angle grows to --max-angle (0: off)"}),
         ("--vcr-start-angle", {"type": float, "help": "the VCR curriculum's first largest angle, rad"}),
         (
+            "--goal-rotation",
+            {
+                "type": float,
+                "metavar": "RAD",
+                "help": "envnet/il: each goal camera also rotated in place, angle uniform in [0, RAD] (default 0: off)",
+            },
+        ),
+        (
             "--self-mask-file",
             {
                 "help": "policies: the target robot's self-view mask (PNG/.npy, or 'ur3e': the shipped one of "

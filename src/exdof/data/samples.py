@@ -39,6 +39,7 @@ from exdof.errors import ConfigError
 from exdof.geometry import (
     DualFisheye,
     action_to_pose,
+    axis_angle_to_matrix,
     expand_action,
     invert_pose,
     planar_to_pose,
@@ -55,6 +56,7 @@ __all__ = [
     "Windows",
     "augment",
     "goal_pairs",
+    "rotate_goals",
     "roi_mask",
 ]
 
@@ -90,6 +92,11 @@ class SampleConfig:
             linearly from ``vcr_start_angle`` to ``max_angle`` (pi when ``None``: uniform on
             SO(3) once it ends); 0: off.
         vcr_start_angle: the largest VCR angle at step 0 of the curriculum (radians).
+        goal_rotation: policies: each training pair's goal camera is also rotated in place by
+            its own rotation (uniform axis, angle uniform in [0, goal_rotation] radians; VCR of
+            the goal image alone, :func:`rotate_goals`), so that rotations and translations of
+            the pairs come in every combination (a wheeled robot's rotation axis is always
+            perpendicular to its translation, and VCR of a whole window keeps that); 0: off.
         self_mask_file: policies: the target robot's self-view (a PNG or ``.npy`` ``(h, 2h)``
             mask, or a shipped mask's name such as ``"ur3e"``: :mod:`exdof.models.masks`;
             ``exdof sim self-mask`` makes the UR3e's), hidden
@@ -108,6 +115,7 @@ class SampleConfig:
     goal_max_index: int | None = None
     vcr_curriculum: int = 0
     vcr_start_angle: float = 0.9
+    goal_rotation: float = 0.0
     self_mask_file: str | None = None
 
     def __post_init__(self) -> None:
@@ -134,6 +142,8 @@ class SampleConfig:
             raise ConfigError(f"reverse_goals is a probability in [0, 1], got {self.reverse_goals}")
         if self.vcr_curriculum < 0:
             raise ConfigError(f"vcr_curriculum must be >= 0, got {self.vcr_curriculum}")
+        if not 0.0 <= self.goal_rotation <= math.pi:
+            raise ConfigError(f"goal_rotation must be in [0, pi] radians, got {self.goal_rotation}")
         if self.vcr_curriculum and not 0 < self.vcr_start_angle <= (self.max_angle or math.pi):
             raise ConfigError(
                 f"vcr_start_angle must be in (0, max_angle = {self.max_angle or math.pi:.3f}] radians, "
@@ -335,8 +345,10 @@ def augment(
 class GoalPairs(NamedTuple):
     """Policy-training pairs: the ``current`` image ``(B, 3, H, 2H)``, the ``goal`` image, the
     step ``index`` i ``(B,)`` of the pair, the loss ``mask`` of the goal ``(B, H, 2H)``, which
-    pairs are ``reversed`` ``(B,)`` bool (current I(i), goal I(0)), and ``goal_index`` ``(B,)``
-    (the window position of the goal: i, or 0 when reversed)."""
+    pairs are ``reversed`` ``(B,)`` bool (current I(i), goal I(0)), ``goal_index`` ``(B,)``
+    (the window position of the goal: i, or 0 when reversed) and ``goal_rotvec`` ``(B, 3)``
+    float64 or ``None``: the goal camera's extra rotation in its own body frame (axis times
+    angle, rad; :func:`rotate_goals`)."""
 
     current: Tensor
     goal: Tensor
@@ -344,6 +356,17 @@ class GoalPairs(NamedTuple):
     mask: Tensor
     reversed: Tensor
     goal_index: Tensor
+    goal_rotvec: Tensor | None = None
+
+    def _turn(self, poses: Tensor, share: Tensor) -> Tensor:
+        """``poses`` ``(B, ..., 4, 4)`` with the goal's extra rotation, a ``share`` ``(B, ...)`` of
+        its angle, applied in each pose's own frame (unchanged without one)."""
+        if self.goal_rotvec is None:
+            return poses
+        w = self.goal_rotvec.to(poses).reshape(-1, *([1] * (share.dim() - 1)), 3) * share[..., None].to(poses)
+        out = poses.clone()
+        out[..., :3, :3] = poses[..., :3, :3] @ axis_angle_to_matrix(w)
+        return out
 
     def _poses(self, actions: Tensor) -> Tensor:
         """``(B, N + 1, 4, 4)``: the window's camera poses in frame 0 (``P_0 = I``)."""
@@ -356,12 +379,15 @@ class GoalPairs(NamedTuple):
         from the window's actions ``(B, N, 6)``: ``a(i)``, inverted for reversed pairs."""
         ar = torch.arange(actions.shape[0], device=actions.device)
         P = self._poses(actions)[ar, self.index]
-        return torch.where(self.reversed[:, None, None], invert_pose(P), P)
+        P = torch.where(self.reversed[:, None, None], invert_pose(P), P)
+        return self._turn(P, torch.ones(P.shape[0], dtype=P.dtype, device=P.device))
 
     def sequence_targets(self, actions: Tensor) -> Tensor:
         """Imitation targets ``(B, N, 6)``: the recorded motion toward the goal, ``a(min(j, i))``
         for forward pairs; for reversed ones the poses of frames ``i - j`` (clamped at 0) in the
-        frame of I(i) (the recording played backwards); zeros when the goal is the current view."""
+        frame of I(i) (the recording played backwards); zeros when the goal is the current view.
+        A goal's extra rotation is spread along the way: step j turns by ``min(j / i, 1)`` of it
+        (all of it from step 1 when the goal is the current view)."""
         B, N = actions.shape[:2]
         ar = torch.arange(B, device=actions.device)[:, None]
         j = torch.arange(1, N + 1, device=actions.device)[None]
@@ -369,7 +395,9 @@ class GoalPairs(NamedTuple):
         i = self.index[:, None]
         fwd = P[ar, torch.minimum(j, i)]
         back = invert_pose(P[ar[:, 0], self.index])[:, None] @ P[ar, (i - j).clamp_min(0)]
-        return pose_to_action(torch.where(self.reversed[:, None, None, None], back, fwd)).to(actions.dtype)
+        T = torch.where(self.reversed[:, None, None, None], back, fwd)
+        T = self._turn(T, (j / i.clamp_min(1)).clamp_max(1.0).double())
+        return pose_to_action(T).to(actions.dtype)
 
 
 def goal_pairs(
@@ -402,3 +430,20 @@ def goal_pairs(
     cur = torch.where(rev, i, torch.zeros_like(i))
     goal = torch.where(rev, torch.zeros_like(i), i)
     return GoalPairs(images[ar, cur], images[ar, goal], i, sample["mask"][ar, goal], rev, goal)
+
+
+def rotate_goals(pairs: GoalPairs, camera: DualFisheye, max_angle: float, generator: torch.Generator) -> GoalPairs:
+    """``pairs`` with each goal camera rotated in place (VCR of the goal image and its loss mask):
+    a uniform axis and an angle uniform in [0, ``max_angle``] (rad) per pair, recorded in
+    ``goal_rotvec`` so that :meth:`GoalPairs.relative_pose` and
+    :meth:`GoalPairs.sequence_targets` include it. The rotated goal keeps its camera centre, so
+    its label is exact; where the rotated view has no source pixel the loss mask is off."""
+    B = pairs.goal.shape[0]
+    axis = torch.randn(B, 3, generator=generator, dtype=torch.float64)
+    axis = axis / torch.linalg.vector_norm(axis, dim=-1, keepdim=True).clamp_min(1e-12)
+    rotvec = axis * torch.rand(B, 1, generator=generator, dtype=torch.float64) * max_angle
+    R = axis_angle_to_matrix(rotvec).to(device=pairs.goal.device, dtype=pairs.goal.dtype)
+    warp = camera.rotation_warp(R, device=pairs.goal.device)
+    goal, valid = camera.warp(pairs.goal, warp, return_mask=True)
+    kept = camera.warp(pairs.mask[:, None].to(goal.dtype), warp, mode="nearest")[:, 0] > 0.5
+    return pairs._replace(goal=goal, mask=kept & valid.reshape(kept.shape), goal_rotvec=rotvec.to(pairs.goal.device))

@@ -247,8 +247,12 @@ class TrainConfig:
             raise ConfigError(f"{self.model} trains through a frozen VUNet: pass --vunet RUN")
         if self.model == "objnet" and self.sample.roi is None:
             raise ConfigError("objnet needs an RoI (roi)")
-        if self.net.goal_roi and (self.model != "objnet" or self.sample.roi is None):
+        if self.net.goal_roi and self.model != "objnet":
             raise ConfigError(f"goal_roi shows the goal only in ObjNet's RoI: a setting of objnet, not {self.model}")
+        if self.sample.goal_rotation and self.model not in ("envnet", "il"):
+            raise ConfigError(
+                f"goal_rotation rotates EnvNet's and IL's goals (not ObjNet's RoI): not a setting of {self.model}"
+            )
         if self.model == "vunet" and (
             self.sample.self_mask_file or self.net.step_bound is not None or self.net.derotate
         ):

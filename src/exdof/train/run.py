@@ -40,7 +40,7 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from exdof.data.samples import Windows, augment, goal_pairs
+from exdof.data.samples import Windows, augment, goal_pairs, rotate_goals
 from exdof.data.store import camera_meta
 from exdof.errors import ExdofError, TrainError
 from exdof.models import Policy, make_vunet
@@ -220,8 +220,10 @@ def step_loss(
     sample: dict,
     gen: torch.Generator,
     step: int | None = None,
+    camera: Any = None,
 ) -> tuple[Tensor, dict[str, float]]:
-    """The loss of one augmented batch and its logged terms."""
+    """The loss of one augmented batch and its logged terms; ``camera``: the data's camera
+    model, which the goals' extra rotation (``sample.goal_rotation``) needs."""
     scales = tuple(config.optim.pool_scales)
     if config.model == "vunet":
         images = sample["images"]
@@ -235,6 +237,10 @@ def step_loss(
         reverse=config.sample.reverse_goals,
         min_index=config.sample.goal_min_index,
     )
+    if config.sample.goal_rotation:
+        if camera is None:
+            raise TrainError("goal_rotation rotates the goal images: step_loss needs the data's camera")
+        pairs = rotate_goals(pairs, camera, config.sample.goal_rotation, gen)
     I0, IG, mask = pairs.current, pairs.goal, pairs.mask
     ar = torch.arange(I0.shape[0], device=I0.device)
     actions = model(I0, IG)
@@ -521,7 +527,7 @@ def _step(s: _Session, batch: dict, step: int, metrics: _Metrics) -> dict[str, f
     gen = step_generator(s.config.seed, step, s.rank)
     sample = augment(batch, s.config.sample.at_step(step), None, gen, device=s.device, camera=s.camera)
     with precision_context(s.config, s.device):
-        loss, logged = step_loss(s.config, s.net, s.vunet, sample, gen, step)
+        loss, logged = step_loss(s.config, s.net, s.vunet, sample, gen, step, s.camera)
     finite = math.isfinite(logged["loss"])
     if s.distributed:
         flag = torch.tensor([1.0 if finite else 0.0], device=s.device)
