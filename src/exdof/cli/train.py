@@ -50,9 +50,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def _config_arguments() -> list[tuple[str, dict]]:
     """``exdof train``'s flags of :class:`~exdof.train.TrainConfig` fields, in order: ``(flag,
     add_argument options)``. Each defaults to ``None``: the preset's value."""
+    return _sample_arguments() + _model_arguments()
+
+
+def _sample_arguments() -> list[tuple[str, dict]]:
+    """The flags of the run's VUNet, architecture and :class:`~exdof.data.samples.SampleConfig`."""
     from exdof.data.samples import MODES, SampleConfig
     from exdof.models.vunet import ARCHS
-    from exdof.train.configs import PRECISIONS, NetConfig
+    from exdof.train.configs import NetConfig
 
     goal_min = "policies: 0 lets the current view be the goal"
     return [
@@ -81,6 +86,14 @@ def _config_arguments() -> list[tuple[str, dict]]:
                 "the simulated UR3e), hidden in the inputs and left out of J_i (`exdof sim self-mask` makes it)",
             },
         ),
+    ]
+
+
+def _model_arguments() -> list[tuple[str, dict]]:
+    """The flags of the network's and the optimiser's settings (and ``--init``)."""
+    from exdof.train.configs import PRECISIONS
+
+    return [
         (
             "--step-bound",
             {

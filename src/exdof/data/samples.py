@@ -55,6 +55,7 @@ __all__ = [
     "SampleConfig",
     "Windows",
     "augment",
+    "check_roi",
     "goal_pairs",
     "rotate_goals",
     "roi_mask",
@@ -125,9 +126,7 @@ class SampleConfig:
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.roi is not None:
-            object.__setattr__(self, "roi", tuple(self.roi))
-            if len(self.roi) != 4:
-                raise ConfigError(f"roi is (u0, v0, u1, v1), got {self.roi}")
+            object.__setattr__(self, "roi", check_roi(self.roi))
         if self.max_angle is not None and not 0 < self.max_angle <= math.pi:
             raise ConfigError(f"max_angle must be in (0, pi] radians, got {self.max_angle}")
         if self.goal_curriculum < 0:
@@ -260,6 +259,18 @@ class Windows(torch.utils.data.Dataset):
 def _camera(size: int) -> DualFisheye:
     """One camera per size, so its cached rays and rim band are built once."""
     return DualFisheye(size)
+
+
+def check_roi(value, name: str = "roi") -> tuple[float, float, float, float]:
+    """``value`` as an RoI ``(u0, v0, u1, v1)`` in normalised lens coordinates, ``-1 <= u0 < u1
+    <= 1`` and the same for v; a :class:`ConfigError` naming ``name`` otherwise."""
+    try:
+        roi = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} is (u0, v0, u1, v1), got {value!r}") from None
+    if len(roi) != 4 or not (-1 <= roi[0] < roi[2] <= 1 and -1 <= roi[1] < roi[3] <= 1):
+        raise ConfigError(f"{name} is (u0, v0, u1, v1) with -1 <= u0 < u1 <= 1 and -1 <= v0 < v1 <= 1, got {value}")
+    return roi
 
 
 def roi_mask(cam: DualFisheye, roi: tuple[float, float, float, float], device=None) -> Tensor:

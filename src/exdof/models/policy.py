@@ -47,13 +47,13 @@ from dataclasses import asdict, dataclass, replace
 import torch
 from torch import Tensor, nn
 
-from exdof.data.samples import HORIZON, roi_mask
+from exdof.data.samples import HORIZON, check_roi, roi_mask
 from exdof.errors import ConfigError, ShapeError
 from exdof.geometry import action_to_pose, axis_angle_to_matrix, matrix_to_axis_angle, matrix_to_rpy, pose_to_action
 from exdof.models.masks import decode_mask
 from exdof.models.nets import LENS_SIZE, Encoder, check_widths, lenses_to_channels, model_camera
 
-__all__ = ["KINDS", "PolicyConfig", "Policy", "check_roi", "check_step_bound", "compose_increments", "with_derotate"]
+__all__ = ["KINDS", "PolicyConfig", "Policy", "check_step_bound", "compose_increments", "with_derotate"]
 
 KINDS = ("envnet", "objnet", "il")
 
@@ -249,18 +249,6 @@ def with_derotate(policy: Policy, derotate: int | None, rotation_from_looks: boo
     other.load_state_dict(policy.state_dict())
     ref = next(policy.parameters())
     return other.to(device=ref.device).train(policy.training)
-
-
-def check_roi(value, name: str = "roi") -> tuple[float, float, float, float]:
-    """``value`` as an RoI ``(u0, v0, u1, v1)`` in normalised lens coordinates, ``-1 <= u0 < u1
-    <= 1`` and the same for v; a :class:`ConfigError` naming ``name`` otherwise."""
-    try:
-        roi = tuple(float(v) for v in value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{name} is (u0, v0, u1, v1), got {value!r}") from None
-    if len(roi) != 4 or not (-1 <= roi[0] < roi[2] <= 1 and -1 <= roi[1] < roi[3] <= 1):
-        raise ConfigError(f"{name} is (u0, v0, u1, v1) with -1 <= u0 < u1 <= 1 and -1 <= v0 < v1 <= 1, got {value}")
-    return roi
 
 
 def check_step_bound(value, name: str = "step_bound") -> tuple[float, float]:
