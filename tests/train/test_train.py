@@ -386,11 +386,24 @@ def test_an_lr_decay_resumes_from_a_constant_run_and_refuses_another_schedule(gs
         train(cfg(straight, 12, 3), progress=False)  # steps 6..8 annealed; now they would not be
 
 
-def test_an_envnet_trains_with_rotated_goals_and_records_it(gs, vunet_run, tmp_path):
-    run = tmp_path / "rot"
-    train(resolve("envnet", "tiny", data=(str(gs),), out=str(run), steps=2, vunet=str(vunet_run), goal_rotation=0.5),
-          progress=False)  # fmt: skip
-    cfg = json.loads((run / "config.json").read_text())["config"]
-    assert cfg["sample"]["goal_rotation"] == 0.5
-    rows = (run / "metrics.csv").read_text()
-    assert ",train,J_i," in rows
+def test_an_envnet_trains_with_rotated_goals_and_resumes_into_them(gs, vunet_run, tmp_path):
+    """Rotated goals from a step on: a run resumed into them reaches the weights of one trained
+    so from the start; one that has begun to rotate its goals is not continued otherwise."""
+
+    def cfg(out: Path, steps: int, **kw) -> TrainConfig:
+        return resolve("envnet", "tiny", data=(str(gs),), out=str(out), steps=steps, vunet=str(vunet_run),
+                       checkpoint_every=2, val_every=100, **kw)  # fmt: skip
+
+    straight = tmp_path / "straight"
+    train(cfg(straight, 4, goal_rotation=0.5, goal_rotation_start=2), progress=False)
+    assert json.loads((straight / "config.json").read_text())["config"]["sample"]["goal_rotation"] == 0.5
+    staged = tmp_path / "staged"
+    train(cfg(staged, 2), progress=False)
+    train(cfg(staged, 4, goal_rotation=0.5, goal_rotation_start=2), progress=False)
+    a, b = _weights(straight), _weights(staged)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    plain = tmp_path / "plain"
+    train(cfg(plain, 4), progress=False)
+    assert not all(torch.equal(a[k], _weights(plain)[k]) for k in a)  # the rotated goals changed steps 2, 3
+    with pytest.raises(TrainError, match="goal_rotation"):
+        train(cfg(straight, 6, goal_rotation=0.5, goal_rotation_start=3), progress=False)

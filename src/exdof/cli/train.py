@@ -79,6 +79,7 @@ def _sample_arguments() -> list[tuple[str, dict]]:
                 "help": "envnet/il: each goal camera also rotated in place, angle uniform in [0, RAD] (default 0: off)",
             },
         ),
+        ("--goal-rotation-start", {"type": int, "help": "the training step --goal-rotation starts at (default 0)"}),
         (
             "--self-mask-file",
             {

@@ -98,6 +98,8 @@ class SampleConfig:
             the goal image alone, :func:`rotate_goals`), so that rotations and translations of
             the pairs come in every combination (a wheeled robot's rotation axis is always
             perpendicular to its translation, and VCR of a whole window keeps that); 0: off.
+        goal_rotation_start: the training step from which ``goal_rotation`` applies (before
+            it, none: :meth:`goal_rotation_at`).
         self_mask_file: policies: the target robot's self-view (a PNG or ``.npy`` ``(h, 2h)``
             mask, or a shipped mask's name such as ``"ur3e"``: :mod:`exdof.models.masks`;
             ``exdof sim self-mask`` makes the UR3e's), hidden
@@ -117,6 +119,7 @@ class SampleConfig:
     vcr_curriculum: int = 0
     vcr_start_angle: float = 0.9
     goal_rotation: float = 0.0
+    goal_rotation_start: int = 0
     self_mask_file: str | None = None
 
     def __post_init__(self) -> None:
@@ -143,11 +146,18 @@ class SampleConfig:
             raise ConfigError(f"vcr_curriculum must be >= 0, got {self.vcr_curriculum}")
         if not 0.0 <= self.goal_rotation <= math.pi:
             raise ConfigError(f"goal_rotation must be in [0, pi] radians, got {self.goal_rotation}")
+        if self.goal_rotation_start < 0:
+            raise ConfigError(f"goal_rotation_start must be >= 0, got {self.goal_rotation_start}")
         if self.vcr_curriculum and not 0 < self.vcr_start_angle <= (self.max_angle or math.pi):
             raise ConfigError(
                 f"vcr_start_angle must be in (0, max_angle = {self.max_angle or math.pi:.3f}] radians, "
                 f"got {self.vcr_start_angle}"
             )
+
+    def goal_rotation_at(self, step: int | None) -> float:
+        """The goals' largest extra rotation (rad) at training step ``step`` (``None``: the
+        final one)."""
+        return 0.0 if step is not None and step < self.goal_rotation_start else self.goal_rotation
 
     def at_step(self, step: int | None) -> SampleConfig:
         """This config as training step ``step`` samples it: with the VCR curriculum's angle

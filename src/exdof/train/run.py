@@ -47,7 +47,7 @@ from exdof.models import Policy, make_vunet
 from exdof.models.io import checkpoint_dir, load, load_optimizer, load_weights, read_model_json, save_checkpoint
 from exdof.models.losses import action_regulariser, image_loss
 from exdof.models.masks import encode_mask, read_mask_file
-from exdof.train.configs import STEP_BOUND_MARGIN, OptimConfig, TrainConfig, autocast_dtype, lr_at, run_config
+from exdof.train.configs import STEP_BOUND_MARGIN, TrainConfig, autocast_dtype, lr_at, run_config
 from exdof.train.validation import (
     evaluate_vunet,
     fixed_batches,
@@ -237,10 +237,10 @@ def step_loss(
         reverse=config.sample.reverse_goals,
         min_index=config.sample.goal_min_index,
     )
-    if config.sample.goal_rotation:
+    if turn := config.sample.goal_rotation_at(step):
         if camera is None:
             raise TrainError("goal_rotation rotates the goal images: step_loss needs the data's camera")
-        pairs = rotate_goals(pairs, camera, config.sample.goal_rotation, gen)
+        pairs = rotate_goals(pairs, camera, turn, gen)
     I0, IG, mask = pairs.current, pairs.goal, pairs.mask
     ar = torch.arange(I0.shape[0], device=I0.device)
     actions = model(I0, IG)
@@ -324,26 +324,43 @@ def _check_resumable(run: Path, config: TrainConfig) -> None:
     # Either layout; a setting added after the run was made reads as its default there.
     old = run_config(run).flat()
     new = config.flat()
-    free = {"steps", "lr_decay", "out", "workers", "val_every", "log_every", "keep", "checkpoint_every", "val_batches"}
+    free = {
+        "steps",
+        "lr_decay",
+        "goal_rotation",
+        "goal_rotation_start",
+        "out",
+        "workers",
+        "val_every",
+        "log_every",
+        "keep",
+        "checkpoint_every",
+        "val_batches",
+    }
     diff = sorted(k for k in new if k not in free and old[k] != new[k])
     if diff:
         changes = ", ".join(f"{k}: {old[k]!r} -> {new[k]!r}" for k in diff)
         raise TrainError(f"{run} holds a run with another configuration ({changes}); use a new --out folder")
-    _check_same_schedule(run, run_config(run).optim, config.optim)
+    _check_same_schedule(run, run_config(run), config)
 
 
-def _check_same_schedule(run: Path, old: OptimConfig, new: OptimConfig) -> None:
-    """``steps`` and ``lr_decay`` may change on resumption only where the steps already taken
-    keep their step sizes: a run that has begun to anneal is not continued on another schedule."""
+def _check_same_schedule(run: Path, old: TrainConfig, new: TrainConfig) -> None:
+    """The settings that act from a step on (``steps`` and ``lr_decay``: the step sizes;
+    ``goal_rotation`` and its start) may change on resumption only where the steps already
+    taken keep theirs: a run that has begun to anneal, or to rotate its goals, is not continued
+    on another schedule."""
     latest = run / "latest.json"
     done = int(json.loads(latest.read_text())["step"]) if latest.exists() else 0
-    for step in range(done):
-        if lr_at(old, step) != lr_at(new, step):
-            raise TrainError(
-                f"{run} took step {step} at lr {lr_at(old, step):.3g} (steps {old.steps}, lr_decay {old.lr_decay}); "
-                f"steps {new.steps} with lr_decay {new.lr_decay} would have taken it at {lr_at(new, step):.3g}: "
-                "start a new run from its weights (--init) instead"
-            )
+    for what, at in (
+        ("lr", lambda c, s: lr_at(c.optim, s)),
+        ("goal_rotation", lambda c, s: c.sample.goal_rotation_at(s)),
+    ):
+        for step in range(done):
+            if at(old, step) != at(new, step):
+                raise TrainError(
+                    f"{run} took step {step} with {what} {at(old, step):.3g}; the new settings would have taken "
+                    f"it with {at(new, step):.3g}: start a new run from its weights (--init) instead"
+                )
 
 
 @dataclasses.dataclass
