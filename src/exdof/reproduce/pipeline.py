@@ -87,6 +87,8 @@ class ReproducePreset:
         arm_worlds, arm_frames: the arm data.
         rate_hz: the recording rate of both.
         steps: optimizer steps per model.
+        lr_decay: per model, the last steps over which its lr anneals to 0
+            (:attr:`~exdof.train.OptimConfig.lr_decay`; absent: constant).
         policy: extra training settings of the policies (EnvNet, ObjNet, IL).
         controller: controller settings per evaluated controller (``envnet``, ``full``...),
             :class:`~exdof.control.ControllerConfig` fields, written to the manifest's
@@ -112,6 +114,7 @@ class ReproducePreset:
     gs_mounts: tuple[tuple[float, float], ...] = ((0.9, 0.0),)
     gs_near_obstacles: float = 0.0
     steps: dict = field(default_factory=dict)
+    lr_decay: dict = field(default_factory=dict)
     policy: dict = field(default_factory=dict)
     controller: dict = field(default_factory=lambda: copy.deepcopy(REFINED_VARIANTS))
     eval_worlds: tuple[str, ...] = (*SIM_WORLDS, "heldout/0", "heldout/1", "heldout/2")
@@ -184,8 +187,11 @@ _CPU = ReproducePreset(
     rate_hz=9.0,
     # EnvNet at 6,000 steps plateaus 5-12 cm from goals in closed loop (validation action
     # correlation ~0.5); the longer run is what reached 3-4 cm before (docs/control.md).
-    # IL and ObjNet train as long as EnvNet (the same budget, issue 23).
-    steps={"vunet": 6000, "envnet": 12000, "objnet": 12000, "il": 12000},
+    # IL and ObjNet train as long as EnvNet (the same budget, issue 23). The policies' last
+    # 2,000 steps anneal the lr (docs/ablation.md: validation J_i 0.0380 -> 0.0352, Sim stuck
+    # -10.7 points).
+    steps={"vunet": 6000, "envnet": 14000, "objnet": 14000, "il": 14000},
+    lr_decay={"envnet": 2000, "objnet": 2000, "il": 2000},
     policy=_POLICY,
     controller=copy.deepcopy(_CONTROLLERS),
 )
@@ -202,6 +208,7 @@ REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
         arm_frames=40,
         rate_hz=3.0,
         steps={"vunet": 4, "envnet": 4, "objnet": 4, "il": 4},
+        lr_decay={"envnet": 2, "objnet": 2, "il": 2},
         policy=_POLICY,
         controller=copy.deepcopy(_CONTROLLERS),
         eval_worlds=("arm/0", "heldout/0"),
@@ -221,6 +228,7 @@ REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
         val_frames=2000,
         arm_frames=70000,
         steps={"vunet": 100_000, "envnet": 100_000, "objnet": 50_000, "il": 50_000},
+        lr_decay={"envnet": 14_000, "objnet": 7_000, "il": 7_000},  # the `cpu` share, 1/7
         pose_trials=250,
         ro_trials=50,
         object_trials=500,
@@ -348,6 +356,8 @@ def _train(
         if model == "il":
             opts.pop("k_a", None)  # IL's loss is its own (MSE to the recorded motion)
         opts.update(extra)
+        if p.lr_decay.get(model):
+            opts["lr_decay"] = p.lr_decay[model]
         cfg = resolve(
             model,
             p.train_preset,
