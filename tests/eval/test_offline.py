@@ -101,3 +101,33 @@ def test_refined_open_loop_stays_in_its_trust_region_and_reads_rotations_better(
     assert main([*args, "--vunet", str(tmp_path / "vunet"), "--refine-iters", "5"]) == 0
     doc = json.loads((tmp_path / "open_loop.json").read_text())
     assert set(doc["runs"]["il"]["refined"]["metrics"]) == set(DOF) and doc["settings"]["refine_iters"] == 5
+
+
+def test_rotation_metrics_recover_a_known_scale_and_the_phantom_translation():
+    from exdof.eval.offline import rotation_metrics
+
+    rng = np.random.default_rng(1)
+    truth = rng.normal(size=(5000, 3)) * 0.3
+    trans = rng.normal(size=(5000, 3)) * 0.02
+    m = rotation_metrics(0.5 * truth + rng.normal(size=truth.shape) * 0.01, truth, trans)
+    assert all(m.metrics[a]["slope"] == pytest.approx(0.5, abs=0.01) and m.metrics[a]["corr"] > 0.99 for a in "xyz")
+    assert m.angle_ratio == pytest.approx(0.5, abs=0.02)
+    assert m.phantom_translation == pytest.approx(np.median(np.linalg.norm(trans, axis=1)))
+    with pytest.raises(ValueError, match=r"\(n, 3\)"):
+        rotation_metrics(truth[:, :2], truth[:, :2], trans[:, :2])
+
+
+def test_pure_rotation_probe_end_to_end(arm_and_policy, tmp_path):
+    from exdof.cli.main import main
+    from exdof.eval.offline import pure_rotation
+
+    data, run = arm_and_policy
+    res = pure_rotation(run, data, max_angle=0.4, views=20, batch=8)
+    assert res.truth.shape == res.pred.shape == res.translation.shape == (20, 3)
+    assert (np.linalg.norm(res.truth, axis=1) <= 0.4 + 1e-9).all() and np.linalg.norm(res.truth, axis=1).max() > 0.1
+    again = pure_rotation(run, data, max_angle=0.4, views=20, batch=8)
+    assert np.array_equal(res.pred, again.pred)  # seeded
+    args = ["eval", "open-loop", "--runs", f"il={run}", "--data", str(data), "--pairs", "16"]
+    assert main([*args, "--pure-rotation", "0.4", "--derotate", "1", "--out", str(tmp_path)]) == 0
+    doc = json.loads((tmp_path / "open_loop.json").read_text())
+    assert doc["settings"]["derotate"] == 1 and set(doc["runs"]["il"]["pure_rotation"]["metrics"]) == {"x", "y", "z"}

@@ -27,9 +27,7 @@ _WORKERS = "local worker processes (default: as many as the trials' threads leav
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from exdof.control.controllers import REFINE_ITERS
     from exdof.control.episode import CONTROL_PERIOD, EPISODE_STEPS
-    from exdof.data.samples import MODES
     from exdof.eval.protocols import SIM_WORLDS, TRIALS, ObjectReaching, PoseReaching
     from exdof.eval.runner import EvalConfig
 
@@ -71,6 +69,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         q.add_argument("--out", type=Path, required=True)
         q.add_argument("--no-progress", action="store_true")
         q.set_defaults(func=_run, protocol=name)
+    _add_open_loop(esub)
+    r = esub.add_parser("report", help="write the report (tables, intervals, figures) of an evaluation folder")
+    r.add_argument("dirs", nargs="+", type=Path, help="evaluation folders (their trials.parquet are combined)")
+    r.add_argument("-o", "--out", type=Path, help="the Markdown file (default: DIR/report.md)")
+    r.set_defaults(func=_report)
+    _add_compare(esub)
+    _add_export(esub)
+
+
+def _add_open_loop(esub: argparse._SubParsersAction) -> None:
+    from exdof.control.controllers import REFINE_ITERS
+    from exdof.data.samples import MODES
+
     o = esub.add_parser(
         "open-loop",
         help="compare policies' actions with recorded motion of any dataset (a transfer check)",
@@ -98,14 +109,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help=f"Adam steps of the refinement (with --vunet; default {REFINE_ITERS})",
     )
     o.add_argument("--refine-lr", type=float, help=f"Adam step size of the refinement (default {d['refine_lr']})")
+    o.add_argument("--derotate", type=int, metavar="K", help="the policies' de-rotated looks (default: as trained)")
+    o.add_argument(
+        "--pure-rotation",
+        type=float,
+        metavar="RAD",
+        help="also feed goals that are the current view rotated (VCR) up to RAD: is a rotation read as one, "
+        "or partly as a translation?",
+    )
     o.add_argument("--out", type=Path, help="write open_loop.json and open_loop.png here")
     o.set_defaults(func=_open_loop)
-    r = esub.add_parser("report", help="write the report (tables, intervals, figures) of an evaluation folder")
-    r.add_argument("dirs", nargs="+", type=Path, help="evaluation folders (their trials.parquet are combined)")
-    r.add_argument("-o", "--out", type=Path, help="the Markdown file (default: DIR/report.md)")
-    r.set_defaults(func=_report)
-    _add_compare(esub)
-    _add_export(esub)
 
 
 def _add_export(esub: argparse._SubParsersAction) -> None:
@@ -161,7 +174,6 @@ def _open_loop(args: argparse.Namespace) -> int:
 
     from exdof.control.controllers import REFINE_ITERS
     from exdof.eval.offline import DOF, open_loop
-    from exdof.provenance import provenance
 
     if args.refine_iters is not None and args.vunet is None:
         raise ConfigError(f"--refine-iters {args.refine_iters} refines through a VUNet: pass --vunet RUN")
@@ -172,13 +184,15 @@ def _open_loop(args: argparse.Namespace) -> int:
         if getattr(args, key) is None:
             setattr(args, key, defaults[key])
     options = {k: getattr(args, k) for k in ("mode", "pairs", "max_angle", "max_distance", "seed")}
-    results = {}
+    results, spun = {}, {}
     for item in args.runs:
         label, sep, path = item.partition("=")
         label, path = (label, path) if sep else (Path(item).name, item)
         refine = {"vunet": args.vunet, "refine_iters": args.refine_iters if args.vunet else 0}
-        res = open_loop(path, args.data, **options, **refine, refine_lr=args.refine_lr)
+        res = open_loop(path, args.data, **options, **refine, refine_lr=args.refine_lr, derotate=args.derotate)
         results[label] = res
+        if args.pure_rotation:
+            spun[label] = _pure_rotation(label, path, args)
         print(f"{label}: {len(res.truth)} of {res.drawn} pairs from {args.data}")
         shown = [(label, res)] + ([(f"{label}+refine", res.refined)] if res.refined is not None else [])
         for name_, r in shown:
@@ -189,37 +203,61 @@ def _open_loop(args: argparse.Namespace) -> int:
                 m = r.metrics[name]
                 print(f"  {name:6s} {m['corr']:5.2f} {m['slope']:6.2f} {m['rmse']:6.3f}  {m['std_truth']:.3f}")
     if args.out:
-        from exdof.viz import policy_figure
-
-        args.out.mkdir(parents=True, exist_ok=True)
-        doc = {
-            "data": str(args.data),
-            "settings": {
-                **options,
-                **(
-                    {"vunet": str(args.vunet), "refine_iters": args.refine_iters, "refine_lr": args.refine_lr}
-                    if args.vunet
-                    else {}
-                ),
-            },
-            "runs": {
-                label: {"run": item, **r.to_json()} for (label, r), item in zip(results.items(), args.runs, strict=True)
-            },
-            "provenance": provenance(command="exdof eval open-loop"),
-        }
-        (args.out / "open_loop.json").write_text(json.dumps(doc, indent=1))
-        scored = {}
-        for k, r in results.items():
-            scored[k] = r
-            if r.refined is not None:
-                scored[f"{k}+refine"] = r.refined
-        rows = {
-            k: {"pred": r.pred, "truth": r.truth, **{s: {d: r.metrics[d][s] for d in DOF} for s in ("corr", "slope")}}
-            for k, r in scored.items()
-        }
-        policy_figure(rows, args.out / "open_loop.png")
-        print(f"wrote {args.out / 'open_loop.json'} and {args.out / 'open_loop.png'}")
+        _write_open_loop(args, options, results, spun)
     return 0
+
+
+def _write_open_loop(args: argparse.Namespace, options: dict, results: dict, spun: dict) -> None:
+    """``open_loop.json`` (settings, per run its metrics, provenance) and ``open_loop.png``."""
+    from exdof.eval.offline import DOF
+    from exdof.provenance import provenance
+    from exdof.viz import policy_figure
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    doc = {
+        "data": str(args.data),
+        "settings": {
+            **options,
+            "derotate": args.derotate,
+            "pure_rotation": args.pure_rotation,
+            **(
+                {"vunet": str(args.vunet), "refine_iters": args.refine_iters, "refine_lr": args.refine_lr}
+                if args.vunet
+                else {}
+            ),
+        },
+        "runs": {
+            label: {"run": item, **r.to_json(), **({"pure_rotation": spun[label].to_json()} if spun else {})}
+            for (label, r), item in zip(results.items(), args.runs, strict=True)
+        },
+        "provenance": provenance(command="exdof eval open-loop"),
+    }
+    (args.out / "open_loop.json").write_text(json.dumps(doc, indent=1))
+    scored = {}
+    for k, r in results.items():
+        scored[k] = r
+        if r.refined is not None:
+            scored[f"{k}+refine"] = r.refined
+    rows = {
+        k: {"pred": r.pred, "truth": r.truth, **{s: {d: r.metrics[d][s] for d in DOF} for s in ("corr", "slope")}}
+        for k, r in scored.items()
+    }
+    policy_figure(rows, args.out / "open_loop.png")
+    print(f"wrote {args.out / 'open_loop.json'} and {args.out / 'open_loop.png'}")
+
+
+def _pure_rotation(label: str, run: str, args: argparse.Namespace):
+    """Run and print :func:`~exdof.eval.offline.pure_rotation` for one policy."""
+    from exdof.eval.offline import pure_rotation
+
+    res = pure_rotation(run, args.data, max_angle=args.pure_rotation, seed=args.seed, derotate=args.derotate)
+    print(f"  {label}: pure rotations up to {args.pure_rotation} rad ({len(res.truth)} views)")
+    print("  axis   corr  slope")
+    for axis, m in res.metrics.items():
+        print(f"  {axis:6s} {m['corr']:5.2f} {m['slope']:6.2f}")
+    print(f"  angle read / true (median) {res.angle_ratio:.2f}; translation read where there is none (median) "
+          f"{100 * res.phantom_translation:.1f} cm")  # fmt: skip
+    return res
 
 
 def _protocol(args: argparse.Namespace) -> dict:

@@ -35,7 +35,7 @@ from exdof.control.controllers import REFINE_LR, REFINE_RADIUS
 from exdof.errors import CheckpointError, ConfigError, DatasetError, EvalError, ShapeError
 from exdof.train.validation import DOF
 
-__all__ = ["DOF", "OpenLoop", "open_loop", "transfer_metrics"]
+__all__ = ["DOF", "OpenLoop", "PureRotation", "open_loop", "pure_rotation", "rotation_metrics", "transfer_metrics"]
 
 
 @dataclass
@@ -100,6 +100,7 @@ def open_loop(
     refine_iters: int = 0,
     refine_lr: float = REFINE_LR,
     refine_radius: tuple[float, float] = REFINE_RADIUS,
+    derotate: int | None = None,
 ) -> OpenLoop:
     """Feed the policy of ``run`` (a run or checkpoint folder) goal pairs from ``data``.
 
@@ -114,9 +115,11 @@ def open_loop(
         vunet, refine_iters, refine_lr, refine_radius: refine each action through this
             VUNet run (``OpenLoop.refined``); the cost is the controllers' ``J_i`` (masked L1
             plus pooled terms 2..H/2, masks of the goal pairs).
+        derotate: the policy's de-rotated looks (``None``: as trained).
     """
     from exdof.data.samples import SampleConfig, Windows
     from exdof.models import Policy, load
+    from exdof.models.policy import with_derotate
     from exdof.train.configs import run_config
     from exdof.train.validation import fixed_batches, policy_correlations
 
@@ -126,6 +129,7 @@ def open_loop(
     model = load(run, device=device).eval()
     if not isinstance(model, Policy):
         raise CheckpointError(f"{run} is not a policy run (EnvNet, ObjNet or IL): got {type(model).__name__}")
+    model = with_derotate(model, derotate).eval()
     cfg_path = run / "config.json"
     if stride is None:
         stride = run_config(run).sample.stride if cfg_path.exists() else SampleConfig.stride
@@ -199,3 +203,104 @@ def _refined(vunet, pred: np.ndarray, batches, states, size: int, iters: int, lr
         out.append(best.cpu().numpy())
         k += B
     return np.concatenate(out)
+
+
+@dataclass
+class PureRotation:
+    """A policy's reading of pure rotations (:func:`pure_rotation`).
+
+    Attributes:
+        metrics: per body axis ``"x"``, ``"y"``, ``"z"``: ``{"corr", "slope"}`` of the read
+            rotation vector's component on the true one (slope 1: the right angle).
+        angle_ratio: the median of |read rotation| / |true rotation|.
+        phantom_translation: the median translation read (m) where the truth is none.
+        pred, truth: ``(n, 3)`` read and true rotation vectors (axis times angle, rad, in the
+            camera body frame); ``translation`` ``(n, 3)``: the read translations (m).
+    """
+
+    metrics: dict[str, dict[str, float]]
+    angle_ratio: float
+    phantom_translation: float
+    pred: np.ndarray
+    truth: np.ndarray
+    translation: np.ndarray
+
+    def to_json(self) -> dict:
+        return {
+            "metrics": self.metrics,
+            "angle_ratio": self.angle_ratio,
+            "phantom_translation": self.phantom_translation,
+            "views": len(self.truth),
+        }
+
+
+def pure_rotation(
+    run: str | Path,
+    data: str | Path,
+    *,
+    max_angle: float = 0.6,
+    views: int = 256,
+    batch: int = 32,
+    seed: int = 0,
+    derotate: int | None = None,
+    device: str = "cpu",
+) -> PureRotation:
+    """Feed the policy of ``run`` goals that are its current view (frames of ``data``) rotated
+    by VCR: a uniform axis and an angle uniform in [0, ``max_angle``] rad, so the true motion is
+    that rotation and no translation, with no parallax to read. It tells a policy that cannot
+    read rotations on these views from one that takes part of a rotation for a translation (a
+    wheeled robot's motions always couple the two), in a minute, before any closed loop.
+    Scored on a(N), the whole motion; ``derotate``: its looks at run time (``None``: as trained)."""
+    import torch
+
+    from exdof.data.samples import SampleConfig, Windows, goal_pairs
+    from exdof.geometry import axis_angle_to_matrix, matrix_to_axis_angle, rpy_to_matrix
+    from exdof.models import Policy, load
+    from exdof.models.policy import with_derotate
+    from exdof.train.validation import fixed_batches
+
+    if not 0 < max_angle <= np.pi:
+        raise ConfigError(f"max_angle must be in (0, pi] rad, got {max_angle}")
+    model = load(run, device=device).eval()
+    if not isinstance(model, Policy):
+        raise CheckpointError(f"{run} is not a policy run (EnvNet, ObjNet or IL): got {type(model).__name__}")
+    model = with_derotate(model, derotate).eval()
+    windows = Windows(data, horizon=model.config.horizon, stride=1)
+    if windows.camera.size != model.config.size:
+        raise DatasetError(f"{data} has {windows.camera.size} px per lens; the policy {run} takes {model.config.size}")
+    config = SampleConfig(horizon=model.config.horizon, mode="arm")
+    gen = torch.Generator().manual_seed(seed)
+    pred, truth, trans = [], [], []
+    with torch.no_grad():
+        for sample, g in fixed_batches(windows, config, windows.camera, batch, views, seed, device=device):
+            current = goal_pairs(sample, g).current
+            axis = torch.randn(current.shape[0], 3, generator=gen, dtype=torch.float64)
+            w = axis / torch.linalg.vector_norm(axis, dim=-1, keepdim=True).clamp_min(1e-12)
+            w = w * torch.rand(current.shape[0], 1, generator=gen, dtype=torch.float64) * max_angle
+            goal = windows.camera.rotate(current, axis_angle_to_matrix(w).to(current).to(device))
+            a = model(current, goal)[:, -1].double().cpu()
+            pred.append(matrix_to_axis_angle(rpy_to_matrix(a[:, 3:])))
+            truth.append(w)
+            trans.append(a[:, :3])
+    return rotation_metrics(*(torch.cat(x).numpy() for x in (pred, truth, trans)))
+
+
+def rotation_metrics(pred: np.ndarray, truth: np.ndarray, translation: np.ndarray) -> PureRotation:
+    """The scores of read rotation vectors ``pred`` against true ones ``truth`` ``(n, 3)`` (rad)
+    and of the translations read with them ``(n, 3)`` (m), where the truth is none."""
+    pred, truth, translation = (np.asarray(x, dtype=np.float64) for x in (pred, truth, translation))
+    if not pred.shape == truth.shape == translation.shape or pred.ndim != 2 or pred.shape[1] != 3:
+        raise ShapeError(
+            f"pred, truth and translation must be (n, 3), got {pred.shape}, {truth.shape}, {translation.shape}"
+        )
+    metrics = {}
+    for k, name in enumerate("xyz"):
+        p, tc = pred[:, k], truth[:, k] - truth[:, k].mean()
+        ok = p.std() > 1e-12 and truth[:, k].std() > 1e-12
+        metrics[name] = {
+            "corr": float(np.corrcoef(p, truth[:, k])[0, 1]) if ok else 0.0,
+            "slope": float(tc @ (p - p.mean()) / (tc @ tc)) if truth[:, k].std() > 1e-12 else 0.0,
+        }
+    ratio = np.linalg.norm(pred, axis=1) / np.maximum(np.linalg.norm(truth, axis=1), 1e-9)
+    phantom = float(np.median(np.linalg.norm(translation, axis=1)))
+    return PureRotation(metrics, float(np.median(ratio)), phantom, pred, truth, translation)
