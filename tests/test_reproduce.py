@@ -35,11 +35,12 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     manifest = json.loads((out / "manifest.json").read_text())
     assert set(manifest["envnet"]) == {"gs-", "gs+", "arm"} and set(manifest["full"]) == {"gs+"}
     ev = doc["stages"]["eval"]["made"]
-    # pose: (envnet, il) x 3 cells + envnet+refine + envnet+onelook + oracle + still = 10 methods;
+    # pose: (envnet, il) x 3 cells + envnet+refine + envnet+twolooks + oracle + still = 10 methods;
     # RO: 3; object: envnet, full, full+refine, oracle, still = 5; 2 worlds, 1 trial
     assert (ev["pose"]["rows"], ev["pose_ro"]["rows"], ev["object"]["rows"]) == (20, 6, 10)
-    assert manifest["settings"]["envnet+refine"] == {"refine_iters": 40, "derotate": 2}
-    assert manifest["settings"]["envnet"] == {"derotate": 2} and "vunet" in manifest["full"]["gs+"]
+    assert manifest["settings"]["envnet+refine"] == {"refine_iters": 40, "derotate": 0}
+    assert manifest["settings"]["envnet"] == {"derotate": 0} and "vunet" in manifest["full"]["gs+"]
+    assert manifest["settings"]["envnet+twolooks"] == {"derotate": 2}
     report = (out / "report.md").read_text()
     assert "Table I" in report and "Table II" in report and "GS⁻" in report and "Arm" in report
     # The reproduction's summary: data sizes, one training row per run with its validation

@@ -152,9 +152,10 @@ _POLICY = {
     "vcr_curriculum": 4000,
     "k_a": 5.0,
 }
-#: Every evaluated policy looks again at the goal de-rotated by its own estimate, twice
-#: (``ControllerConfig.derotate``: +10 points in the calibration, docs/ablation.md).
-_LOOKS = {"derotate": 2}
+#: Every evaluated policy looks at the goal once, as trained (``ControllerConfig.derotate``).
+#: Two more looks at it de-rotated gave +10 points in the calibration, but -4.0 and -4.7 on the
+#: re-run's own EnvNet (docs/ablation.md, 2026-12-21); ``envnet+twolooks`` goes on measuring it.
+_LOOKS = {"derotate": 0}
 #: The refined variants of the evaluation (docs/control.md, "Refinement through the predictor"):
 #: the shipped weights' settings.
 REFINED_VARIANTS = {
@@ -162,12 +163,12 @@ REFINED_VARIANTS = {
     "full+refine": {"refine_iters": REFINE_ITERS, "eta_p": 0.08, "eta_r": 0.1, "other_before_stuck": True},
 }
 #: The controllers' settings of the `cpu` reproduction: the recipe's looks everywhere, and
-#: ``envnet+onelook`` (MPC + GS+ with one look, as trained), which measures the looks on the
-#: reproduction's own weights and trials (in the calibration: Sim +10 points, held-out -1).
+#: ``envnet+twolooks`` (MPC + GS+ with two more looks at the goal de-rotated), which measures
+#: the looks on the reproduction's own weights and trials.
 _CONTROLLERS = {
     **{name: dict(_LOOKS) for name in ("envnet", "full", "il")},
     **{name: {**settings, **_LOOKS} for name, settings in REFINED_VARIANTS.items()},
-    "envnet+onelook": {"derotate": 0},
+    "envnet+twolooks": {"derotate": 2},
 }
 #: The wheeled camera mounts (height m, pitch rad): GS4's mast (0.9 m, level), a lower camera
 #: pitched down as the arm's is over a desk, and two higher ones: the arm's camera heights
@@ -423,7 +424,7 @@ def _eval(
             "pose",
             "pose-reaching",
             [f"{m}:{c}" for m in ("envnet", "il") for c in cells]
-            + ["envnet+refine:gs+", "envnet+onelook:gs+", "oracle", "still"],
+            + ["envnet+refine:gs+", "envnet+twolooks:gs+", "oracle", "still"],
         ),
         ("pose_ro", "pose-reaching", [f"ro:{c}" for c in cells]),
         ("object", "object-reaching", ["envnet:gs+", "full:gs+", "full+refine:gs+", "oracle", "still"]),
