@@ -194,6 +194,8 @@ def test_rotated_goals_match_a_really_rotated_camera_and_their_labels():
     half = axis_angle_to_matrix(out.goal_rotvec * 0.5)  # step 2 of 4: half the extra rotation
     torch.testing.assert_close(targets[:, 1, :3, :3], R1 @ half, atol=1e-4, rtol=0)
     assert torch.equal(out.current, pairs.current)
+    back = out._replace(reversed=torch.ones(B, dtype=torch.bool)).relative_pose(actions)  # goal I(0) seen from I(4)
+    torch.testing.assert_close(back[:, :3, :3], R1.transpose(1, 2) @ Rg, atol=1e-5, rtol=0)
 
 
 def test_goal_rotation_is_an_envnet_and_il_setting():
