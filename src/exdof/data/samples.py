@@ -59,6 +59,7 @@ __all__ = [
     "goal_pairs",
     "rotate_goals",
     "roi_mask",
+    "uniform_rotvecs",
 ]
 
 MODES = ("gs-", "gs+", "arm")
@@ -453,16 +454,21 @@ def goal_pairs(
     return GoalPairs(images[ar, cur], images[ar, goal], i, sample["mask"][ar, goal], rev, goal)
 
 
+def uniform_rotvecs(n: int, max_angle: float, generator: torch.Generator) -> Tensor:
+    """``(n, 3)`` float64 rotation vectors (axis times angle, rad): a uniform axis and an angle
+    uniform in [0, ``max_angle``] (not the Haar measure: small rotations are as likely as large)."""
+    axis = torch.randn(n, 3, generator=generator, dtype=torch.float64)
+    axis = axis / torch.linalg.vector_norm(axis, dim=-1, keepdim=True).clamp_min(1e-12)
+    return axis * torch.rand(n, 1, generator=generator, dtype=torch.float64) * max_angle
+
+
 def rotate_goals(pairs: GoalPairs, camera: DualFisheye, max_angle: float, generator: torch.Generator) -> GoalPairs:
     """``pairs`` with each goal camera rotated in place (VCR of the goal image and its loss mask):
     a uniform axis and an angle uniform in [0, ``max_angle``] (rad) per pair, recorded in
     ``goal_rotvec`` so that :meth:`GoalPairs.relative_pose` and
     :meth:`GoalPairs.sequence_targets` include it. The rotated goal keeps its camera centre, so
     its label is exact; where the rotated view has no source pixel the loss mask is off."""
-    B = pairs.goal.shape[0]
-    axis = torch.randn(B, 3, generator=generator, dtype=torch.float64)
-    axis = axis / torch.linalg.vector_norm(axis, dim=-1, keepdim=True).clamp_min(1e-12)
-    rotvec = axis * torch.rand(B, 1, generator=generator, dtype=torch.float64) * max_angle
+    rotvec = uniform_rotvecs(pairs.goal.shape[0], max_angle, generator)
     R = axis_angle_to_matrix(rotvec).to(device=pairs.goal.device, dtype=pairs.goal.dtype)
     warp = camera.rotation_warp(R, device=pairs.goal.device)
     goal, valid = camera.warp(pairs.goal, warp, return_mask=True)

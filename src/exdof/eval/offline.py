@@ -71,17 +71,41 @@ def transfer_metrics(pred: np.ndarray, truth: np.ndarray) -> dict[str, dict[str,
     out = {}
     for k, name in enumerate(DOF):
         p, t = pred[:, k], truth[:, k]
-        sp, st = float(p.std()), float(t.std())
-        ok = len(t) > 1 and sp > 1e-12 and st > 1e-12
-        tc = t - t.mean()
         out[name] = {
-            "corr": float(np.corrcoef(p, t)[0, 1]) if ok else 0.0,
-            "slope": float(tc @ (p - p.mean()) / (tc @ tc)) if st > 1e-12 else 0.0,
+            **_fit(p, t),
             "rmse": float(np.sqrt(np.mean((p - t) ** 2))) if len(t) else float("nan"),
-            "std_truth": st,
-            "std_pred": sp,
+            "std_truth": float(t.std()),
+            "std_pred": float(p.std()),
         }
     return out
+
+
+def _fit(p: np.ndarray, t: np.ndarray) -> dict[str, float]:
+    """``{"corr", "slope"}`` of ``p`` on ``t`` ``(n,)``: Pearson correlation and least-squares
+    slope, 0 where a column is constant."""
+    sp, st = float(p.std()), float(t.std())
+    tc = t - t.mean()
+    return {
+        "corr": float(np.corrcoef(p, t)[0, 1]) if len(t) > 1 and sp > 1e-12 and st > 1e-12 else 0.0,
+        "slope": float(tc @ (p - p.mean()) / (tc @ tc)) if st > 1e-12 else 0.0,
+    }
+
+
+def _policy(run: Path, device: str, derotate: int | None):
+    """The policy of ``run`` in eval mode, with ``derotate`` looks (``None``: as trained); a
+    :class:`CheckpointError` for a run of another model."""
+    from exdof.models import Policy, load
+    from exdof.models.policy import with_derotate
+
+    model = load(run, device=device).eval()
+    if not isinstance(model, Policy):
+        raise CheckpointError(f"{run} is not a policy run (EnvNet, ObjNet or IL): got {type(model).__name__}")
+    return with_derotate(model, derotate).eval()
+
+
+def _check_size(data, run, windows, model) -> None:
+    if windows.camera.size != model.config.size:
+        raise DatasetError(f"{data} has {windows.camera.size} px per lens; the policy {run} takes {model.config.size}")
 
 
 def open_loop(
@@ -118,24 +142,19 @@ def open_loop(
         derotate: the policy's de-rotated looks (``None``: as trained).
     """
     from exdof.data.samples import SampleConfig, Windows
-    from exdof.models import Policy, load
-    from exdof.models.policy import with_derotate
+    from exdof.models import load
     from exdof.train.configs import run_config
     from exdof.train.validation import fixed_batches, policy_correlations
 
     if pairs < 2:
         raise ConfigError(f"pairs must be >= 2, got {pairs}")
     run = Path(run)
-    model = load(run, device=device).eval()
-    if not isinstance(model, Policy):
-        raise CheckpointError(f"{run} is not a policy run (EnvNet, ObjNet or IL): got {type(model).__name__}")
-    model = with_derotate(model, derotate).eval()
+    model = _policy(run, device, derotate)
     cfg_path = run / "config.json"
     if stride is None:
         stride = run_config(run).sample.stride if cfg_path.exists() else SampleConfig.stride
     windows = Windows(data, horizon=model.config.horizon, stride=stride)
-    if windows.camera.size != model.config.size:
-        raise DatasetError(f"{data} has {windows.camera.size} px per lens; the policy {run} takes {model.config.size}")
+    _check_size(data, run, windows, model)
     if len(windows) == 0:
         raise DatasetError(f"{data} has no window of {model.config.horizon + 1} frames at stride {stride}")
     sample_config = SampleConfig(horizon=model.config.horizon, stride=stride, mode=mode)
@@ -253,31 +272,23 @@ def pure_rotation(
     Scored on a(N), the whole motion; ``derotate``: its looks at run time (``None``: as trained)."""
     import torch
 
-    from exdof.data.samples import SampleConfig, Windows, goal_pairs
+    from exdof.data.samples import SampleConfig, Windows, goal_pairs, uniform_rotvecs
     from exdof.geometry import axis_angle_to_matrix, matrix_to_axis_angle, rpy_to_matrix
-    from exdof.models import Policy, load
-    from exdof.models.policy import with_derotate
     from exdof.train.validation import fixed_batches
 
     if not 0 < max_angle <= np.pi:
         raise ConfigError(f"max_angle must be in (0, pi] rad, got {max_angle}")
-    model = load(run, device=device).eval()
-    if not isinstance(model, Policy):
-        raise CheckpointError(f"{run} is not a policy run (EnvNet, ObjNet or IL): got {type(model).__name__}")
-    model = with_derotate(model, derotate).eval()
+    model = _policy(Path(run), device, derotate)
     windows = Windows(data, horizon=model.config.horizon, stride=1)
-    if windows.camera.size != model.config.size:
-        raise DatasetError(f"{data} has {windows.camera.size} px per lens; the policy {run} takes {model.config.size}")
+    _check_size(data, run, windows, model)
     config = SampleConfig(horizon=model.config.horizon, mode="arm")
     gen = torch.Generator().manual_seed(seed)
     pred, truth, trans = [], [], []
     with torch.no_grad():
         for sample, g in fixed_batches(windows, config, windows.camera, batch, views, seed, device=device):
             current = goal_pairs(sample, g).current
-            axis = torch.randn(current.shape[0], 3, generator=gen, dtype=torch.float64)
-            w = axis / torch.linalg.vector_norm(axis, dim=-1, keepdim=True).clamp_min(1e-12)
-            w = w * torch.rand(current.shape[0], 1, generator=gen, dtype=torch.float64) * max_angle
-            goal = windows.camera.rotate(current, axis_angle_to_matrix(w).to(current).to(device))
+            w = uniform_rotvecs(current.shape[0], max_angle, gen)
+            goal = windows.camera.rotate(current, axis_angle_to_matrix(w).to(current))
             a = model(current, goal)[:, -1].double().cpu()
             pred.append(matrix_to_axis_angle(rpy_to_matrix(a[:, 3:])))
             truth.append(w)
@@ -293,14 +304,7 @@ def rotation_metrics(pred: np.ndarray, truth: np.ndarray, translation: np.ndarra
         raise ShapeError(
             f"pred, truth and translation must be (n, 3), got {pred.shape}, {truth.shape}, {translation.shape}"
         )
-    metrics = {}
-    for k, name in enumerate("xyz"):
-        p, tc = pred[:, k], truth[:, k] - truth[:, k].mean()
-        ok = p.std() > 1e-12 and truth[:, k].std() > 1e-12
-        metrics[name] = {
-            "corr": float(np.corrcoef(p, truth[:, k])[0, 1]) if ok else 0.0,
-            "slope": float(tc @ (p - p.mean()) / (tc @ tc)) if truth[:, k].std() > 1e-12 else 0.0,
-        }
+    metrics = {name: _fit(pred[:, k], truth[:, k]) for k, name in enumerate("xyz")}
     ratio = np.linalg.norm(pred, axis=1) / np.maximum(np.linalg.norm(truth, axis=1), 1e-9)
     phantom = float(np.median(np.linalg.norm(translation, axis=1)))
     return PureRotation(metrics, float(np.median(ratio)), phantom, pred, truth, translation)

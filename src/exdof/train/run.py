@@ -322,7 +322,8 @@ def _check_resumable(run: Path, config: TrainConfig) -> None:
     if not path.exists():
         return
     # Either layout; a setting added after the run was made reads as its default there.
-    old = run_config(run).flat()
+    recorded = run_config(run)
+    old = recorded.flat()
     new = config.flat()
     free = {
         "steps",
@@ -341,7 +342,7 @@ def _check_resumable(run: Path, config: TrainConfig) -> None:
     if diff:
         changes = ", ".join(f"{k}: {old[k]!r} -> {new[k]!r}" for k in diff)
         raise TrainError(f"{run} holds a run with another configuration ({changes}); use a new --out folder")
-    _check_same_schedule(run, run_config(run), config)
+    _check_same_schedule(run, recorded, config)
 
 
 def _check_same_schedule(run: Path, old: TrainConfig, new: TrainConfig) -> None:
