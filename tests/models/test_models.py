@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from exdof import DualFisheye, rpy_to_matrix
+from exdof.geometry import action_to_pose, kernels
 from exdof.errors import ShapeError
 from exdof.geometry.analytic import box_room, render_dualfisheye
 from exdof.models import CheckpointError, Policy, PolicyConfig, VUNetConfig, load, make_vunet
@@ -24,9 +25,11 @@ def _room_distance(d: torch.Tensor, position, half=(3.0, 2.5, 1.4)) -> torch.Ten
     return ((torch.sign(safe) * h - o) / safe).min(-1).values
 
 
-def test_depth_render_with_the_true_depth_reproduces_a_translated_view():
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_depth_render_with_the_true_depth_reproduces_a_translated_view(dtype):
     """With the exact inverse depth of I(0), ``render`` must give the image the camera takes
-    after a 6-DoF motion far better than rotation-only geometry (rho = 0)."""
+    after a 6-DoF motion far better than rotation-only geometry (rho = 0). In float32 on a CPU
+    the compiled kernels render it (VCR.reproject), in float64 the torch form."""
     torch.manual_seed(0)
     cam = DualFisheye(64)
     p0 = (0.3, -0.2, 1.2)
@@ -40,11 +43,16 @@ def test_depth_render_with_the_true_depth_reproduces_a_translated_view():
     model = make_vunet(VUNetConfig(arch="depth", size=64, widths=(2, 2, 2, 2, 2, 2, 2), horizon=1)).double()
     action = torch.cat([t, torch.tensor([0.1, -0.15, 0.4], dtype=torch.float64)])[None, None]
     mask = inside[None, None]
+    if dtype == torch.float32:
+        I0, I1, rho, action, model = I0.float(), I1.float(), rho.float(), action.float(), model.float()
+        T = action_to_pose(action)
+        fused = model.camera.vcr.reproject(I0, rho, T[..., :3, :3], T[..., :3, 3])
+        assert fused is not None or not kernels.available()
     err = {}
     for name, r in (("true depth", rho), ("rotation only", torch.zeros_like(rho))):
         pred = model.render(I0, r, action)
         err[name] = float(masked_l1(pred, I1[:, None], mask))
-    model3 = make_vunet(VUNetConfig(arch="depth", size=64, widths=(2,) * 7, horizon=1, refine=3)).double()
+    model3 = make_vunet(VUNetConfig(arch="depth", size=64, widths=(2,) * 7, horizon=1, refine=3)).to(dtype)
     err["refined"] = float(masked_l1(model3.render(I0, rho, action), I1[:, None], mask))
     copy = float(masked_l1(I0[:, None], I1[:, None], mask))
     assert err["rotation only"] < copy

@@ -45,7 +45,10 @@ __all__ = [
     "available",
     "fill_grid",
     "fill_source_buffer",
+    "parallel",
     "grid_backward",
+    "reproject",
+    "reproject_backward",
     "rotate_grid",
 ]
 
@@ -63,6 +66,8 @@ _MIN_GRID_CHUNK = 1 << 16
 _MIN_BUFFER_CHUNK = 2
 #: Chunks per thread: idle threads take the chunks of a descheduled one.
 _CHUNKS_PER_THREAD = 4
+#: Pixels per block of the reprojection kernels: their per-pixel intermediates stay in cache.
+_BLOCK = 2048
 
 try:  # numba is a dependency; without it (an unsupported Python, say) the torch path runs.
     import numba
@@ -150,7 +155,7 @@ def _workers(n: int) -> ThreadPoolExecutor:
         return _pool
 
 
-def _parallel(kernel, total: int, min_chunk: int, *args) -> list[int]:
+def parallel(kernel, total: int, min_chunk: int, *args) -> list[int]:
     """Run ``kernel(*args, start, stop)`` over ``[0, total)`` in chunks on
     ``torch.get_num_threads()`` threads (the caller's among them), each taking the next chunk
     when it is done with one. Returns the chunk boundaries."""
@@ -422,6 +427,289 @@ def _scatter_kernel(out, C, N, fix_index, fix_value, fix_count, cuts, start, sto
                 out[base + c * N] = fix_value[a + m, c]
 
 
+# ---------------------------------------------------------------------- depth reprojection
+def _coeffs(cheb):
+    """The series' ``DEGREE + 1`` coefficients as a tuple of scalars: the per-pixel helpers take
+    no arrays (numba counts references to an array argument, and those calls in a loop keep it
+    from vectorising)."""
+    return (
+        cheb[0], cheb[1], cheb[2], cheb[3], cheb[4], cheb[5], cheb[6], cheb[7], cheb[8], cheb[9], cheb[10],
+    )  # fmt: skip
+
+
+def _project(x, y, z, cheb, inv_t2, lim2, scale):
+    """:func:`_grid_kernel`'s formula for one ray ``(x, y, z)`` in the front lens' optical frame
+    (mirror lens layout, any length; ``cheb`` the :func:`_coeffs` tuple): the planar grid
+    position ``(gx, gy)`` and whether the ray has a source (``t^2 <= lim2``)."""
+    front = z >= np.float32(0.0)
+    zz = abs(z)
+    half_sign = np.float32(0.5) if front else np.float32(-0.5)
+    s2 = x * x + y * y
+    inv = np.float32(1.0) / (math.sqrt(s2 + zz * zz) + zz)
+    t2 = s2 * inv * inv
+    tau = np.float32(2.0) * min(t2 * inv_t2, np.float32(1.0)) - np.float32(1.0)
+    b1 = np.float32(0.0)
+    b2 = np.float32(0.0)
+    for k in range(DEGREE, 0, -1):
+        b1, b2 = cheb[k] + np.float32(2.0) * tau * b1 - b2, b1
+    k_ = scale * (cheb[0] + tau * b1 - b2) * inv
+    return (k_ * x - np.float32(1.0)) * half_sign, k_ * y, t2 <= lim2
+
+
+def _project_vjp(x, y, z, Gx, Gy, cheb, dcheb, inv_t2, scale):
+    """The ray's gradient from its grid position's ``(Gx, Gy)`` through :func:`_project`: the
+    chain rule of :func:`_grid_grad_kernel` with ``M = I`` (``cheb``, ``dcheb``: tuples)."""
+    front = z >= np.float32(0.0)
+    sz = np.float32(1.0) if front else np.float32(-1.0)
+    zz = abs(z)
+    half_sign = np.float32(0.5) if front else np.float32(-0.5)
+    s2 = x * x + y * y
+    n = math.sqrt(s2 + zz * zz)
+    inv = np.float32(1.0) / (n + zz)
+    t2 = s2 * inv * inv
+    w = t2 * inv_t2
+    tau = np.float32(2.0) * min(w, np.float32(1.0)) - np.float32(1.0)
+    b1 = np.float32(0.0)
+    b2 = np.float32(0.0)
+    d1 = np.float32(0.0)
+    d2 = np.float32(0.0)
+    for k in range(DEGREE, 0, -1):
+        b1, b2 = cheb[k] + np.float32(2.0) * tau * b1 - b2, b1
+        d1, d2 = dcheb[k] + np.float32(2.0) * tau * d1 - d2, d1
+    q = cheb[0] + tau * b1 - b2
+    dq_dtau = dcheb[0] + tau * d1 - d2
+    k_ = scale * q * inv
+    dk = Gx * half_sign * x + Gy * y
+    gx_ = Gx * half_sign * k_
+    gy_ = Gy * k_
+    dq = dk * scale * inv
+    dinv = dk * scale * q
+    dt2 = dq * dq_dtau * np.float32(2.0) * inv_t2 if w < np.float32(1.0) else np.float32(0.0)
+    ds2 = dt2 * inv * inv
+    dinv += dt2 * np.float32(2.0) * s2 * inv
+    dden = -dinv * inv * inv
+    ds2 += dden * np.float32(0.5) / n
+    dzz = dden + dden * zz / n
+    return gx_ + ds2 * np.float32(2.0) * x, gy_ + ds2 * np.float32(2.0) * y, dzz * sz
+
+
+def _taps(gx, gy, Hb, Wb):
+    """``grid_sample``'s bilinear taps (``align_corners=False``) of grid position ``(gx, gy)`` in
+    an ``Hb x Wb`` plane: the top-left tap ``(y0, x0)`` and the weights ``(wx, wy)``. A ray with
+    a source lies inside its circle, whose taps lie inside the padded buffer: the clamp only
+    keeps memory safe."""
+    ix = ((gx + np.float32(1.0)) * np.float32(Wb) - np.float32(1.0)) * np.float32(0.5)
+    iy = ((gy + np.float32(1.0)) * np.float32(Hb) - np.float32(1.0)) * np.float32(0.5)
+    x0 = int(ix)
+    x0 -= 1 if ix < x0 else 0  # floor
+    y0 = int(iy)
+    y0 -= 1 if iy < y0 else 0
+    wx = ix - np.float32(x0)
+    wy = iy - np.float32(y0)
+    return min(max(y0, 0), Hb - 2), min(max(x0, 0), Wb - 2), wx, wy
+
+
+def _project_block(gx, gy, ok, ox, oy, oz, n, cheb, inv_t2, lim2, scale):
+    """:func:`_project` of the ``n`` rays ``(ox, oy, oz)`` of a block into planar ``gx``, ``gy``
+    and ``ok`` (uint8), ``cheb`` an array: one loop that vectorises."""
+    c = _coeffs_jit(cheb)
+    for p in range(n):
+        a, b, inside = _project_jit(ox[p], oy[p], oz[p], c, inv_t2, lim2, scale)
+        gx[p] = a
+        gy[p] = b
+        ok[p] = np.uint8(1) if inside else np.uint8(0)
+
+
+def _rotate_block(ox, oy, oz, rays, p0, n, A):
+    """``o = A d`` for the ``n`` pixel rays from ``p0`` (vectorised)."""
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = _entries_jit(A)
+    for j in range(n):
+        dx, dy, dz = rays[0, p0 + j], rays[1, p0 + j], rays[2, p0 + j]
+        ox[j] = a00 * dx + a01 * dy + a02 * dz
+        oy[j] = a10 * dx + a11 * dy + a12 * dz
+        oz[j] = a20 * dx + a21 * dy + a22 * dz
+
+
+def _reproject_kernel(out, images, rho, A, mt, rays, circle, steps, cheb, t_max, scale, start, stop):
+    """Items ``[start, stop)`` of :func:`reproject` (item ``i`` reads source ``i // steps``), in
+    blocks of pixels that stay in cache: the projections in loops that vectorise, the bilinear
+    gathers in scalar loops between them."""
+    C, Hb, Wb = images.shape[1], images.shape[2], images.shape[3]
+    P = rays.shape[1]
+    lim2 = np.float32(t_max * t_max)
+    inv_t2 = np.float32(1.0) / lim2
+    f32 = np.float32
+    one = f32(1.0)
+    ox, oy, oz = np.empty(_BLOCK, f32), np.empty(_BLOCK, f32), np.empty(_BLOCK, f32)
+    gx, gy, ok = np.empty(_BLOCK, f32), np.empty(_BLOCK, f32), np.empty(_BLOCK, np.uint8)
+    for i in range(start, stop):
+        ip = images[i // steps if images.shape[0] > 1 else 0]
+        rp = rho[i // steps if rho.shape[0] > 1 else 0]
+        m0, m1, m2 = mt[i, 0], mt[i, 1], mt[i, 2]
+        o = out[i]
+        for p0 in range(0, P, _BLOCK):
+            n = min(_BLOCK, P - p0)
+            _rotate_block_jit(ox, oy, oz, rays, p0, n, A[i])
+            _project_block_jit(gx, gy, ok, ox, oy, oz, n, cheb, inv_t2, lim2, scale)
+            for j in range(n):  # the inverse depth at o, and the ray o + rho mt
+                if ok[j] != 0 and circle[p0 + j] != 0:
+                    y0, x0, wx, wy = _taps_jit(gx[j], gy[j], Hb, Wb)
+                    r = (one - wy) * ((one - wx) * rp[y0, x0] + wx * rp[y0, x0 + 1]) + wy * (
+                        (one - wx) * rp[y0 + 1, x0] + wx * rp[y0 + 1, x0 + 1]
+                    )
+                    ox[j] += r * m0
+                    oy[j] += r * m1
+                    oz[j] += r * m2
+            _project_block_jit(gx, gy, ok, ox, oy, oz, n, cheb, inv_t2, lim2, scale)
+            for j in range(n):
+                p = p0 + j
+                if ok[j] != 0 and circle[p] != 0:
+                    y0, x0, wx, wy = _taps_jit(gx[j], gy[j], Hb, Wb)
+                    w00, w01 = (one - wx) * (one - wy), wx * (one - wy)
+                    w10, w11 = (one - wx) * wy, wx * wy
+                    for c in range(C):
+                        o[c, p] = (
+                            w00 * ip[c, y0, x0]
+                            + w01 * ip[c, y0, x0 + 1]
+                            + w10 * ip[c, y0 + 1, x0]
+                            + w11 * ip[c, y0 + 1, x0 + 1]
+                        )
+                else:
+                    for c in range(C):
+                        o[c, p] = f32(0.0)
+
+
+def _pose_sums(ex, ey, ez, qx, qy, qz, r, rays, p0, n):
+    """A block's share of the gradients of ``A`` (the first ray's gradient ``e`` times the pixel
+    ray, 9 sums) and of ``mt`` (the second ray's gradient ``q`` times the inverse depth, 3)."""
+    s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = np.float32(0.0)
+    t0 = t1 = t2 = np.float32(0.0)
+    for j in range(n):
+        dx, dy, dz = rays[0, p0 + j], rays[1, p0 + j], rays[2, p0 + j]
+        t0 += r[j] * qx[j]
+        t1 += r[j] * qy[j]
+        t2 += r[j] * qz[j]
+        s00 += ex[j] * dx
+        s01 += ex[j] * dy
+        s02 += ex[j] * dz
+        s10 += ey[j] * dx
+        s11 += ey[j] * dy
+        s12 += ey[j] * dz
+        s20 += ez[j] * dx
+        s21 += ez[j] * dy
+        s22 += ez[j] * dz
+    return s00, s01, s02, s10, s11, s12, s20, s21, s22, t0, t1, t2
+
+
+def _scatter_rho(grp, gr, gx, gy, ok, circle, p0, n):
+    """Add a block's inverse-depth gradients ``gr`` into the buffer ``grp`` at their bilinear taps."""
+    one = np.float32(1.0)
+    Hb, Wb = grp.shape[0], grp.shape[1]
+    for j in range(n):
+        g = gr[j]
+        if ok[j] == 0 or circle[p0 + j] == 0 or g == np.float32(0.0):
+            continue
+        y0, x0, wx, wy = _taps_jit(gx[j], gy[j], Hb, Wb)
+        grp[y0, x0] += g * (one - wx) * (one - wy)
+        grp[y0, x0 + 1] += g * wx * (one - wy)
+        grp[y0 + 1, x0] += g * (one - wx) * wy
+        grp[y0 + 1, x0 + 1] += g * wx * wy
+
+
+def _image_grad(Gx, Gy, ip, go, gx, gy, ok, circle, p0, n):
+    """The gradient of a block's image samples (``go`` ``(C, P)`` at pixels ``p0 + j``) to their
+    grid positions ``(gx, gy)`` in the ``(C, Hb, Wb)`` buffer ``ip``, into ``Gx``, ``Gy``."""
+    one = np.float32(1.0)
+    C, Hb, Wb = ip.shape[0], ip.shape[1], ip.shape[2]
+    half_w, half_h = np.float32(0.5 * Wb), np.float32(0.5 * Hb)
+    for j in range(n):
+        p = p0 + j
+        a, b = np.float32(0.0), np.float32(0.0)
+        if ok[j] != 0 and circle[p] != 0:
+            y0, x0, wx, wy = _taps_jit(gx[j], gy[j], Hb, Wb)
+            for c in range(C):
+                v00, v01 = ip[c, y0, x0], ip[c, y0, x0 + 1]
+                v10, v11 = ip[c, y0 + 1, x0], ip[c, y0 + 1, x0 + 1]
+                G = go[c, p]
+                a += G * ((one - wy) * (v01 - v00) + wy * (v11 - v10))
+                b += G * ((one - wx) * (v10 - v00) + wx * (v11 - v01))
+        Gx[j], Gy[j] = a * half_w, b * half_h
+
+
+def _reproject_grad_kernel(
+    g_A, g_mt, g_rho, grad_out, images, rho, A, mt, rays, circle, steps, cheb, dcheb, t_max, scale,
+    want_rho, want_pose, start, stop,
+):  # fmt: skip
+    """Items ``[start, stop)`` of :func:`reproject_backward`: the forward recomputed block by
+    block, then reverse mode through it (vectorised projections and their chain rule, scalar
+    gathers and scatters)."""
+    Hb, Wb = images.shape[2], images.shape[3]
+    P = rays.shape[1]
+    lim2 = np.float32(t_max * t_max)
+    inv_t2 = np.float32(1.0) / lim2
+    f32 = np.float32
+    one = f32(1.0)
+    half_w, half_h = f32(0.5 * Wb), f32(0.5 * Hb)
+    ox, oy, oz = np.empty(_BLOCK, f32), np.empty(_BLOCK, f32), np.empty(_BLOCK, f32)
+    qx, qy, qz = np.empty(_BLOCK, f32), np.empty(_BLOCK, f32), np.empty(_BLOCK, f32)
+    g1x, g1y, ok1 = np.empty(_BLOCK, f32), np.empty(_BLOCK, f32), np.empty(_BLOCK, np.uint8)
+    g2x, g2y, ok2 = np.empty(_BLOCK, f32), np.empty(_BLOCK, f32), np.empty(_BLOCK, np.uint8)
+    r, drx, dry = np.empty(_BLOCK, f32), np.empty(_BLOCK, f32), np.empty(_BLOCK, f32)
+    Gx, Gy, gr = np.empty(_BLOCK, f32), np.empty(_BLOCK, f32), np.empty(_BLOCK, f32)
+    c_ = _coeffs_jit(cheb)
+    dc_ = _coeffs_jit(dcheb)
+    for i in range(start, stop):
+        ip = images[i // steps if images.shape[0] > 1 else 0]
+        rp = rho[i // steps if rho.shape[0] > 1 else 0]
+        grp = g_rho[i if want_rho else 0]
+        m0, m1, m2 = mt[i, 0], mt[i, 1], mt[i, 2]
+        go = grad_out[i]
+        s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = f32(0.0)
+        t0 = t1 = t2 = f32(0.0)
+        for p0 in range(0, P, _BLOCK):
+            n = min(_BLOCK, P - p0)
+            _rotate_block_jit(ox, oy, oz, rays, p0, n, A[i])
+            _project_block_jit(g1x, g1y, ok1, ox, oy, oz, n, cheb, inv_t2, lim2, scale)
+            for j in range(n):  # forward: the inverse depth at o, its slopes, the ray o + rho mt
+                v, a, b = f32(0.0), f32(0.0), f32(0.0)
+                if ok1[j] != 0 and circle[p0 + j] != 0:
+                    y0, x0, wx, wy = _taps_jit(g1x[j], g1y[j], Hb, Wb)
+                    v00, v01, v10, v11 = rp[y0, x0], rp[y0, x0 + 1], rp[y0 + 1, x0], rp[y0 + 1, x0 + 1]
+                    v = (one - wy) * ((one - wx) * v00 + wx * v01) + wy * ((one - wx) * v10 + wx * v11)
+                    a = (one - wy) * (v01 - v00) + wy * (v11 - v10)
+                    b = (one - wx) * (v10 - v00) + wx * (v11 - v01)
+                r[j], drx[j], dry[j] = v, a * half_w, b * half_h
+                qx[j] = ox[j] + v * m0
+                qy[j] = oy[j] + v * m1
+                qz[j] = oz[j] + v * m2
+            _project_block_jit(g2x, g2y, ok2, qx, qy, qz, n, cheb, inv_t2, lim2, scale)
+            _image_grad_jit(Gx, Gy, ip, go, g2x, g2y, ok2, circle, p0, n)  # reverse: to the second grid
+            if not want_pose:  # ... to the second ray q = o + rho mt, then to rho
+                for j in range(n):
+                    ex, ey, ez = _project_vjp_jit(qx[j], qy[j], qz[j], Gx[j], Gy[j], c_, dc_, inv_t2, scale)
+                    gr[j] = ex * m0 + ey * m1 + ez * m2
+            else:  # ... and to the first ray o, through the inverse depth's slopes
+                for j in range(n):
+                    ex, ey, ez = _project_vjp_jit(qx[j], qy[j], qz[j], Gx[j], Gy[j], c_, dc_, inv_t2, scale)
+                    g = ex * m0 + ey * m1 + ez * m2
+                    fx, fy, fz = _project_vjp_jit(ox[j], oy[j], oz[j], g * drx[j], g * dry[j], c_, dc_, inv_t2, scale)
+                    qx[j], qy[j], qz[j] = ex, ey, ez
+                    ox[j], oy[j], oz[j] = ex + fx, ey + fy, ez + fz
+                    gr[j] = g
+            if want_pose:
+                u = _pose_sums_jit(ox, oy, oz, qx, qy, qz, r, rays, p0, n)
+                s00, s01, s02, s10, s11, s12 = s00 + u[0], s01 + u[1], s02 + u[2], s10 + u[3], s11 + u[4], s12 + u[5]
+                s20, s21, s22, t0, t1, t2 = s20 + u[6], s21 + u[7], s22 + u[8], t0 + u[9], t1 + u[10], t2 + u[11]
+            if want_rho:
+                _scatter_rho_jit(grp, gr, g1x, g1y, ok1, circle, p0, n)
+        if want_pose:
+            gA = g_A[i]
+            gA[0, 0], gA[0, 1], gA[0, 2] = s00, s01, s02
+            gA[1, 0], gA[1, 1], gA[1, 2] = s10, s11, s12
+            gA[2, 0], gA[2, 1], gA[2, 2] = s20, s21, s22
+            g_mt[i, 0], g_mt[i, 1], g_mt[i, 2] = t0, t1, t2
+
+
 if numba is not None:  # compiled on first call, then cached on disk
     # Helpers, inlined into the kernels at numba's IR level (no call in the compiled loops).
     _span_jit = numba.njit(inline="always")(_span)
@@ -432,6 +720,17 @@ if numba is not None:  # compiled on first call, then cached on disk
     _grid_rim_jit = _jit(_grid_rim_kernel)
     _buffer_jit = _jit(_buffer_kernel)
     _scatter_jit = _jit(_scatter_kernel)
+    _project_jit = numba.njit(inline="always")(_project)
+    _project_vjp_jit = numba.njit(inline="always")(_project_vjp)
+    _taps_jit = numba.njit(inline="always")(_taps)
+    _coeffs_jit = numba.njit(inline="always")(_coeffs)
+    _project_block_jit = numba.njit(inline="always")(_project_block)
+    _rotate_block_jit = numba.njit(inline="always")(_rotate_block)
+    _pose_sums_jit = numba.njit(inline="always")(_pose_sums)
+    _scatter_rho_jit = numba.njit(inline="always")(_scatter_rho)
+    _image_grad_jit = numba.njit(inline="always")(_image_grad)
+    _reproject_jit = _jit(_reproject_kernel)
+    _reproject_grad_jit = _jit(_reproject_grad_kernel)
 
 
 # ---------------------------------------------------------------------------------- entry points
@@ -484,7 +783,7 @@ def fill_grid(
         Q_back_from_front.to(torch.float32).numpy(),
         bool(mirror),
     )
-    _parallel(_grid_jit, B * N, _MIN_GRID_CHUNK, *args)
+    parallel(_grid_jit, B * N, _MIN_GRID_CHUNK, *args)
 
 
 def grid_backward(
@@ -511,7 +810,7 @@ def grid_backward(
         np.float32(lens.t_max),
         np.float32(scale),
     )
-    _parallel(_grid_grad_jit, B * N, _MIN_GRID_CHUNK, *args)
+    parallel(_grid_grad_jit, B * N, _MIN_GRID_CHUNK, *args)
 
 
 def fill_source_buffer(images: Tensor, buf: Tensor, scale: float, dst: Tensor, near: Tensor, pad: int) -> None:
@@ -522,7 +821,7 @@ def fill_source_buffer(images: Tensor, buf: Tensor, scale: float, dst: Tensor, n
     in-circle neighbours."""
     P, C = images.shape[:2]
     args = (images.numpy(), buf.numpy(), np.float32(scale), dst.numpy(), near.numpy(), pad)
-    _parallel(_buffer_jit, P * C, _MIN_BUFFER_CHUNK, *args)
+    parallel(_buffer_jit, P * C, _MIN_BUFFER_CHUNK, *args)
 
 
 @dataclass
@@ -587,5 +886,56 @@ def rotate_grid(
         Q_back_from_front.to(torch.float32).numpy(), bool(mirror),
         images.numpy(), pixmap.numpy(), pad, index, value, count,
     )  # fmt: skip
-    cuts = _parallel(_grid_rim_jit, B * N, _MIN_GRID_CHUNK, *args)
+    cuts = parallel(_grid_rim_jit, B * N, _MIN_GRID_CHUNK, *args)
     return RimFix(index, value, count, np.asarray(cuts, dtype=np.int64), images.shape[1], N)
+
+
+def reproject(
+    out: Tensor, images: Tensor, rho: Tensor, A: Tensor, mt: Tensor, rays: Tensor, circle: Tensor,
+    steps: int, lens: LensSeries, scale: float,
+) -> None:  # fmt: skip
+    """Images of moved cameras from images and their inverse depth, in one pass per pixel
+    (the depth VUNet's render, :meth:`exdof.geometry.VCR.reproject`): for each item ``i`` and
+    pixel ray ``d``, the ray ``o = A_i d`` (the front lens' optical frame of the source camera)
+    is looked up in the inverse depth ``rho`` (bilinear), and the image is sampled along
+    ``o + rho(o) mt_i``. Mirror lens layout.
+
+    Args:
+        out: ``(I, C, P)`` float32 contiguous output (0 outside the circle and where a ray has
+            no source).
+        images: ``(S or 1, C, Hb, Wb)`` float32 contiguous padded source buffers (see
+            :meth:`exdof.geometry.VCR.source_buffer`); item ``i`` reads ``i // steps``.
+        rho: ``(S or 1, Hb, Wb)`` float32 contiguous: the inverse depths' padded buffers.
+        A: ``(I, 3, 3)`` float32: the source camera's front optical frame from the moved
+            camera's body frame (``M R_i``).
+        mt: ``(I, 3)`` float32: the moved camera's position in the source front optical frame.
+        rays: ``(3, P)`` float32: the pixel rays (body frame), component-major.
+        circle: ``(P,)`` uint8: 1 inside the image circles.
+        steps: items per source image.
+        lens, scale: as for :func:`fill_grid`.
+    """
+    args = (
+        out.numpy(), images.numpy(), rho.numpy(), A.numpy(), mt.numpy(), rays.numpy(), circle.numpy(),
+        int(steps), lens.coefficients, np.float32(lens.t_max), np.float32(scale),
+    )  # fmt: skip
+    parallel(_reproject_jit, out.shape[0], 1, *args)
+
+
+def reproject_backward(
+    g_A: Tensor | None, g_mt: Tensor | None, g_rho: Tensor | None, grad_out: Tensor, images: Tensor, rho: Tensor,
+    A: Tensor, mt: Tensor, rays: Tensor, circle: Tensor, steps: int, lens: LensSeries, scale: float,
+) -> None:  # fmt: skip
+    """The gradients of :func:`reproject`'s output ``grad_out`` ``(I, C, P)`` with respect to
+    ``A`` (into ``g_A`` ``(I, 3, 3)``), ``mt`` (``g_mt`` ``(I, 3)``) and the inverse depth
+    buffers, per item (``g_rho`` ``(I, Hb, Wb)``, zeroed by the caller; sum over the items of
+    one source). ``None``: not wanted (``g_A`` and ``g_mt`` both or neither). The images get
+    none."""
+    want_pose, want_rho = g_A is not None, g_rho is not None
+    dummy = np.zeros((1, 1, 1), np.float32)
+    args = (
+        g_A.numpy() if want_pose else dummy, g_mt.numpy() if want_pose else dummy[0],
+        g_rho.numpy() if want_rho else dummy, grad_out.numpy(), images.numpy(), rho.numpy(), A.numpy(),
+        mt.numpy(), rays.numpy(), circle.numpy(), int(steps), lens.coefficients, lens.derivative,
+        np.float32(lens.t_max), np.float32(scale), want_rho, want_pose,
+    )  # fmt: skip
+    parallel(_reproject_grad_jit, grad_out.shape[0], 1, *args)

@@ -306,6 +306,57 @@ class VCR:
         in-circle pixel of each. Shared: never modify."""
         return self._cache.get(("band",), device, lambda: self._make_band(device))  # type: ignore[return-value]
 
+    def reproject(self, images: Tensor, rho: Tensor, R: Tensor, t: Tensor) -> Tensor | None:
+        """Images seen by moved cameras, from source images and their inverse depth, by the
+        compiled kernels in one pass per pixel (the depth VUNet's render; its torch form is
+        :meth:`exdof.models.vunet.DepthVUNet.render`).
+
+        Camera ``(b, n)``, at pose ``(R[b, n], t[b, n])`` in the source camera's body frame,
+        sees along its pixel ray ``d`` what the source sees along ``R d + rho(R d) t``: the
+        inverse depth is looked up once, at ``R d`` (bilinear, seam-free like every warp).
+
+        Args:
+            images: ``(B or 1, C, H, 2H)`` float32 source images (no gradient).
+            rho: ``(B or 1, 1, H, 2H)`` float32 inverse depth along each pixel's ray, 1/m.
+            R: ``(B, N, 3, 3)`` float32 rotations, ``t``: ``(B, N, 3)`` float32 positions, metres.
+
+        Returns:
+            ``(B, N, C, H, 2H)``, 0 outside the image circles and where a ray has no source;
+            differentiable with respect to ``rho``, ``R`` and ``t``. ``None`` where the kernels do
+            not serve these tensors (not float32 on a CPU, images that need gradients, kernels
+            off or unavailable, a lens without a series, another lens layout than the mirror):
+            the caller's torch path then runs.
+        """
+        tensors = (images, rho, R, t)
+        if images.requires_grad or not self._back_is_mirror:
+            return None
+        if any(x.device.type != "cpu" or x.dtype != torch.float32 for x in tensors):
+            return None
+        series = self._kernel_series(images)
+        if series is None:
+            return None
+        H = self.camera.size
+        B, N = R.shape[:2]
+        if images.dim() != 4 or tuple(images.shape[-2:]) != (H, 2 * H) or rho.shape[1:] != (1, H, 2 * H):
+            raise ShapeError(f"images (B, C, {H}, {2 * H}) and rho (B, 1, {H}, {2 * H}) expected")
+        if R.shape != (B, N, 3, 3) or t.shape != (B, N, 3) or {images.shape[0], rho.shape[0]} - {1, B}:
+            raise ShapeError(
+                f"R (B, N, 3, 3), t (B, N, 3) and images and rho of batch B or 1 expected, got "
+                f"{tuple(R.shape)}, {tuple(t.shape)}, {tuple(images.shape)}, {tuple(rho.shape)}"
+            )
+        M = self._front_from_body(torch.float32, None)
+        A = (M @ R).reshape(B * N, 3, 3)
+        mt = (t @ M.T).reshape(B * N, 3)
+        with torch.no_grad():
+            buf = self._source_buffer_kernel(images.contiguous(), False, 1.0)
+        rho_buf = self._source_buffer(rho)[:, 0]  # torch ops: the buffer's own backward
+        rays = self._pixel_rays_T(torch.float32, None)[0]
+        circle = self._cache.get(
+            ("circle_u8",), None, lambda: (self.camera.circle_mask().reshape(-1).to(torch.uint8).contiguous(),)
+        )[0]
+        out = _Reproject.apply(rho_buf, A, mt, buf, rays, circle, N, series, self._buffer_scale)
+        return out.view(B, N, images.shape[1], H, 2 * H)
+
     # ------------------------------------------------------------------ grids
     def _check_R(self, R: Tensor, dtype, device) -> Tensor:
         R = torch.as_tensor(R, device=device)
@@ -666,3 +717,38 @@ class _KernelGrid(torch.autograd.Function):
         if ctx.ray_batch == 1 and B > 1:
             grad = grad.sum(0, keepdim=True)
         return grad, None, None, None, None, None
+
+
+class _Reproject(torch.autograd.Function):
+    """:meth:`VCR.reproject` by the compiled kernels: :func:`~exdof.geometry.kernels.reproject`
+    forward, :func:`~exdof.geometry.kernels.reproject_backward` (the chain rule through the same
+    per-pixel formula, the forward recomputed) for the inverse depth buffers and the poses."""
+
+    @staticmethod
+    def forward(
+        ctx, rho_buf: Tensor, A: Tensor, mt: Tensor, buf: Tensor, rays: Tensor, circle: Tensor, steps, series, scale
+    ):
+        rho_c, A_c, mt_c = (x.detach().contiguous() for x in (rho_buf, A, mt))
+        out = torch.empty(A.shape[0], buf.shape[1], rays.shape[1])
+        kernels.reproject(out, buf, rho_c, A_c, mt_c, rays, circle, steps, series, scale)
+        ctx.save_for_backward(rho_c, A_c, mt_c, buf, rays, circle)
+        ctx.steps, ctx.series, ctx.scale = steps, series, scale
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out: Tensor):
+        rho, A, mt, buf, rays, circle = ctx.saved_tensors
+        want_rho = ctx.needs_input_grad[0]
+        want_pose = ctx.needs_input_grad[1] or ctx.needs_input_grad[2]
+        I = A.shape[0]
+        g_A = torch.empty(I, 3, 3) if want_pose else None
+        g_mt = torch.empty(I, 3) if want_pose else None
+        g_rho = torch.zeros(I, *rho.shape[1:]) if want_rho else None
+        grad_out = grad_out.contiguous()
+        kernels.reproject_backward(
+            g_A, g_mt, g_rho, grad_out, buf, rho, A, mt, rays, circle, ctx.steps, ctx.series, ctx.scale
+        )
+        if g_rho is not None:
+            g_rho = g_rho.view(rho.shape[0], -1, *rho.shape[1:]).sum(1)
+        return g_rho, g_A, g_mt, None, None, None, None, None, None

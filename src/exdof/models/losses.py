@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from exdof.errors import ConfigError
+from exdof.models import kernels
 
 __all__ = ["masked_l1", "pooled_l1", "image_loss", "action_regulariser", "policy_pool_scales"]
 
@@ -65,8 +66,7 @@ def _pooled_terms(d: Tensor, m: Tensor, scales: tuple[int, ...]) -> Tensor:
     level, mlevel, at = d.reshape(-1, C, H, W), m.reshape(-1, 1, H, W), 1
     total = d.new_zeros(level.shape[0])
     for k in sorted(scales):
-        if H % k:
-            raise ConfigError(f"pool scale {k} does not divide the lens size {H}: choose pool scales that divide it")
+        _check_scale(k, H)
         if k % at:  # not a multiple of the level reached: pool from full resolution
             level, mlevel, at = d.reshape(-1, C, H, W), m.reshape(-1, 1, H, W), 1
         level, mlevel, at = F.avg_pool2d(level, k // at), F.avg_pool2d(mlevel, k // at), k
@@ -76,18 +76,30 @@ def _pooled_terms(d: Tensor, m: Tensor, scales: tuple[int, ...]) -> Tensor:
     return total.view(lead)
 
 
+def _check_scale(k: int, H: int) -> None:
+    if H % k:
+        raise ConfigError(f"pool scale {k} does not divide the lens size {H}: choose pool scales that divide it")
+
+
 def image_loss(pred: Tensor, target: Tensor, mask: Tensor, scales: tuple[int, ...] = ()) -> tuple[Tensor, Tensor]:
     """``J_v`` / ``J_i`` of predictions ``(B, N, 3, H, 2H)`` against targets ``(B, N, ...)`` or
     one goal ``(B, 1, ...)``, with ``mask`` ``(B, N or 1, H, 2H)``.
 
     The same values as :func:`masked_l1` plus :func:`pooled_l1`, in fewer passes over the
     images: the masked difference ``d = (pred - target) m`` is formed once, ``|d| = m |pred -
-    target|`` gives the plain term (``m >= 0``) and the pooled terms pool ``d`` itself.
+    target|`` gives the plain term (``m >= 0``) and the pooled terms pool ``d`` itself. On a CPU
+    (float32, bool mask) the compiled kernels of :mod:`exdof.models.kernels` compute it.
 
     Returns:
         ``(loss, per_step)``: the training loss (plain term plus the pooled terms), a scalar, and
         the plain term per step ``(N,)`` (detached; the paper's metric).
     """
+    if kernels.serves(pred, target, mask, scales):  # the compiled kernels: the same terms in fewer passes
+        for k in scales:
+            _check_scale(k, pred.shape[-2])
+        plain, pooled = kernels.image_terms(pred, target, mask, scales)
+        loss = plain.mean() + pooled.mean() if scales else plain.mean()
+        return loss, plain.detach().mean(0)
     m = mask.to(pred.dtype).expand(*pred.shape[:2], *pred.shape[-2:]).unsqueeze(-3)  # (B, N, 1, H, 2H)
     d = (pred - target.expand_as(pred)) * m
     den = (m.sum(dim=(-3, -2, -1)) * pred.shape[-3]).clamp_min(1.0)

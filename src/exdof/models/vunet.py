@@ -236,6 +236,8 @@ class DepthVUNet(VUNet):
         B, N = actions.shape[:2]
         T = action_to_pose(actions)  # (B, N, 4, 4): camera i in camera 0
         R, t = T[..., :3, :3], T[..., :3, 3]
+        if self.config.refine == 1 and (out := cam.vcr.reproject(image, rho, R, t)) is not None:
+            return out  # the compiled kernels' one pass of the same formula (0 outside the circles)
         rays, _ = cam.pixel_rays(actions.dtype, actions.device, copy=False)  # (H, 2H, 3), body frame, read only
         Rd = torch.einsum("bnij,hwj->bnhwi", R, rays).reshape(B * N, H, 2 * H, 3)
         tt = t.reshape(B * N, 1, 1, 3)
