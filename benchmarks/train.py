@@ -2,7 +2,7 @@
 beside a baseline revision measured in the same run.
 
     python benchmarks/train.py [--presets cpu paper] [--devices cpu cuda] [--steps 10]
-                               [--baseline REV] [--rounds 2]
+                               [--baseline REV] [--rounds 2] [--cases "vunet (depth)" envnet]
 
 Each row times the full step on an augmented batch already in memory (forward, loss, backward,
 Adam), the way ``exdof train`` runs it (its precision, memory format and optimiser): VUNet-6DoF
@@ -174,6 +174,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--baseline", metavar="REV", help="also measure this git revision, in the same run")
     ap.add_argument("--rounds", type=int, default=2, help="alternating baseline/current rounds (with --baseline)")
+    ap.add_argument(
+        "--cases",
+        nargs="+",
+        choices=[_label(k, a) for k, a in CASES],
+        metavar="CASE",
+        help=f"only these rows (default all: {', '.join(repr(_label(k, a)) for k, a in CASES)})",
+    )
     ap.add_argument("--worker", nargs=4, metavar=("KIND", "ARCH", "PRESET", "DEVICE"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -188,6 +195,8 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             for preset in args.presets:
                 for kind, arch in CASES:
+                    if args.cases and _label(kind, arch) not in args.cases:
+                        continue
                     now, then = [], []
                     for _ in range(args.rounds if base else 1):
                         if base:

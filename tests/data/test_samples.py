@@ -159,7 +159,7 @@ def test_rotated_goals_match_a_really_rotated_camera_and_their_labels():
     ``relative_pose`` / ``sequence_targets`` carry that rotation."""
     from exdof import random_rotation
     from exdof.data.samples import GoalPairs, rotate_goals
-    from exdof.geometry import axis_angle_to_matrix, pose_to_action
+    from exdof.geometry import axis_angle_to_matrix, pose_to_action, rotation_angle
     from exdof.geometry.analytic import render_dualfisheye
 
     cam, B, N = DualFisheye(128), 6, 8
@@ -193,6 +193,21 @@ def test_rotated_goals_match_a_really_rotated_camera_and_their_labels():
     torch.testing.assert_close(targets[:, 3:], rel[:, None].expand(B, N - 3, 4, 4), atol=1e-4, rtol=0)
     half = axis_angle_to_matrix(out.goal_rotvec * 0.5)  # step 2 of 4: half the extra rotation
     torch.testing.assert_close(targets[:, 1, :3, :3], R1 @ half, atol=1e-4, rtol=0)
+    # A bounded policy turns at most b per step: the extra rotation then spreads over
+    # max(i, ceil(theta / b)) steps (a still goal's 0.6 rad over 4 steps of 0.15 rad).
+    b = 0.1
+    spread = action_to_pose(out.sequence_targets(actions, turn_per_step=b).double())
+    k = torch.maximum(torch.full((B,), 4), torch.ceil(angle.double() / b).long())
+    for n in range(N):
+        share = ((n + 1) / k).clamp_max(1.0)
+        want = R1 @ axis_angle_to_matrix(out.goal_rotvec.double() * share[:, None])
+        torch.testing.assert_close(spread[:, n, :3, :3], want, atol=1e-4, rtol=0)
+    still = out._replace(index=torch.zeros(B, dtype=torch.long), goal_index=torch.zeros(B, dtype=torch.long))
+    steps = action_to_pose(still.sequence_targets(actions, turn_per_step=b).double())
+    turns = torch.cat([torch.eye(3, dtype=torch.float64).expand(B, 1, 3, 3), steps[..., :3, :3]], 1)
+    per_step = rotation_angle(turns[:, :-1].transpose(-1, -2) @ turns[:, 1:])
+    assert float(per_step.max()) <= b + 1e-5  # no step turns more than the bound
+    torch.testing.assert_close(steps[:, -1, :3, :3], axis_angle_to_matrix(out.goal_rotvec.double()), atol=1e-4, rtol=0)
     assert torch.equal(out.current, pairs.current)
     back = out._replace(reversed=torch.ones(B, dtype=torch.bool)).relative_pose(actions)  # goal I(0) seen from I(4)
     torch.testing.assert_close(back[:, :3, :3], R1.transpose(1, 2) @ Rg, atol=1e-5, rtol=0)

@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from exdof import DualFisheye, rpy_to_matrix
-from exdof.geometry import action_to_pose, kernels
 from exdof.errors import ShapeError
+from exdof.geometry import action_to_pose, kernels
 from exdof.geometry.analytic import box_room, render_dualfisheye
 from exdof.models import CheckpointError, Policy, PolicyConfig, VUNetConfig, load, make_vunet
 from exdof.models.io import save_checkpoint

@@ -404,12 +404,16 @@ class GoalPairs(NamedTuple):
         P = torch.where(self.reversed[:, None, None], invert_pose(P), P)
         return self._turn(P, torch.ones(P.shape[0], dtype=P.dtype, device=P.device))
 
-    def sequence_targets(self, actions: Tensor) -> Tensor:
+    def sequence_targets(self, actions: Tensor, turn_per_step: float | None = None) -> Tensor:
         """Imitation targets ``(B, N, 6)``: the recorded motion toward the goal, ``a(min(j, i))``
         for forward pairs; for reversed ones the poses of frames ``i - j`` (clamped at 0) in the
         frame of I(i) (the recording played backwards); zeros when the goal is the current view.
-        A goal's extra rotation is spread along the way: step j turns by ``min(j / i, 1)`` of it
-        (all of it from step 1 when the goal is the current view)."""
+
+        A goal's extra rotation (angle ``theta``) is spread along the way: step j turns by
+        ``min(j / k, 1)`` of it, with ``k = max(i, 1)``, or with ``turn_per_step`` (radians:
+        a bounded policy's largest turn per step) ``k = max(i, ceil(theta / turn_per_step))``, so
+        that no step asks for more turn than the policy can give (a still goal turned by 0.6 rad
+        then takes 4 steps of 0.15 rad, not one of 0.6)."""
         B, N = actions.shape[:2]
         ar = torch.arange(B, device=actions.device)[:, None]
         j = torch.arange(1, N + 1, device=actions.device)[None]
@@ -418,7 +422,13 @@ class GoalPairs(NamedTuple):
         fwd = P[ar, torch.minimum(j, i)]
         back = invert_pose(P[ar[:, 0], self.index])[:, None] @ P[ar, (i - j).clamp_min(0)]
         T = torch.where(self.reversed[:, None, None, None], back, fwd)
-        T = self._turn(T, (j / i.clamp_min(1)).clamp_max(1.0).double())
+        k = i.clamp_min(1)
+        if turn_per_step is not None and self.goal_rotvec is not None:
+            if not turn_per_step > 0:
+                raise ConfigError(f"turn_per_step must be > 0 radians, got {turn_per_step}")
+            theta = torch.linalg.vector_norm(self.goal_rotvec.double(), dim=-1)[:, None].to(actions.device)
+            k = torch.maximum(k, torch.ceil(theta / turn_per_step - 1e-9).long())
+        T = self._turn(T, (j / k).clamp_max(1.0).double())
         return pose_to_action(T).to(actions.dtype)
 
 

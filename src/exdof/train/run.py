@@ -244,8 +244,9 @@ def step_loss(
     I0, IG, mask = pairs.current, pairs.goal, pairs.mask
     ar = torch.arange(I0.shape[0], device=I0.device)
     actions = model(I0, IG)
+    turn = _turn_per_step(model)
     if config.model == "il":
-        loss = (actions - pairs.sequence_targets(sample["actions"])).pow(2).mean()  # a(min(j, i)) forward
+        loss = (actions - pairs.sequence_targets(sample["actions"], turn)).pow(2).mean()  # a(min(j, i)) forward
         return loss, {"loss": loss.item(), "mse": loss.item()}
     if config.model == "objnet":
         mask = sample["roi"][ar, pairs.goal_index]
@@ -256,10 +257,17 @@ def step_loss(
     loss = J_i + config.optim.k_r * J_r
     logged = {"J_i": J_i.item(), "J_r": J_r.item()}
     if config.optim.k_a:
-        J_a = (actions - pairs.sequence_targets(sample["actions"])).abs().mean()
+        J_a = (actions - pairs.sequence_targets(sample["actions"], turn)).abs().mean()
         loss = loss + config.optim.k_a * J_a
         logged["J_a"] = J_a.item()
     return loss, {"loss": loss.item(), **logged}
+
+
+def _turn_per_step(model: nn.Module) -> float | None:
+    """A bounded policy's largest turn per step (radians), over which the imitation targets
+    spread a goal's extra rotation; ``None`` for absolute outputs."""
+    bound = getattr(model, "module", model).config.step_bound  # DDP
+    return None if bound is None else float(bound[1])
 
 
 def _without_self_view(model: nn.Module, mask: Tensor) -> Tensor:
