@@ -266,9 +266,11 @@ def _grid_kernel(grid, valid, rim, rim_c, M, rays, unit, limit, cheb, t_max, sca
 def _grid_grad_kernel(grad_rays, grad_grid, valid, M, rays, cheb, dcheb, t_max, scale, start, stop):
     """Rays' gradient ``(B, 3, N)`` of the flat pixels ``[start, stop)`` from the planar grid's
     ``(B, 2, N)``: see :func:`grid_backward` (the chain rule through :func:`_grid_kernel`'s
-    formula, mirror lens layout, rays of any length)."""
+    formula, :func:`_project_vjp` in the lens frame, mirror lens layout, rays of any length)."""
     N = grad_grid.shape[2]
     inv_t2 = np.float32(1.0 / (t_max * t_max))
+    c = _coeffs_jit(cheb)
+    dc = _coeffs_jit(dcheb)
     for b in range(start // N, (stop - 1) // N + 1):
         p0, p1 = _span_jit(b, N, start, stop)
         r = rays[b if rays.shape[0] > 1 else 0]
@@ -282,45 +284,10 @@ def _grid_grad_kernel(grad_rays, grad_grid, valid, M, rays, cheb, dcheb, t_max, 
             x = m00 * dx + m01 * dy + m02 * dz
             y = m10 * dx + m11 * dy + m12 * dz
             z = m20 * dx + m21 * dy + m22 * dz
-            front = z >= np.float32(0.0)
-            sz = np.float32(1.0) if front else np.float32(-1.0)
-            zz = abs(z)
-            half_sign = np.float32(0.5) if front else np.float32(-0.5)
-            s2 = x * x + y * y
-            n = math.sqrt(s2 + zz * zz)
-            inv = np.float32(1.0) / (n + zz)
-            t2 = s2 * inv * inv
-            w = t2 * inv_t2
-            inside = w < np.float32(1.0)  # beyond, q is evaluated at the clamp: no gradient through t
-            tau = np.float32(2.0) * min(w, np.float32(1.0)) - np.float32(1.0)
-            b1 = np.float32(0.0)
-            b2 = np.float32(0.0)
-            d1 = np.float32(0.0)
-            d2 = np.float32(0.0)
-            for k in range(DEGREE, 0, -1):
-                b1, b2 = cheb[k] + np.float32(2.0) * tau * b1 - b2, b1
-                d1, d2 = dcheb[k] + np.float32(2.0) * tau * d1 - d2, d1
-            q = cheb[0] + tau * b1 - b2
-            dq_dtau = dcheb[0] + tau * d1 - d2
-            k_ = scale * q * inv
             ok = ok_in[p] != 0
             Gx = g[0, p] if ok else np.float32(0.0)
             Gy = g[1, p] if ok else np.float32(0.0)
-            # Reverse mode through gx = half_sign (k x - 1), gy = k y, k = scale q(tau) / (n + |z|).
-            dk = Gx * half_sign * x + Gy * y
-            gx_ = Gx * half_sign * k_
-            gy_ = Gy * k_
-            dq = dk * scale * inv
-            dinv = dk * scale * q
-            dt2 = dq * dq_dtau * np.float32(2.0) * inv_t2 if inside else np.float32(0.0)
-            ds2 = dt2 * inv * inv
-            dinv += dt2 * np.float32(2.0) * s2 * inv
-            dden = -dinv * inv * inv  # d(inv) = -inv^2 d(n + |z|)
-            ds2 += dden * np.float32(0.5) / n
-            dzz = dden + dden * zz / n
-            gx_ += ds2 * np.float32(2.0) * x
-            gy_ += ds2 * np.float32(2.0) * y
-            gz_ = dzz * sz
+            gx_, gy_, gz_ = _project_vjp_jit(x, y, z, Gx, Gy, c, dc, inv_t2, scale)
             out[0, p] = m00 * gx_ + m10 * gy_ + m20 * gz_  # M^T
             out[1, p] = m01 * gx_ + m11 * gy_ + m21 * gz_
             out[2, p] = m02 * gx_ + m12 * gy_ + m22 * gz_
@@ -457,8 +424,10 @@ def _project(x, y, z, cheb, inv_t2, lim2, scale):
 
 
 def _project_vjp(x, y, z, Gx, Gy, cheb, dcheb, inv_t2, scale):
-    """The ray's gradient from its grid position's ``(Gx, Gy)`` through :func:`_project`: the
-    chain rule of :func:`_grid_grad_kernel` with ``M = I`` (``cheb``, ``dcheb``: tuples)."""
+    """The ray's gradient from its grid position's ``(Gx, Gy)`` through :func:`_project`
+    (``cheb``, ``dcheb``: :func:`_coeffs` tuples of q's series and of its derivative): reverse
+    mode through ``gx = half_sign (k x - 1)``, ``gy = k y``, ``k = scale q(tau) / (|d| + |z|)``;
+    beyond the circle q is evaluated at the clamp, so no gradient flows through t there."""
     front = z >= np.float32(0.0)
     sz = np.float32(1.0) if front else np.float32(-1.0)
     zz = abs(z)

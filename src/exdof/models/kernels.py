@@ -107,6 +107,18 @@ class _ImageTerms(torch.autograd.Function):
         return grad.view(B, N, C, H, W), None, None, None
 
 
+def _item(i, N, t_at, m_at, mask, HW):
+    """Image ``i``'s target and mask offsets (a goal or mask of one step serves all N), and its
+    number of masked pixels."""
+    b, n = i // N, i % N
+    to = t_at[b, n if t_at.shape[1] > 1 else 0]
+    mo = m_at[b, n if m_at.shape[1] > 1 else 0]
+    count = 0
+    for j in range(HW):
+        count += np.int64(mask[mo + j])
+    return to, mo, count
+
+
 def _difference(d, pred, target, mask, po, to, mo, C, HW):
     """The masked difference ``d = (pred - target) m`` of one image ``(C H W,)`` (from flat
     offsets), and the sum of its absolute values: one pass that vectorises."""
@@ -197,12 +209,7 @@ def _forward_kernel(plain, pooled, pred, target, t_at, mask, m_at, N, C, H, W, k
     lv = np.empty(C * HW, np.float32)
     lm = np.empty(HW, np.uint8)
     for i in range(start, stop):
-        b, n = i // N, i % N
-        to = t_at[b, n if t_at.shape[1] > 1 else 0]
-        mo = m_at[b, n if m_at.shape[1] > 1 else 0]
-        count = 0
-        for j in range(HW):
-            count += np.int64(mask[mo + j])
+        to, mo, count = _item_jit(i, N, t_at, m_at, mask, HW)
         total = _difference_jit(d, pred, target, mask, i * C * HW, to, mo, C, HW)
         plain[i] = total / np.float32(max(count * C, 1))
         q = np.float32(0.0)
@@ -236,12 +243,7 @@ def _backward_kernel(grad, g_plain, g_pooled, pred, target, t_at, mask, m_at, N,
     lv = np.empty(C * HW, np.float32)
     lm = np.empty(HW, np.uint8)
     for i in range(start, stop):
-        b, n = i // N, i % N
-        to = t_at[b, n if t_at.shape[1] > 1 else 0]
-        mo = m_at[b, n if m_at.shape[1] > 1 else 0]
-        count = 0
-        for j in range(HW):
-            count += np.int64(mask[mo + j])
+        to, mo, count = _item_jit(i, N, t_at, m_at, mask, HW)
         _difference_jit(d, pred, target, mask, i * C * HW, to, mo, C, HW)
         w = g_plain[i] / np.float32(max(count * C, 1))
         g = grad[i * C * HW : (i + 1) * C * HW]
@@ -320,10 +322,12 @@ def _level_weights(lv, lm, C, H, W, ks, weight):
 
 if numba is not None:  # compiled on first call, then cached on disk
     _opts = {"nogil": True, "cache": True, "boundscheck": False, "error_model": "numpy"}
-    # reassoc: the sums vectorise (their order, not their terms, changes with it).
-    _jit = numba.njit(**_opts, fastmath={"contract", "reassoc"})
-    _inline = numba.njit(**_opts, fastmath={"contract", "reassoc"})
+    # No reassoc: vectorised sums would add in an order that may depend on where the data lie
+    # in memory, and training must be bit-for-bit repeatable (a resumed run equals a straight one).
+    _jit = numba.njit(**_opts, fastmath={"contract"})
+    _inline = numba.njit(**_opts, fastmath={"contract"})
     _sign_jit = _inline(_sign)
+    _item_jit = _inline(_item)
     _difference_jit = _inline(_difference)
     _pool_sum_jit = _inline(_pool_sum)
     _pool_any_jit = _inline(_pool_any)
