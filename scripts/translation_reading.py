@@ -33,7 +33,7 @@ import torch
 from exdof.data.samples import SampleConfig, Windows, augment, goal_pairs
 from exdof.geometry import action_to_pose
 from exdof.models import load
-from exdof.models.policy import with_derotate
+from exdof.models.policy import with_run_settings
 from exdof.train.validation import step_generator
 
 
@@ -42,7 +42,7 @@ def pairs(run: str, data: str, mode: str, count: int, seed: int, batch: int = 32
     is, ``oracle``, ``derotate 1``, ``derotate 2``), the recorded a(i), and the world's up
     direction in the camera body frame at the pair's first frame."""
     model = load(run).eval()
-    looks = {k: with_derotate(model, k).eval() for k in (1, 2)}
+    looks = {k: with_run_settings(model, k).eval() for k in (1, 2)}
     windows = Windows(data, horizon=model.config.horizon, stride=1)
     config = SampleConfig(horizon=model.config.horizon, stride=1, mode=mode)
     rng = np.random.default_rng([seed, 99])  # the draws of train.validation.fixed_batches

@@ -463,7 +463,7 @@ def test_derotate_at_run_time_uses_the_same_weights_with_more_looks(arm):
     """ControllerConfig.derotate runs the policies with that many de-rotated looks; their
     proposals are those of the policy built with it (hidden links rotated with the goal)."""
     from exdof.models.masks import encode_mask
-    from exdof.models.policy import with_derotate
+    from exdof.models.policy import with_run_settings
 
     torch.manual_seed(0)
     cfg = PolicyConfig(size=SIZE, widths=WIDTHS, self_mask=encode_mask(arm.static_mask()), step_bound=(0.05, 0.1))
@@ -481,8 +481,8 @@ def test_derotate_at_run_time_uses_the_same_weights_with_more_looks(arm):
         ctrl.reset(goal, goal_mask)
         proposals[k] = ctrl.act(view, arm).proposals["envnet"]
     np.testing.assert_allclose(proposals[None], proposals[0])
-    twice = with_derotate(policy, 2)
-    assert twice.config.derotate == 2 and policy.config.derotate == 0 and with_derotate(policy, 0) is policy
+    twice = with_run_settings(policy, 2)
+    assert twice.config.derotate == 2 and policy.config.derotate == 0 and with_run_settings(policy, 0) is policy
     ctrl = make_controller("envnet", models={"envnet": twice})
     ctrl.reset(goal, goal_mask)
     np.testing.assert_allclose(ctrl.act(view, arm).proposals["envnet"], proposals[2], atol=1e-6)
@@ -500,3 +500,16 @@ def test_derotate_at_run_time_uses_the_same_weights_with_more_looks(arm):
     assert not np.allclose(spread[:, 3:], proposals[2][:, 3:], atol=1e-4)
     with pytest.raises(ControllerError, match="rotation_from_looks"):
         ControllerConfig(rotation_from_looks="yes")
+    # ensemble: the policy with turned copies, on the same weights, and its proposals
+    ctrl = make_controller("envnet", models={"envnet": policy}, ensemble=3)
+    turned = ctrl.models["envnet"]
+    assert turned.config.ensemble == 3 and policy.config.ensemble == 0 and turned.config.derotate == 0
+    ctrl.reset(goal, goal_mask)
+    got = ctrl.act(view, arm).proposals["envnet"]
+    ctrl = make_controller("envnet", models={"envnet": with_run_settings(policy, ensemble=3)})
+    ctrl.reset(goal, goal_mask)
+    np.testing.assert_allclose(ctrl.act(view, arm).proposals["envnet"], got, atol=1e-6)
+    assert not np.allclose(got, proposals[0], atol=1e-4)
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ControllerError, match="ensemble"):
+            ControllerConfig(ensemble=bad)

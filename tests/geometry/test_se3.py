@@ -28,6 +28,7 @@ from exdof.geometry.se3 import (
     make_pose,
     matrix_to_axis_angle,
     matrix_to_rpy,
+    mean_rotation,
     planar_to_pose,
     pose_to_action,
     random_rotation,
@@ -774,3 +775,34 @@ def test_matrix_to_axis_angle_round_trips_random_rotations(seed):
     assert (v.norm(dim=-1) <= math.pi + 1e-12).all()
     torch.testing.assert_close(axis_angle_to_matrix(v), R, atol=1e-9, rtol=0)
     torch.testing.assert_close(v.norm(dim=-1), rotation_angle(R), atol=1e-9, rtol=0)
+
+
+# ---------------------------------------------------------------------- mean_rotation
+@pytest.mark.parametrize("spread", [0.1, 1.0, 2.5])
+def test_mean_rotation_matches_scipy_and_is_equivariant(spread):
+    """Against scipy's ``Rotation.mean`` (the chordal L2 mean, by quaternions), over batches;
+    and ``mean(Q R_i P) = Q mean(R_i) P``."""
+    from scipy.spatial.transform import Rotation
+
+    g = torch.Generator().manual_seed(7)
+    centre = random_rotation(5, generator=g, dtype=torch.float64)
+    R = centre @ random_rotation((6, 5), generator=g, max_angle=spread, dtype=torch.float64)  # (6, 5, 3, 3)
+    got = mean_rotation(R, 0)
+    assert got.shape == (5, 3, 3)
+    for b in range(5):
+        want = Rotation.from_matrix(R[:, b].numpy()).mean().as_matrix()
+        np.testing.assert_allclose(got[b].numpy(), want, atol=1e-9)
+    check_rotation(got)
+    Q, P = random_rotation(2, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(mean_rotation(Q @ R @ P, 0), Q @ got @ P)
+    torch.testing.assert_close(mean_rotation(R.transpose(0, 1), 1), got)
+    torch.testing.assert_close(mean_rotation(centre[None].expand(4, 5, 3, 3), 0), centre)
+
+
+def test_mean_rotation_errors():
+    with pytest.raises(ShapeError, match="batch dimension"):
+        mean_rotation(torch.eye(3, dtype=torch.float64), 0)
+    with pytest.raises(ShapeError, match="batch dimension"):
+        mean_rotation(torch.eye(3, dtype=torch.float64).expand(2, 3, 3), 1)
+    with pytest.raises(ShapeError):
+        mean_rotation(torch.zeros(2, 3, 4), 0)

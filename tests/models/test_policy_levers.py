@@ -314,3 +314,91 @@ def test_rotation_from_looks_ends_at_the_looks_estimate():
     p.train()
     p(img, goal)[..., 3:].square().sum().backward()
     assert p.out.weight.grad is not None and p.out.weight.grad.abs().sum() > 0
+
+
+# ------------------------------------------------------------------ the rotation ensemble (ensemble)
+def _turned_reading(plain: Policy, img, goal, Q: torch.Tensor) -> torch.Tensor:
+    """What the turned copy of an ensemble should contribute, from public parts: the pair as
+    cameras turned by ``Q`` see it (``rotate``), read by the plain policy with the self-view's
+    pixels hidden where the turn moved them, and the reading put back into the cameras' own
+    frames. With the current camera at I, the turned ones sit at ``P0 = Q`` and their goal at
+    ``P0 T'``; the goal camera itself is ``P0 T' Q^-1``, so ``T = Q T' Q^-1``."""
+    from exdof.geometry import as_pose
+
+    cam = plain.camera
+    Qb = Q.float().expand(img.shape[0], 3, 3)
+    shown = plain.self_region.expand(img.shape[0], -1, -1)
+    moved = cam.rotate(shown[:, None].float(), Qb)[:, 0] > 0
+    read = plain._read(cam.rotate(img, Qb), cam.rotate(goal, Qb), moved, moved)
+    P0 = as_pose(Q.double())
+    return P0 @ action_to_pose(read.double()) @ invert_pose(P0)
+
+
+def test_an_ensemble_averages_the_readings_of_turned_copies_in_the_cameras_frames():
+    from exdof.geometry import matrix_to_rpy, mean_rotation
+    from exdof.models.policy import ensemble_turns
+
+    mask = encode_mask(_mask())
+    plain = _policy(step_bound=(0.05, 0.2), self_mask=mask)
+    ens = _policy(step_bound=(0.05, 0.2), self_mask=mask, ensemble=2)  # the same weights (seed)
+    turns = ensemble_turns(2)
+    assert torch.equal(ens.turns, turns) and torch.equal(ensemble_turns(1), turns[:1])
+    img, goal = torch.rand(2, 3, 3, H, 2 * H)
+    with torch.no_grad():
+        out = ens.act(img, goal)
+        first = action_to_pose(plain.act(img, goal).double())
+        turned = [_turned_reading(plain, img, goal, Q) for Q in turns]
+    every = torch.stack([first, *turned])  # (3, B, N, 4, 4)
+    torch.testing.assert_close(out[..., :3].double(), every[..., :3, 3].mean(0), atol=1e-5, rtol=0)
+    R = mean_rotation(every[..., :3, :3], 0)
+    torch.testing.assert_close(out[..., 3:].double(), matrix_to_rpy(R), atol=1e-5, rtol=0)
+    # The turned copies count: the ensemble is not the plain reading.
+    assert (out.double() - pose_to_action(first)).abs().max() > 1e-4
+
+
+def test_an_ensemble_of_unturned_copies_is_the_plain_reading():
+    plain = _policy(step_bound=(0.05, 0.2))
+    ens = _policy(step_bound=(0.05, 0.2), ensemble=3)
+    ens.turns = torch.eye(3, dtype=torch.float64).expand(3, 3, 3).clone()
+    img, goal = torch.rand(2, 2, 3, H, 2 * H)
+    with torch.no_grad():
+        torch.testing.assert_close(ens.act(img, goal), plain.act(img, goal), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("derotate", [0, 1])
+def test_an_ensemble_never_sees_the_hidden_pixels(derotate):
+    """The self-view and a caller's hidden pixels cannot reach the output through any turned
+    copy, wherever the turn moves them."""
+    mask = _mask()
+    p = _policy(self_mask=encode_mask(mask), ensemble=3, derotate=derotate, step_bound=(0.05, 0.2))
+    img, goal, other = torch.rand(3, 2, 3, H, 2 * H)
+    extra = torch.zeros(2, H, 2 * H, dtype=torch.bool)
+    extra[:, 2:5, 20:26] = True
+    sel = torch.from_numpy(mask)
+    with torch.no_grad():
+        out = p.act(img, goal, extra, extra)
+        a, b = img.clone(), goal.clone()
+        for x in (a, b):
+            x[..., sel] = other[..., sel]
+            x[..., extra[0]] = other[..., extra[0]]
+        assert torch.equal(p.act(a, b, extra, extra), out)
+        shown = img.clone()
+        shown[..., 8, 8] = 1.0 - shown[..., 8, 8]  # a pixel nothing hides
+        assert not torch.equal(p.act(shown, goal, extra, extra), out)
+
+
+def test_ensemble_is_a_run_time_setting_and_is_checked():
+    from exdof.models.policy import with_run_settings
+
+    p = _policy(step_bound=(0.05, 0.2))
+    e = with_run_settings(p, ensemble=4)
+    assert e.config.ensemble == 4 and e.turns.shape == (4, 3, 3) and p.config.ensemble == 0
+    assert with_run_settings(p, ensemble=0) is p and with_run_settings(e, None, None, None) is e
+    for a, b in zip(p.parameters(), e.parameters(), strict=True):
+        assert torch.equal(a, b)
+    R = e.turns
+    torch.testing.assert_close(R @ R.transpose(1, 2), torch.eye(3, dtype=R.dtype).expand(4, 3, 3))
+    assert torch.allclose(torch.det(R), torch.ones(4, dtype=R.dtype))
+    for bad in (-1, 1.5, True, "2"):
+        with pytest.raises(ConfigError, match="ensemble"):
+            PolicyConfig(size=H, widths=WIDTHS, ensemble=bad)

@@ -111,6 +111,12 @@ def _add_open_loop(esub: argparse._SubParsersAction) -> None:
     o.add_argument("--refine-lr", type=float, help=f"Adam step size of the refinement (default {d['refine_lr']})")
     o.add_argument("--derotate", type=int, metavar="K", help="the policies' de-rotated looks (default: as trained)")
     o.add_argument(
+        "--ensemble",
+        type=int,
+        metavar="K",
+        help="the policies' copies of both inputs turned by K fixed rotations, read back and averaged (default: none)",
+    )
+    o.add_argument(
         "--pure-rotation",
         type=float,
         metavar="RAD",
@@ -189,7 +195,15 @@ def _open_loop(args: argparse.Namespace) -> int:
         label, sep, path = item.partition("=")
         label, path = (label, path) if sep else (Path(item).name, item)
         refine = {"vunet": args.vunet, "refine_iters": args.refine_iters if args.vunet else 0}
-        res = open_loop(path, args.data, **options, **refine, refine_lr=args.refine_lr, derotate=args.derotate)
+        res = open_loop(
+            path,
+            args.data,
+            **options,
+            **refine,
+            refine_lr=args.refine_lr,
+            derotate=args.derotate,
+            ensemble=args.ensemble,
+        )
         results[label] = res
         if args.pure_rotation:
             spun[label] = _pure_rotation(label, path, args)
@@ -219,6 +233,7 @@ def _write_open_loop(args: argparse.Namespace, options: dict, results: dict, spu
         "settings": {
             **options,
             "derotate": args.derotate,
+            "ensemble": args.ensemble,
             "pure_rotation": args.pure_rotation,
             **(
                 {"vunet": str(args.vunet), "refine_iters": args.refine_iters, "refine_lr": args.refine_lr}
@@ -250,7 +265,9 @@ def _pure_rotation(label: str, run: str, args: argparse.Namespace):
     """Run and print :func:`~exdof.eval.offline.pure_rotation` for one policy."""
     from exdof.eval.offline import pure_rotation
 
-    res = pure_rotation(run, args.data, max_angle=args.pure_rotation, seed=args.seed, derotate=args.derotate)
+    res = pure_rotation(
+        run, args.data, max_angle=args.pure_rotation, seed=args.seed, derotate=args.derotate, ensemble=args.ensemble
+    )
     print(f"  {label}: pure rotations up to {args.pure_rotation} rad ({len(res.truth)} views)")
     print("  axis   corr  slope")
     for axis, m in res.metrics.items():

@@ -55,7 +55,7 @@ from exdof.errors import ControllerError
 from exdof.geometry import DualFisheye, action_to_pose
 from exdof.models.losses import policy_pool_scales
 from exdof.models.masks import resize_mask
-from exdof.models.policy import Policy, with_derotate
+from exdof.models.policy import Policy, with_run_settings
 
 __all__ = [
     "camera_key",
@@ -125,6 +125,9 @@ class ControllerConfig:
         rotation_from_looks: whether the looks' rotation estimate corrects the output's
             rotations (:class:`~exdof.models.PolicyConfig` ``rotation_from_looks``); ``None``:
             as each policy was trained.
+        ensemble: the policies' turned copies of their inputs, read back and averaged
+            (:class:`~exdof.models.PolicyConfig` ``ensemble``) at run time; ``None``: as each
+            policy was built (one pass).
         other_before_stuck: ``full`` only: when no step of the selected policy's sequence plans,
             try the other policy's sequence (EnvNet's as refined, ObjNet's as proposed) before
             the system is stuck (False: the paper's system, stuck after the selected N steps).
@@ -149,6 +152,7 @@ class ControllerConfig:
     hide_links: bool = True
     derotate: int | None = None
     rotation_from_looks: bool | None = None
+    ensemble: int | None = None
     seed: int = 0
     device: str = "cpu"
 
@@ -186,6 +190,10 @@ class ControllerConfig:
             isinstance(self.derotate, bool) or not isinstance(self.derotate, int) or self.derotate < 0
         ):
             raise ControllerError(f"derotate must be None or an int >= 0, got {self.derotate!r}")
+        if self.ensemble is not None and (
+            isinstance(self.ensemble, bool) or not isinstance(self.ensemble, int) or self.ensemble < 0
+        ):
+            raise ControllerError(f"ensemble must be None or an int >= 0, got {self.ensemble!r}")
         if self.rotation_from_looks is not None and not isinstance(self.rotation_from_looks, bool):
             raise ControllerError(f"rotation_from_looks must be None or a bool, got {self.rotation_from_looks!r}")
         if self.refine_iters < 0 or self.refine_lr <= 0:
@@ -395,11 +403,9 @@ class NetworkController(Controller):
     name = "base"
 
     def __init__(self, models: dict[str, torch.nn.Module], config: ControllerConfig, planner_options=None) -> None:
-        if config.derotate is not None or config.rotation_from_looks is not None:
-            models = {
-                k: with_derotate(m, config.derotate, config.rotation_from_looks) if isinstance(m, Policy) else m
-                for k, m in models.items()
-            }
+        run_settings = (config.derotate, config.rotation_from_looks, config.ensemble)
+        if any(v is not None for v in run_settings):
+            models = {k: with_run_settings(m, *run_settings) if isinstance(m, Policy) else m for k, m in models.items()}
         self.models, self.config = models, config
         self.device = torch.device(config.device)
         first = next(iter(models.values()))

@@ -91,16 +91,16 @@ def _fit(p: np.ndarray, t: np.ndarray) -> dict[str, float]:
     }
 
 
-def _policy(run: Path, device: str, derotate: int | None):
-    """The policy of ``run`` in eval mode, with ``derotate`` looks (``None``: as trained); a
-    :class:`CheckpointError` for a run of another model."""
+def _policy(run: Path, device: str, derotate: int | None, ensemble: int | None = None):
+    """The policy of ``run`` in eval mode, with ``derotate`` looks and an ``ensemble`` of turned
+    copies (``None``: as trained); a :class:`CheckpointError` for a run of another model."""
     from exdof.models import Policy, load
-    from exdof.models.policy import with_derotate
+    from exdof.models.policy import with_run_settings
 
     model = load(run, device=device).eval()
     if not isinstance(model, Policy):
         raise CheckpointError(f"{run} is not a policy run (EnvNet, ObjNet or IL): got {type(model).__name__}")
-    return with_derotate(model, derotate).eval()
+    return with_run_settings(model, derotate, ensemble=ensemble).eval()
 
 
 def _check_size(data, run, windows, model) -> None:
@@ -125,6 +125,7 @@ def open_loop(
     refine_lr: float = REFINE_LR,
     refine_radius: tuple[float, float] = REFINE_RADIUS,
     derotate: int | None = None,
+    ensemble: int | None = None,
 ) -> OpenLoop:
     """Feed the policy of ``run`` (a run or checkpoint folder) goal pairs from ``data``.
 
@@ -139,7 +140,8 @@ def open_loop(
         vunet, refine_iters, refine_lr, refine_radius: refine each action through this
             VUNet run (``OpenLoop.refined``); the cost is the controllers' ``J_i`` (masked L1
             plus pooled terms 2..H/2, masks of the goal pairs).
-        derotate: the policy's de-rotated looks (``None``: as trained).
+        derotate, ensemble: the policy's de-rotated looks and turned copies (``None``: as
+            trained; :class:`~exdof.models.PolicyConfig`).
     """
     from exdof.data.samples import SampleConfig, Windows
     from exdof.models import load
@@ -149,7 +151,7 @@ def open_loop(
     if pairs < 2:
         raise ConfigError(f"pairs must be >= 2, got {pairs}")
     run = Path(run)
-    model = _policy(run, device, derotate)
+    model = _policy(run, device, derotate, ensemble)
     cfg_path = run / "config.json"
     if stride is None:
         stride = run_config(run).sample.stride if cfg_path.exists() else SampleConfig.stride
@@ -262,6 +264,7 @@ def pure_rotation(
     batch: int = 32,
     seed: int = 0,
     derotate: int | None = None,
+    ensemble: int | None = None,
     device: str = "cpu",
 ) -> PureRotation:
     """Feed the policy of ``run`` goals that are its current view (frames of ``data``) rotated
@@ -269,7 +272,8 @@ def pure_rotation(
     that rotation and no translation, with no parallax to read. It tells a policy that cannot
     read rotations on these views from one that takes part of a rotation for a translation (a
     wheeled robot's motions always couple the two), in a minute, before any closed loop.
-    Scored on a(N), the whole motion; ``derotate``: its looks at run time (``None``: as trained)."""
+    Scored on a(N), the whole motion; ``derotate``, ``ensemble``: its looks and turned copies at
+    run time (``None``: as trained)."""
     import torch
 
     from exdof.data.samples import SampleConfig, Windows, goal_pairs, uniform_rotvecs
@@ -278,7 +282,7 @@ def pure_rotation(
 
     if not 0 < max_angle <= np.pi:
         raise ConfigError(f"max_angle must be in (0, pi] rad, got {max_angle}")
-    model = _policy(Path(run), device, derotate)
+    model = _policy(Path(run), device, derotate, ensemble)
     windows = Windows(data, horizon=model.config.horizon, stride=1)
     _check_size(data, run, windows, model)
     config = SampleConfig(horizon=model.config.horizon, mode="arm")

@@ -28,6 +28,7 @@ from exdof.geometry.se3 import invert_pose as invert_pose
 from exdof.geometry.se3 import make_pose as make_pose
 from exdof.geometry.se3 import matrix_to_axis_angle as matrix_to_axis_angle
 from exdof.geometry.se3 import matrix_to_rpy as matrix_to_rpy
+from exdof.geometry.se3 import mean_rotation as mean_rotation
 from exdof.geometry.se3 import planar_to_pose as planar_to_pose
 from exdof.geometry.se3 import pose_to_action as pose_to_action
 from exdof.geometry.se3 import random_rotation as random_rotation

@@ -36,6 +36,7 @@ __all__ = [
     "make_pose",
     "matrix_to_axis_angle",
     "matrix_to_rpy",
+    "mean_rotation",
     "planar_to_pose",
     "pose_to_action",
     "random_rotation",
@@ -223,6 +224,22 @@ def _w_minus_sin(w: Tensor) -> Tensor:
     w2 = w * w
     series = w * w2 / 6.0 * (1.0 - w2 / 20.0 * (1.0 - w2 / 42.0))
     return torch.where(w.abs() < 1e-2, series, w - torch.sin(w))
+
+
+def mean_rotation(R: Tensor, dim: int = 0) -> Tensor:
+    """The chordal L2 mean of rotations ``R`` ``(..., 3, 3)`` over the batch dimension ``dim``:
+    the rotation nearest (in the Frobenius norm) to their arithmetic mean, by an SVD with the
+    determinant's sign fixed. It is what ``scipy.spatial.transform.Rotation.mean`` computes, and
+    equivariant: ``mean(Q R_i P) = Q mean(R_i) P``. Undefined (an arbitrary rotation) where the
+    mean matrix is rank-deficient, e.g. two rotations pi apart."""
+    _check_last(R, (3, 3), "R")
+    if not 0 <= dim < R.dim() - 2:
+        raise ShapeError(f"dim {dim} is not a batch dimension (0 .. R.dim() - 3) of R {tuple(R.shape)}")
+    U, _, Vh = torch.linalg.svd(R.mean(dim))
+    d = torch.det(U @ Vh)
+    fix = torch.ones(*d.shape, 3, dtype=R.dtype, device=R.device)
+    fix[..., 2] = d.sign()
+    return U @ torch.diag_embed(fix) @ Vh
 
 
 def random_rotation(

@@ -29,6 +29,17 @@ takes the looks' rotation estimate too: the correction ``C = R_hat R(a_1(N))^T``
 look's a(N) is spread along the sequence, ``R(a(i)) <- C^(i/N) R(a_1(i))`` (a geodesic share), so
 a(N)'s rotation is the final ``R_hat``.
 
+With :attr:`PolicyConfig.ensemble` K > 0 the policy also reads K copies of its two inputs, both
+virtually rotated (VCR) by the same fixed rotation ``Q_k`` (uniform on SO(3), drawn once from a
+fixed seed): the views of the two cameras each turned by ``Q_k`` in its own frame. A relative
+pose read between the turned cameras is ``T' = Q_k^T T Q_k``, so each copy's sequence is read back
+as ``T = Q_k T' Q_k^T``, and the K + 1 sequences are averaged per step: the translations by their
+mean, the rotations by their chordal mean (:func:`~exdof.geometry.mean_rotation`). It is the
+test-time augmentation that VCR makes exact: the policy was trained on views in every
+orientation, and its errors on differently turned copies of one pair partly cancel. The pixels
+each input hides (the self-view, a caller's ``hide``) are rotated with it, and the self-view's
+own place stays hidden too, as in training. A run-time setting (:func:`with_run_settings`).
+
 With a self-view mask (:attr:`PolicyConfig.self_mask`, :mod:`exdof.models.masks`) the pixels where
 the target robot shows in its own camera are set to 0 (grey, as outside the image circles) in
 both inputs, here in ``forward``, so training and run time hide the same pixels; callers may
@@ -49,13 +60,34 @@ from torch import Tensor, nn
 
 from exdof.data.samples import HORIZON, check_roi, roi_mask
 from exdof.errors import ConfigError, ShapeError
-from exdof.geometry import action_to_pose, axis_angle_to_matrix, matrix_to_axis_angle, matrix_to_rpy, pose_to_action
+from exdof.geometry import (
+    action_to_pose,
+    axis_angle_to_matrix,
+    make_pose,
+    matrix_to_axis_angle,
+    matrix_to_rpy,
+    mean_rotation,
+    pose_to_action,
+    random_rotation,
+)
 from exdof.models.masks import decode_mask
 from exdof.models.nets import LENS_SIZE, Encoder, check_widths, lenses_to_channels, model_camera
 
-__all__ = ["KINDS", "PolicyConfig", "Policy", "check_step_bound", "compose_increments", "with_derotate"]
+__all__ = [
+    "ENSEMBLE_SEED",
+    "KINDS",
+    "PolicyConfig",
+    "Policy",
+    "check_step_bound",
+    "compose_increments",
+    "ensemble_turns",
+    "with_run_settings",
+]
 
 KINDS = ("envnet", "objnet", "il")
+
+#: The seed of the ensemble's fixed rotations (:func:`ensemble_turns`).
+ENSEMBLE_SEED = 20261221
 
 
 @dataclass(frozen=True)
@@ -79,6 +111,9 @@ class PolicyConfig:
             module docstring); 0: one look.
         rotation_from_looks: with ``derotate``: the rotations take the looks' refined estimate
             (see the module docstring); ``False``: the first look's.
+        ensemble: K, the copies of both inputs virtually rotated by fixed rotations whose
+            read-back outputs are averaged with the pass as is (see the module docstring); 0:
+            one pass. A run-time setting: training never sets it.
         goal_roi: ``(u0, v0, u1, v1)`` normalised front-lens coordinates (x right, y down): the
             goal input shows only this rectangle (ObjNet, see the module docstring); ``None``:
             the whole goal.
@@ -95,6 +130,7 @@ class PolicyConfig:
     self_mask: str | None = None
     derotate: int = 0
     rotation_from_looks: bool = False
+    ensemble: int = 0
     goal_roi: tuple[float, float, float, float] | None = None
 
     def __post_init__(self) -> None:
@@ -109,6 +145,8 @@ class PolicyConfig:
             )
         if isinstance(self.derotate, bool) or not isinstance(self.derotate, int) or self.derotate < 0:
             raise ConfigError(f"PolicyConfig derotate is an int >= 0 (extra looks), got {self.derotate!r}")
+        if isinstance(self.ensemble, bool) or not isinstance(self.ensemble, int) or self.ensemble < 0:
+            raise ConfigError(f"PolicyConfig ensemble is an int >= 0 (rotated copies), got {self.ensemble!r}")
         if self.step_bound is not None:
             object.__setattr__(self, "step_bound", check_step_bound(self.step_bound, "PolicyConfig step_bound"))
         if self.goal_roi is not None:
@@ -151,6 +189,8 @@ class Policy(nn.Module):
         else:
             scale = torch.tensor([config.step_bound[0]] * 3 + [config.step_bound[1]] * 3)
         self.register_buffer("scale", scale, persistent=False)
+        #: ``(K, 3, 3)`` float64: the ensemble's rotations (empty without one).
+        self.register_buffer("turns", ensemble_turns(config.ensemble), persistent=False)
 
     @property
     def image_size(self) -> int:
@@ -165,6 +205,36 @@ class Policy(nn.Module):
     ) -> Tensor:
         """``(B, N, 6)`` actions; ``hide`` / ``hide_goal`` ``(B, H, 2H)`` bool: more pixels to
         hide in the image / the goal (beside the self mask), e.g. the robot's moving links."""
+        if self.config.ensemble:
+            return self._ensemble(image, goal, hide, hide_goal)
+        return self._read(image, goal, hide, hide_goal)
+
+    def _ensemble(self, image: Tensor, goal: Tensor, hide: Tensor | None, hide_goal: Tensor | None) -> Tensor:
+        """:meth:`_read` of the inputs as they are and of their K turned copies, read back into
+        the cameras' frames and averaged (the module docstring): ``(B, N, 6)``."""
+        B, K = image.shape[0], self.turns.shape[0]
+        Q = self.turns.to(image.device)
+        with torch.autocast(image.device.type, enabled=False):
+            warp = self.camera.rotation_warp(Q.repeat_interleave(B, 0).float(), device=image.device)
+            inputs, hidden = [], []
+            for x, extra in ((image, hide), (goal, hide_goal)):
+                shown = self.self_region.expand(B, -1, -1)
+                shown = shown if extra is None else shown | extra
+                turned = self.camera.warp(x.float().repeat(K, 1, 1, 1), warp).to(x.dtype)
+                moved = self.camera.warp(shown[:, None].float().repeat(K, 1, 1, 1), warp)[:, 0] > 0
+                inputs.append(torch.cat([x, turned]))
+                hidden.append(torch.cat([torch.zeros_like(shown) if extra is None else extra, moved]))
+        read = self._read(inputs[0], inputs[1], hidden[0], hidden[1])  # ((K + 1) B, N, 6)
+        with torch.autocast(image.device.type, enabled=False):
+            T = action_to_pose(read.double()).view(K + 1, B, *read.shape[1:-1], 4, 4)
+            Q4 = make_pose(torch.cat([torch.eye(3, dtype=Q.dtype, device=Q.device)[None], Q]), Q.new_zeros(K + 1, 3))
+            Q4 = Q4[:, None, None]
+            T = Q4 @ T @ Q4.transpose(-1, -2)  # each copy's reading in the cameras' own frames
+            mean = make_pose(mean_rotation(T[..., :3, :3], 0), T[..., :3, 3].mean(0))
+            return pose_to_action(mean).to(read.dtype)
+
+    def _read(self, image: Tensor, goal: Tensor, hide: Tensor | None, hide_goal: Tensor | None) -> Tensor:
+        """One reading of the pair: the first look and any de-rotated ones, ``(B, N, 6)``."""
         first = self._look(image, goal, hide, hide_goal, self.goal_keep)
         if not self.config.derotate:
             return first
@@ -238,11 +308,26 @@ class Policy(nn.Module):
         return self(image, goal, hide, hide_goal)
 
 
-def with_derotate(policy: Policy, derotate: int | None, rotation_from_looks: bool | None = None) -> Policy:
-    """``policy`` with ``derotate`` de-rotated looks and ``rotation_from_looks`` (``None``: as it
-    is; the same weights, in a new module on the same device and in its mode); ``policy`` itself
-    when it already has them."""
-    changes = {k: v for k, v in (("derotate", derotate), ("rotation_from_looks", rotation_from_looks)) if v is not None}
+def ensemble_turns(k: int) -> Tensor:
+    """The ensemble's ``k`` fixed rotations ``(k, 3, 3)`` float64, uniform on SO(3), from
+    :data:`ENSEMBLE_SEED` (the first ``k`` of any larger ensemble's)."""
+    if k == 0:
+        return torch.zeros(0, 3, 3, dtype=torch.float64)
+    g = torch.Generator().manual_seed(ENSEMBLE_SEED)
+    return torch.stack([random_rotation(generator=g, dtype=torch.float64) for _ in range(k)])
+
+
+def with_run_settings(
+    policy: Policy,
+    derotate: int | None = None,
+    rotation_from_looks: bool | None = None,
+    ensemble: int | None = None,
+) -> Policy:
+    """``policy`` with the run-time settings given (``None``: as it is): ``derotate`` de-rotated
+    looks, ``rotation_from_looks`` and an ``ensemble`` of K turned copies. The same weights, in a
+    new module on the same device and in its mode; ``policy`` itself when it already has them."""
+    given = (("derotate", derotate), ("rotation_from_looks", rotation_from_looks), ("ensemble", ensemble))
+    changes = {k: v for k, v in given if v is not None}
     if all(getattr(policy.config, k) == v for k, v in changes.items()):
         return policy
     other = Policy(replace(policy.config, **changes))
