@@ -35,12 +35,12 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     manifest = json.loads((out / "manifest.json").read_text())
     assert set(manifest["envnet"]) == {"gs-", "gs+", "arm"} and set(manifest["full"]) == {"gs+"}
     ev = doc["stages"]["eval"]["made"]
-    # pose: (envnet, il) x 3 cells + envnet+refine + envnet+twolooks + oracle + still = 10 methods;
+    # pose: (envnet, il) x 3 cells + envnet+refine + envnet+single + oracle + still = 10 methods;
     # RO: 3; object: envnet, full, full+refine, oracle, still = 5; 2 worlds, 1 trial
     assert (ev["pose"]["rows"], ev["pose_ro"]["rows"], ev["object"]["rows"]) == (20, 6, 10)
-    assert manifest["settings"]["envnet+refine"] == {"refine_iters": 40, "derotate": 0}
-    assert manifest["settings"]["envnet"] == {"derotate": 0} and "vunet" in manifest["full"]["gs+"]
-    assert manifest["settings"]["envnet+twolooks"] == {"derotate": 2}
+    assert manifest["settings"]["envnet+refine"] == {"refine_iters": 40, "derotate": 0, "ensemble": 7}
+    assert manifest["settings"]["envnet"] == {"derotate": 0, "ensemble": 7} and "vunet" in manifest["full"]["gs+"]
+    assert manifest["settings"]["envnet+single"] == {"derotate": 0, "ensemble": 0}
     report = (out / "report.md").read_text()
     assert "Table I" in report and "Table II" in report and "GS⁻" in report and "Arm" in report
     # The reproduction's summary: data sizes, one training row per run with its validation
@@ -208,3 +208,55 @@ def test_periodic_bundle_write_while_a_job_runs(tmp_path):
     assert restore(tmp_path / "bundle", tmp_path / "again")["eval"] == {"pose": 1}
     got = (tmp_path / "again" / "eval" / "pose" / "trials.jsonl").read_text()
     assert [json.loads(line)["key"] for line in got.splitlines()] == ["arm/0/0"]
+
+
+def test_a_run_stopped_mid_way_goes_on_from_the_bundle(tmp_path):
+    """A session that ends mid-run leaves its last checkpoint in the bundle; another machine
+    restored from it resumes the run to the same weights as one that never stopped, and the
+    finished run replaces the partial one in the bundle."""
+    import shutil
+
+    import torch
+    from safetensors.torch import load_file
+
+    from exdof.reproduce.bundle import pack, restore
+    from exdof.sim.collect import collect
+    from exdof.train import resolve, train
+
+    gs = tmp_path / "gs"
+    collect("wheeled", ["wheeled/0"], 40, gs, size=16)
+
+    def config(out: Path):
+        return resolve("vunet", "tiny", data=(str(gs),), out=str(out), steps=6, checkpoint_every=2)
+
+    def weights(run: Path) -> dict:
+        return load_file(str(run / json.loads((run / "latest.json").read_text())["checkpoint"] / "model.safetensors"))
+
+    straight = tmp_path / "straight" / "runs" / "vunet_gsplus"
+    train(config(straight), progress=False)
+    # The session ended after the checkpoint of step 4: what a kill there leaves.
+    out = tmp_path / "session1"
+    stopped = out / "runs" / "vunet_gsplus"
+    shutil.copytree(straight, stopped)
+    shutil.rmtree(stopped / "checkpoints" / "step_0000006")
+    (stopped / "latest.json").write_text(json.dumps({"checkpoint": "checkpoints/step_0000004", "step": 4}))
+    bundle = tmp_path / "bundle"
+    assert pack(out, bundle) == {"runs": [], "partial": ["vunet_gsplus"], "eval": {}}
+    assert pack(out, bundle)["partial"] == []  # the same step: not rewritten
+    carried = bundle / "partial" / "vunet_gsplus"
+    assert sorted(p.name for p in (carried / "checkpoints").iterdir()) == ["step_0000004"]
+    assert (carried / "checkpoints" / "step_0000004" / "optimizer.safetensors").is_file()
+
+    fresh = tmp_path / "session2"
+    assert restore(bundle, fresh)["partial"] == ["vunet_gsplus"]
+    assert restore(bundle, fresh)["partial"] == []  # fresh is not behind it now
+    run = fresh / "runs" / "vunet_gsplus"
+    train(config(run), progress=False)
+    assert [r["step"] for r in json.loads((run / "config.json").read_text())["resumed"]] == [4]  # not retrained
+    a, b = weights(straight), weights(run)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert pack(fresh, bundle)["runs"] == ["vunet_gsplus"]
+    assert not carried.exists() and (bundle / "runs" / "vunet_gsplus" / "bundle.json").is_file()
+    # A finished run in the bundle wins over a partial one left under its name.
+    shutil.copytree(stopped, carried, ignore=shutil.ignore_patterns("step_0000002"))
+    assert restore(bundle, tmp_path / "session3")["partial"] == []

@@ -3,6 +3,7 @@ detection, CEM's falling cost, and the checks of make_controller."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -513,3 +514,7 @@ def test_derotate_at_run_time_uses_the_same_weights_with_more_looks(arm):
     for bad in (-1, 1.5, True):
         with pytest.raises(ControllerError, match="ensemble"):
             ControllerConfig(ensemble=bad)
+    # The full system: EnvNet takes the ensemble, ObjNet (its RoI a place in the frame) none.
+    objnet = Policy(dataclasses.replace(cfg, kind="objnet")).eval()
+    full = make_controller("full", models={"envnet": policy, "objnet": objnet}, ensemble=3)
+    assert full.models["envnet"].config.ensemble == 3 and full.models["objnet"] is objnet

@@ -388,7 +388,7 @@ def test_an_ensemble_never_sees_the_hidden_pixels(derotate):
 
 
 def test_ensemble_is_a_run_time_setting_and_is_checked():
-    from exdof.models.policy import with_run_settings
+    from exdof.models.policy import ensemble_turns, with_run_settings
 
     p = _policy(step_bound=(0.05, 0.2))
     e = with_run_settings(p, ensemble=4)
@@ -399,6 +399,9 @@ def test_ensemble_is_a_run_time_setting_and_is_checked():
     R = e.turns
     torch.testing.assert_close(R @ R.transpose(1, 2), torch.eye(3, dtype=R.dtype).expand(4, 3, 3))
     assert torch.allclose(torch.det(R), torch.ones(4, dtype=R.dtype))
+    assert torch.equal(ensemble_turns(9)[:4], R) and ensemble_turns(0).shape == (0, 3, 3)
     for bad in (-1, 1.5, True, "2"):
         with pytest.raises(ConfigError, match="ensemble"):
             PolicyConfig(size=H, widths=WIDTHS, ensemble=bad)
+    with pytest.raises(ConfigError, match="ObjNet takes no ensemble"):
+        PolicyConfig(kind="objnet", size=H, widths=WIDTHS, ensemble=2)

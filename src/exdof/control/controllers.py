@@ -125,9 +125,9 @@ class ControllerConfig:
         rotation_from_looks: whether the looks' rotation estimate corrects the output's
             rotations (:class:`~exdof.models.PolicyConfig` ``rotation_from_looks``); ``None``:
             as each policy was trained.
-        ensemble: the policies' turned copies of their inputs, read back and averaged
+        ensemble: EnvNet's and IL's turned copies of their inputs, read back and averaged
             (:class:`~exdof.models.PolicyConfig` ``ensemble``) at run time; ``None``: as each
-            policy was built (one pass).
+            policy was built (one pass). ObjNet takes none (its RoI is a place in the frame).
         other_before_stuck: ``full`` only: when no step of the selected policy's sequence plans,
             try the other policy's sequence (EnvNet's as refined, ObjNet's as proposed) before
             the system is stuck (False: the paper's system, stuck after the selected N steps).
@@ -402,10 +402,17 @@ class NetworkController(Controller):
 
     name = "base"
 
+    @staticmethod
+    def _with_run_settings(model: torch.nn.Module, config: ControllerConfig) -> torch.nn.Module:
+        """A policy with the run-time settings of ``config`` (an ObjNet takes no ensemble)."""
+        if not isinstance(model, Policy):
+            return model
+        ensemble = None if model.config.kind == "objnet" else config.ensemble
+        return with_run_settings(model, config.derotate, config.rotation_from_looks, ensemble)
+
     def __init__(self, models: dict[str, torch.nn.Module], config: ControllerConfig, planner_options=None) -> None:
-        run_settings = (config.derotate, config.rotation_from_looks, config.ensemble)
-        if any(v is not None for v in run_settings):
-            models = {k: with_run_settings(m, *run_settings) if isinstance(m, Policy) else m for k, m in models.items()}
+        if any(v is not None for v in (config.derotate, config.rotation_from_looks, config.ensemble)):
+            models = {k: self._with_run_settings(m, config) for k, m in models.items()}
         self.models, self.config = models, config
         self.device = torch.device(config.device)
         first = next(iter(models.values()))

@@ -38,7 +38,9 @@ mean, the rotations by their chordal mean (:func:`~exdof.geometry.mean_rotation`
 test-time augmentation that VCR makes exact: the policy was trained on views in every
 orientation, and its errors on differently turned copies of one pair partly cancel. The pixels
 each input hides (the self-view, a caller's ``hide``) are rotated with it, and the self-view's
-own place stays hidden too, as in training. A run-time setting (:func:`with_run_settings`).
+own place stays hidden too, as in training. A run-time setting (:func:`with_run_settings`), for
+EnvNet and IL: ObjNet aligns its RoI, a fixed place in the camera's frame that a turn moves onto
+other parts of the scene, so it takes none.
 
 With a self-view mask (:attr:`PolicyConfig.self_mask`, :mod:`exdof.models.masks`) the pixels where
 the target robot shows in its own camera are set to 0 (grey, as outside the image circles) in
@@ -147,6 +149,11 @@ class PolicyConfig:
             raise ConfigError(f"PolicyConfig derotate is an int >= 0 (extra looks), got {self.derotate!r}")
         if isinstance(self.ensemble, bool) or not isinstance(self.ensemble, int) or self.ensemble < 0:
             raise ConfigError(f"PolicyConfig ensemble is an int >= 0 (rotated copies), got {self.ensemble!r}")
+        if self.ensemble and self.kind == "objnet":
+            raise ConfigError(
+                "an ObjNet takes no ensemble: it aligns its RoI, a fixed place in the camera's frame, "
+                "and a turned copy would align another part of the scene"
+            )
         if self.step_bound is not None:
             object.__setattr__(self, "step_bound", check_step_bound(self.step_bound, "PolicyConfig step_bound"))
         if self.goal_roi is not None:

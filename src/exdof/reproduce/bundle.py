@@ -23,10 +23,16 @@ Layout of ``BUNDLE``::
                               episode.json (not the MP4 and Rerun files)
     manifest.json, report.md, report_figures/
 
+    partial/<name>/           a training run stopped mid-way: its last checkpoint whole (float32
+                              weights, optimizer and RNG state), latest.json and the run files;
+                              removed when the run is bundled finished
+
 A restored run is a finished run folder (``checkpoints/step_N`` with ``latest.json``), so
 training skips it and evaluation loads it; its weights are the float16 values (in float32 after
-loading). Only finished runs are bundled: a run stopped mid-way resumes from its checkpoints in
-``DIR`` only.
+loading). A restored partial run is the run folder as it was at its last checkpoint, so training
+resumes it exactly as if it had not stopped (``exdof.train.run``): a run longer than a session
+goes on in the next one. A partial run costs its checkpoint's size (about 3x the float32
+weights: 13 MB for the `cpu` preset's EnvNet, 40 MB for its VUNet) each time it is committed.
 """
 
 from __future__ import annotations
@@ -43,6 +49,8 @@ __all__ = ["finished_step", "pack", "restore", "stage_history"]
 _EVAL_FILES = ("config.json", "plan.json", "trials.jsonl")
 _RECORDING_FILES = ("strip.png", "episode.json")
 _RUN_FILES = ("config.json", "metrics.json", "metrics.csv")
+#: A checkpoint's files (exdof.models.io.save_checkpoint); a partial run carries them all.
+_CHECKPOINT_FILES = ("model.json", "model.safetensors", "optimizer.safetensors", "state.json")
 
 
 def _write_json(path: Path, doc: dict) -> None:
@@ -114,19 +122,24 @@ def _merge_record(dst: Path, src: Path) -> None:
 
 
 def pack(out: str | Path, bundle: str | Path) -> dict:
-    """Write ``out``'s finished work to ``bundle`` (see the module docstring); returns what it
-    wrote: ``{"runs": [names], "eval": {job: trials}}``. Idempotent: a run whose float32
-    weights are unchanged since the last pack is not rewritten."""
+    """Write ``out``'s finished work, and its runs stopped mid-way, to ``bundle`` (see the module
+    docstring); returns what it wrote: ``{"runs": [names], "partial": [names], "eval": {job:
+    trials}}``. Idempotent: a run whose float32 weights are unchanged since the last pack, or a
+    partial run at the step the bundle holds, is not rewritten."""
     from exdof.eval.runner import read_rows
     from exdof.models.io import cast_weights
     from exdof.provenance import sha256_file
 
     out, bundle = Path(out), Path(bundle)
     bundle.mkdir(parents=True, exist_ok=True)
-    wrote: dict = {"runs": [], "eval": {}}
+    wrote: dict = {"runs": [], "partial": [], "eval": {}}
     for run in sorted(p for p in (out / "runs").glob("*") if p.is_dir()):
         step = finished_step(run)
-        if step is None or (run / "bundle.json").exists():  # unfinished, or itself restored
+        if (run / "bundle.json").exists():  # itself restored finished
+            continue
+        if step is None:
+            if _pack_partial(run, bundle / "partial" / run.name):
+                wrote["partial"].append(run.name)
             continue
         ckpt = run / json.loads((run / "latest.json").read_text())["checkpoint"]
         digest = sha256_file(ckpt / "model.safetensors")
@@ -141,6 +154,7 @@ def pack(out: str | Path, bundle: str | Path) -> dict:
             if (run / name).exists():
                 _copy(run / name, dst / name)
         _write_json(meta_path, {"step": step, "checkpoint": ckpt.name, "dtype": "float16", "source_sha256": digest})
+        shutil.rmtree(bundle / "partial" / run.name, ignore_errors=True)  # finished now
         wrote["runs"].append(run.name)
     for job in sorted(p for p in (out / "eval").glob("*") if p.is_dir() and (p / "trials.jsonl").exists()):
         dst = bundle / "eval" / job.name
@@ -165,12 +179,13 @@ def pack(out: str | Path, bundle: str | Path) -> dict:
 
 
 def restore(bundle: str | Path, out: str | Path) -> dict:
-    """Restore into ``out`` the finished work of ``bundle`` that ``out`` lacks; returns
-    ``{"runs": [names], "eval": {job: trials}}``. A run ``out`` already finished, or is
-    training (it has a ``latest.json``), is left alone; an evaluation job's rows are merged (the
-    union of both sides' trials, by trial)."""
+    """Restore into ``out`` the work of ``bundle`` that ``out`` lacks; returns ``{"runs":
+    [names], "partial": [names], "eval": {job: trials}}``. A run ``out`` already finished, or is
+    training (it has a ``latest.json``), is left alone, unless ``out``'s is behind the bundle's
+    partial run of that name (then the bundle's is restored over it); an evaluation job's rows
+    are merged (the union of both sides' trials, by trial)."""
     out, bundle = Path(out), Path(bundle)
-    done: dict = {"runs": [], "eval": {}}
+    done: dict = {"runs": [], "partial": [], "eval": {}}
     if not bundle.exists():
         return done
     for src in sorted(p for p in (bundle / "runs").glob("*") if (p / "bundle.json").exists()):
@@ -187,6 +202,9 @@ def restore(bundle: str | Path, out: str | Path) -> dict:
         _write_json(run / "bundle.json", {**meta, "restored_from": str(bundle.resolve())})
         _write_json(run / "latest.json", {"checkpoint": f"checkpoints/{meta['checkpoint']}", "step": meta["step"]})
         done["runs"].append(src.name)
+    for src in sorted(p for p in (bundle / "partial").glob("*") if (p / "latest.json").exists()):
+        if not (bundle / "runs" / src.name / "bundle.json").exists() and _restore_partial(src, out / "runs" / src.name):
+            done["partial"].append(src.name)
     for src in sorted(p for p in (bundle / "eval").glob("*") if (p / "trials.jsonl").exists()):
         job = out / "eval" / src.name
         for f in src.rglob("*"):
@@ -196,6 +214,53 @@ def restore(bundle: str | Path, out: str | Path) -> dict:
     if (bundle / "reproduce.json").exists():
         _merge_record(out / "reproduce.json", bundle / "reproduce.json")
     return done
+
+
+def _latest_step(run: Path) -> int:
+    """The step of ``run``'s ``latest.json`` (-1 without one)."""
+    try:
+        return int(json.loads((run / "latest.json").read_text())["step"])
+    except (OSError, ValueError, KeyError):
+        return -1
+
+
+def _pack_partial(run: Path, dst: Path) -> bool:
+    """Write the unfinished ``run``'s last checkpoint, run files and ``latest.json`` to ``dst``
+    (``latest.json`` last: a pack cut off leaves the step before, whole); ``False`` if there is
+    no checkpoint yet or ``dst`` holds that step already."""
+    step = _latest_step(run)
+    if step < 0 or _latest_step(dst) == step:
+        return False
+    latest = json.loads((run / "latest.json").read_text())
+    ckpt = run / latest["checkpoint"]
+    if not all((ckpt / name).is_file() for name in _CHECKPOINT_FILES[:2]):
+        return False  # pruned while we read latest.json: the next pack takes the next one
+    for name in _CHECKPOINT_FILES:
+        if (ckpt / name).exists():
+            _copy(ckpt / name, dst / latest["checkpoint"] / name)
+    for name in _RUN_FILES:
+        if (run / name).exists():
+            _copy(run / name, dst / name)
+    _write_json(dst / "latest.json", latest)
+    for old in (dst / "checkpoints").glob("*"):
+        if old.name != ckpt.name:
+            shutil.rmtree(old, ignore_errors=True)
+    return True
+
+
+def _restore_partial(src: Path, run: Path) -> bool:
+    """Restore the bundle's partial run ``src`` into ``run`` if ``run`` is behind it (no run, or
+    an earlier last checkpoint); its own newer checkpoints are never replaced."""
+    if _latest_step(run) >= _latest_step(src):
+        return False
+    latest = json.loads((src / "latest.json").read_text())
+    for f in (src / latest["checkpoint"]).iterdir():
+        _copy(f, run / latest["checkpoint"] / f.name)
+    for name in _RUN_FILES:
+        if (src / name).exists():
+            _copy(src / name, run / name)
+    _write_json(run / "latest.json", latest)
+    return True
 
 
 def _merge_rows(src: Path, dst: Path) -> int:

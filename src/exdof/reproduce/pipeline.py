@@ -64,8 +64,9 @@ CELLS = (("gs-", "gs", "gs-"), ("gs+", "gs", "gs+"), ("arm", "arm", "arm"))
 #: The eval stage's jobs, in order: pose reaching (MPC, IL and the baselines), pose reaching by
 #: runtime optimisation (RO, the slow one) and object reaching (Table II).
 EVAL_JOBS = ("pose", "pose_ro", "object")
-#: Seconds between the bundle writes while an evaluation job runs (its rows are also bundled
-#: after each job), so a killed job loses at most this much of its rows in the bundle.
+#: Seconds between the bundle writes while the train or eval stage runs (an evaluation job's
+#: rows are also bundled after each job, a run when it finishes), so a killed job loses at most
+#: this much of its rows, and a killed training run this much plus a checkpoint interval.
 PACK_EVERY_S = 600.0
 
 
@@ -152,23 +153,27 @@ _POLICY = {
     "vcr_curriculum": 4000,
     "k_a": 5.0,
 }
-#: Every evaluated policy looks at the goal once, as trained (``ControllerConfig.derotate``).
-#: Two more looks at it de-rotated gave +10 points in the calibration, but -4.0 and -4.7 on the
-#: re-run's own EnvNet (docs/ablation.md, 2026-12-21); ``envnet+twolooks`` goes on measuring it.
-_LOOKS = {"derotate": 0}
+#: The evaluated policies' run-time settings. Each looks at the goal once, as trained
+#: (``ControllerConfig.derotate``): two more looks at it de-rotated gave +10 points in the
+#: calibration, but -4.0 and -4.7 on the re-run's own EnvNet (docs/ablation.md, 2026-12-21).
+#: EnvNet and IL also read 7 copies of each pair turned by fixed rotations, read back and
+#: averaged (``ControllerConfig.ensemble``; ObjNet takes none): on the re-run's EnvNet gs+, 150
+#: Sim pose trials, 33.3% alone, 62.7% with 1, 68.0% with 3, 77.3% with 7 (docs/ablation.md,
+#: "A rotation ensemble at run time"); ``envnet+single`` goes on measuring it.
+_RUN_TIME = {"derotate": 0, "ensemble": 7}
 #: The refined variants of the evaluation (docs/control.md, "Refinement through the predictor"):
 #: the shipped weights' settings.
 REFINED_VARIANTS = {
     "envnet+refine": {"refine_iters": REFINE_ITERS},
     "full+refine": {"refine_iters": REFINE_ITERS, "eta_p": 0.08, "eta_r": 0.1, "other_before_stuck": True},
 }
-#: The controllers' settings of the `cpu` reproduction: the recipe's looks everywhere, and
-#: ``envnet+twolooks`` (MPC + GS+ with two more looks at the goal de-rotated), which measures
-#: the looks on the reproduction's own weights and trials.
+#: The controllers' settings of the `cpu` reproduction: the recipe's run-time settings
+#: everywhere, and ``envnet+single`` (MPC + GS+ reading each pair once, the paper's policy as
+#: it is), which measures the ensemble on the reproduction's own weights and trials.
 _CONTROLLERS = {
-    **{name: dict(_LOOKS) for name in ("envnet", "full", "il")},
-    **{name: {**settings, **_LOOKS} for name, settings in REFINED_VARIANTS.items()},
-    "envnet+twolooks": {"derotate": 2},
+    **{name: dict(_RUN_TIME) for name in ("envnet", "full", "il")},
+    **{name: {**settings, **_RUN_TIME} for name, settings in REFINED_VARIANTS.items()},
+    "envnet+single": {**_RUN_TIME, "ensemble": 0},
 }
 #: The wheeled camera mounts (height m, pitch rad): GS4's mast (0.9 m, level), a lower camera
 #: pitched down as the arm's is over a desk, and two higher ones: the arm's camera heights
@@ -424,7 +429,7 @@ def _eval(
             "pose",
             "pose-reaching",
             [f"{m}:{c}" for m in ("envnet", "il") for c in cells]
-            + ["envnet+refine:gs+", "envnet+twolooks:gs+", "oracle", "still"],
+            + ["envnet+refine:gs+", "envnet+single:gs+", "oracle", "still"],
         ),
         ("pose_ro", "pose-reaching", [f"ro:{c}" for c in cells]),
         ("object", "object-reaching", ["envnet:gs+", "full:gs+", "full+refine:gs+", "oracle", "still"]),
@@ -524,8 +529,9 @@ def reproduce(
     ``jobs``: run only these of the eval stage's :data:`EVAL_JOBS` (default: all), e.g. the jobs
     whose runs are trained while another cell still trains; each job needs all of its runs.
     ``bundle``: a folder that carries the finished work across machines (:mod:`exdof.reproduce.bundle`):
-    restored into ``out`` first, written after each run and evaluation job, every
-    :data:`PACK_EVERY_S` while an evaluation job runs, and at the end."""
+    restored into ``out`` first (also the runs a session stopped mid-way, which then resume),
+    written after each run and evaluation job, every :data:`PACK_EVERY_S` while the train or
+    eval stage runs (a run stopped mid-way as its last checkpoint), and at the end."""
     if preset not in REPRODUCE_PRESETS:
         raise ConfigError(f"unknown preset {preset!r}; presets: {sorted(REPRODUCE_PRESETS)}")
     bad = [s for s in stages if s not in STAGES]
@@ -545,13 +551,16 @@ def reproduce(
     out.mkdir(parents=True, exist_ok=True)
     if bundle is not None:
         got = restore(bundle, out)
-        if got["runs"] or got["eval"]:
-            print(f"exdof reproduce: restored from {bundle}: runs {got['runs']}, evaluation rows {got['eval']}")
+        if got["runs"] or got["partial"] or got["eval"]:
+            print(
+                f"exdof reproduce: restored from {bundle}: runs {got['runs']}, runs to resume "
+                f"{got['partial']}, evaluation rows {got['eval']}"
+            )
     rec = _Record(out, preset, seed)
 
     lock = threading.Lock()  # the periodic write (a thread) and the main thread's writes
 
-    def saved() -> None:  # after each training run and evaluation job, and every PACK_EVERY_S in eval
+    def saved() -> None:  # after each training run and evaluation job, and every PACK_EVERY_S
         if bundle is not None:
             with lock:
                 pack(out, bundle)
@@ -564,7 +573,8 @@ def reproduce(
             if stage == "data":
                 rec.stage("data", lambda: _data(p, out, seed))
             elif stage == "train":
-                rec.stage("train", lambda: _train(p, out, seed, device, cells, models, saved))
+                with _every(PACK_EVERY_S if bundle is not None else None, saved):
+                    rec.stage("train", lambda: _train(p, out, seed, device, cells, models, saved))
             elif stage == "eval":
                 before = rec.doc["stages"].get("eval", {}).get("made", {})  # the jobs another run made
                 with _every(PACK_EVERY_S if bundle is not None else None, saved):
