@@ -38,8 +38,8 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     # pose: (envnet, il) x 3 cells + envnet+refine + envnet+single + oracle + still = 10 methods;
     # RO: 3; object: envnet, full, full+refine, oracle, still = 5; 2 worlds, 1 trial
     assert (ev["pose"]["rows"], ev["pose_ro"]["rows"], ev["object"]["rows"]) == (20, 6, 10)
-    assert manifest["settings"]["envnet+refine"] == {"refine_iters": 40, "derotate": 0, "ensemble": 7}
-    assert manifest["settings"]["envnet"] == {"derotate": 0, "ensemble": 7} and "vunet" in manifest["full"]["gs+"]
+    assert manifest["settings"]["envnet+refine"] == {"refine_iters": 40, "derotate": 0, "ensemble": 3}
+    assert manifest["settings"]["envnet"] == {"derotate": 0, "ensemble": 3} and "vunet" in manifest["full"]["gs+"]
     assert manifest["settings"]["envnet+single"] == {"derotate": 0, "ensemble": 0}
     report = (out / "report.md").read_text()
     assert "Table I" in report and "Table II" in report and "GS⁻" in report and "Arm" in report

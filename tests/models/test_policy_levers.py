@@ -399,9 +399,38 @@ def test_ensemble_is_a_run_time_setting_and_is_checked():
     R = e.turns
     torch.testing.assert_close(R @ R.transpose(1, 2), torch.eye(3, dtype=R.dtype).expand(4, 3, 3))
     assert torch.allclose(torch.det(R), torch.ones(4, dtype=R.dtype))
+    assert (R[:, 2, 0] <= 0).all()  # the turned front lens at or below the horizon
     assert torch.equal(ensemble_turns(9)[:4], R) and ensemble_turns(0).shape == (0, 3, 3)
     for bad in (-1, 1.5, True, "2"):
         with pytest.raises(ConfigError, match="ensemble"):
             PolicyConfig(size=H, widths=WIDTHS, ensemble=bad)
     with pytest.raises(ConfigError, match="ObjNet takes no ensemble"):
         PolicyConfig(kind="objnet", size=H, widths=WIDTHS, ensemble=2)
+
+
+def test_one_copy_of_the_ensemble_as_scripts_read_it():
+    """``scripts/ensemble_copies.py`` reads one turned copy on its own; the ensemble of one copy
+    is the pair read once and that copy, averaged (translations by the mean, rotations by the
+    chordal mean), and the unturned copy is the plain reading."""
+    import importlib.util
+    from pathlib import Path
+
+    from exdof.geometry import action_to_pose, mean_rotation
+    from exdof.models.policy import ensemble_turns, with_run_settings
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / "ensemble_copies.py"
+    spec = importlib.util.spec_from_file_location("ensemble_copies", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    p = _policy(self_mask=encode_mask(_mask()), step_bound=(0.05, 0.2))
+    img, goal = torch.rand(2, 2, 3, H, 2 * H)
+    with torch.no_grad():
+        plain = p.act(img, goal)
+        same = script.OneCopy(p, torch.eye(3, dtype=torch.float64))(img, goal)  # resampled once: near
+        torch.testing.assert_close(same, plain, atol=2e-3, rtol=0)
+        turned = script.OneCopy(p, ensemble_turns(1)[0])(img, goal)
+        both = with_run_settings(p, ensemble=1).act(img, goal)
+    torch.testing.assert_close(both[..., :3], (plain[..., :3] + turned[..., :3]) / 2, atol=1e-5, rtol=0)
+    R = action_to_pose(torch.stack([plain, turned]).double())[..., :3, :3]
+    torch.testing.assert_close(action_to_pose(both.double())[..., :3, :3], mean_rotation(R, 0), atol=1e-5, rtol=0)
+    assert not torch.allclose(turned, plain, atol=1e-3)  # the copy reads otherwise: the test can fail

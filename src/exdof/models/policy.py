@@ -31,7 +31,8 @@ a(N)'s rotation is the final ``R_hat``.
 
 With :attr:`PolicyConfig.ensemble` K > 0 the policy also reads K copies of its two inputs, both
 virtually rotated (VCR) by the same fixed rotation ``Q_k`` (uniform on SO(3), drawn once from a
-fixed seed): the views of the two cameras each turned by ``Q_k`` in its own frame. A relative
+fixed seed, with the turned front lens at or below the horizon, :func:`ensemble_turns`): the
+views of the two cameras each turned by ``Q_k`` in its own frame. A relative
 pose read between the turned cameras is ``T' = Q_k^T T Q_k``, so each copy's sequence is read back
 as ``T = Q_k T' Q_k^T``, and the K + 1 sequences are averaged per step: the translations by their
 mean, the rotations by their chordal mean (:func:`~exdof.geometry.mean_rotation`). It is the
@@ -316,12 +317,19 @@ class Policy(nn.Module):
 
 
 def ensemble_turns(k: int) -> Tensor:
-    """The ensemble's ``k`` fixed rotations ``(k, 3, 3)`` float64, uniform on SO(3), from
-    :data:`ENSEMBLE_SEED` (the first ``k`` of any larger ensemble's)."""
-    if k == 0:
-        return torch.zeros(0, 3, 3, dtype=torch.float64)
+    """The ensemble's ``k`` fixed rotations ``(k, 3, 3)`` float64, from :data:`ENSEMBLE_SEED`
+    (the first ``k`` of any larger ensemble's): uniform on SO(3) given that the turned camera's
+    front lens axis ``Q e_x`` is at or below the camera's horizontal plane (z <= 0). Turned
+    copies that face their front lens upward read worse, on wheeled views as on the arm's (the
+    median translation error 7.8-10.8 cm against 6.9-7.9 on wheeled validation views,
+    docs/ablation.md, "A rotation ensemble at run time")."""
     g = torch.Generator().manual_seed(ENSEMBLE_SEED)
-    return torch.stack([random_rotation(generator=g, dtype=torch.float64) for _ in range(k)])
+    turns: list[Tensor] = []
+    while len(turns) < k:
+        Q = random_rotation(generator=g, dtype=torch.float64)
+        if Q[2, 0] <= 0:
+            turns.append(Q)
+    return torch.stack(turns) if turns else torch.zeros(0, 3, 3, dtype=torch.float64)
 
 
 def with_run_settings(

@@ -156,11 +156,13 @@ _POLICY = {
 #: The evaluated policies' run-time settings. Each looks at the goal once, as trained
 #: (``ControllerConfig.derotate``): two more looks at it de-rotated gave +10 points in the
 #: calibration, but -4.0 and -4.7 on the re-run's own EnvNet (docs/ablation.md, 2026-12-21).
-#: EnvNet and IL also read 7 copies of each pair turned by fixed rotations, read back and
+#: EnvNet and IL also read 3 copies of each pair turned by fixed rotations, read back and
 #: averaged (``ControllerConfig.ensemble``; ObjNet takes none): on the re-run's EnvNet gs+, 150
-#: Sim pose trials, 33.3% alone, 62.7% with 1, 68.0% with 3, 77.3% with 7 (docs/ablation.md,
-#: "A rotation ensemble at run time"); ``envnet+single`` goes on measuring it.
-_RUN_TIME = {"derotate": 0, "ensemble": 7}
+#: Sim pose trials, 33.3% read once, 82.7% with these 3 (the turned front lens at or below the
+#: horizon), against 67.3 / 76.7 / 63.3% with 3 / 7 / 15 uniform turns and 73.3 / 74.7% with 7 /
+#: 15 of the rule's (docs/ablation.md, "A rotation ensemble at run time"); ``envnet+single``
+#: goes on measuring it.
+_RUN_TIME = {"derotate": 0, "ensemble": 3}
 #: The refined variants of the evaluation (docs/control.md, "Refinement through the predictor"):
 #: the shipped weights' settings.
 REFINED_VARIANTS = {
