@@ -260,3 +260,30 @@ def test_a_run_stopped_mid_way_goes_on_from_the_bundle(tmp_path):
     # A finished run in the bundle wins over a partial one left under its name.
     shutil.copytree(stopped, carried, ignore=shutil.ignore_patterns("step_0000002"))
     assert restore(bundle, tmp_path / "session3")["partial"] == []
+
+
+def test_sigterm_ends_a_reproduction_through_its_cleanup():
+    """A session or scheduler ends the job with SIGTERM: inside ``_terminated_as_exit`` it raises
+    SystemExit(143), so ``reproduce``'s ``finally`` writes the bundle; the handler is put back."""
+    import signal
+    import subprocess
+    import sys
+
+    from exdof.reproduce.pipeline import _terminated_as_exit
+
+    code = (
+        "import os, signal, time\n"
+        "from exdof.reproduce.pipeline import _terminated_as_exit\n"
+        "with _terminated_as_exit():\n"
+        "    try:\n"
+        "        os.kill(os.getpid(), signal.SIGTERM)\n"
+        "        time.sleep(30)\n"
+        "    finally:\n"
+        "        print('bundle written', flush=True)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 143 and res.stdout.strip() == "bundle written", res.stderr[-2000:]
+    before = signal.getsignal(signal.SIGTERM)
+    with _terminated_as_exit():
+        assert signal.getsignal(signal.SIGTERM) is not before
+    assert signal.getsignal(signal.SIGTERM) is before

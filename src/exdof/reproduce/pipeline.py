@@ -29,6 +29,7 @@ import contextlib
 import copy
 import json
 import os
+import signal
 import threading
 import time
 import warnings
@@ -487,6 +488,26 @@ def _report(out: Path) -> dict:
 
 
 @contextlib.contextmanager
+def _terminated_as_exit():
+    """While the block runs, SIGTERM (a session, a scheduler or ``kill`` ending the job) raises
+    ``SystemExit(143)`` in the main thread, so the block's ``finally`` runs as on Ctrl-C: the
+    bundle gets the finished work and the runs stopped mid-way. Only in the main thread (a
+    signal handler can be set nowhere else); the previous handler is put back on exit."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame) -> None:
+        raise SystemExit(128 + signum)
+
+    before = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
+@contextlib.contextmanager
 def _every(seconds: float | None, fn: Callable[[], object]):
     """Call ``fn`` every ``seconds`` (wall time) in a daemon thread while the block runs
     (``None``: never). A failing call warns and the block goes on; the thread is joined on exit."""
@@ -567,22 +588,23 @@ def reproduce(
             with lock:
                 pack(out, bundle)
 
-    try:
-        for stage in STAGES:
-            if stage not in stages:
-                continue
-            print(f"exdof reproduce: stage {stage} ({preset})", flush=True)
-            if stage == "data":
-                rec.stage("data", lambda: _data(p, out, seed))
-            elif stage == "train":
-                with _every(PACK_EVERY_S if bundle is not None else None, saved):
-                    rec.stage("train", lambda: _train(p, out, seed, device, cells, models, saved))
-            elif stage == "eval":
-                before = rec.doc["stages"].get("eval", {}).get("made", {})  # the jobs another run made
-                with _every(PACK_EVERY_S if bundle is not None else None, saved):
-                    rec.stage("eval", lambda before=before: {**before, **_eval(p, out, seed, saved, jobs)})
-            else:
-                rec.stage("report", lambda: _report(out))
-    finally:  # also on an error or Ctrl-C: what finished is kept
-        saved()
+    with _terminated_as_exit():
+        try:
+            for stage in STAGES:
+                if stage not in stages:
+                    continue
+                print(f"exdof reproduce: stage {stage} ({preset})", flush=True)
+                if stage == "data":
+                    rec.stage("data", lambda: _data(p, out, seed))
+                elif stage == "train":
+                    with _every(PACK_EVERY_S if bundle is not None else None, saved):
+                        rec.stage("train", lambda: _train(p, out, seed, device, cells, models, saved))
+                elif stage == "eval":
+                    before = rec.doc["stages"].get("eval", {}).get("made", {})  # the jobs another run made
+                    with _every(PACK_EVERY_S if bundle is not None else None, saved):
+                        rec.stage("eval", lambda before=before: {**before, **_eval(p, out, seed, saved, jobs)})
+                else:
+                    rec.stage("report", lambda: _report(out))
+        finally:  # also on an error, Ctrl-C or SIGTERM: what finished is kept
+            saved()
     return rec.doc
