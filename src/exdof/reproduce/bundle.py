@@ -4,8 +4,8 @@ goes on elsewhere: ``exdof reproduce --preset P --out DIR --bundle BUNDLE``.
 
 At the start the finished work in ``BUNDLE`` that ``DIR`` lacks is restored into ``DIR``; after
 each training run and evaluation job, every ``PACK_EVERY_S``, and when the command stops (also
-on an error, Ctrl-C or SIGTERM), ``DIR``'s work is written to ``BUNDLE``. The data is not bundled: the data stage
-remakes it, and only training needs it. The same seeds give the same episodes on the same
+on an error, Ctrl-C or SIGTERM), ``DIR``'s work is written to ``BUNDLE``. The data is not
+bundled: the data stage remakes it, and only training needs it. The same seeds give the same episodes on the same
 machine; another CPU may round the physics differently, so each run of the data stage records
 a digest per set (``Dataset.digest``) and the report says whether they all agree.
 
