@@ -1,7 +1,8 @@
 """The real-arm commands on the fake RTDE controller (images from SimArm rendering the fake's
-joints), with the shipped weights: ``exdof control --robot ur`` ends within 1 mm of SimArm's
-episode on the same seed, ``--dry-run`` writes the episode files and moves nothing,
-``capture-goal`` and ``record`` write a goal and a dataset, and a wrong address fails at once."""
+joints), with the shipped weights: ``exdof control --robot ur`` follows SimArm's episode on the
+same seed (0.1 mm over the first steps, 1 cm at the end), ``--dry-run`` writes the episode
+files and moves nothing, ``capture-goal`` and ``record`` write a goal and a dataset, and a
+wrong address fails at once."""
 
 from __future__ import annotations
 
@@ -48,7 +49,15 @@ def test_control_on_the_fake_matches_simarm(sim_episode, tmp_path, capsys):
     sim_final = np.array(ep.records[-1]["camera_pose"])
     moved = np.linalg.norm(sim_final[:3, 3] - np.array(ep.records[0]["camera_pose"])[:3, 3])
     assert moved > 0.01  # the episode went somewhere
-    assert np.linalg.norm(fake_final[:3, 3] - sim_final[:3, 3]) < 1e-3
+    # The same start and the same policy: the first steps match to 0.1 mm. A closed loop then
+    # amplifies the fake's tracking residual (4e-5 m after 2 steps on an AMD EPYC VM, 4 mm after
+    # 5), so the end is held to 1 cm: far below the ~10 cm a wrong action or frame would give.
+    diffs = [
+        np.linalg.norm(np.array(a["camera_pose"])[:3, 3] - np.array(b["camera_pose"])[:3, 3])
+        for a, b in zip(doc["records"], ep.records, strict=True)
+    ]
+    assert max(diffs[:3]) < 1e-4, diffs
+    assert np.linalg.norm(fake_final[:3, 3] - sim_final[:3, 3]) < 1e-2, diffs
     assert doc["summary"]["steps"] == ep.summary["steps"] and doc["meta"]["trajectories"] >= STEPS
 
 
