@@ -408,29 +408,40 @@ def test_ensemble_is_a_run_time_setting_and_is_checked():
         PolicyConfig(kind="objnet", size=H, widths=WIDTHS, ensemble=2)
 
 
-def test_one_copy_of_the_ensemble_as_scripts_read_it():
-    """``scripts/ensemble_copies.py`` reads one turned copy on its own; the ensemble of one copy
-    is the pair read once and that copy, averaged (translations by the mean, rotations by the
-    chordal mean), and the unturned copy is the plain reading."""
-    import importlib.util
-    from pathlib import Path
+def _one_turned_copy(policy, Q: torch.Tensor, image: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """An independent reading of one turned copy ``(B, N, 6)``: both images turned by VCR
+    outside the policy, the self-view rotated with them, read once and mapped back by ``Q``."""
+    from exdof.geometry import make_pose
 
-    from exdof.geometry import action_to_pose, mean_rotation
+    cam, B = policy.camera, image.shape[0]
+    warp = cam.rotation_warp(Q.float().expand(B, 3, 3), device=image.device)
+    moved = cam.warp(policy.self_region.expand(B, -1, -1)[:, None].float(), warp)[:, 0] > 0
+    read = policy.act(cam.warp(image, warp), cam.warp(goal, warp), moved, moved)
+    Q4 = make_pose(Q.double(), Q.new_zeros(3).double())
+    return pose_to_action(Q4 @ action_to_pose(read.double()) @ Q4.T).float()
+
+
+def test_turned_readings_are_the_ensembles_copies():
+    """``Policy.turned_readings``: copy 0 is the plain reading, copy k agrees with the copy
+    turned outside the policy, and the ensemble is their average (translations by the mean,
+    rotations by the chordal mean); ``scripts/ensemble_copies.py`` reads the copies so."""
+    from exdof.geometry import mean_rotation
     from exdof.models.policy import ensemble_turns, with_run_settings
 
-    path = Path(__file__).resolve().parents[2] / "scripts" / "ensemble_copies.py"
-    spec = importlib.util.spec_from_file_location("ensemble_copies", path)
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
     p = _policy(self_mask=encode_mask(_mask()), step_bound=(0.05, 0.2))
     img, goal = torch.rand(2, 2, 3, H, 2 * H)
+    Q = ensemble_turns(2)
     with torch.no_grad():
         plain = p.act(img, goal)
-        same = script.OneCopy(p, torch.eye(3, dtype=torch.float64))(img, goal)  # resampled once: near
-        torch.testing.assert_close(same, plain, atol=2e-3, rtol=0)
-        turned = script.OneCopy(p, ensemble_turns(1)[0])(img, goal)
-        both = with_run_settings(p, ensemble=1).act(img, goal)
-    torch.testing.assert_close(both[..., :3], (plain[..., :3] + turned[..., :3]) / 2, atol=1e-5, rtol=0)
-    R = action_to_pose(torch.stack([plain, turned]).double())[..., :3, :3]
+        copies = p.turned_readings(img, goal, Q)
+        assert copies.shape == (3, 2, p.config.horizon, 6)
+        torch.testing.assert_close(copies[0], plain, atol=1e-5, rtol=0)
+        for k in range(2):
+            torch.testing.assert_close(copies[k + 1], _one_turned_copy(p, Q[k], img, goal), atol=1e-4, rtol=0)
+        both = with_run_settings(p, ensemble=2).act(img, goal)
+    torch.testing.assert_close(both[..., :3], copies[..., :3].mean(0), atol=1e-5, rtol=0)
+    R = action_to_pose(copies.double())[..., :3, :3]
     torch.testing.assert_close(action_to_pose(both.double())[..., :3, :3], mean_rotation(R, 0), atol=1e-5, rtol=0)
-    assert not torch.allclose(turned, plain, atol=1e-3)  # the copy reads otherwise: the test can fail
+    assert not torch.allclose(copies[1], plain, atol=1e-3)  # the copy reads otherwise: the test can fail
+    uniform = ensemble_turns(6, front_down=False)
+    assert (uniform[:, 2, 0] > 0).any() and torch.equal(ensemble_turns(2), uniform[uniform[:, 2, 0] <= 0][:2])

@@ -220,8 +220,34 @@ class Policy(nn.Module):
     def _ensemble(self, image: Tensor, goal: Tensor, hide: Tensor | None, hide_goal: Tensor | None) -> Tensor:
         """:meth:`_read` of the inputs as they are and of their K turned copies, read back into
         the cameras' frames and averaged (the module docstring): ``(B, N, 6)``."""
-        B, K = image.shape[0], self.turns.shape[0]
-        Q = self.turns.to(image.device)
+        T = self._turned_poses(image, goal, hide, hide_goal, self.turns)  # (K + 1, B, N, 4, 4)
+        with torch.autocast(image.device.type, enabled=False):
+            mean = make_pose(mean_rotation(T[..., :3, :3], 0), T[..., :3, 3].mean(0))
+            return pose_to_action(mean).float()  # as _look outputs
+
+    def turned_readings(
+        self,
+        image: Tensor,
+        goal: Tensor,
+        turns: Tensor,
+        hide: Tensor | None = None,
+        hide_goal: Tensor | None = None,
+    ) -> Tensor:
+        """Each copy of the rotation ensemble on its own: ``(K + 1, B, N, 6)``, the pair read as
+        it is (index 0) and as two cameras both turned by each of ``turns`` ``(K, 3, 3)`` see it
+        (VCR of both images, the self-view and ``hide`` / ``hide_goal`` rotated with them), each
+        read back into the cameras' own frames (``T = Q T' Q^T``). Their average is the
+        ensemble's output (:meth:`forward` with ``config.ensemble``)."""
+        T = self._turned_poses(image, goal, hide, hide_goal, turns.double())
+        with torch.autocast(image.device.type, enabled=False):
+            return pose_to_action(T).float()
+
+    def _turned_poses(
+        self, image: Tensor, goal: Tensor, hide: Tensor | None, hide_goal: Tensor | None, turns: Tensor
+    ) -> Tensor:
+        """:meth:`turned_readings` as poses ``(K + 1, B, N, 4, 4)`` float64."""
+        B, K = image.shape[0], turns.shape[0]
+        Q = turns.to(image.device)
         with torch.autocast(image.device.type, enabled=False):
             warp = self.camera.rotation_warp(Q.repeat_interleave(B, 0).float(), device=image.device)
             inputs, hidden = [], []
@@ -237,9 +263,7 @@ class Policy(nn.Module):
             T = action_to_pose(read.double()).view(K + 1, B, *read.shape[1:-1], 4, 4)
             Q4 = make_pose(torch.cat([torch.eye(3, dtype=Q.dtype, device=Q.device)[None], Q]), Q.new_zeros(K + 1, 3))
             Q4 = Q4[:, None, None]
-            T = Q4 @ T @ Q4.transpose(-1, -2)  # each copy's reading in the cameras' own frames
-            mean = make_pose(mean_rotation(T[..., :3, :3], 0), T[..., :3, 3].mean(0))
-            return pose_to_action(mean).to(read.dtype)
+            return Q4 @ T @ Q4.transpose(-1, -2)  # each copy's reading in the cameras' own frames
 
     def _read(self, image: Tensor, goal: Tensor, hide: Tensor | None, hide_goal: Tensor | None) -> Tensor:
         """One reading of the pair: the first look and any de-rotated ones, ``(B, N, 6)``."""
@@ -316,18 +340,19 @@ class Policy(nn.Module):
         return self(image, goal, hide, hide_goal)
 
 
-def ensemble_turns(k: int) -> Tensor:
+def ensemble_turns(k: int, front_down: bool = True) -> Tensor:
     """The ensemble's ``k`` fixed rotations ``(k, 3, 3)`` float64, from :data:`ENSEMBLE_SEED`
     (the first ``k`` of any larger ensemble's): uniform on SO(3) given that the turned camera's
     front lens axis ``Q e_x`` is at or below the camera's horizontal plane (z <= 0). Turned
     copies that face their front lens upward read worse, on wheeled views as on the arm's (the
     median translation error 7.8-10.8 cm against 6.9-7.9 on wheeled validation views,
-    docs/ablation.md, "A rotation ensemble at run time")."""
+    docs/ablation.md, "A rotation ensemble at run time"). ``front_down=False``: the same draw
+    without that rule (uniform on SO(3)), as that comparison read it."""
     g = torch.Generator().manual_seed(ENSEMBLE_SEED)
     turns: list[Tensor] = []
     while len(turns) < k:
         Q = random_rotation(generator=g, dtype=torch.float64)
-        if Q[2, 0] <= 0:
+        if Q[2, 0] <= 0 or not front_down:
             turns.append(Q)
     return torch.stack(turns) if turns else torch.zeros(0, 3, 3, dtype=torch.float64)
 

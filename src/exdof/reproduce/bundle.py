@@ -5,9 +5,10 @@ goes on elsewhere: ``exdof reproduce --preset P --out DIR --bundle BUNDLE``.
 At the start the finished work in ``BUNDLE`` that ``DIR`` lacks is restored into ``DIR``; after
 each training run and evaluation job, every ``PACK_EVERY_S``, and when the command stops (also
 on an error, Ctrl-C or SIGTERM), ``DIR``'s work is written to ``BUNDLE``. The data is not
-bundled: the data stage remakes it, and only training needs it. The same seeds give the same episodes on the same
-machine; another CPU may round the physics differently, so each run of the data stage records
-a digest per set (``Dataset.digest``) and the report says whether they all agree.
+bundled: the data stage remakes it, and only training needs it. The same seeds give the same
+episodes on the same machine; another CPU may round the physics differently, so each run of the
+data stage records a digest per set (``Dataset.digest``) and the report says whether they all
+agree.
 
 Layout of ``BUNDLE``::
 
@@ -73,8 +74,8 @@ def finished_step(run: str | Path) -> int | None:
     from exdof.train.configs import run_config
 
     run = Path(run)
+    latest = _latest(run)
     try:
-        latest = json.loads((run / "latest.json").read_text())
         steps = run_config(run).optim.steps
     except (OSError, ValueError, KeyError):
         return None
@@ -216,11 +217,20 @@ def restore(bundle: str | Path, out: str | Path) -> dict:
     return done
 
 
+def _latest(run: Path) -> dict:
+    """``run``'s ``latest.json`` (``{}`` without a readable one)."""
+    try:
+        latest = json.loads((run / "latest.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return latest if isinstance(latest, dict) else {}
+
+
 def _latest_step(run: Path) -> int:
     """The step of ``run``'s ``latest.json`` (-1 without one)."""
     try:
-        return int(json.loads((run / "latest.json").read_text())["step"])
-    except (OSError, ValueError, KeyError):
+        return int(_latest(run).get("step", -1))
+    except (TypeError, ValueError):
         return -1
 
 

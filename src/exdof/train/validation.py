@@ -9,11 +9,12 @@ No I/O: the figures of these results are in :mod:`exdof.viz`.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from exdof.data.samples import SampleConfig, augment, goal_pairs
 from exdof.models.losses import image_loss
@@ -81,7 +82,7 @@ def vunet_baselines(camera, batches) -> dict[str, np.ndarray]:
 
 
 @torch.no_grad()
-def policy_correlations(model: nn.Module, batches) -> dict[str, Any]:
+def policy_correlations(model: Callable[[Tensor, Tensor], Tensor], batches) -> dict[str, Any]:
     """Per-DoF Pearson correlation of the policy's action at the goal's step with the goal's true
     relative pose: a(i) against the truth a(i) for the goal I(i), and those actions and truths.
 
