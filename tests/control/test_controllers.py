@@ -403,6 +403,56 @@ def test_full_refines_envnet_before_the_selector_and_objnet_when_chosen(arm, tmp
     np.testing.assert_allclose(d.proposals["envnet"], env, atol=1e-6)  # proposals stay raw
 
 
+def test_objnet_refines_on_its_roi_with_objnet_roi(arm, tmp_path):
+    """The goal is the current view except inside ObjNet's RoI, which shows the view after a
+    0.12 rad yaw (a displaced object, as far as the RoI tells). EnvNet and ObjNet propose not
+    to move, so the selector hands over; ObjNet's refinement with ``objnet_roi`` turns toward
+    the RoI's yaw, and over the whole view (the default) it stays near still."""
+    from exdof.data.samples import DEFAULT_ROI, roi_mask
+
+    torch.manual_seed(0)
+    vunet = make_vunet(VUNetConfig(arch="depth", size=SIZE, horizon=8, widths=(8,) * 6)).eval()
+    save_checkpoint(tmp_path / "vunet", vunet)
+    for role in ("envnet", "objnet"):
+        save_checkpoint(tmp_path / role, constant_policy(role, np.zeros((8, 6))))
+    runs = {k: tmp_path / k for k in ("envnet", "objnet", "vunet")}
+    arm.reset(READY)
+    view, yaw = arm.image(), 0.12
+    Rz = np.eye(4)
+    Rz[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    turned = arm.world.render(arm.camera_pose @ Rz, arm.camera)
+    roi = roi_mask(DualFisheye(view.shape[0]), DEFAULT_ROI).numpy()
+    goal = np.where(roi[..., None], turned, view)
+    turns = {}
+    for name, extra in (("whole", {}), ("roi", {"objnet_roi": DEFAULT_ROI})):
+        ctrl = make_controller("full", runs=runs, refine_iters=60, refine_lr=0.01, **extra)
+        ctrl.reset(goal)
+        d = ctrl.act(view, arm)
+        assert d.policy == "objnet"
+        turns[name] = d.actions[0, 5]
+    assert 0.5 * yaw < turns["roi"] < 1.5 * yaw, turns  # (0.078 measured: the RoI's edges pull back)
+    assert abs(turns["whole"]) < 0.25 * turns["roi"], turns
+    with pytest.raises(ControllerError, match="objnet_roi"):
+        ControllerConfig(objnet_roi=(0.5, 0.0, 0.2, 0.5))
+
+
+def test_readings_are_each_policys_sequence_without_planning(arm, tmp_path):
+    """``readings``: every policy's raw sequence for the view (no VUNet, no planner), and a
+    clear error before ``reset``."""
+    env, obj = np.full((8, 6), 0.01), np.tile([0.02, 0.0, 0.0, 0.0, 0.0, -0.05], (8, 1))
+    save_checkpoint(tmp_path / "envnet", constant_policy("envnet", env))
+    save_checkpoint(tmp_path / "objnet", constant_policy("objnet", obj))
+    ctrl = make_controller("full", runs={k: tmp_path / k for k in ("envnet", "objnet")})
+    arm.reset(READY)
+    with pytest.raises(ControllerError, match="reset"):
+        ctrl.readings(arm.image(), arm)
+    ctrl.reset(arm.image())
+    reads = ctrl.readings(arm.image(), arm)
+    assert sorted(reads) == ["envnet", "objnet"]
+    np.testing.assert_allclose(reads["envnet"], env, atol=1e-6)
+    np.testing.assert_allclose(reads["objnet"], obj, atol=1e-6)
+
+
 def test_refinement_settings_are_checked(tmp_path):
     save_checkpoint(tmp_path / "envnet", constant_policy("envnet", np.zeros((8, 6))))
     with pytest.raises(ControllerError, match="VUNet"):

@@ -222,3 +222,47 @@ def test_goal_rotation_is_an_envnet_and_il_setting():
         resolve("objnet", "tiny", data=("d",), out="o", vunet="v", goal_rotation=0.5)
     with pytest.raises(ConfigError, match="goal_rotation"):
         SampleConfig(goal_rotation=4.0)
+
+
+def test_swap_scene_keeps_the_rois_goal_and_the_current_view_around_it():
+    """``swap_scene``: a swapped pair's goal is the goal inside the RoI and the current view
+    outside it; an unswapped pair, its labels and loss masks are untouched; the share is the
+    probability per pair."""
+    from exdof.data.samples import GoalPairs, roi_mask, swap_scene
+
+    cam, B = DualFisheye(16), 400
+    g = torch.Generator().manual_seed(0)
+    pairs = GoalPairs(
+        current=torch.rand(B, 3, 16, 32, generator=g),
+        goal=torch.rand(B, 3, 16, 32, generator=g),
+        index=torch.randint(1, 9, (B,), generator=g),
+        mask=torch.rand(B, 16, 32, generator=g) > 0.5,
+        reversed=torch.zeros(B, dtype=torch.bool),
+        goal_index=torch.randint(1, 9, (B,), generator=g),
+    )
+    roi = roi_mask(cam, (-0.45, -0.05, 0.45, 0.75))
+    out = swap_scene(pairs, roi, 0.3, torch.Generator().manual_seed(1))
+    assert torch.equal(out.goal[:, :, roi], pairs.goal[:, :, roi])
+    swapped = (out.goal != pairs.goal).flatten(1).any(1)
+    assert 0.2 < float(swapped.float().mean()) < 0.4
+    torch.testing.assert_close(out.goal[swapped][:, :, ~roi], pairs.current[swapped][:, :, ~roi], atol=0, rtol=0)
+    assert torch.equal(out.goal[~swapped], pairs.goal[~swapped])
+    for name in ("current", "index", "mask", "goal_index"):
+        assert torch.equal(getattr(out, name), getattr(pairs, name))
+    assert torch.equal(swap_scene(pairs, roi, 0.0, g).goal, pairs.goal)
+    assert torch.equal(swap_scene(pairs, roi, 1.0, g).goal[:, :, ~roi], pairs.current[:, :, ~roi])
+
+
+def test_roi_swap_is_an_objnet_setting():
+    from exdof.errors import ConfigError
+    from exdof.train import resolve
+
+    kw = {"data": ("d",), "out": "o", "vunet": "v"}
+    assert resolve("objnet", "tiny", roi_swap=0.5, **kw).sample.roi_swap == 0.5
+    with pytest.raises(ConfigError, match="roi_swap"):
+        resolve("envnet", "tiny", roi_swap=0.5, **kw)
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ConfigError, match="roi_swap"):
+            SampleConfig(roi=(-0.5, 0.0, 0.5, 0.5), roi_swap=bad)
+    with pytest.raises(ConfigError, match="roi_swap needs an RoI"):
+        SampleConfig(roi_swap=0.5)

@@ -81,6 +81,15 @@ def _sample_arguments() -> list[tuple[str, dict]]:
         ),
         ("--goal-rotation-start", {"type": int, "help": "the training step --goal-rotation starts at (default 0)"}),
         (
+            "--roi-swap",
+            {
+                "type": float,
+                "metavar": "P",
+                "help": "objnet: with probability P a goal shows the current view outside the RoI (only the RoI "
+                "moved, as a displaced object; default 0: off)",
+            },
+        ),
+        (
             "--self-mask-file",
             {
                 "help": "policies: the target robot's self-view mask (PNG/.npy, or 'ur3e': the shipped one of "

@@ -51,7 +51,8 @@ from torch import Tensor
 from exdof.control.interface import Controller, Decision
 from exdof.control.planner import MotionPlanner, Plan
 from exdof.control.robot import Robot
-from exdof.errors import ControllerError
+from exdof.data.samples import check_roi, roi_mask
+from exdof.errors import ConfigError, ControllerError
 from exdof.geometry import DualFisheye, action_to_pose
 from exdof.models.losses import policy_pool_scales
 from exdof.models.masks import resize_mask
@@ -128,6 +129,11 @@ class ControllerConfig:
         ensemble: EnvNet's and IL's turned copies of their inputs, read back and averaged
             (:class:`~exdof.models.PolicyConfig` ``ensemble``) at run time; ``None``: as each
             policy was built (one pass). ObjNet takes none (its RoI is a place in the frame).
+        objnet_roi: ``full`` only: the refinement of ObjNet's proposal compares the goal inside
+            this RoI of the front lens (``(u0, v0, u1, v1)``, normalised lens coordinates, x
+            right, y down; :data:`~exdof.data.samples.DEFAULT_ROI` is ObjNet's training RoI),
+            as ObjNet's loss does, so that it aligns the object rather than the scene; ``None``:
+            the whole view, as EnvNet's refinement.
         other_before_stuck: ``full`` only: when no step of the selected policy's sequence plans,
             try the other policy's sequence (EnvNet's as refined, ObjNet's as proposed) before
             the system is stuck (False: the paper's system, stuck after the selected N steps).
@@ -148,6 +154,7 @@ class ControllerConfig:
     refine_iters: int = 0
     refine_lr: float = REFINE_LR
     refine_radius: tuple[float, float] = REFINE_RADIUS
+    objnet_roi: tuple[float, float, float, float] | None = None
     other_before_stuck: bool = False
     hide_links: bool = True
     derotate: int | None = None
@@ -194,6 +201,11 @@ class ControllerConfig:
             isinstance(self.ensemble, bool) or not isinstance(self.ensemble, int) or self.ensemble < 0
         ):
             raise ControllerError(f"ensemble must be None or an int >= 0, got {self.ensemble!r}")
+        if self.objnet_roi is not None:
+            try:
+                object.__setattr__(self, "objnet_roi", check_roi(self.objnet_roi, "objnet_roi"))
+            except ConfigError as e:
+                raise ControllerError(str(e)) from None
         if self.rotation_from_looks is not None and not isinstance(self.rotation_from_looks, bool):
             raise ControllerError(f"rotation_from_looks must be None or a bool, got {self.rotation_from_looks!r}")
         if self.refine_iters < 0 or self.refine_lr <= 0:
@@ -461,6 +473,22 @@ class NetworkController(Controller):
             hide_goal = self._goal_mask[None] if self._goal_mask is not None else None
         return policy.act(image, self._goal, hide=hide, hide_goal=hide_goal)[0]
 
+    def readings(self, image: np.ndarray, robot: Robot) -> dict[str, np.ndarray]:
+        """Each policy's sequence ``(N, 6)`` float64 for the view ``image`` (uint8 ``(H, 2H,
+        3)``) of ``robot``, unrefined, as :meth:`act` reads it (links hidden, ``mask_robot``),
+        without planning: open-loop checks of a controller's policies."""
+        if self._goal is None:
+            raise ControllerError("call reset(goal_image) before readings")
+        if self.hides_links:
+            self._links = self._mask_tensor(robot.self_mask())
+        x = self._without_robot(self.preprocess(image), robot)
+        with torch.no_grad():
+            return {
+                role: self.policy_act(role, x).double().cpu().numpy()
+                for role, model in self.models.items()
+                if isinstance(model, Policy)
+            }
+
     # -------------------------------------------------------------- images
     def preprocess(self, image: np.ndarray | Tensor) -> Tensor:
         """uint8 ``(H, 2H, 3)`` -> float ``(1, 3, S, 2S)`` in [0, 1] at the models' size S."""
@@ -511,10 +539,17 @@ class NetworkController(Controller):
             self._mask_key = id(robot)
         return self._m
 
-    def cost_fn(self, image: Tensor, robot: Robot):
+    def roi_loss_mask(self, robot: Robot) -> Tensor:
+        """The pixels the refinement of ObjNet's proposal compares, ``(S, 2S)`` bool: ``objnet_roi``
+        within :meth:`loss_mask` (all of it without an RoI)."""
+        roi = self.config.objnet_roi
+        return self.loss_mask(robot) if roi is None else self.loss_mask(robot) & roi_mask(self.camera, roi, self.device)
+
+    def cost_fn(self, image: Tensor, robot: Robot, mask: Tensor | None = None):
         """``actions (M, N, 6) -> J_i (M,)`` through the VUNet for the current image against the
-        goal (the masked L1 plus the pooled terms of training)."""
-        j_i = GoalCost(self._goal, self.loss_mask(robot), self.scales)
+        goal (the masked L1 plus the pooled terms of training), over ``mask`` ``(S, 2S)`` bool
+        (default :meth:`loss_mask`)."""
+        j_i = GoalCost(self._goal, self.loss_mask(robot) if mask is None else mask, self.scales)
         if self._depth:
             rho = self.vunet.inverse_depth(image)  # once per control step
 
@@ -619,6 +654,8 @@ class FullController(NetworkController):
         env, costs = self.refined(env, image, robot, cost)  # the selector sees the refined first action
         who = select(env.double().cpu().numpy(), proposals["objnet"], self.config.eta_p, self.config.eta_r)
         if who == "objnet":
+            if cost is not None and self.config.objnet_roi is not None:
+                cost = self.cost_fn(image, robot, self.roi_loss_mask(robot))  # ObjNet's own J_i
             obj, costs = self.refined(obj, image, robot, cost)
             return Proposal(who, obj, proposals, costs, other=("envnet", env))
         return Proposal(who, env, proposals, costs, other=("objnet", obj))

@@ -48,6 +48,7 @@ from exdof.geometry import (
 )
 
 __all__ = [
+    "DEFAULT_ROI",
     "HORIZON",
     "MODES",
     "VAL_FRACTION",
@@ -58,6 +59,7 @@ __all__ = [
     "check_roi",
     "goal_pairs",
     "rotate_goals",
+    "swap_scene",
     "roi_mask",
     "uniform_rotvecs",
 ]
@@ -66,6 +68,10 @@ MODES = ("gs-", "gs+", "arm")
 #: N, the future steps of a sample, and so of every network and controller by default (the
 #: paper's N = 8).
 HORIZON = 8
+#: The ObjNet RoI in the front lens (normalised lens coordinates u0, v0, u1, v1; x right, y
+#: down): a rectangle around the gripper's region below the lens centre. ObjNet's loss compares
+#: the goal there in training, and so does the refinement of its proposals at run time.
+DEFAULT_ROI = (-0.45, -0.05, 0.45, 0.75)
 #: The share of each episode held out for validation when a run has no validation data.
 VAL_FRACTION = 0.1
 #: Episodes a worker keeps open (least recently used are closed first).
@@ -101,6 +107,11 @@ class SampleConfig:
             perpendicular to its translation, and VCR of a whole window keeps that); 0: off.
         goal_rotation_start: the training step from which ``goal_rotation`` applies (before
             it, none: :meth:`goal_rotation_at`).
+        roi_swap: ObjNet: the probability that a training pair's goal shows the current view
+            outside the RoI (and the goal inside it), as a view does where only the object in
+            the RoI has moved (:func:`swap_scene`); the label and ``J_i`` stay the goal's. In
+            static scenes the RoI and the rest of the view ask for the same motion, so without
+            it an ObjNet that sees the whole goal can follow the scene; 0: off.
         self_mask_file: policies: the target robot's self-view (a PNG or ``.npy`` ``(h, 2h)``
             mask, or a shipped mask's name such as ``"ur3e"``: :mod:`exdof.models.masks`;
             ``exdof sim self-mask`` makes the UR3e's), hidden
@@ -121,6 +132,7 @@ class SampleConfig:
     vcr_start_angle: float = 0.9
     goal_rotation: float = 0.0
     goal_rotation_start: int = 0
+    roi_swap: float = 0.0
     self_mask_file: str | None = None
 
     def __post_init__(self) -> None:
@@ -149,6 +161,10 @@ class SampleConfig:
             raise ConfigError(f"goal_rotation must be in [0, pi] radians, got {self.goal_rotation}")
         if self.goal_rotation_start < 0:
             raise ConfigError(f"goal_rotation_start must be >= 0, got {self.goal_rotation_start}")
+        if not 0.0 <= self.roi_swap <= 1.0:
+            raise ConfigError(f"roi_swap is a probability in [0, 1], got {self.roi_swap}")
+        if self.roi_swap and self.roi is None:
+            raise ConfigError("roi_swap needs an RoI (roi)")
         if self.vcr_curriculum and not 0 < self.vcr_start_angle <= (self.max_angle or math.pi):
             raise ConfigError(
                 f"vcr_start_angle must be in (0, max_angle = {self.max_angle or math.pi:.3f}] radians, "
@@ -462,6 +478,17 @@ def goal_pairs(
     cur = torch.where(rev, i, torch.zeros_like(i))
     goal = torch.where(rev, torch.zeros_like(i), i)
     return GoalPairs(images[ar, cur], images[ar, goal], i, sample["mask"][ar, goal], rev, goal)
+
+
+def swap_scene(pairs: GoalPairs, roi: Tensor, share: float, generator: torch.Generator) -> GoalPairs:
+    """``pairs`` where, with probability ``share`` per pair, the goal image outside ``roi``
+    ``(H, 2H)`` bool is the current view: the scene says "stay" and the RoI alone shows the
+    goal's motion, as where an object in the RoI was moved. Labels and loss masks are the goal's
+    (``J_i`` compares the real goal inside the RoI)."""
+    B = pairs.goal.shape[0]
+    swap = (torch.rand(B, generator=generator) < share).to(pairs.goal.device)
+    outside = swap[:, None, None, None] & ~roi.to(pairs.goal.device)[None, None]  # (B, 1, H, 2H)
+    return pairs._replace(goal=torch.where(outside, pairs.current, pairs.goal))
 
 
 def uniform_rotvecs(n: int, max_angle: float, generator: torch.Generator) -> Tensor:

@@ -35,7 +35,7 @@ from typing import Any
 
 import torch
 
-from exdof.data.samples import VAL_FRACTION, SampleConfig
+from exdof.data.samples import DEFAULT_ROI, VAL_FRACTION, SampleConfig
 from exdof.errors import ConfigError
 from exdof.models.losses import policy_pool_scales
 from exdof.models.nets import LENS_SIZE
@@ -68,10 +68,6 @@ DEFAULT_PRESET = "cpu"
 #: ``step_bound = "auto"``: this factor times the 99th percentile of the data's per-step motion
 #: (headroom, so that the tanh is not saturated at the data's own motions).
 STEP_BOUND_MARGIN = 1.25
-
-#: The ObjNet RoI in the front lens (normalised lens coordinates u0, v0, u1, v1; x right, y
-#: down): a rectangle around the gripper's region below the lens centre.
-DEFAULT_ROI = (-0.45, -0.05, 0.45, 0.75)
 
 
 @dataclass(frozen=True)
@@ -249,6 +245,8 @@ class TrainConfig:
             raise ConfigError("objnet needs an RoI (roi)")
         if self.net.goal_roi and self.model != "objnet":
             raise ConfigError(f"goal_roi shows the goal only in ObjNet's RoI: a setting of objnet, not {self.model}")
+        if self.sample.roi_swap and self.model != "objnet":
+            raise ConfigError(f"roi_swap trains ObjNet to follow its RoI: a setting of objnet, not {self.model}")
         if self.sample.goal_rotation and self.model not in ("envnet", "il"):
             raise ConfigError(
                 f"goal_rotation rotates EnvNet's and IL's goals (not ObjNet's RoI): not a setting of {self.model}"

@@ -40,7 +40,7 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from exdof.data.samples import Windows, augment, goal_pairs, rotate_goals
+from exdof.data.samples import Windows, augment, goal_pairs, roi_mask, rotate_goals, swap_scene
 from exdof.data.store import camera_meta
 from exdof.errors import ExdofError, TrainError
 from exdof.models import Policy, make_vunet
@@ -241,6 +241,10 @@ def step_loss(
         if camera is None:
             raise TrainError("goal_rotation rotates the goal images: step_loss needs the data's camera")
         pairs = rotate_goals(pairs, camera, turn, gen)
+    if config.sample.roi_swap:
+        if camera is None:
+            raise TrainError("roi_swap places the RoI in the goal images: step_loss needs the data's camera")
+        pairs = swap_scene(pairs, roi_mask(camera, config.sample.roi), config.sample.roi_swap, gen)
     I0, IG, mask = pairs.current, pairs.goal, pairs.mask
     ar = torch.arange(I0.shape[0], device=I0.device)
     actions = model(I0, IG)

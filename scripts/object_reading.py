@@ -1,0 +1,167 @@
+"""What EnvNet and ObjNet read in object-reaching trials, open loop (docs/ablation.md, "What
+ObjNet reads"): for each trial the goal view is taken at the grasp pose with the object at its
+origin, the object is displaced, and the two policies read the view from two places:
+
+- ``handover``: the grasp pose itself, where the scene matches the goal and only the object has
+  moved (as where the selector hands over to ObjNet): the truth is the object's displacement,
+  seen in the camera frame; EnvNet, which follows the scene, should read about nothing;
+- ``start``: the trial's start pose, the truth its target (the grasp pose moved with the object).
+
+    python scripts/object_reading.py --envnet RUN --objnet RUN [--vunet RUN] [--ensemble 3] \\
+        [--worlds arm/0 arm/1 arm/2] [--trials 20] [--gs-val DATA] [--out DIR]
+
+Prints per place and reading (each policy's a(1) and a(N); with ``--vunet`` also ObjNet's
+a(1) refined through the VUNet over the whole view and over its RoI, as
+``ControllerConfig.objnet_roi``) the per-axis (camera body frame) correlation and slope of the
+translation with the truth, the median cosine between the two, their median lengths, and how
+often the paper's selector would hand over to ObjNet; ``--out`` writes ``object_reading.json``.
+``--gs-val DATA`` also reads wheeled goal pairs with ObjNet, as they are and with every goal's
+scene swapped for the current view outside the RoI (``--roi-swap``'s pairs at P = 1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from exdof.control import SimArm, make_controller, select
+from exdof.control.controllers import REFINE_ITERS
+from exdof.data.samples import DEFAULT_ROI, SampleConfig, Windows, goal_pairs, roi_mask, swap_scene
+from exdof.eval.protocols import ObjectReaching, shared_world
+from exdof.models import load
+from exdof.train.validation import fixed_batches
+
+PLACES = ("handover", "start")
+AXES = ("x", "y", "z")
+READINGS = ("envnet a(1)", "envnet a(N)", "objnet a(1)", "objnet a(N)")
+#: ObjNet's first action refined through the VUNet over the whole view, and over its RoI.
+REFINED = ("objnet a(1) refined", "objnet a(1) refined on RoI")
+
+
+def _summary(pred: np.ndarray, truth: np.ndarray) -> dict:
+    """Per-axis corr and slope of ``pred`` ``(n, 3)`` on ``truth`` ``(n, 3)``, the median cosine
+    and the median lengths (cm)."""
+    out: dict = {}
+    for k, a in enumerate(AXES):
+        p, t = pred[:, k], truth[:, k]
+        ok = p.std() > 1e-9 and t.std() > 1e-9
+        out[f"corr {a}"] = float(np.corrcoef(p, t)[0, 1]) if ok else 0.0
+        out[f"slope {a}"] = float(np.polyfit(t, p, 1)[0]) if t.std() > 1e-9 else 0.0
+    n_p, n_t = np.linalg.norm(pred, axis=1), np.linalg.norm(truth, axis=1)
+    cos = (pred * truth).sum(1) / np.maximum(n_p * n_t, 1e-9)
+    out.update(
+        cos=float(np.median(cos)), len_pred_cm=float(100 * np.median(n_p)), len_truth_cm=float(100 * np.median(n_t))
+    )
+    return out
+
+
+def _refined_first(ctrl, robot, seq: np.ndarray, roi: bool) -> np.ndarray:
+    """ObjNet's first action ``(6,)`` refined through the VUNet (the view of ``robot`` now),
+    with J_i over the whole view or over ObjNet's RoI."""
+    x = ctrl.preprocess(robot.image())
+    mask = ctrl.roi_loss_mask(robot) if roi else None
+    with torch.no_grad():
+        cost = ctrl.cost_fn(x, robot, mask)
+        a = torch.as_tensor(seq, dtype=torch.float32, device=ctrl.device)
+    return ctrl.refined(a, x, robot, cost)[0][0].double().cpu().numpy()
+
+
+def _row(place: str, name: str, s: dict) -> str:
+    """One table row of a :func:`_summary`."""
+    cells = " | ".join(f"{s[f'corr {a}']:.2f} | {s[f'slope {a}']:.2f}" for a in AXES)
+    return f"| {place} | {name} | {cells} | {s['cos']:.2f} | {s['len_pred_cm']:.1f} | {s['len_truth_cm']:.1f} |"
+
+
+def swapped_reading(run: str, data: str, pairs: int = 256, seed: int = 0) -> dict[str, dict]:
+    """``run``'s open-loop translation reading of wheeled goal pairs from ``data`` (gs+), as they
+    are and with every goal's scene swapped for the current view outside the RoI
+    (:func:`~exdof.data.samples.swap_scene` at P = 1): per share, corr and slope per axis."""
+    policy = load(run, expect="policy").eval()
+    cfg = SampleConfig(horizon=policy.config.horizon, mode="gs+", roi=DEFAULT_ROI)
+    windows = Windows(data, horizon=cfg.horizon, stride=cfg.stride)
+    batches = fixed_batches(windows, cfg, windows.camera, 32, pairs, seed)
+    roi = roi_mask(windows.camera, DEFAULT_ROI)
+    out = {}
+    for share in (0.0, 1.0):
+        pred, truth = [], []
+        for sample, gen in batches:
+            p = swap_scene(goal_pairs(sample, gen), roi, share, torch.Generator().manual_seed(seed))
+            ar = torch.arange(p.current.shape[0])
+            with torch.no_grad():
+                pred.append(policy(p.current, p.goal)[ar, p.index - 1, :3])
+            truth.append(sample["actions"][ar, p.index - 1, :3])
+        s = _summary(torch.cat(pred).numpy().astype(np.float64), torch.cat(truth).numpy().astype(np.float64))
+        out["swapped" if share else "as is"] = s
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--envnet", required=True)
+    ap.add_argument("--objnet", required=True)
+    ap.add_argument("--ensemble", type=int, default=3, help="EnvNet's run-time ensemble (ObjNet reads once)")
+    ap.add_argument("--worlds", nargs="+", default=["arm/0", "arm/1", "arm/2"])
+    ap.add_argument("--trials", type=int, default=20, help="per world")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--vunet", help="also ObjNet's first action refined through this VUNet, whole view and RoI")
+    ap.add_argument("--out")
+    ap.add_argument(
+        "--gs-val", metavar="DATA", help="also ObjNet's reading of these wheeled pairs, goals swapped or not"
+    )
+    args = ap.parse_args(argv)
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    runs = {"envnet": args.envnet, "objnet": args.objnet, "vunet": args.vunet}
+    refine = {"refine_iters": REFINE_ITERS, "objnet_roi": DEFAULT_ROI} if args.vunet else {}
+    ctrl = make_controller("full", runs, ensemble=args.ensemble, derotate=0, **refine)
+    readings = READINGS + (REFINED if args.vunet else ())
+    protocol = ObjectReaching()
+    rows: dict[str, dict[str, list]] = {p: {k: [] for k in (*readings, "truth", "handover")} for p in PLACES}
+    for world in args.worlds:
+        robot = SimArm(shared_world(world), camera=ctrl.camera)
+        for trial in protocol.trials(world, args.trials, seed=args.seed):
+            protocol.setup(trial, robot.world)
+            robot.reset(np.asarray(trial.goal_joints))
+            ctrl.reset(robot.image(), robot.self_mask())
+            protocol.displace(trial, robot.world)
+            for place, q in (("handover", trial.goal_joints), ("start", trial.start_joints)):
+                robot.reset(np.asarray(q))
+                reads = ctrl.readings(robot.image(), robot)
+                truth = np.linalg.inv(robot.camera_pose) @ trial.target
+                r = rows[place]
+                r["truth"].append(truth[:3, 3])
+                for role in ("envnet", "objnet"):
+                    r[f"{role} a(N)"].append(reads[role][-1, :3])
+                    r[f"{role} a(1)"].append(reads[role][0, :3])
+                if args.vunet:
+                    for name, roi in zip(REFINED, (False, True), strict=True):
+                        r[name].append(_refined_first(ctrl, robot, reads["objnet"], roi)[:3])
+                r["handover"].append(select(reads["envnet"], reads["objnet"]) == "objnet")
+            robot.world.park_object(trial.object)
+    result = {}
+    print("| place | reading | " + " | ".join(f"corr {a} | slope {a}" for a in AXES) + " | cos | |a| cm | |truth| cm |")
+    print("|---|---|" + "---:|" * 9)
+    for place in PLACES:
+        r = rows[place]
+        truth = np.asarray(r["truth"])
+        result[place] = {"handover_rate": float(np.mean(r["handover"])), "n": len(truth)}
+        for name in readings:
+            s = _summary(np.asarray(r[name]), truth)
+            result[place][name] = s
+            print(_row(place, name, s))
+        print(f"<!-- {place}: the selector hands over to ObjNet in {100 * result[place]['handover_rate']:.0f}% -->")
+    if args.gs_val:
+        result["gs_val"] = swapped_reading(args.objnet, args.gs_val, seed=args.seed)
+        for name, s in result["gs_val"].items():
+            print(_row("wheeled pairs", f"objnet, {name}", s))
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "object_reading.json").write_text(json.dumps({"args": vars(args), **result}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
