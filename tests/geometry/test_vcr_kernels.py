@@ -253,7 +253,7 @@ def test_lookup_gradients_to_the_rays_match_the_torch_path(monkeypatch):
         assert float(grad[idx]) == pytest.approx(float(fd), rel=2e-2, abs=2e-3)
 
 
-@pytest.mark.parametrize("name", ["_grid_kernel", "_grid_grad_kernel", "_buffer_kernel"])
+@pytest.mark.parametrize("name", ["_grid_kernel", "_grid_grad_kernel", "_buffer_kernel", "_rotate_kernel"])
 def test_pixel_loops_vectorise_on_this_cpu(name):
     """The kernels' speed rests on LLVM vectorising their pixel loops, which its cost model can
     refuse silently (a load it cannot prove independent of the outputs did, on AVX2: 4.8x
@@ -274,6 +274,12 @@ def test_pixel_loops_vectorise_on_this_cpu(name):
         "_grid_grad_kernel": (
             a32(B, 3, N), a32(B, 2, N), np.zeros((B, N), np.uint8), M, a32(B, 3, N), cheb, cheb,
             f32(1.0), f32(1.0), 0, B * N,
+        ),
+        "_rotate_kernel": (
+            a32(B, 3, 2 * H * H), np.zeros((B, 2 * H * H), np.uint8), a32(B, 2, 2 * H * H),
+            np.zeros((B, 2 * H * H), np.uint8), M, a32(1, 3, 2 * H * H), a32(1, 2 * H * H), cheb, f32(1.0),
+            np.eye(3, dtype=f32), True, a32(B, 3, 2 * H * H), np.zeros((H + 2 * pad, 2 * (H + 2 * pad)), np.int32),
+            pad, 0, B * 2 * H * H,
         ),
         "_buffer_kernel": (
             a32(B, 3, H, 2 * H), a32(B, 3, H + 2 * pad, 2 * (H + 2 * pad)), f32(1.0),

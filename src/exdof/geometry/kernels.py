@@ -41,7 +41,6 @@ __all__ = [
     "DEGREE",
     "ENV",
     "LensSeries",
-    "RimFix",
     "available",
     "fill_grid",
     "fill_source_buffer",
@@ -49,7 +48,7 @@ __all__ = [
     "grid_backward",
     "reproject",
     "reproject_backward",
-    "rotate_grid",
+    "rotate",
 ]
 
 #: Environment variable that turns the kernels off when set to ``0``.
@@ -63,6 +62,9 @@ FIT_TOLERANCE = 4e-7
 #: Pixels (grid) or image planes (buffer) per chunk at least: below it a thread costs more than
 #: it saves.
 _MIN_GRID_CHUNK = 1 << 16
+#: Pixels per chunk of the rotation kernel at least (it samples too: more work per pixel, so
+#: one image of 128 px per lens still splits over the threads).
+_MIN_ROTATE_CHUNK = 1 << 13
 _MIN_BUFFER_CHUNK = 2
 #: Chunks per thread: idle threads take the chunks of a descheduled one.
 _CHUNKS_PER_THREAD = 4
@@ -200,7 +202,7 @@ def _entries(M):
 def _grid_kernel(grid, valid, rim, rim_c, M, rays, unit, limit, cheb, t_max, scale, Q, mirror, start, stop):
     """Planar grid ``(B, 2, N)``, validity ``(B, N)`` (uint8) and rim candidates ``(B, N)`` (for
     ``rim_c = H / 2``; 0: none) of the flat pixels ``[start, stop)`` of ``B x N``: see
-    :func:`fill_grid` and :func:`rotate_grid` (this is their loop, compiled; numba does not
+    :func:`fill_grid` and :func:`rotate` (this is their loop, compiled; numba does not
     trace coverage). Planar, because interleaved stores keep the loop from vectorising."""
     rim_from = np.float32(1.0) - (np.float32(1.5) / rim_c if rim_c > np.float32(0.0) else np.float32(0.0))
     rim_from2 = rim_from * rim_from
@@ -258,7 +260,7 @@ def _grid_kernel(grid, valid, rim, rim_c, M, rays, unit, limit, cheb, t_max, sca
             # Might a bilinear tap of the source point leave the source circle? Taps lie within
             # sqrt(2) px of it, and the circle's radius is c = H / 2 px: candidates have a
             # normalised radius q t > 1 - sqrt(2) / c (about 3% of the pixels at H = 128;
-            # _rim_values tests them exactly).
+            # _rim_taps tests them exactly).
             rho2 = q * q * t2
             rim_out[p] = (np.uint8(1) if front else np.uint8(2)) if ok and rho2 > rim_from2 else np.uint8(0)
 
@@ -320,78 +322,102 @@ def _buffer_kernel(src, buf, scale, dst, near, pad, start, stop):
             flat[dst[m]] = flat[near[m]]
 
 
-def _rim_values(rim, images, grid, pixmap, pad, fix_index, fix_value, fix_count, start, stop):
-    """The rim pixels among ``[start, stop)``: see :func:`fill_grid`."""
-    N = rim.shape[1]
-    C = images.shape[1]
-    H = pixmap.shape[0] - 2 * pad  # the lens size
+def _rim_taps(code, gx, gy, H, pad, pixmap):
+    """A rim candidate's taps (``code`` 1: front lens, 2: back; planar grid ``(gx, gy)`` straight
+    into the ``(H, 2H)`` images): ``(outside, i00, i01, i10, i11, w00, w01, w10, w11)``. Whether a
+    bilinear tap's centre lies outside the source circle (the rim band's definition; then
+    ``grid_sample`` straight from the images would be wrong), and if so the four taps' flat image
+    indices (0 where the padded buffer holds a zero) and weights (0 there), as the padded buffer
+    of :meth:`exdof.geometry.VCR.source_buffer` gives them: taps outside the circle read the rim
+    band's nearest in-circle pixel or 0, never the other lens."""
     side_h, side_w = pixmap.shape[0], pixmap.shape[1]
     centre = 0.5 * H
     inside2 = centre * centre - 1e-3 * centre
-    n = 0
+    # grid_sample's pixel coordinates (align_corners=False) in the image, then in the padded
+    # buffer, where the lens' square starts pad (front) or 3 pad (back) further.
+    ix = (gx + np.float32(1.0)) * np.float32(H) - np.float32(0.5) + np.float32(pad * (2 * code - 1))
+    iy = (gy + np.float32(1.0)) * np.float32(0.5 * H) - np.float32(0.5) + np.float32(pad)
+    x0 = int(ix)
+    x0 -= 1 if ix < x0 else 0  # floor
+    y0 = int(iy)
+    y0 -= 1 if iy < y0 else 0
+    # Exactly: is a tap's centre outside the circle (farther than c from the lens centre; the
+    # margin takes ties, which float32 may round either way)?
+    ox = x0 - pad - (side_w // 2 if code == 2 else 0) + 0.5 - centre
+    oy = y0 - pad + 0.5 - centre
+    far = max(ox * ox, (ox + 1.0) ** 2) + max(oy * oy, (oy + 1.0) ** 2)
+    zero = np.float32(0.0)
+    if far <= inside2:
+        return False, 0, 0, 0, 0, zero, zero, zero, zero
+    wx = ix - np.float32(x0)
+    wy = iy - np.float32(y0)
+    # The four taps' image indices (-1: zero) and weights.
+    i00 = pixmap[y0, x0] if 0 <= y0 < side_h and 0 <= x0 < side_w else -1
+    i01 = pixmap[y0, x0 + 1] if 0 <= y0 < side_h and 0 <= x0 + 1 < side_w else -1
+    i10 = pixmap[y0 + 1, x0] if 0 <= y0 + 1 < side_h and 0 <= x0 < side_w else -1
+    i11 = pixmap[y0 + 1, x0 + 1] if 0 <= y0 + 1 < side_h and 0 <= x0 + 1 < side_w else -1
+    w00 = (np.float32(1.0) - wx) * (np.float32(1.0) - wy) if i00 >= 0 else zero
+    w01 = wx * (np.float32(1.0) - wy) if i01 >= 0 else zero
+    w10 = (np.float32(1.0) - wx) * wy if i10 >= 0 else zero
+    w11 = wx * wy if i11 >= 0 else zero
+    return True, max(i00, 0), max(i01, 0), max(i10, 0), max(i11, 0), w00, w01, w10, w11
+
+
+def _rotate_kernel(out, valid, grid, rim, M, rays, limit, cheb, t_max, Q, mirror, images, pixmap, pad, start, stop):
+    """The flat pixels ``[start, stop)`` of ``B x N`` of :func:`rotate`, in blocks that stay in
+    cache: the grid (:func:`_grid_kernel`), the taps and weights of every pixel in a loop that
+    vectorises (weights 0 where a ray has no source), the bilinear gathers per channel in a loop
+    that vectorises too (AVX2 / AVX-512 gathers), then the block's rim pixels overwritten with the
+    padded buffer's values (:func:`_rim_taps`, about 1% of them)."""
+    C, N = images.shape[1], images.shape[2]
+    H = pixmap.shape[0] - 2 * pad
+    W = 2 * H
+    f32 = np.float32
+    one = f32(1.0)
+    at = np.empty(_BLOCK, np.int64)
+    w00, w01 = np.empty(_BLOCK, f32), np.empty(_BLOCK, f32)
+    w10, w11 = np.empty(_BLOCK, f32), np.empty(_BLOCK, f32)
     for b in range(start // N, (stop - 1) // N + 1):
         p0, p1 = _span_jit(b, N, start, stop)
-        codes = rim[b]
-        for j in range(p1 - p0):
-            p = p0 + j
-            code = codes[p]
-            if code == 0:
-                continue
-            # grid_sample's pixel coordinates (align_corners=False) in the image, then in the
-            # padded buffer, where the lens' square starts pad (front) or 3 pad (back) further.
-            ix = (grid[b, 0, p] + np.float32(1.0)) * np.float32(H) - np.float32(0.5) + np.float32(pad * (2 * code - 1))
-            iy = (grid[b, 1, p] + np.float32(1.0)) * np.float32(0.5 * H) - np.float32(0.5) + np.float32(pad)
-            x0 = int(ix)
-            x0 -= 1 if ix < x0 else 0  # floor
-            y0 = int(iy)
-            y0 -= 1 if iy < y0 else 0
-            # Exactly: is a tap's centre outside the circle (farther than c from the lens
-            # centre, the rim band's definition; the margin takes ties, which float32 may round
-            # either way)? If not, grid_sample straight from the images is right.
-            ox = x0 - pad - (side_w // 2 if code == 2 else 0) + 0.5 - centre
-            oy = y0 - pad + 0.5 - centre
-            far = max(ox * ox, (ox + 1.0) ** 2) + max(oy * oy, (oy + 1.0) ** 2)
-            if far <= inside2:
-                continue
-            wx = ix - np.float32(x0)
-            wy = iy - np.float32(y0)
-            # The four taps' image indices (-1: zero) and weights.
-            i00 = pixmap[y0, x0] if 0 <= y0 < side_h and 0 <= x0 < side_w else -1
-            i01 = pixmap[y0, x0 + 1] if 0 <= y0 < side_h and 0 <= x0 + 1 < side_w else -1
-            i10 = pixmap[y0 + 1, x0] if 0 <= y0 + 1 < side_h and 0 <= x0 < side_w else -1
-            i11 = pixmap[y0 + 1, x0 + 1] if 0 <= y0 + 1 < side_h and 0 <= x0 + 1 < side_w else -1
-            w00 = (np.float32(1.0) - wx) * (np.float32(1.0) - wy) if i00 >= 0 else np.float32(0.0)
-            w01 = wx * (np.float32(1.0) - wy) if i01 >= 0 else np.float32(0.0)
-            w10 = (np.float32(1.0) - wx) * wy if i10 >= 0 else np.float32(0.0)
-            w11 = wx * wy if i11 >= 0 else np.float32(0.0)
-            i00, i01, i10, i11 = max(i00, 0), max(i01, 0), max(i10, 0), max(i11, 0)
-            at = start + n
-            fix_index[at] = (b * C) * N + p
-            img = images[b]
+        gxs, gys, ok, codes = grid[b, 0], grid[b, 1], valid[b], rim[b]
+        for q0 in range(p0, p1, _BLOCK):
+            n = min(_BLOCK, p1 - q0)
+            _grid_jit(grid, valid, rim, f32(0.5 * H), M, rays, True, limit, cheb, t_max, one, Q, mirror,
+                      b * N + q0, b * N + q0 + n)  # fmt: skip
+            for j in range(n):  # grid_sample's taps (align_corners=False)
+                ix = ((gxs[q0 + j] + one) * f32(W) - one) * f32(0.5)
+                iy = ((gys[q0 + j] + one) * f32(H) - one) * f32(0.5)
+                fx = math.floor(ix)
+                fy = math.floor(iy)
+                wx = ix - fx
+                wy = iy - fy
+                k = one if ok[q0 + j] != 0 else f32(0.0)
+                at[j] = min(max(int(fy), 0), H - 2) * W + min(max(int(fx), 0), W - 2)  # the clamp: memory safety only
+                w00[j] = k * (one - wx) * (one - wy)
+                w01[j] = k * wx * (one - wy)
+                w10[j] = k * (one - wx) * wy
+                w11[j] = k * wx * wy
             for c in range(C):
-                plane = img[c]
-                fix_value[at, c] = w00 * plane[i00] + w01 * plane[i01] + w10 * plane[i10] + w11 * plane[i11]
-            n += 1
-    fix_count[start] = n
-
-
-def _grid_rim_kernel(
-    grid, valid, rim, rim_c, M, rays, unit, limit, cheb, t_max, scale, Q, mirror,
-    images, pixmap, pad, fix_index, fix_value, fix_count, start, stop,
-):  # fmt: skip
-    """:func:`_grid_kernel`, then :func:`_rim_values` on the same pixels while they are in cache."""
-    _grid_jit(grid, valid, rim, rim_c, M, rays, unit, limit, cheb, t_max, scale, Q, mirror, start, stop)
-    _rim_jit(rim, images, grid, pixmap, pad, fix_index, fix_value, fix_count, start, stop)
-
-
-def _scatter_kernel(out, C, N, fix_index, fix_value, fix_count, cuts, start, stop):
-    """Write the rim values of chunks ``[start, stop)`` (of ``cuts``) into ``out`` ``(B * C * N,)``."""
-    for i in range(start, stop):
-        a = cuts[i]
-        for m in range(fix_count[a]):
-            base = fix_index[a + m]
-            for c in range(C):
-                out[base + c * N] = fix_value[a + m, c]
+                src = images[b, c]
+                dst = out[b, c]
+                for j in range(n):
+                    a = at[j]
+                    dst[q0 + j] = w00[j] * src[a] + w01[j] * src[a + 1] + w10[j] * src[a + W] + w11[j] * src[a + W + 1]
+            for j in range(n):  # the rim: taps that leave the source circle read as the padded buffer
+                code = codes[q0 + j]
+                if code == 0:
+                    continue
+                hit, i00, i01, i10, i11, v00, v01, v10, v11 = _rim_taps_jit(
+                    code, gxs[q0 + j], gys[q0 + j], H, pad, pixmap
+                )
+                if hit:
+                    for c in range(C):
+                        out[b, c, q0 + j] = (
+                            v00 * images[b, c, i00]
+                            + v01 * images[b, c, i01]
+                            + v10 * images[b, c, i10]
+                            + v11 * images[b, c, i11]
+                        )
 
 
 # ---------------------------------------------------------------------- depth reprojection
@@ -685,10 +711,9 @@ if numba is not None:  # compiled on first call, then cached on disk
     _entries_jit = numba.njit(inline="always")(_entries)
     _grid_jit = _jit(_grid_kernel)
     _grid_grad_jit = _jit(_grid_grad_kernel)
-    _rim_jit = _jit(_rim_values)
-    _grid_rim_jit = _jit(_grid_rim_kernel)
+    _rim_taps_jit = numba.njit(inline="always")(_rim_taps)
+    _rotate_jit = _jit(_rotate_kernel)
     _buffer_jit = _jit(_buffer_kernel)
-    _scatter_jit = _jit(_scatter_kernel)
     _project_jit = numba.njit(inline="always")(_project)
     _project_vjp_jit = numba.njit(inline="always")(_project_vjp)
     _taps_jit = numba.njit(inline="always")(_taps)
@@ -733,7 +758,7 @@ def fill_grid(
         scale: ``H / (H + 2 pad)``, the lens' circle in the buffer's normalised coordinates.
         Q_back_from_front: ``(3, 3)``: the back lens' optical frame from the front one's.
         mirror: whether ``Q_back_from_front`` is ``diag(-1, 1, -1)`` (the default T_l).
-        rim: ``(B, N)`` uint8 scratch (the kernel writes rim codes, see :func:`rotate_grid`,
+        rim: ``(B, N)`` uint8 scratch (the kernel writes rim codes, see :func:`rotate`,
             meaningful only for ``scale = 1``: one kernel, so that it stays vectorised).
     """
     B, N = grid.shape[0], grid.shape[2]
@@ -793,29 +818,10 @@ def fill_source_buffer(images: Tensor, buf: Tensor, scale: float, dst: Tensor, n
     parallel(_buffer_jit, P * C, _MIN_BUFFER_CHUNK, *args)
 
 
-@dataclass
-class RimFix:
-    """The rim pixels of a direct rotation (see :func:`rotate_grid`), computed before the
-    ``grid_sample`` and written over its output by :meth:`apply`."""
-
-    index: np.ndarray
-    value: np.ndarray
-    count: np.ndarray
-    cuts: np.ndarray
-    channels: int
-    pixels: int
-
-    def apply(self, out: Tensor) -> None:
-        """Write the rim values into ``out`` ``(B, C, N)`` float32 contiguous, in place."""
-        args = (out.view(-1).numpy(), self.channels, self.pixels, self.index, self.value, self.count, self.cuts)
-        # Small, and right after torch's grid_sample, whose OpenMP threads still spin on the other
-        # cores for a while: in this thread (benchmarks/vcr.py: +10%).
-        _scatter_jit(*args, 0, self.cuts.shape[0] - 1)
-
-
-def rotate_grid(
-    grid: Tensor,
+def rotate(
+    out: Tensor,
     valid: Tensor,
+    grid: Tensor,
     rim: Tensor,
     M: Tensor,
     rays: Tensor,
@@ -826,37 +832,32 @@ def rotate_grid(
     images: Tensor,
     pixmap: Tensor,
     pad: int,
-    fix: tuple[Tensor, Tensor, Tensor],
-) -> RimFix:
-    """A rotation's grid straight into ``images`` (no padded buffer), and its rim fix.
-
-    ``grid_sample(images, grid)`` is exact wherever all four bilinear taps lie inside the
-    source image circle. Where they do not (about 1% of the pixels at H = 128), this
-    computes the value the padded buffer would give (taps outside the circle read the rim
-    band's nearest in-circle pixel or 0, never the other lens), in the same pass as the grid:
-    :meth:`RimFix.apply` then writes it over the ``grid_sample`` output.
+) -> None:
+    """A rotation of ``images`` in one pass over them, block by block: the grid (as
+    :func:`fill_grid`'s, straight into the images: no padded buffer) and the bilinear samples,
+    written into ``out``. Equal to ``grid_sample`` of the padded source buffer with that grid: where all
+    four taps lie inside the source circle the images give the same values, and where they do
+    not (about 1% of the pixels at H = 128) :func:`_rim_taps` gives the buffer's.
 
     Args:
-        grid, valid, M, rays, limit, lens, Q_back_from_front, mirror: as for :func:`fill_grid`
-            (unit rays; ``M`` of the images' batch B).
-        rim: ``(B, N)`` uint8 scratch: 1 (front lens) or 2 (back lens) where a bilinear tap of
-            the valid source point lies outside the source circle, else 0.
+        out: ``(B, C, N)`` float32 contiguous output (0 where a ray has no source).
+        valid: ``(B, N)`` bool contiguous output.
+        grid, rim: ``(B, 2, N)`` float32 and ``(B, N)`` uint8 contiguous scratch (each block's
+            grid and rim codes, read back while in cache).
+        M, rays, limit, lens, Q_back_from_front, mirror: as for :func:`fill_grid` (unit rays;
+            ``M`` of the images' batch B or one).
         images: ``(B, C, N)`` float32 contiguous: the source images, flattened.
         pixmap: ``(H + 2 pad, 2 (H + 2 pad))`` int32: for each pixel of the padded buffer the
             flat image index it holds, or -1 (zero).
-        fix: scratch ``(B N,)`` int64, ``(B N, C)`` float32 and ``(B N,)`` int64.
     """
-    B, N = grid.shape[0], grid.shape[2]
-    H = pixmap.shape[0] - 2 * pad
-    index, value, count = (t.numpy() for t in fix)
+    B, N = images.shape[0], images.shape[2]
     args = (
-        grid.numpy(), valid.numpy().view(np.uint8), rim.numpy(), np.float32(0.5 * H), M.numpy(), rays.numpy(),
-        True, limit.numpy(), lens.coefficients, np.float32(lens.t_max), np.float32(1.0),
-        Q_back_from_front.to(torch.float32).numpy(), bool(mirror),
-        images.numpy(), pixmap.numpy(), pad, index, value, count,
+        out.numpy(), valid.numpy().view(np.uint8), grid.numpy(), rim.numpy(), M.numpy(), rays.numpy(), limit.numpy(),
+        lens.coefficients,
+        np.float32(lens.t_max), Q_back_from_front.to(torch.float32).numpy(), bool(mirror), images.numpy(),
+        pixmap.numpy(), pad,
     )  # fmt: skip
-    cuts = parallel(_grid_rim_jit, B * N, _MIN_GRID_CHUNK, *args)
-    return RimFix(index, value, count, np.asarray(cuts, dtype=np.int64), images.shape[1], N)
+    parallel(_rotate_jit, B * N, _MIN_ROTATE_CHUNK, *args)
 
 
 def reproject(

@@ -164,37 +164,29 @@ class VCR:
     def _rotate_direct(
         self, images: Tensor, R: Tensor, series: kernels.LensSeries, return_mask: bool
     ) -> tuple[Tensor, Tensor]:
-        """:meth:`rotate` of float32 CPU images without autograd, by the compiled kernels and one
-        ``grid_sample`` straight from the images: the grid points into the images themselves
-        (no padded buffer), and the pixels whose bilinear taps leave their source circle (about
-        1% at H = 128) get the values the buffer would give them, computed in the grid's pass
-        and written over the ``grid_sample`` output (:func:`exdof.geometry.kernels.rotate_grid`).
-        The same values as the buffer path."""
+        """:meth:`rotate` of float32 CPU images without autograd, by one compiled kernel
+        (:func:`exdof.geometry.kernels.rotate`): block by block the grid straight into the
+        images (no padded buffer) and the bilinear samples; the pixels whose bilinear
+        taps leave their source circle (about 1% at H = 128) get the values the buffer would give
+        them. The same values as the buffer path."""
         H = self.camera.size
         B, C, N = images.shape[0], images.shape[1], 2 * H * H
         circle = self.camera.pixel_rays(torch.float32, None, copy=False)[1]
         limit = self._cache.get(
             ("t2_limit_circle",), None, lambda: (torch.where(circle.reshape(1, -1), series.t_max**2, -1.0),)
         )[0]
-        scratch = self._scratch
-        planar = scratch.get("grid_planar", (B, 2, N), torch.float32, None)
-        codes = scratch.get("rim", (B, N), torch.uint8, None)
-        # (Not the rim codes' memory for an unwanted validity: outputs that alias each other
-        # fail LLVM's runtime overlap check and the kernel runs unvectorised, 1.6x slower.)
-        valid = torch.empty(B, N, dtype=torch.bool) if return_mask else scratch.get("g_ok", (B, N), torch.bool, None)
-        fix = (
-            scratch.get("fix_index", (B * N,), torch.int64, None),
-            scratch.get("fix_value", (B * N, C), torch.float32, None),
-            scratch.get("fix_count", (B * N,), torch.int64, None),
+        valid = (
+            torch.empty(B, N, dtype=torch.bool) if return_mask else self._scratch.get("g_ok", (B, N), torch.bool, None)
         )
         M = (self._front_from_body(torch.float32, None) @ R).expand(B, 3, 3).contiguous()
         src = images.contiguous()
-        rim = kernels.rotate_grid(
-            planar, valid, codes, M, self._pixel_rays_T(torch.float32, None),
-            limit, series, self._Q_back_from_front, self._back_is_mirror, src.view(B, C, N), self._pixmap(), _PAD, fix,
+        out = torch.empty(B, C, H, 2 * H, dtype=torch.float32)
+        grid = self._scratch.get("grid_planar", (B, 2, N), torch.float32, None)
+        rim = self._scratch.get("rim", (B, N), torch.uint8, None)
+        kernels.rotate(
+            out.view(B, C, N), valid, grid, rim, M, self._pixel_rays_T(torch.float32, None), limit, series,
+            self._Q_back_from_front, self._back_is_mirror, src.view(B, C, N), self._pixmap(), _PAD,
         )  # fmt: skip
-        out = F.grid_sample(src, planar.transpose(1, 2).view(B, H, 2 * H, 2), align_corners=False)
-        rim.apply(out)
         return out, valid.view(B, H, 2 * H)
 
     def _pixmap(self) -> Tensor:
