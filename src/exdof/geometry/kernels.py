@@ -62,9 +62,6 @@ FIT_TOLERANCE = 4e-7
 #: Pixels (grid) or image planes (buffer) per chunk at least: below it a thread costs more than
 #: it saves.
 _MIN_GRID_CHUNK = 1 << 16
-#: Pixels per chunk of the rotation kernel at least (it samples too: more work per pixel, so
-#: one image of 128 px per lens still splits over the threads).
-_MIN_ROTATE_CHUNK = 1 << 13
 _MIN_BUFFER_CHUNK = 2
 #: Chunks per thread: idle threads take the chunks of a descheduled one.
 _CHUNKS_PER_THREAD = 4
@@ -857,7 +854,7 @@ def rotate(
         np.float32(lens.t_max), Q_back_from_front.to(torch.float32).numpy(), bool(mirror), images.numpy(),
         pixmap.numpy(), pad,
     )  # fmt: skip
-    parallel(_rotate_jit, B * N, _MIN_ROTATE_CHUNK, *args)
+    parallel(_rotate_jit, B * N, _MIN_GRID_CHUNK, *args)
 
 
 def reproject(
