@@ -47,8 +47,9 @@ def main(argv: list[str] | None = None) -> int:
     print("| copy | front axis z | " + " | ".join(f"corr {d}" for d in DOF) + " | median translation error cm |")
     print("|---:|---:|" + "---:|" * (len(DOF) + 1))
     for k, Q in enumerate(torch.cat([torch.eye(3, dtype=turns.dtype)[None], turns])):
+        reader = policy if k == 0 else partial(_one_copy, policy, Q)  # copy 0: the pair as it is
         with torch.no_grad():
-            res = policy_correlations(partial(_one_copy, policy, Q), batches)
+            res = policy_correlations(reader, batches)  # the same pairs for every copy
         err = 100 * np.median(np.linalg.norm(res["pred"][:, :3] - res["truth"][:, :3], axis=1))
         corr = " | ".join(f"{res['corr'][d]:.2f}" for d in DOF)
         print(f"| {k} | {float(Q[2, 0]):+.2f} | {corr} | {err:.1f} |")

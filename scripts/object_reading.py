@@ -33,6 +33,7 @@ from exdof.control.controllers import REFINE_ITERS
 from exdof.data.samples import DEFAULT_ROI, SampleConfig, Windows, goal_pairs, roi_mask, swap_scene
 from exdof.eval.protocols import ObjectReaching, shared_world
 from exdof.models import load
+from exdof.train.configs import run_config
 from exdof.train.validation import fixed_batches
 
 PLACES = ("handover", "start")
@@ -81,15 +82,19 @@ def swapped_reading(run: str, data: str, pairs: int = 256, seed: int = 0) -> dic
     are and with every goal's scene swapped for the current view outside the RoI
     (:func:`~exdof.data.samples.swap_scene` at P = 1): per share, corr and slope per axis."""
     policy = load(run, expect="policy").eval()
-    cfg = SampleConfig(horizon=policy.config.horizon, mode="gs+", roi=DEFAULT_ROI)
+    roi = run_config(run).sample.roi if (Path(run) / "config.json").exists() else None
+    roi = DEFAULT_ROI if roi is None else roi  # the run's own training RoI
+    cfg = SampleConfig(horizon=policy.config.horizon, mode="gs+", roi=roi)
     windows = Windows(data, horizon=cfg.horizon, stride=cfg.stride)
     batches = fixed_batches(windows, cfg, windows.camera, 32, pairs, seed)
-    roi = roi_mask(windows.camera, DEFAULT_ROI)
+    region = roi_mask(windows.camera, roi)
     out = {}
     for share in (0.0, 1.0):
         pred, truth = [], []
         for sample, gen in batches:
-            p = swap_scene(goal_pairs(sample, gen), roi, share, torch.Generator().manual_seed(seed))
+            draw = torch.Generator()
+            draw.set_state(gen.get_state())  # the same pairs for both shares
+            p = swap_scene(goal_pairs(sample, draw), region, share, torch.Generator().manual_seed(seed))
             ar = torch.arange(p.current.shape[0])
             with torch.no_grad():
                 pred.append(policy(p.current, p.goal)[ar, p.index - 1, :3])
@@ -113,7 +118,6 @@ def main(argv: list[str] | None = None) -> int:
         "--gs-val", metavar="DATA", help="also ObjNet's reading of these wheeled pairs, goals swapped or not"
     )
     args = ap.parse_args(argv)
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     runs = {"envnet": args.envnet, "objnet": args.objnet, "vunet": args.vunet}
     refine = {"refine_iters": REFINE_ITERS, "objnet_roi": DEFAULT_ROI} if args.vunet else {}
     ctrl = make_controller("full", runs, ensemble=args.ensemble, derotate=0, **refine)

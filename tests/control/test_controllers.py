@@ -434,6 +434,10 @@ def test_objnet_refines_on_its_roi_with_objnet_roi(arm, tmp_path):
     assert abs(turns["whole"]) < 0.25 * turns["roi"], turns
     with pytest.raises(ControllerError, match="objnet_roi"):
         ControllerConfig(objnet_roi=(0.5, 0.0, 0.2, 0.5))
+    for name, extra in (("full", {}), ("envnet", {"refine_iters": 10})):  # it would do nothing there
+        with pytest.raises(ControllerError, match="objnet_roi"):
+            make_controller(name, runs=runs if name == "full" else {"envnet": runs["envnet"], "vunet": runs["vunet"]},
+                            objnet_roi=DEFAULT_ROI, **extra)  # fmt: skip
 
 
 def test_readings_are_each_policys_sequence_without_planning(arm, tmp_path):

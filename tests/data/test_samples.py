@@ -259,8 +259,8 @@ def test_roi_swap_is_an_objnet_setting():
 
     kw = {"data": ("d",), "out": "o", "vunet": "v"}
     assert resolve("objnet", "tiny", roi_swap=0.5, **kw).sample.roi_swap == 0.5
-    with pytest.raises(ConfigError, match="roi_swap"):
-        resolve("envnet", "tiny", roi_swap=0.5, **kw)
+    with pytest.raises(ConfigError, match="a setting of objnet"):
+        resolve("envnet", "tiny", roi_swap=0.5, roi=(-0.5, 0.0, 0.5, 0.5), **kw)
     for bad in (-0.1, 1.5):
         with pytest.raises(ConfigError, match="roi_swap"):
             SampleConfig(roi=(-0.5, 0.0, 0.5, 0.5), roi_swap=bad)

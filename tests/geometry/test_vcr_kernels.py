@@ -153,6 +153,20 @@ def test_threads_do_not_change_results():
     assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
 
 
+def test_chunks_that_start_mid_image_match_the_torch_path(monkeypatch):
+    """The kernels split ``B x N`` pixels into chunks that start and end inside an image (an
+    odd, small chunk size here, on 2 threads): every kernel walks its chunk item by item and
+    block by block, and the result is the torch path's."""
+    monkeypatch.setattr(kernels, "_MIN_GRID_CHUNK", 777)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        for H in (24, 40):
+            _assert_rotate_matches(monkeypatch, DualFisheye(H), 3, seed=H)
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_lens_series_fit_and_fallback(monkeypatch):
     """A camera the series cannot fit (fov 300 deg) keeps the torch path, with the same results."""
     wide = DualFisheye(12, fov=math.radians(300.0), lens="stereographic")
@@ -288,4 +302,7 @@ def test_pixel_loops_vectorise_on_this_cpu(name):
     }[name]  # fmt: skip
     f = numba.njit(nogil=True, boundscheck=False, error_model="numpy", fastmath={"contract"})(getattr(kernels, name))
     f(*args)
-    assert "vector.body" in f.inspect_llvm(f.signatures[0])
+    ir = f.inspect_llvm(f.signatures[0])
+    assert "vector.body" in ir
+    if name == "_rotate_kernel":  # its own loops (the module also holds the linked _grid_kernel's)
+        assert "masked.gather" in ir

@@ -443,5 +443,8 @@ def test_turned_readings_are_the_ensembles_copies():
     R = action_to_pose(copies.double())[..., :3, :3]
     torch.testing.assert_close(action_to_pose(both.double())[..., :3, :3], mean_rotation(R, 0), atol=1e-5, rtol=0)
     assert not torch.allclose(copies[1], plain, atol=1e-3)  # the copy reads otherwise: the test can fail
+    for bad in (torch.eye(3), torch.zeros(0, 3, 3), torch.eye(4)[None]):
+        with pytest.raises(ShapeError, match="turns"):
+            p.turned_readings(img, goal, bad)
     uniform = ensemble_turns(6, front_down=False)
     assert (uniform[:, 2, 0] > 0).any() and torch.equal(ensemble_turns(2), uniform[uniform[:, 2, 0] <= 0][:2])

@@ -649,7 +649,7 @@ class FullController(NetworkController):
         env = self.policy_act("envnet", image)
         obj = self.policy_act("objnet", image)
         proposals = {"envnet": env.double().cpu().numpy(), "objnet": obj.double().cpu().numpy()}
-        # One cost (one inverse depth of the view) serves both refinements.
+        # One cost (one inverse depth of the view) serves both refinements (ObjNet's its own with objnet_roi).
         cost = self.cost_fn(image, robot) if self.config.refine_iters else None
         env, costs = self.refined(env, image, robot, cost)  # the selector sees the refined first action
         who = select(env.double().cpu().numpy(), proposals["objnet"], self.config.eta_p, self.config.eta_r)
@@ -723,6 +723,11 @@ def make_controller(
     runs = {k: v for k, v in (runs or {}).items() if v is not None}
     have = dict(models or {})
     missing = [r for r in NEEDS[name] if r not in runs and r not in have]
+    if config.objnet_roi is not None and (name != "full" or not config.refine_iters):
+        raise ControllerError(
+            f"objnet_roi is the RoI of the refinement of ObjNet's proposal: it needs controller 'full' with "
+            f"refine_iters > 0, got {name!r} with refine_iters={config.refine_iters}"
+        )
     if missing:
         raise ControllerError(f"controller {name!r} needs runs for {missing} (given: {sorted({*runs, *have})})")
     unused = set(runs) - set(NEEDS[name]) - set(OPTIONAL[name])

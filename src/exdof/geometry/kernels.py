@@ -65,7 +65,8 @@ _MIN_GRID_CHUNK = 1 << 16
 _MIN_BUFFER_CHUNK = 2
 #: Chunks per thread: idle threads take the chunks of a descheduled one.
 _CHUNKS_PER_THREAD = 4
-#: Pixels per block of the reprojection kernels: their per-pixel intermediates stay in cache.
+#: Pixels per block of the reprojection and rotation kernels: their per-pixel intermediates stay
+#: in cache.
 _BLOCK = 2048
 
 try:  # numba is a dependency; without it (an unsupported Python, say) the torch path runs.
@@ -384,8 +385,8 @@ def _rotate_kernel(out, valid, grid, rim, M, rays, limit, cheb, t_max, Q, mirror
             for j in range(n):  # grid_sample's taps (align_corners=False)
                 ix = ((gxs[q0 + j] + one) * f32(W) - one) * f32(0.5)
                 iy = ((gys[q0 + j] + one) * f32(H) - one) * f32(0.5)
-                fx = math.floor(ix)
-                fy = math.floor(iy)
+                fx = np.floor(ix)  # float32 (math.floor gives an int, and the weights then float64)
+                fy = np.floor(iy)
                 wx = ix - fx
                 wy = iy - fy
                 k = one if ok[q0 + j] != 0 else f32(0.0)
@@ -840,7 +841,9 @@ def rotate(
         out: ``(B, C, N)`` float32 contiguous output (0 where a ray has no source).
         valid: ``(B, N)`` bool contiguous output.
         grid, rim: ``(B, 2, N)`` float32 and ``(B, N)`` uint8 contiguous scratch (each block's
-            grid and rim codes, read back while in cache).
+            grid and rim codes, read back while in cache). A rim code is 1 (front lens) or 2
+            (back lens) where a bilinear tap of the valid source point may lie outside the
+            source circle (a candidate: :func:`_rim_taps` decides), else 0.
         M, rays, limit, lens, Q_back_from_front, mirror: as for :func:`fill_grid` (unit rays;
             ``M`` of the images' batch B or one).
         images: ``(B, C, N)`` float32 contiguous: the source images, flattened.

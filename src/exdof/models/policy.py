@@ -238,6 +238,9 @@ class Policy(nn.Module):
         (VCR of both images, the self-view and ``hide`` / ``hide_goal`` rotated with them), each
         read back into the cameras' own frames (``T = Q T' Q^T``). Their average is the
         ensemble's output (:meth:`forward` with ``config.ensemble``)."""
+        if not isinstance(turns, Tensor) or turns.dim() != 3 or turns.shape[0] < 1 or turns.shape[1:] != (3, 3):
+            got = tuple(turns.shape) if isinstance(turns, Tensor) else type(turns).__name__
+            raise ShapeError(f"turns must be (K, 3, 3) rotations with K >= 1, got {got}")
         T = self._turned_poses(image, goal, hide, hide_goal, turns.double())
         with torch.autocast(image.device.type, enabled=False):
             return pose_to_action(T).float()

@@ -74,13 +74,12 @@ def finished_step(run: str | Path) -> int | None:
     from exdof.train.configs import run_config
 
     run = Path(run)
-    latest = _latest(run)
     try:
         steps = run_config(run).optim.steps
     except (OSError, ValueError, KeyError):
         return None
-    step = int(latest.get("step", -1))
-    ckpt = run / str(latest.get("checkpoint", ""))
+    step = _latest_step(run)
+    ckpt = run / str(_latest(run).get("checkpoint", ""))
     if step < steps or not (ckpt / "model.safetensors").is_file():
         return None
     return step

@@ -92,10 +92,13 @@ def policy_correlations(model: Callable[[Tensor, Tensor], Tensor], batches) -> d
     wrong target for the last two.)
 
     Returns ``{"corr": {name: r} (in the order of DOF), "pred": (n, 6), "truth": (n, 6)}``
-    (m, rad)."""
+    (m, rad). The batches' generators are left as they were (the pairs are drawn from copies), so
+    every call on the same batches reads the same pairs."""
     preds, truths = [], []
     for sample, gen in batches:
-        I0, IG, i, *_ = goal_pairs(sample, gen)
+        draw = torch.Generator(device=gen.device)
+        draw.set_state(gen.get_state())
+        I0, IG, i, *_ = goal_pairs(sample, draw)
         ar = torch.arange(I0.shape[0])
         preds.append(model(I0, IG)[ar, i - 1].cpu())
         truths.append(sample["actions"][ar, i - 1].cpu())
