@@ -348,7 +348,7 @@ def ensemble_turns(k: int, front_down: bool = True) -> Tensor:
     (the first ``k`` of any larger ensemble's): uniform on SO(3) given that the turned camera's
     front lens axis ``Q e_x`` is at or below the camera's horizontal plane (z <= 0). Turned
     copies that face their front lens upward read worse, on wheeled views as on the arm's (the
-    median translation error 7.8-10.8 cm against 6.9-7.9 on wheeled validation views,
+    median translation error 8.3-11.1 cm against 7.5-8.0 on wheeled validation views,
     docs/ablation.md, "A rotation ensemble at run time"). ``front_down=False``: the same draw
     without that rule (uniform on SO(3)), as that comparison read it."""
     g = torch.Generator().manual_seed(ENSEMBLE_SEED)
