@@ -479,9 +479,7 @@ class NetworkController(Controller):
         without planning: open-loop checks of a controller's policies."""
         if self._goal is None:
             raise ControllerError("call reset(goal_image) before readings")
-        if self.hides_links:
-            self._links = self._mask_tensor(robot.self_mask())
-        x = self._without_robot(self.preprocess(image), robot)
+        x = self._view(image, robot)
         with torch.no_grad():
             return {
                 role: self.policy_act(role, x).double().cpu().numpy()
@@ -490,6 +488,14 @@ class NetworkController(Controller):
             }
 
     # -------------------------------------------------------------- images
+    def _view(self, image: np.ndarray, robot: Robot) -> Tensor:
+        """The view ``image`` (uint8 ``(H, 2H, 3)``) as the policies read it, ``(1, 3, S, 2S)``:
+        preprocessed, with ``mask_robot`` applied, and the robot's links of this view noted for
+        :meth:`policy_act` where :attr:`hides_links`."""
+        if self.hides_links:
+            self._links = self._mask_tensor(robot.self_mask())
+        return self._without_robot(self.preprocess(image), robot)
+
     def preprocess(self, image: np.ndarray | Tensor) -> Tensor:
         """uint8 ``(H, 2H, 3)`` -> float ``(1, 3, S, 2S)`` in [0, 1] at the models' size S."""
         x = torch.as_tensor(np.asarray(image))
@@ -584,9 +590,7 @@ class NetworkController(Controller):
         if self._goal is None:
             raise ControllerError("call reset(goal_image) before act")
         t0 = time.perf_counter()
-        if self.hides_links:
-            self._links = self._mask_tensor(robot.self_mask())
-        x = self._without_robot(self.preprocess(image), robot)
+        x = self._view(image, robot)
         with torch.no_grad():  # not inference mode: the refinement takes gradients inside
             p = self.propose(x, robot)
         gain = np.repeat(np.asarray(self.config.gain, dtype=np.float64), 3)

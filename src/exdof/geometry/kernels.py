@@ -853,9 +853,8 @@ def rotate(
     B, N = images.shape[0], images.shape[2]
     args = (
         out.numpy(), valid.numpy().view(np.uint8), grid.numpy(), rim.numpy(), M.numpy(), rays.numpy(), limit.numpy(),
-        lens.coefficients,
-        np.float32(lens.t_max), Q_back_from_front.to(torch.float32).numpy(), bool(mirror), images.numpy(),
-        pixmap.numpy(), pad,
+        lens.coefficients, np.float32(lens.t_max), Q_back_from_front.to(torch.float32).numpy(), bool(mirror),
+        images.numpy(), pixmap.numpy(), pad,
     )  # fmt: skip
     parallel(_rotate_jit, B * N, _MIN_GRID_CHUNK, *args)
 

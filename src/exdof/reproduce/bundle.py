@@ -78,8 +78,9 @@ def finished_step(run: str | Path) -> int | None:
         steps = run_config(run).optim.steps
     except (OSError, ValueError, KeyError):
         return None
-    step = _latest_step(run)
-    ckpt = run / str(_latest(run).get("checkpoint", ""))
+    latest = _latest(run)
+    step = _step(latest)
+    ckpt = run / str(latest.get("checkpoint", ""))
     if step < steps or not (ckpt / "model.safetensors").is_file():
         return None
     return step
@@ -225,10 +226,10 @@ def _latest(run: Path) -> dict:
     return latest if isinstance(latest, dict) else {}
 
 
-def _latest_step(run: Path) -> int:
-    """The step of ``run``'s ``latest.json`` (-1 without one)."""
+def _step(latest: dict) -> int:
+    """The step of a ``latest.json``'s content (-1 without one)."""
     try:
-        return int(_latest(run).get("step", -1))
+        return int(latest.get("step", -1))
     except (TypeError, ValueError):
         return -1
 
@@ -237,10 +238,10 @@ def _pack_partial(run: Path, dst: Path) -> bool:
     """Write the unfinished ``run``'s last checkpoint, run files and ``latest.json`` to ``dst``
     (``latest.json`` last: a pack cut off leaves the step before, whole); ``False`` if there is
     no checkpoint yet or ``dst`` holds that step already."""
-    step = _latest_step(run)
-    if step < 0 or _latest_step(dst) == step:
+    latest = _latest(run)
+    step = _step(latest)
+    if step < 0 or _step(_latest(dst)) == step:
         return False
-    latest = json.loads((run / "latest.json").read_text())
     ckpt = run / latest["checkpoint"]
     if not all((ckpt / name).is_file() for name in _CHECKPOINT_FILES[:2]):
         return False  # pruned while we read latest.json: the next pack takes the next one
@@ -260,9 +261,9 @@ def _pack_partial(run: Path, dst: Path) -> bool:
 def _restore_partial(src: Path, run: Path) -> bool:
     """Restore the bundle's partial run ``src`` into ``run`` if ``run`` is behind it (no run, or
     an earlier last checkpoint); its own newer checkpoints are never replaced."""
-    if _latest_step(run) >= _latest_step(src):
+    latest = _latest(src)
+    if _step(_latest(run)) >= _step(latest):
         return False
-    latest = json.loads((src / "latest.json").read_text())
     for f in (src / latest["checkpoint"]).iterdir():
         _copy(f, run / latest["checkpoint"] / f.name)
     for name in _RUN_FILES:
