@@ -33,6 +33,7 @@ from exdof.geometry.se3 import (
     pose_to_action,
     random_rotation,
     rotation_angle,
+    rotation_between,
     rpy_to_matrix,
 )
 
@@ -806,3 +807,19 @@ def test_mean_rotation_errors():
         mean_rotation(torch.eye(3, dtype=torch.float64).expand(2, 3, 3), 1)
     with pytest.raises(ShapeError):
         mean_rotation(torch.zeros(2, 3, 4), 0)
+
+
+_VEC = st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda v: sum(c * c for c in v) > 1e-4)
+
+
+@settings(max_examples=200, deadline=None)
+@given(_VEC, _VEC, st.booleans())
+def test_rotation_between_turns_a_onto_b_by_their_angle(a, b, opposite):
+    a = torch.tensor(a, dtype=F64)
+    b = -2.5 * a if opposite else torch.tensor(b, dtype=F64)
+    R = rotation_between(a, b)
+    check_rotation(R)
+    torch.testing.assert_close(R @ (a / a.norm()), b / b.norm(), atol=1e-9, rtol=0)
+    # The smallest such rotation: its angle is the angle between the two directions.
+    between = math.acos(max(-1.0, min(1.0, float(a @ b / (a.norm() * b.norm())))))
+    assert abs(float(rotation_angle(R)) - between) < 1e-6

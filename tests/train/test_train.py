@@ -340,7 +340,8 @@ def test_policy_correlations_score_each_policys_action_at_the_goals_step(gs):
 
 
 def test_the_recorded_motion_term_adds_to_j_i(gs, vunet_run, tmp_path):
-    """k_a adds k_a * J_a, J_a the L1 of the sequence to IL's targets for the same goal pairs."""
+    """k_a adds k_a * J_a, J_a the L1 of the sequence to IL's targets for the same goal pairs;
+    k_i weighs J_i."""
     from exdof.data.samples import Windows, augment, goal_pairs
     from exdof.models.io import load as load_model
     from exdof.train.run import build_model, step_loss
@@ -350,8 +351,10 @@ def test_the_recorded_motion_term_adds_to_j_i(gs, vunet_run, tmp_path):
     batch = torch.utils.data.default_collate([w[i] for i in range(4)])
     vunet = load_model(vunet_run)
     out = {}
-    for k_a in (0.0, 2.0):
-        cfg = resolve("envnet", "tiny", data=(str(gs),), out=str(tmp_path / "r"), vunet=str(vunet_run), k_a=k_a)
+    for k_a, k_i in ((0.0, 1.0), (2.0, 1.0), (2.0, 0.0)):
+        cfg = resolve(
+            "envnet", "tiny", data=(str(gs),), out=str(tmp_path / "r"), vunet=str(vunet_run), k_a=k_a, k_i=k_i
+        )
         torch.manual_seed(0)
         policy = build_model(cfg, w.camera).eval()
         sample = augment(batch, cfg.sample, None, step_generator(0, 0), camera=w.camera)
@@ -359,9 +362,12 @@ def test_the_recorded_motion_term_adds_to_j_i(gs, vunet_run, tmp_path):
             loss, logged = step_loss(cfg, policy, vunet, sample, step_generator(0, 1))
             pairs = goal_pairs(sample, step_generator(0, 1))
             want = (policy(pairs.current, pairs.goal) - pairs.sequence_targets(sample["actions"])).abs().mean()
-        out[k_a] = (float(loss), logged)
-    assert "J_a" not in out[0.0][1] and out[2.0][1]["J_a"] == pytest.approx(float(want), rel=1e-5)
-    assert out[2.0][0] == pytest.approx(out[0.0][0] + 2.0 * float(want), rel=1e-5)
+        out[k_a, k_i] = (float(loss), logged)
+    plain, both, motion_only = out[0.0, 1.0], out[2.0, 1.0], out[2.0, 0.0]
+    assert "J_a" not in plain[1] and both[1]["J_a"] == pytest.approx(float(want), rel=1e-5)
+    assert both[0] == pytest.approx(plain[0] + 2.0 * float(want), rel=1e-5)
+    # k_i weighs J_i: at 0 the loss is the recorded motion's term and the regulariser's.
+    assert motion_only[0] == pytest.approx(both[0] - plain[1]["J_i"], rel=1e-5)
 
 
 def test_an_lr_decay_resumes_from_a_constant_run_and_refuses_another_schedule(gs, tmp_path):

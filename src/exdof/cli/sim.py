@@ -27,7 +27,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "collect",
         help="collect simulated data into a dataset (one episode per world; resumable)",
         description="Collect --frames frames per world of the wheeled robot's explorer or the arm's random reaching "
-        "into the dataset DIR. Worlds whose episode is already there are skipped, so a stopped run resumes.",
+        "into the dataset DIR. Worlds whose episode is already there are skipped, so a stopped run resumes "
+        "(with --carry, per episode of the world).",
     )
     co.add_argument("--robot", choices=("wheeled", "arm"), required=True)
     co.add_argument("--worlds", nargs="+", required=True, help="world names, e.g. wheeled/0 wheeled/1")
@@ -45,6 +46,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=0.0,
         help="wheeled: the share of the explorer's goals next to walls and furniture (default 0)",
     )
+    co.add_argument(
+        "--carry",
+        type=int,
+        metavar="FRAMES",
+        help="wheeled: an object rides before the camera and wanders against the scene, the odometry is the "
+        "object's (ObjNet's data, exdof.sim.carry); episodes of FRAMES frames, one object each",
+    )
     co.set_defaults(func=run_collect)
     sm = ssub.add_parser(
         "self-mask",
@@ -59,6 +67,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run_collect(args: argparse.Namespace) -> int:
+    from exdof.sim.carry import CarryConfig
     from exdof.sim.collect import collect
     from exdof.sim.wheeled import CAMERA_HEIGHT, camera_mount
 
@@ -79,6 +88,7 @@ def run_collect(args: argparse.Namespace) -> int:
             args.rate,
             T_c,
             args.near_obstacles,
+            carry=None if args.carry is None else CarryConfig(segment=args.carry),
         )
     except ValueError as exc:  # the ValueError-kind ExdofErrors (ConfigError, WorldError, ...); others reach main
         raise SystemExit(f"exdof sim collect: error: {exc}") from None

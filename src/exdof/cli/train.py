@@ -142,6 +142,7 @@ def _model_arguments() -> list[tuple[str, dict]]:
                 "help": "anneal the lr to 0 on a half cosine over the last STEPS steps (default 0: constant)",
             },
         ),
+        ("--k-i", {"type": float, "help": "envnet/objnet: weight of J_i, the loss through the VUNet (default 1)"}),
         (
             "--k-a",
             {"type": float, "help": "envnet/objnet: weight of J_a, the L1 to the recorded motion (default 0: off)"},

@@ -45,6 +45,7 @@ from exdof.geometry import (
     planar_to_pose,
     pose_to_action,
     random_rotation,
+    rotation_between,
 )
 
 __all__ = [
@@ -60,6 +61,7 @@ __all__ = [
     "goal_pairs",
     "rotate_goals",
     "swap_scene",
+    "roi_centre_ray",
     "roi_mask",
     "uniform_rotvecs",
 ]
@@ -190,8 +192,10 @@ class Windows(torch.utils.data.Dataset):
     """Every subsequence of ``horizon`` steps at ``stride`` frames in a dataset.
 
     Items are dicts of numpy arrays: ``images`` ``(N + 1, H, 2H, 3)`` uint8, ``camera_pose``
-    ``(N + 1, 4, 4)``, ``base_pose`` ``(N + 1, 3)`` (wheeled data), ``mask`` ``(H, 2H)`` bool
-    (the static robot-body mask; all False when the episode has none), ``episode`` (index).
+    ``(N + 1, 4, 4)``, ``base_pose`` ``(N + 1, 3)`` (wheeled data), ``focus`` ``(N + 1, 3)``
+    (a point to look at in the camera body frame, m: a carried object's centre,
+    :mod:`exdof.sim.carry`; NaN without one), ``mask`` ``(H, 2H)`` bool (the static robot-body
+    mask; all False when the episode has none), ``episode`` (index).
     """
 
     def __init__(
@@ -264,6 +268,7 @@ class Windows(torch.utils.data.Dataset):
                 "images": ChunkReader(ep, "images"),
                 "camera_pose": ep["camera_pose"][...],
                 "base_pose": ep["base_pose"][...] if "base_pose" in keys else None,
+                "focus": ep["focus"][...] if "focus" in keys else None,
                 "mask": ep["mask"][...] if "mask" in keys else np.zeros((H, 2 * H), dtype=bool),
                 "name": ep.name,
             }
@@ -279,6 +284,8 @@ class Windows(torch.utils.data.Dataset):
             item["T_c"] = self.T_c
         if ep["base_pose"] is not None:
             item["base_pose"] = ep["base_pose"][sl]
+        # Every item has a focus (NaN without one), so that batches may mix datasets.
+        item["focus"] = ep["focus"][sl] if ep["focus"] is not None else np.full((len(images), 3), np.nan)
         return item
 
 
@@ -313,6 +320,38 @@ def roi_mask(cam: DualFisheye, roi: tuple[float, float, float, float], device=No
     return out & cam.circle_mask(device)
 
 
+def roi_centre_ray(cam: DualFisheye, roi: tuple[float, float, float, float]) -> Tensor:
+    """``(3,)`` float64: the unit ray through the centre of ``roi`` (front lens) in the camera
+    body frame."""
+    uv = torch.tensor([(roi[0] + roi[2]) / 2, (roi[1] + roi[3]) / 2], dtype=torch.float64)
+    ray = cam.backproject_optical(uv)
+    return cam.R_body_from_optical.to(torch.float64)[0] @ ray
+
+
+def _aimed(T: Tensor, batch: dict, config: SampleConfig, cam: DualFisheye, generator: torch.Generator) -> Tensor:
+    """``T`` ``(B, 3, 3)`` with the VCR rotation of every window that has a focus (a carried
+    object, :mod:`exdof.sim.carry`) replaced by one that shows its focus (the mean direction
+    over the window) at the RoI's centre, turned about that ray at random; the others as drawn
+    (and no draw at all when no window has a focus)."""
+    focus = batch.get("focus")
+    if focus is None:
+        return T
+    f = torch.as_tensor(np.asarray(focus), dtype=torch.float64)  # (B, N+1, 3)
+    carried = torch.isfinite(f).all(-1).all(-1)
+    if not bool(carried.any()):
+        return T
+    if config.roi is None:
+        raise DatasetError(
+            "windows with a focus are a carried object's data (their odometry is the object's, "
+            "exdof.sim.carry): they train ObjNet, with an RoI"
+        )
+    ahead = (f / torch.linalg.vector_norm(f, dim=-1, keepdim=True)).mean(1)  # (B, 3)
+    r = roi_centre_ray(cam, config.roi).expand_as(ahead)
+    psi = torch.rand(ahead.shape[0], generator=generator, dtype=torch.float64) * (2 * torch.pi)
+    aim = rotation_between(r, torch.where(carried[:, None], ahead, r)) @ axis_angle_to_matrix(r * psi[:, None])
+    return torch.where(carried[:, None, None].to(T.device), aim.to(T.device, T.dtype), T)
+
+
 def augment(
     batch: dict,
     config: SampleConfig,
@@ -342,6 +381,7 @@ def augment(
     cam_pose = torch.as_tensor(batch["camera_pose"], dtype=torch.float64, device=device)
     if config.mode == "gs+":
         T = random_rotation(B, generator=generator, max_angle=config.max_angle, dtype=torch.float64).to(device)
+        T = _aimed(T, batch, config, cam, generator)
     else:
         T = torch.eye(3, dtype=torch.float64, device=device).expand(B, 3, 3).clone()
     # Actions.

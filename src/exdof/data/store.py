@@ -16,14 +16,18 @@ Layout::
     DIR/
       dataset.json                 format, version, robot ("wheeled" or "arm"), camera model
                                    (DualFisheye.to_dict: size, fov, lens, T_l), T_c, rate_hz,
-                                   provenance
+                                   provenance; ``carry`` (a carried object's settings) if any
       episodes/
         <name>.zarr/               one committed episode (a zarr v3 group)
           images      (T, H, 2H, 3) uint8   chunks of 8 frames, blosc-lz4 (no shuffle)
           t           (T,) float64          seconds from the episode start
           camera_pose (T, 4, 4) float64     T_world_from_camera (camera body frame in the world)
           commands    (T, 2) float32        wheeled: (v, omega) applied after each frame
-          base_pose   (T, 3) float64        wheeled: planar (x, y, yaw) of the base
+          base_pose   (T, 3) float64        wheeled: planar (x, y, yaw) of the base (in the
+                                            carried object's frame where the dataset's
+                                            ``carry`` is set: exdof.sim.carry)
+          focus       (T, 3) float64        optional: a point to look at (a carried object's
+                                            centre) in the camera body frame, m
           joints      (T, 6) float64        arm: joint angles, rad
           mask        (H, 2H) bool          static robot-body mask (True: the robot's pixels)
           attrs: {"world", "frames", "checksums": {array: sha256 of its bytes}, ...}
@@ -70,6 +74,7 @@ FRAME_ARRAYS = {
     "commands": ("float32", lambda H: (2,)),
     "base_pose": ("float64", lambda H: (3,)),
     "joints": ("float64", lambda H: (6,)),
+    "focus": ("float64", lambda H: (3,)),
 }
 REQUIRED = ("images", "t", "camera_pose")
 #: Frames per image chunk: a training window of 9 frames touches one or two chunks (one read

@@ -33,6 +33,7 @@ from exdof.geometry.se3 import planar_to_pose as planar_to_pose
 from exdof.geometry.se3 import pose_to_action as pose_to_action
 from exdof.geometry.se3 import random_rotation as random_rotation
 from exdof.geometry.se3 import rotation_angle as rotation_angle
+from exdof.geometry.se3 import rotation_between as rotation_between
 from exdof.geometry.se3 import rpy_to_matrix as rpy_to_matrix
 from exdof.geometry.vcr import VCR as VCR
 

@@ -41,6 +41,7 @@ __all__ = [
     "pose_to_action",
     "random_rotation",
     "rotation_angle",
+    "rotation_between",
     "rpy_to_matrix",
 ]
 
@@ -217,6 +218,27 @@ def matrix_to_axis_angle(R: Tensor) -> Tensor:
     axis = col / torch.linalg.vector_norm(col, dim=-1, keepdim=True).clamp_min(1e-12)
     sign = torch.where((axis * skew).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(R.dtype)
     return torch.where(near_pi, sign * axis * angle, skew * ratio)
+
+
+def rotation_between(a: Tensor, b: Tensor) -> Tensor:
+    """The smallest rotation ``R`` ``(..., 3, 3)`` with ``R @ a/|a| = b/|b|``, for directions
+    ``a``, ``b`` ``(..., 3)`` (broadcast). Opposite directions turn by pi about an axis normal
+    to ``a``."""
+    _check_last(a, (3,), "a")
+    _check_last(b, (3,), "b")
+    a, b = torch.broadcast_tensors(a, b)
+    a = a / torch.linalg.vector_norm(a, dim=-1, keepdim=True)
+    b = b / torch.linalg.vector_norm(b, dim=-1, keepdim=True)
+    axis = torch.linalg.cross(a, b)
+    sin, cos = torch.linalg.vector_norm(axis, dim=-1), (a * b).sum(-1).clamp(-1.0, 1.0)
+    # Where a and b (nearly) oppose, any axis normal to a: a x e for the basis vector e least
+    # aligned with a.
+    e = torch.nn.functional.one_hot(a.abs().argmin(-1), 3).to(a.dtype)
+    normal = torch.linalg.cross(a, e)
+    opposite = (sin < 1e-9)[..., None] & (cos < 0)[..., None]
+    axis = torch.where(opposite, normal, axis)
+    unit = axis / torch.linalg.vector_norm(axis, dim=-1, keepdim=True).clamp_min(1e-30)
+    return axis_angle_to_matrix(unit * torch.atan2(sin, cos)[..., None].where(~opposite, torch.pi))
 
 
 def _w_minus_sin(w: Tensor) -> Tensor:

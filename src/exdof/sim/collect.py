@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from exdof.data.store import DatasetWriter, camera_meta
 from exdof.errors import ConfigError, WorldError
 from exdof.geometry import DualFisheye
 from exdof.provenance import provenance
+from exdof.sim.carry import CarryConfig
 
 __all__ = ["collect", "collect_world", "episode_name"]
 
@@ -23,12 +25,16 @@ SIZE = 128
 RATE_HZ = 3.0
 
 
-def _meta(robot: str, size: int, command: str, rate_hz: float = RATE_HZ, T_c: np.ndarray | None = None) -> dict:
+def _meta(
+    robot: str, size: int, command: str, rate_hz: float = RATE_HZ, T_c: np.ndarray | None = None, carry=None
+) -> dict:
     from exdof.sim.ur3e import T_FLANGE_FROM_CAMERA
     from exdof.sim.wheeled import default_T_c
 
     T_c = default_T_c() if T_c is None else np.asarray(T_c, dtype=np.float64)
+    extra = {} if carry is None else {"carry": asdict(carry)}  # absent otherwise: older datasets match
     return {
+        **extra,
         "robot": robot,
         "camera": camera_meta(DualFisheye(size)),
         "T_c": T_c.tolist() if robot == "wheeled" else None,
@@ -53,18 +59,22 @@ def collect_world(
     rate_hz: float = RATE_HZ,
     T_c: np.ndarray | None = None,
     near_obstacles: float = 0.0,
+    carry: CarryConfig | None = None,
 ) -> str:
     """Collect one episode of ``frames`` frames of ``robot`` in ``world_name`` at ``rate_hz`` into
     dataset ``out``; returns what happened (``"written"`` or ``"skipped"``). ``T_c``: the wheeled
     robot's camera mount (:func:`~exdof.sim.wheeled.camera_mount`; default 0.9 m, level);
     ``near_obstacles``: the wheeled explorer's share of goals next to walls and furniture
-    (:class:`~exdof.sim.wheeled.ExplorerConfig`)."""
+    (:class:`~exdof.sim.wheeled.ExplorerConfig`); ``carry``: the wheeled robot carries an object
+    (:mod:`exdof.sim.carry`), and the run is written as episodes of ``carry.segment`` frames."""
     from exdof.sim import make_world
     from exdof.sim.arm_explorer import collect_arm
     from exdof.sim.wheeled import ExplorerConfig, explore
 
-    writer = DatasetWriter(out, _meta(robot, size, " ".join(sys.argv), rate_hz, T_c))
+    writer = DatasetWriter(out, _meta(robot, size, " ".join(sys.argv), rate_hz, T_c, carry))
     name = episode_name(robot, world_name, seed)
+    if carry is not None:
+        return _collect_carried(writer, name, world_name, frames, size, seed, position, rate_hz, T_c, carry)
     if writer.has_episode(name):
         return "skipped"
     world = make_world(world_name)
@@ -115,11 +125,13 @@ def collect(
     rate_hz: float = RATE_HZ,
     T_c: np.ndarray | None = None,
     near_obstacles: float = 0.0,
+    carry: CarryConfig | None = None,
 ) -> dict[str, str]:
     """Collect ``frames`` frames per world (one episode each) at ``rate_hz`` into ``out``;
     resumable. A higher rate gives smaller steps between frames (finer goals for policies).
     ``T_c``: the wheeled robot's camera mount (one per dataset, kept in its metadata);
-    ``near_obstacles``: the wheeled explorer's share of goals next to walls and furniture."""
+    ``near_obstacles``: the wheeled explorer's share of goals next to walls and furniture;
+    ``carry``: an object rides in front of the wheeled robot (:mod:`exdof.sim.carry`)."""
     from exdof.sim.worlds import parse_world_name
 
     for w in worlds:
@@ -136,22 +148,96 @@ def collect(
         raise ConfigError("near_obstacles is for the wheeled robot's explorer")
     if not 0.0 <= near_obstacles <= 1.0:
         raise ConfigError(f"near_obstacles is a probability in [0, 1], got {near_obstacles}")
-    DatasetWriter(out, _meta(robot, size, " ".join(sys.argv), rate_hz, T_c))  # create (or check) the dataset first
+    if carry is not None and robot != "wheeled":
+        raise ConfigError("carry is for the wheeled robot (the arm's objects stand on its desk)")
+    if carry is not None and frames < carry.segment:
+        raise ConfigError(f"frames ({frames}) must hold at least one carry segment ({carry.segment})")
+    # Create (or check) the dataset first.
+    DatasetWriter(out, _meta(robot, size, " ".join(sys.argv), rate_hz, T_c, carry))
     results: dict[str, str] = {}
     if workers <= 1:
         for i, w in enumerate(worlds):
             results[w] = collect_world(
-                robot, w, frames, str(out), size, seed + i, rate_hz=rate_hz, T_c=T_c, near_obstacles=near_obstacles
-            )
+                robot, w, frames, str(out), size, seed + i, rate_hz=rate_hz, T_c=T_c, near_obstacles=near_obstacles,
+                carry=carry,
+            )  # fmt: skip
         return results
     # Spawned, not forked: every worker makes its own OpenGL context.
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
         futures = {
             pool.submit(
-                collect_world, robot, w, frames, str(out), size, seed + i, i % workers, rate_hz, T_c, near_obstacles
+                collect_world,
+                robot,
+                w,
+                frames,
+                str(out),
+                size,
+                seed + i,
+                i % workers,
+                rate_hz,
+                T_c,
+                near_obstacles,
+                carry,
             ): w
             for i, w in enumerate(worlds)
         }
         for f in tqdm(as_completed(futures), total=len(futures), desc="worlds", unit="world"):
             results[futures[f]] = f.result()
     return results
+
+
+def _collect_carried(
+    writer: DatasetWriter,
+    name: str,
+    world_name: str,
+    frames: int,
+    size: int,
+    seed: int,
+    position: int,
+    rate_hz: float,
+    T_c: np.ndarray | None,
+    carry: CarryConfig,
+) -> str:
+    """The wheeled run of ``frames`` frames with an object carried before its camera, written
+    as episodes ``<name>-c<k>`` of ``carry.segment`` frames (a last shorter part is dropped),
+    each with its own object, place and walk; resumable per episode."""
+    from exdof.sim import make_world
+    from exdof.sim.carry import carried_track
+    from exdof.sim.wheeled import ExplorerConfig, explore
+
+    segments = frames // carry.segment
+    names = [f"{name}-c{k:03d}" for k in range(segments)]
+    if all(writer.has_episode(n) for n in names):
+        return "skipped"
+    world = make_world(world_name)
+    cam = DualFisheye(size)
+    traj = explore(world.layout, frames, seed=seed, config=ExplorerConfig(rate_hz=rate_hz), T_c=T_c)
+    bar = tqdm(total=segments * carry.segment, desc=f"{world_name:>12}", position=position, leave=False, unit="frame")
+    for k, ep_name in enumerate(names):
+        part = slice(k * carry.segment, (k + 1) * carry.segment)
+        # Each segment draws from its own seed: a resumed collection makes the same episodes.
+        track = carried_track(traj.base[part], traj.T_c, rate_hz, np.random.default_rng([seed, k]), carry)
+        if writer.has_episode(ep_name):
+            bar.update(carry.segment)
+            continue
+        arrays = ("images", "t", "camera_pose", "commands", "base_pose", "focus")
+        ep = writer.episode(ep_name, arrays, world=world_name, seed=seed, object=track.object)
+        for i, f in enumerate(range(part.start, part.stop)):
+            x, y, yaw = traj.base[f]
+            T = world.set_wheeled_pose(x, y, yaw, traj.T_c)
+            if i == 0:
+                mask = world.robot_mask(T, cam)
+            world.place_object(track.object, *track.world[i], z=track.z)
+            ep.append(
+                images=world.render(T, cam),
+                t=traj.t[f],
+                camera_pose=T,
+                commands=traj.commands[f],
+                base_pose=track.base_in_object[i],
+                focus=track.focus[i],
+            )
+            bar.update()
+        ep.commit(mask=mask)
+        world.park_object(track.object)
+    bar.close()
+    return "written"

@@ -11,9 +11,11 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-__all__ = ["OBJECTS", "PARK", "add_objects"]
+__all__ = ["CENTRE_HEIGHT", "OBJECTS", "PARK", "add_objects"]
 
 OBJECTS = ("box", "can", "cup", "bottle", "toy")
+#: The height of each object's middle above its base (m): half its height.
+CENTRE_HEIGHT = {"box": 0.06, "can": 0.061, "cup": 0.05, "bottle": 0.127, "toy": 0.095}
 #: Where objects wait when not in use: far below the floor, out of every view.
 PARK = (0.0, 0.0, -20.0)
 

@@ -272,11 +272,11 @@ class World:
 
     def place_object(self, name: str, x: float, y: float, yaw: float = 0.0, z: float | None = None) -> None:
         """Stand object ``name`` (see :data:`exdof.sim.objects.OBJECTS`) at (x, y) with heading
-        ``yaw``, on the desk top by default (z: the surface height, m)."""
+        ``yaw``, its base at height ``z`` (m; default: the desk top, in worlds with a desk)."""
         if name not in OBJECTS:
             raise ConfigError(f"unknown object {name!r}; the objects are {OBJECTS}")
-        if not self.has_arm:
-            raise WorldError(f"world {self.name!r} has no desk or objects (arm/ and heldout/ worlds do)")
+        if z is None and not self.has_arm:
+            raise WorldError(f"world {self.name!r} has no desk (arm/ and heldout/ worlds do): give the height z")
         self._set_mocap(f"obj_{name}", (x, y, self.layout.desk[1] if z is None else z), yaw)
 
     def park_object(self, name: str) -> None:

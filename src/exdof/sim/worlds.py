@@ -270,8 +270,11 @@ def build_spec(layout: Layout, *, shadows: bool = False, antialias: bool = False
     for kind, rect, height in layout.furniture:
         _furniture(b, rng, kind, rect, height)
     _add_wheeled_robot(spec)
+    # Every world has the objects, parked (hidden, so a world's views are as without them): the
+    # arm's desk objects, and in wheeled worlds the objects a collection may carry in front of
+    # the robot (:mod:`exdof.sim.carry`). Their draws come last, so nothing else changes.
+    add_objects(b, rng)
     if layout.arm_base is not None:
-        add_objects(b, rng)
         x, y, z, yaw = layout.arm_base
         add_ur3e(spec, world, (x, y, z), yaw)
         key = spec.add_key(name="home")

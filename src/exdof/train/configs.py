@@ -127,7 +127,9 @@ class OptimConfig:
             on a half cosine (a warmup-free "warmup-stable-decay" schedule; :func:`lr_at`); 0: a
             constant ``lr``. The steps before the decay are those of a constant-``lr`` run, so a
             checkpoint from before the decay resumes into it (raise ``steps`` and set it).
-        k_r: the weight of the action regulariser in the policies' loss ``J_i + k_r J_r``.
+        k_i: the weight of ``J_i`` in the policies' loss ``k_i J_i + k_r J_r (+ k_a J_a)`` (1: the
+            paper's; 0 with ``k_a`` > 0 trains on the recorded motion alone).
+        k_r: the weight of the action regulariser ``J_r`` in the policies' loss.
         k_a: EnvNet / ObjNet: the weight of ``J_a``, the mean absolute difference (m, rad) of the
             sequence from the recorded motion toward the goal (IL's targets,
             :meth:`~exdof.data.samples.GoalPairs.sequence_targets`), added to ``J_i``: beyond
@@ -146,6 +148,7 @@ class OptimConfig:
     steps: int = 3000
     lr: float = 1e-3
     lr_decay: int = 0
+    k_i: float = 1.0
     k_r: float = 0.1
     k_a: float = 0.0
     pool_scales: tuple[int, ...] = (2, 4, 8)
@@ -163,8 +166,8 @@ class OptimConfig:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
         if not 0 <= self.lr_decay <= self.steps:
             raise ConfigError(f"lr_decay must be within 0..steps ({self.steps}), got {self.lr_decay}")
-        if self.k_r < 0:
-            raise ConfigError(f"k_r must be >= 0, got {self.k_r}")
+        if self.k_r < 0 or self.k_i < 0:
+            raise ConfigError(f"k_i and k_r must be >= 0, got {self.k_i} and {self.k_r}")
         if self.k_a < 0:
             raise ConfigError(f"k_a must be >= 0, got {self.k_a}")
 

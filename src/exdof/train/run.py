@@ -258,7 +258,7 @@ def step_loss(
     pred = vunet(I0, actions)
     J_i, _ = image_loss(pred, IG[:, None], mask[:, None], scales)
     J_r = action_regulariser(actions)
-    loss = J_i + config.optim.k_r * J_r
+    loss = config.optim.k_i * J_i + config.optim.k_r * J_r
     logged = {"J_i": J_i.item(), "J_r": J_r.item()}
     if config.optim.k_a:
         J_a = (actions - pairs.sequence_targets(sample["actions"], turn)).abs().mean()

@@ -1,0 +1,147 @@
+"""A carried object (``exdof sim collect --carry``): its odometry is the camera's motion relative
+to the object, its focus is where the object shows, and training turns it into the RoI."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from exdof.cli.main import main
+from exdof.data import Dataset, check_dataset
+from exdof.data.samples import DEFAULT_ROI, SampleConfig, Windows, augment, roi_centre_ray, roi_mask
+from exdof.errors import ConfigError
+from exdof.geometry import action_to_pose, planar_to_pose
+from exdof.sim import make_world
+from exdof.sim.carry import CarryConfig, carried_track, planar_compose, planar_inverse
+from exdof.sim.objects import CENTRE_HEIGHT
+from exdof.sim.wheeled import ExplorerConfig, camera_mount, explore
+
+RATE = 9.0
+SEGMENT = 8
+
+
+def _poses(planar: np.ndarray, z: float = 0.0) -> np.ndarray:
+    """``(T, 4, 4)`` of planar poses ``(T, 3)`` raised to height ``z``."""
+    T = planar_to_pose(torch.as_tensor(planar, dtype=torch.float64)).numpy()
+    T[:, 2, 3] = z
+    return T
+
+
+def test_planar_compose_and_inverse_are_the_4x4_products():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(20, 3)), rng.normal(size=(20, 3))
+    np.testing.assert_allclose(_poses(planar_compose(a, b)), _poses(a) @ _poses(b), atol=1e-12)
+    np.testing.assert_allclose(_poses(planar_inverse(a)), np.linalg.inv(_poses(a)), atol=1e-12)
+
+
+def test_the_odometry_is_the_cameras_motion_relative_to_the_object():
+    world = make_world("wheeled/0")
+    T_c = camera_mount(0.8, 0.3)
+    base = explore(world.layout, 60, seed=3, config=ExplorerConfig(rate_hz=RATE), T_c=T_c).base
+    cfg = CarryConfig(segment=60)
+    track = carried_track(base, T_c, RATE, np.random.default_rng(7), cfg)
+    # Independent reference: the camera in the object's frame, from the world poses of both.
+    camera = _poses(base) @ T_c
+    obj = _poses(track.world, track.z)
+    in_object = np.linalg.inv(obj) @ camera
+    truth = np.linalg.inv(in_object[:1]) @ in_object  # the relative pose that keeps the object's view
+    odo = _poses(track.base_in_object)
+    action = np.linalg.inv(T_c) @ (np.linalg.inv(odo[:1]) @ odo) @ T_c  # T_c^-1 T_ad T_c, as for any wheeled data
+    np.testing.assert_allclose(action, truth, atol=1e-10)
+    # The focus is the object's middle in the camera frame, within the configured distances.
+    centre = obj @ np.array([0.0, 0.0, CENTRE_HEIGHT[track.object], 1.0])
+    np.testing.assert_allclose(track.focus, (np.linalg.inv(camera) @ centre[..., None])[:, :3, 0], atol=1e-10)
+    dist = np.linalg.norm(track.focus, axis=1)
+    assert cfg.distance[0] - cfg.radius <= dist.min() and dist.max() <= cfg.distance[1] + cfg.radius
+    # It wanders (against the scene) within its radius and turn.
+    in_base = np.linalg.inv(_poses(base)) @ obj
+    shift = np.linalg.norm(in_base[:, :2, 3] - in_base[:1, :2, 3], axis=1)
+    assert 0.01 < shift.max() <= cfg.radius + 1e-9
+    assert np.abs(track.world[:, 2] - base[:, 2] - (track.world[0, 2] - base[0, 2])).max() <= cfg.yaw + 1e-9
+
+
+def test_carry_config_is_checked():
+    with pytest.raises(ConfigError, match="reach the camera"):
+        CarryConfig(distance=(0.05, 0.3), radius=0.08)
+    with pytest.raises(ConfigError, match="segment"):
+        CarryConfig(segment=1)
+
+
+@pytest.fixture(scope="module")
+def carried(tmp_path_factory):
+    out = tmp_path_factory.mktemp("carry") / "gs_carry"
+    args = ["sim", "collect", "--robot", "wheeled", "--worlds", "wheeled/0", "--frames", str(2 * SEGMENT + 3)]
+    args += ["--size", "32", "--rate", str(RATE), "--camera-pitch", "0.3", "--carry", str(SEGMENT), "--out", str(out)]
+    assert main(args) == 0
+    return out, args
+
+
+def test_collection_writes_one_episode_per_segment_with_the_object_at_its_focus(carried, capsys):
+    out, args = carried
+    ds = Dataset(out)
+    assert len(ds) == 2 and ds.meta["carry"]["segment"] == SEGMENT  # the 3 frames left over are dropped
+    assert check_dataset(out) == ([], [])
+    T_c = np.asarray(ds.meta["T_c"])
+    world = make_world("wheeled/0")
+    cam = Windows(out, horizon=2).camera
+    base = explore(world.layout, 2 * SEGMENT + 3, seed=0, config=ExplorerConfig(rate_hz=RATE), T_c=T_c).base
+    for k in range(2):
+        ep = ds.episode(k)
+        track = carried_track(base[k * SEGMENT : (k + 1) * SEGMENT], T_c, RATE, np.random.default_rng([0, k]))
+        assert ep.attrs["object"] == track.object
+        np.testing.assert_allclose(ep["base_pose"][...], track.base_in_object)
+        np.testing.assert_allclose(ep["focus"][...], track.focus)
+        # The object shows where the focus projects: the pixels that differ from the same
+        # frame rendered without it surround that point.
+        i = SEGMENT // 2
+        x, y, yaw = base[k * SEGMENT + i]
+        T = world.set_wheeled_pose(x, y, yaw, T_c)
+        empty = world.render(T, cam).astype(int)
+        changed = np.abs(ep["images"][i].astype(int) - empty).sum(-1) > 30
+        assert changed.sum() >= 4
+        _, pix, ok = cam.project(torch.as_tensor(track.focus[i], dtype=torch.float32)[None])
+        assert bool(ok[0])
+        ys, xs = np.nonzero(changed)
+        assert np.hypot(xs.mean() + 0.5 - float(pix[0, 0]), ys.mean() + 0.5 - float(pix[0, 1])) < 3.0
+    capsys.readouterr()
+    assert main(args) == 0
+    assert "wheeled/0: skipped" in capsys.readouterr().out
+
+
+def test_training_turns_the_carried_object_into_the_roi(carried):
+    out, _ = carried
+    w = Windows(out, horizon=4, stride=1)
+    batch = torch.utils.data.default_collate([w[i] for i in range(len(w))])
+    cfg = SampleConfig(horizon=4, mode="gs+", roi=DEFAULT_ROI)
+    s = augment(batch, cfg, None, torch.Generator().manual_seed(0), camera=w.camera)
+    f = batch["focus"].double()
+    ahead = (f / f.norm(dim=-1, keepdim=True)).mean(1)
+    seen = (s["rotation"].double().transpose(1, 2) @ ahead[..., None])[..., 0]  # in the virtual camera
+    r = roi_centre_ray(w.camera, DEFAULT_ROI)
+    np.testing.assert_allclose((seen / seen.norm(dim=-1, keepdim=True)).numpy(), r.expand_as(seen).numpy(), atol=1e-5)
+    # In the virtual views the object lies in the RoI: its projection, frame by frame.
+    region = roi_mask(w.camera, DEFAULT_ROI)
+    inside = []
+    for b in range(f.shape[0]):
+        for t in range(f.shape[1]):
+            v = s["rotation"][b].T @ f[b, t].float()
+            _, pix, ok = w.camera.project(v[None])
+            px, py = (int(c) for c in pix[0])
+            inside.append(bool(ok[0]) and bool(region[py, px]))
+    assert np.mean(inside) > 0.9
+    # The labels are the virtual camera's motion relative to the object (the odometry's).
+    T = torch.eye(4, dtype=torch.float64).repeat(f.shape[0], 1, 1)
+    T[:, :3, :3] = s["rotation"].double()
+    odo = planar_to_pose(batch["base_pose"].double()) @ torch.as_tensor(Dataset(out).meta["T_c"], dtype=torch.float64)
+    virtual = odo @ T[:, None]
+    truth = torch.linalg.inv(virtual[:, :1]) @ virtual[:, 1:]
+    np.testing.assert_allclose(action_to_pose(s["actions"].double()).numpy(), truth.numpy(), atol=1e-5)
+
+
+def test_carried_windows_are_objnet_data(carried):
+    out, _ = carried
+    w = Windows(out, horizon=4, stride=1)
+    batch = torch.utils.data.default_collate([w[0], w[1]])
+    with pytest.raises(ValueError, match="carried object"):
+        augment(batch, SampleConfig(horizon=4, mode="gs+"), None, torch.Generator().manual_seed(0), camera=w.camera)
