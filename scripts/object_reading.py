@@ -16,7 +16,9 @@ a(1) refined through the VUNet over the whole view and over its RoI, as
 translation with the truth, the median cosine between the two, their median lengths, and how
 often the paper's selector would hand over to ObjNet; ``--out`` writes ``object_reading.json``.
 ``--gs-val DATA`` also reads wheeled goal pairs with ObjNet, as they are and with every goal's
-scene swapped for the current view outside the RoI (``--roi-swap``'s pairs at P = 1).
+scene swapped for the current view outside the RoI (``--roi-swap``'s pairs at P = 1);
+``--carry DATA`` reads pairs of a carried object (``exdof sim collect --carry``) against the
+object's motion.
 """
 
 from __future__ import annotations
@@ -77,10 +79,14 @@ def _row(place: str, name: str, s: dict) -> str:
     return f"| {place} | {name} | {cells} | {s['cos']:.2f} | {s['len_pred_cm']:.1f} | {s['len_truth_cm']:.1f} |"
 
 
-def swapped_reading(run: str, data: str, pairs: int = 256, seed: int = 0) -> dict[str, dict]:
+def swapped_reading(
+    run: str, data: str, pairs: int = 256, seed: int = 0, shares: tuple[float, ...] = (0.0, 1.0)
+) -> dict[str, dict]:
     """``run``'s open-loop translation reading of wheeled goal pairs from ``data`` (gs+), as they
-    are and with every goal's scene swapped for the current view outside the RoI
-    (:func:`~exdof.data.samples.swap_scene` at P = 1): per share, corr and slope per axis."""
+    are (share 0) and with every goal's scene swapped for the current view outside the RoI
+    (:func:`~exdof.data.samples.swap_scene` at P = 1): per share, corr and slope per axis. Pairs
+    of carried-object data (``exdof sim collect --carry``) are read against the object's motion,
+    their virtual camera turned to the object, as in training."""
     policy = load(run, expect="policy").eval()
     roi = run_config(run).sample.roi if (Path(run) / "config.json").exists() else None
     roi = DEFAULT_ROI if roi is None else roi  # the run's own training RoI
@@ -89,7 +95,7 @@ def swapped_reading(run: str, data: str, pairs: int = 256, seed: int = 0) -> dic
     batches = fixed_batches(windows, cfg, windows.camera, 32, pairs, seed)
     region = roi_mask(windows.camera, roi)
     out = {}
-    for share in (0.0, 1.0):
+    for share in shares:
         pred, truth = [], []
         for sample, gen in batches:
             draw = torch.Generator()
@@ -117,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--gs-val", metavar="DATA", help="also ObjNet's reading of these wheeled pairs, goals swapped or not"
     )
+    ap.add_argument("--carry", metavar="DATA", help="also ObjNet's reading of these carried-object pairs (--carry)")
     args = ap.parse_args(argv)
     runs = {"envnet": args.envnet, "objnet": args.objnet, "vunet": args.vunet}
     refine = {"refine_iters": REFINE_ITERS, "objnet_roi": DEFAULT_ROI} if args.vunet else {}
@@ -161,6 +168,9 @@ def main(argv: list[str] | None = None) -> int:
         result["gs_val"] = swapped_reading(args.objnet, args.gs_val, seed=args.seed)
         for name, s in result["gs_val"].items():
             print(_row("wheeled pairs", f"objnet, {name}", s))
+    if args.carry:
+        result["carry"] = swapped_reading(args.objnet, args.carry, seed=args.seed, shares=(0.0,))["as is"]
+        print(_row("carried-object pairs", "objnet", result["carry"]))
     if args.out:
         Path(args.out).mkdir(parents=True, exist_ok=True)
         (Path(args.out) / "object_reading.json").write_text(json.dumps({"args": vars(args), **result}, indent=1))

@@ -31,6 +31,7 @@ from exdof.geometry.se3 import (
     mean_rotation,
     planar_to_pose,
     pose_to_action,
+    pose_to_planar,
     random_rotation,
     rotation_angle,
     rotation_between,
@@ -823,3 +824,23 @@ def test_rotation_between_turns_a_onto_b_by_their_angle(a, b, opposite):
     # The smallest such rotation: its angle is the angle between the two directions.
     between = math.acos(max(-1.0, min(1.0, float(a @ b / (a.norm() * b.norm())))))
     assert abs(float(rotation_angle(R)) - between) < 1e-6
+
+
+def test_rotation_between_in_float32_nearly_opposite_and_refuses_zero():
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(5000, 3, generator=g)
+    b = -2.5 * a + 1e-6 * torch.randn(5000, 3, generator=g)
+    R = rotation_between(a, b)
+    assert R.dtype == torch.float32 and R.shape == (5000, 3, 3)
+    err = (R @ (a / a.norm(dim=-1, keepdim=True))[..., None])[..., 0] - b / b.norm(dim=-1, keepdim=True)
+    assert float(err.abs().max()) < 1e-5
+    assert rotation_between(torch.tensor([1.0, 0, 0]), torch.zeros(7, 3) + torch.tensor([0, 1.0, 0])).shape == (7, 3, 3)
+    with pytest.raises(RotationError):
+        rotation_between(torch.zeros(3), torch.ones(3))
+
+
+def test_pose_to_planar_inverts_planar_to_pose():
+    g = torch.Generator().manual_seed(1)
+    p = torch.rand(100, 3, generator=g, dtype=F64) * torch.tensor([4.0, 4.0, 2 * math.pi], dtype=F64) - 2.0
+    p[:, 2] = torch.remainder(p[:, 2] + math.pi, 2 * math.pi) - math.pi
+    torch.testing.assert_close(pose_to_planar(planar_to_pose(p)), p, atol=1e-12, rtol=0)

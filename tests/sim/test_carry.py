@@ -13,7 +13,7 @@ from exdof.data.samples import DEFAULT_ROI, SampleConfig, Windows, augment, roi_
 from exdof.errors import ConfigError
 from exdof.geometry import action_to_pose, planar_to_pose
 from exdof.sim import make_world
-from exdof.sim.carry import CarryConfig, carried_track, planar_compose, planar_inverse
+from exdof.sim.carry import CarryConfig, carried_track
 from exdof.sim.objects import CENTRE_HEIGHT
 from exdof.sim.wheeled import ExplorerConfig, camera_mount, explore
 
@@ -26,13 +26,6 @@ def _poses(planar: np.ndarray, z: float = 0.0) -> np.ndarray:
     T = planar_to_pose(torch.as_tensor(planar, dtype=torch.float64)).numpy()
     T[:, 2, 3] = z
     return T
-
-
-def test_planar_compose_and_inverse_are_the_4x4_products():
-    rng = np.random.default_rng(0)
-    a, b = rng.normal(size=(20, 3)), rng.normal(size=(20, 3))
-    np.testing.assert_allclose(_poses(planar_compose(a, b)), _poses(a) @ _poses(b), atol=1e-12)
-    np.testing.assert_allclose(_poses(planar_inverse(a)), np.linalg.inv(_poses(a)), atol=1e-12)
 
 
 def test_the_odometry_is_the_cameras_motion_relative_to_the_object():
@@ -58,7 +51,8 @@ def test_the_odometry_is_the_cameras_motion_relative_to_the_object():
     in_base = np.linalg.inv(_poses(base)) @ obj
     shift = np.linalg.norm(in_base[:, :2, 3] - in_base[:1, :2, 3], axis=1)
     assert 0.01 < shift.max() <= cfg.radius + 1e-9
-    assert np.abs(track.world[:, 2] - base[:, 2] - (track.world[0, 2] - base[0, 2])).max() <= cfg.yaw + 1e-9
+    turn = np.angle(np.exp(1j * (track.world[:, 2] - base[:, 2] - (track.world[0, 2] - base[0, 2]))))
+    assert np.abs(turn).max() <= cfg.yaw + 1e-9
 
 
 def test_carry_config_is_checked():
@@ -92,11 +86,15 @@ def test_collection_writes_one_episode_per_segment_with_the_object_at_its_focus(
         assert ep.attrs["object"] == track.object
         np.testing.assert_allclose(ep["base_pose"][...], track.base_in_object)
         np.testing.assert_allclose(ep["focus"][...], track.focus)
-        # The object shows where the focus projects: the pixels that differ from the same
+        # The frame is the world rendered with the object at its pose (place, height, heading),
+        # and the object shows where the focus projects: the pixels that differ from the same
         # frame rendered without it surround that point.
         i = SEGMENT // 2
         x, y, yaw = base[k * SEGMENT + i]
         T = world.set_wheeled_pose(x, y, yaw, T_c)
+        world.place_object(track.object, *track.world[i], z=track.z)
+        np.testing.assert_array_equal(ep["images"][i], world.render(T, cam))
+        world.park_object(track.object)
         empty = world.render(T, cam).astype(int)
         changed = np.abs(ep["images"][i].astype(int) - empty).sum(-1) > 30
         assert changed.sum() >= 4
@@ -145,3 +143,60 @@ def test_carried_windows_are_objnet_data(carried):
     batch = torch.utils.data.default_collate([w[0], w[1]])
     with pytest.raises(ValueError, match="carried object"):
         augment(batch, SampleConfig(horizon=4, mode="gs+"), None, torch.Generator().manual_seed(0), camera=w.camera)
+
+
+def test_a_still_segment_holds_the_robot_and_moves_the_object(tmp_path):
+    out = tmp_path / "still"
+    args = ["sim", "collect", "--robot", "wheeled", "--worlds", "wheeled/1", "--frames", "12", "--size", "16"]
+    assert main([*args, "--rate", str(RATE), "--carry", "6", "--carry-still", "1", "--out", str(out)]) == 0
+    ds = Dataset(out)
+    assert len(ds) == 2 and ds.meta["carry"]["still"] == 1.0
+    for k in range(2):
+        ep = ds.episode(k)
+        C = ep["camera_pose"][...]
+        np.testing.assert_array_equal(C, np.broadcast_to(C[:1], C.shape))  # the scene is still
+        assert not ep["commands"][...].any()
+        assert np.ptp(ep["focus"][...], axis=0).max() > 1e-3  # the object wanders in the view
+        assert np.ptp(ep["base_pose"][...], axis=0).max() > 1e-3  # and the odometry with it
+
+
+def test_a_mixed_batch_aims_only_the_carried_windows_and_plain_batches_draw_as_before(carried, tmp_path):
+    out, _ = carried
+    plain = tmp_path / "plain"
+    assert main(["sim", "collect", "--robot", "wheeled", "--worlds", "wheeled/2", "--frames", "8", "--size", "32",
+                 "--camera-pitch", "0.3", "--out", str(plain)]) == 0  # fmt: skip
+    a, b = Windows(out, horizon=4, stride=1), Windows(plain, horizon=4, stride=1)
+    cfg = SampleConfig(horizon=4, mode="gs+", roi=DEFAULT_ROI)
+    mixed = torch.utils.data.default_collate([a[0], b[0], a[3], b[2]])
+    none = {**mixed, "focus": torch.full_like(mixed["focus"], torch.nan)}
+    got = augment(mixed, cfg, None, torch.Generator().manual_seed(5), camera=a.camera)
+    drawn = augment(none, cfg, None, torch.Generator().manual_seed(5), camera=a.camera)
+    plain_rows = [1, 3]
+    torch.testing.assert_close(got["rotation"][plain_rows], drawn["rotation"][plain_rows], rtol=0, atol=0)
+    torch.testing.assert_close(got["images"][plain_rows], drawn["images"][plain_rows], rtol=0, atol=0)
+    assert (got["rotation"][[0, 2]] - drawn["rotation"][[0, 2]]).abs().max() > 0.1
+    # A batch without any focus draws exactly what it drew before focus existed.
+    g1, g2 = torch.Generator().manual_seed(9), torch.Generator().manual_seed(9)
+    old = {k: v for k, v in none.items() if k != "focus"}
+    x, y = augment(none, cfg, None, g1, camera=a.camera), augment(old, cfg, None, g2, camera=a.camera)
+    torch.testing.assert_close(x["rotation"], y["rotation"], rtol=0, atol=0)
+    assert torch.equal(g1.get_state(), g2.get_state())
+
+
+def test_carried_data_is_refused_where_its_odometry_would_be_misread(carried):
+    out, _ = carried
+    w = Windows(out, horizon=4, stride=1)
+    batch = torch.utils.data.default_collate([w[0], w[1]])
+    with pytest.raises(ValueError, match="carried object"):
+        augment(batch, SampleConfig(horizon=4, mode="arm", roi=DEFAULT_ROI), None, torch.Generator(), camera=w.camera)
+    from exdof.data.lerobot import export_lerobot
+
+    with pytest.raises(ValueError, match="carried object"):
+        export_lerobot(out, out.parent / "lerobot", mode="gs+")
+
+
+def test_a_carried_dataset_previews_with_its_object_in_the_roi(carried, tmp_path):
+    from exdof.data.report import preview_figure
+
+    out, _ = carried
+    assert preview_figure(out, tmp_path / "preview.png", horizon=4).stat().st_size > 0

@@ -53,6 +53,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="wheeled: an object rides before the camera and wanders against the scene, the odometry is the "
         "object's (ObjNet's data, exdof.sim.carry); episodes of FRAMES frames, one object each",
     )
+    co.add_argument(
+        "--carry-still",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="with --carry: the share of episodes in which the robot stands still while the object wanders",
+    )
+    co.add_argument(
+        "--carry-radius", type=float, default=0.08, help="with --carry: how far the object wanders, m (default 0.08)"
+    )
     co.set_defaults(func=run_collect)
     sm = ssub.add_parser(
         "self-mask",
@@ -88,7 +98,9 @@ def run_collect(args: argparse.Namespace) -> int:
             args.rate,
             T_c,
             args.near_obstacles,
-            carry=None if args.carry is None else CarryConfig(segment=args.carry),
+            carry=None
+            if args.carry is None
+            else CarryConfig(segment=args.carry, still=args.carry_still, radius=args.carry_radius),
         )
     except ValueError as exc:  # the ValueError-kind ExdofErrors (ConfigError, WorldError, ...); others reach main
         raise SystemExit(f"exdof sim collect: error: {exc}") from None

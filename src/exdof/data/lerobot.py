@@ -318,6 +318,11 @@ def export_lerobot(
         raise ConfigError(
             f"{data} holds {robot} data: export it with --mode {'arm' if robot == 'arm' else 'gs- or gs+'}"
         )
+    if ds.meta.get("carry") is not None:
+        raise DatasetError(
+            f"{data} is a carried object's data (exdof.sim.carry): its odometry is the object's, which a "
+            "LeRobot action cannot say; it trains ObjNet here and is not exported"
+        )
     cam = camera_from_meta(ds.meta["camera"])
     fps = ds.meta.get("rate_hz")
     if fps is None or abs(fps - round(fps)) > 1e-9:

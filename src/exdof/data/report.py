@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from exdof.data.samples import HORIZON, SampleConfig, Windows, augment
+from exdof.data.samples import DEFAULT_ROI, HORIZON, SampleConfig, Windows, augment
 from exdof.data.store import Dataset
 from exdof.images import check_image_suffix
 from exdof.viz import FIGURE_SUFFIXES, save_figure
@@ -98,8 +98,10 @@ def preview_figure(root: str | Path, path: str | Path, index: int = 0, seed: int
     T_c = ds.meta.get("T_c")
     wheeled = "base_pose" in item and T_c is not None
     gen = torch.Generator().manual_seed(seed)
-    before = augment(batch, SampleConfig(horizon=horizon, mode="gs-" if wheeled else "arm"), T_c, gen)
-    after = augment(batch, SampleConfig(horizon=horizon, mode="gs+"), T_c, gen) if wheeled else before
+    # A carried object's windows are ObjNet's, with an RoI; VCR turns them to it (exdof.sim.carry).
+    roi = DEFAULT_ROI if ds.meta.get("carry") is not None else None
+    before = augment(batch, SampleConfig(horizon=horizon, mode="gs-" if wheeled else "arm", roi=roi), T_c, gen)
+    after = augment(batch, SampleConfig(horizon=horizon, mode="gs+", roi=roi), T_c, gen) if wheeled else before
     fig, axes = plt.subplots(2, 3, figsize=(15, 6.5))
     for r, (s, label) in enumerate(((before, "original"), (after, "after VCR"))):
         for c, k in enumerate((0, horizon)):

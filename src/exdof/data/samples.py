@@ -61,8 +61,8 @@ __all__ = [
     "goal_pairs",
     "rotate_goals",
     "swap_scene",
-    "roi_centre_ray",
     "roi_mask",
+    "roi_centre_ray",
     "uniform_rotvecs",
 ]
 
@@ -237,12 +237,14 @@ class Windows(torch.utils.data.Dataset):
     def step_motion(self, quantile: float = 0.99) -> tuple[float, float]:
         """The ``quantile`` of the camera's per-step motion over every step of these windows:
         ``(translation norm m, rotation angle rad)`` of ``C(k)^-1 C(k + stride)``. A virtual
-        rotation changes neither (it conjugates the motion), so it holds for every mode."""
+        rotation changes neither (it conjugates the motion), so it holds for every mode. ``C`` is
+        the camera's pose, or for a carried object's data (:mod:`exdof.sim.carry`) the pose its
+        odometry gives the camera (``base_pose`` T_c): the motion the labels ask for."""
         from exdof.geometry import rotation_angle
 
         trans, rot = [], []
         for e in sorted({e for e, _ in self.index}):
-            C = torch.as_tensor(self.ds.episode(e)["camera_pose"][...], dtype=torch.float64)
+            C = self._label_poses(e)
             if C.shape[0] <= self.stride:
                 continue
             rel = invert_pose(C[: -self.stride]) @ C[self.stride :]
@@ -252,6 +254,14 @@ class Windows(torch.utils.data.Dataset):
             raise DatasetError(f"{self.root}: no step of {self.stride} frames to measure")
         t, r = torch.cat(trans), torch.cat(rot)
         return float(torch.quantile(t, quantile)), float(torch.quantile(r, quantile))
+
+    def _label_poses(self, e: int) -> Tensor:
+        """``(T, 4, 4)`` float64: the camera poses whose motion episode ``e``'s labels are."""
+        ep = self.ds.episode(e)
+        if self.ds.meta.get("carry") is not None and self.T_c is not None:
+            base = planar_to_pose(torch.as_tensor(ep["base_pose"][...], dtype=torch.float64))
+            return base @ torch.as_tensor(self.T_c, dtype=torch.float64)
+        return torch.as_tensor(ep["camera_pose"][...], dtype=torch.float64)
 
     def _episode(self, e: int) -> dict:
         """Episode ``e``, opened lazily per worker process: the images stay on disk (read per
@@ -328,23 +338,35 @@ def roi_centre_ray(cam: DualFisheye, roi: tuple[float, float, float, float]) -> 
     return cam.R_body_from_optical.to(torch.float64)[0] @ ray
 
 
+def _focus(batch: dict) -> Tensor | None:
+    """The batch's ``focus`` ``(B, N+1, 3)`` float64 on the CPU (NaN where a window has none), or ``None``."""
+    focus = batch.get("focus")
+    return None if focus is None else torch.as_tensor(focus).to("cpu", torch.float64)
+
+
+def _check_carried(batch: dict, config: SampleConfig) -> None:
+    """A :class:`DatasetError` where a window with a focus (a carried object's, whose odometry is
+    the object's: :mod:`exdof.sim.carry`) would train without an RoI or in ``arm`` mode (which
+    reads the camera's poses in the world, not the odometry)."""
+    f = _focus(batch)
+    if f is None or not bool(torch.isfinite(f).all(-1).all(-1).any()):
+        return
+    if config.roi is None or config.mode == "arm":
+        raise DatasetError(
+            "windows with a focus are a carried object's data (their odometry is the object's, "
+            "exdof.sim.carry): they train ObjNet, with an RoI, in gs+ or gs- mode"
+        )
+
+
 def _aimed(T: Tensor, batch: dict, config: SampleConfig, cam: DualFisheye, generator: torch.Generator) -> Tensor:
     """``T`` ``(B, 3, 3)`` with the VCR rotation of every window that has a focus (a carried
     object, :mod:`exdof.sim.carry`) replaced by one that shows its focus (the mean direction
     over the window) at the RoI's centre, turned about that ray at random; the others as drawn
     (and no draw at all when no window has a focus)."""
-    focus = batch.get("focus")
-    if focus is None:
+    f = _focus(batch)
+    carried = None if f is None else torch.isfinite(f).all(-1).all(-1)
+    if carried is None or not bool(carried.any()):
         return T
-    f = torch.as_tensor(np.asarray(focus), dtype=torch.float64)  # (B, N+1, 3)
-    carried = torch.isfinite(f).all(-1).all(-1)
-    if not bool(carried.any()):
-        return T
-    if config.roi is None:
-        raise DatasetError(
-            "windows with a focus are a carried object's data (their odometry is the object's, "
-            "exdof.sim.carry): they train ObjNet, with an RoI"
-        )
     ahead = (f / torch.linalg.vector_norm(f, dim=-1, keepdim=True)).mean(1)  # (B, 3)
     r = roi_centre_ray(cam, config.roi).expand_as(ahead)
     psi = torch.rand(ahead.shape[0], generator=generator, dtype=torch.float64) * (2 * torch.pi)
@@ -379,6 +401,7 @@ def augment(
     frames = images.permute(0, 1, 4, 2, 3)  # (B, N+1, 3, H, 2H), a strided uint8 view
     body = torch.as_tensor(batch["mask"], device=device)  # (B, H, 2H)
     cam_pose = torch.as_tensor(batch["camera_pose"], dtype=torch.float64, device=device)
+    _check_carried(batch, config)
     if config.mode == "gs+":
         T = random_rotation(B, generator=generator, max_angle=config.max_angle, dtype=torch.float64).to(device)
         T = _aimed(T, batch, config, cam, generator)

@@ -31,6 +31,7 @@ from exdof.geometry.se3 import matrix_to_rpy as matrix_to_rpy
 from exdof.geometry.se3 import mean_rotation as mean_rotation
 from exdof.geometry.se3 import planar_to_pose as planar_to_pose
 from exdof.geometry.se3 import pose_to_action as pose_to_action
+from exdof.geometry.se3 import pose_to_planar as pose_to_planar
 from exdof.geometry.se3 import random_rotation as random_rotation
 from exdof.geometry.se3 import rotation_angle as rotation_angle
 from exdof.geometry.se3 import rotation_between as rotation_between

@@ -38,6 +38,7 @@ __all__ = [
     "matrix_to_rpy",
     "mean_rotation",
     "planar_to_pose",
+    "pose_to_planar",
     "pose_to_action",
     "random_rotation",
     "rotation_angle",
@@ -223,12 +224,16 @@ def matrix_to_axis_angle(R: Tensor) -> Tensor:
 def rotation_between(a: Tensor, b: Tensor) -> Tensor:
     """The smallest rotation ``R`` ``(..., 3, 3)`` with ``R @ a/|a| = b/|b|``, for directions
     ``a``, ``b`` ``(..., 3)`` (broadcast). Opposite directions turn by pi about an axis normal
-    to ``a``."""
+    to ``a``. Computed in float64 (float32 cannot tell nearly opposite directions apart), returned
+    in the inputs' dtype."""
     _check_last(a, (3,), "a")
     _check_last(b, (3,), "b")
-    a, b = torch.broadcast_tensors(a, b)
-    a = a / torch.linalg.vector_norm(a, dim=-1, keepdim=True)
-    b = b / torch.linalg.vector_norm(b, dim=-1, keepdim=True)
+    dtype = torch.promote_types(a.dtype, b.dtype)
+    a, b = torch.broadcast_tensors(a.double(), b.double())
+    na, nb = torch.linalg.vector_norm(a, dim=-1, keepdim=True), torch.linalg.vector_norm(b, dim=-1, keepdim=True)
+    if bool((na == 0).any() or (nb == 0).any()):
+        raise RotationError("rotation_between needs two non-zero directions")
+    a, b = a / na, b / nb
     axis = torch.linalg.cross(a, b)
     sin, cos = torch.linalg.vector_norm(axis, dim=-1), (a * b).sum(-1).clamp(-1.0, 1.0)
     # Where a and b (nearly) oppose, any axis normal to a: a x e for the basis vector e least
@@ -238,7 +243,7 @@ def rotation_between(a: Tensor, b: Tensor) -> Tensor:
     opposite = (sin < 1e-9)[..., None] & (cos < 0)[..., None]
     axis = torch.where(opposite, normal, axis)
     unit = axis / torch.linalg.vector_norm(axis, dim=-1, keepdim=True).clamp_min(1e-30)
-    return axis_angle_to_matrix(unit * torch.atan2(sin, cos)[..., None].where(~opposite, torch.pi))
+    return axis_angle_to_matrix(unit * torch.atan2(sin, cos)[..., None].where(~opposite, torch.pi)).to(dtype)
 
 
 def _w_minus_sin(w: Tensor) -> Tensor:
@@ -368,6 +373,13 @@ def planar_to_pose(xy_yaw: Tensor) -> Tensor:
     _check_last(xy_yaw, (3,), "xy_yaw")
     zero = torch.zeros_like(xy_yaw[..., :1])
     return action_to_pose(torch.cat([xy_yaw[..., :2], zero, zero, zero, xy_yaw[..., 2:]], dim=-1))
+
+
+def pose_to_planar(T: Tensor) -> Tensor:
+    """3-D poses ``(..., 4, 4)`` -> planar poses ``(..., 3)`` = (x, y, yaw): the inverse of
+    :func:`planar_to_pose` for poses on the plane (the yaw of the rotation's x axis otherwise)."""
+    _check_last(T, (4, 4), "T")
+    return torch.stack([T[..., 0, 3], T[..., 1, 3], torch.atan2(T[..., 1, 0], T[..., 0, 0])], -1)
 
 
 def expand_action(T_ad: Tensor, T: Tensor, T_c: Tensor) -> Tensor:

@@ -27,11 +27,13 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from exdof.errors import ConfigError
+from exdof.geometry import invert_pose, planar_to_pose, pose_to_planar
 from exdof.sim.objects import CENTRE_HEIGHT, OBJECTS
 
-__all__ = ["CarriedTrack", "CarryConfig", "carried_track", "planar_compose", "planar_inverse"]
+__all__ = ["CarriedTrack", "CarryConfig", "carried_track"]
 
 
 @dataclass(frozen=True)
@@ -47,9 +49,13 @@ class CarryConfig:
         azimuth: (min, max) of its angle left of the forward axis (rad).
         radius: the furthest the object wanders from its place, in the floor's plane (m).
         yaw: the most it turns from its heading (rad).
-        speed: the standard deviation of its wandering speed (m/s), smooth over ``tau`` s.
+        speed: the standard deviation of each component (x, y) of its wandering velocity
+            (m/s), smooth over ``tau`` s; it turns its velocity back where it reaches ``radius``.
         yaw_rate: the same for its turning (rad/s).
         tau: the correlation time of the wandering velocities (s).
+        still: the share of segments in which the robot stands still (at the segment's first
+            pose) while the object wanders: the scene then matches from frame to frame and
+            only the object moves, as where object reaching hands over to ObjNet.
     """
 
     segment: int = 60
@@ -61,6 +67,7 @@ class CarryConfig:
     speed: float = 0.15
     yaw_rate: float = 0.3
     tau: float = 1.0
+    still: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("distance", "elevation", "azimuth"):
@@ -71,6 +78,8 @@ class CarryConfig:
             raise ConfigError(f"carry segment must be >= 2 frames, got {self.segment}")
         if min(self.distance) <= self.radius:
             raise ConfigError(f"the object would reach the camera: distance {self.distance}, radius {self.radius}")
+        if not 0.0 <= self.still <= 1.0:
+            raise ConfigError(f"carry still is a share in [0, 1], got {self.still}")
         if min(self.radius, self.yaw, self.speed, self.yaw_rate) < 0 or self.tau <= 0:
             raise ConfigError("carry radius, yaw, speed and yaw_rate must be >= 0 and tau > 0")
 
@@ -92,20 +101,6 @@ class CarriedTrack:
     z: float
     base_in_object: np.ndarray
     focus: np.ndarray
-
-
-def planar_compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a * b`` of planar poses ``(..., 3)`` (x, y, yaw): ``b`` given in ``a``'s frame."""
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    x = a[..., 0] + c * b[..., 0] - s * b[..., 1]
-    y = a[..., 1] + s * b[..., 0] + c * b[..., 1]
-    return np.stack([x, y, a[..., 2] + b[..., 2]], -1)
-
-
-def planar_inverse(a: np.ndarray) -> np.ndarray:
-    """The inverse of planar poses ``(..., 3)``."""
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    return np.stack([-c * a[..., 0] - s * a[..., 1], s * a[..., 0] - c * a[..., 1], -a[..., 2]], -1)
 
 
 def _walk(n: int, dt: float, sigma: float, bound: float, tau: float, rng: np.random.Generator, dims: int) -> np.ndarray:
@@ -146,10 +141,11 @@ def carried_track(
     z = float(centre_base[2] - CENTRE_HEIGHT[name])
     centre = np.concatenate([in_base[:, :2], np.full((n, 1), centre_base[2]), np.ones((n, 1))], 1)
     focus = (np.linalg.inv(np.asarray(T_c, dtype=np.float64)) @ centre[..., None])[:, :3, 0]
+    B, P = (planar_to_pose(torch.from_numpy(p)) for p in (base, in_base))  # (T, 4, 4) float64
     return CarriedTrack(
         object=name,
-        world=planar_compose(base, in_base),
+        world=pose_to_planar(B @ P).numpy(),
         z=z,
-        base_in_object=planar_inverse(in_base),
+        base_in_object=pose_to_planar(invert_pose(P)).numpy(),
         focus=focus,
     )

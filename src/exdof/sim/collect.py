@@ -8,6 +8,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
 from multiprocessing import get_context
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
@@ -18,6 +19,9 @@ from exdof.geometry import DualFisheye
 from exdof.provenance import provenance
 from exdof.sim.carry import CarryConfig
 
+if TYPE_CHECKING:
+    from exdof.sim.wheeled import ExplorerConfig
+
 __all__ = ["collect", "collect_world", "episode_name"]
 
 #: The defaults of a collection: pixels per lens, and the recording rate in Hz (like GS4's).
@@ -26,7 +30,12 @@ RATE_HZ = 3.0
 
 
 def _meta(
-    robot: str, size: int, command: str, rate_hz: float = RATE_HZ, T_c: np.ndarray | None = None, carry=None
+    robot: str,
+    size: int,
+    command: str,
+    rate_hz: float = RATE_HZ,
+    T_c: np.ndarray | None = None,
+    carry: CarryConfig | None = None,
 ) -> dict:
     from exdof.sim.ur3e import T_FLANGE_FROM_CAMERA
     from exdof.sim.wheeled import default_T_c
@@ -74,7 +83,8 @@ def collect_world(
     writer = DatasetWriter(out, _meta(robot, size, " ".join(sys.argv), rate_hz, T_c, carry))
     name = episode_name(robot, world_name, seed)
     if carry is not None:
-        return _collect_carried(writer, name, world_name, frames, size, seed, position, rate_hz, T_c, carry)
+        explorer = ExplorerConfig(rate_hz=rate_hz, near_obstacles=near_obstacles)
+        return _collect_carried(writer, name, world_name, frames, size, seed, position, explorer, T_c, carry)
     if writer.has_episode(name):
         return "skipped"
     world = make_world(world_name)
@@ -194,16 +204,18 @@ def _collect_carried(
     size: int,
     seed: int,
     position: int,
-    rate_hz: float,
+    explorer: ExplorerConfig,
     T_c: np.ndarray | None,
     carry: CarryConfig,
 ) -> str:
     """The wheeled run of ``frames`` frames with an object carried before its camera, written
     as episodes ``<name>-c<k>`` of ``carry.segment`` frames (a last shorter part is dropped),
-    each with its own object, place and walk; resumable per episode."""
+    each with its own object, place and walk (a share ``carry.still`` of them with the robot
+    standing still); resumable per episode. ``explorer``: the robot's
+    :class:`~exdof.sim.wheeled.ExplorerConfig` (its rate is the frames')."""
     from exdof.sim import make_world
     from exdof.sim.carry import carried_track
-    from exdof.sim.wheeled import ExplorerConfig, explore
+    from exdof.sim.wheeled import explore
 
     segments = frames // carry.segment
     names = [f"{name}-c{k:03d}" for k in range(segments)]
@@ -211,19 +223,23 @@ def _collect_carried(
         return "skipped"
     world = make_world(world_name)
     cam = DualFisheye(size)
-    traj = explore(world.layout, frames, seed=seed, config=ExplorerConfig(rate_hz=rate_hz), T_c=T_c)
+    traj = explore(world.layout, frames, seed=seed, config=explorer, T_c=T_c)
+    rate_hz = explorer.rate_hz
     bar = tqdm(total=segments * carry.segment, desc=f"{world_name:>12}", position=position, leave=False, unit="frame")
     for k, ep_name in enumerate(names):
         part = slice(k * carry.segment, (k + 1) * carry.segment)
+        base, commands = traj.base[part], traj.commands[part]
+        if np.random.default_rng([seed, k, 1]).random() < carry.still:  # the robot waits where it is
+            base, commands = np.repeat(base[:1], len(base), 0), np.zeros_like(commands)
         # Each segment draws from its own seed: a resumed collection makes the same episodes.
-        track = carried_track(traj.base[part], traj.T_c, rate_hz, np.random.default_rng([seed, k]), carry)
+        track = carried_track(base, traj.T_c, rate_hz, np.random.default_rng([seed, k]), carry)
         if writer.has_episode(ep_name):
             bar.update(carry.segment)
             continue
         arrays = ("images", "t", "camera_pose", "commands", "base_pose", "focus")
         ep = writer.episode(ep_name, arrays, world=world_name, seed=seed, object=track.object)
         for i, f in enumerate(range(part.start, part.stop)):
-            x, y, yaw = traj.base[f]
+            x, y, yaw = base[i]
             T = world.set_wheeled_pose(x, y, yaw, traj.T_c)
             if i == 0:
                 mask = world.robot_mask(T, cam)
@@ -232,7 +248,7 @@ def _collect_carried(
                 images=world.render(T, cam),
                 t=traj.t[f],
                 camera_pose=T,
-                commands=traj.commands[f],
+                commands=commands[i],
                 base_pose=track.base_in_object[i],
                 focus=track.focus[i],
             )

@@ -168,6 +168,8 @@ class OptimConfig:
             raise ConfigError(f"lr_decay must be within 0..steps ({self.steps}), got {self.lr_decay}")
         if self.k_r < 0 or self.k_i < 0:
             raise ConfigError(f"k_i and k_r must be >= 0, got {self.k_i} and {self.k_r}")
+        if self.k_i == 0 and self.k_a == 0:
+            raise ConfigError("k_i = 0 needs k_a > 0: the loss would be the regulariser alone")
         if self.k_a < 0:
             raise ConfigError(f"k_a must be >= 0, got {self.k_a}")
 
