@@ -338,37 +338,32 @@ def roi_centre_ray(cam: DualFisheye, roi: tuple[float, float, float, float]) -> 
     return cam.R_body_from_optical.to(torch.float64)[0] @ ray
 
 
-def _focus(batch: dict) -> Tensor | None:
-    """The batch's ``focus`` ``(B, N+1, 3)`` float64 on the CPU (NaN where a window has none), or ``None``."""
+def _carried(batch: dict, config: SampleConfig) -> tuple[Tensor, Tensor] | None:
+    """The batch's ``focus`` ``(B, N+1, 3)`` float64 on the CPU and which windows have one
+    ``(B,)`` bool (a carried object's, :mod:`exdof.sim.carry`), or ``None`` where none has. A
+    :class:`DatasetError` where such windows would train without an RoI or in ``arm`` mode
+    (which reads the camera's poses in the world, not their odometry, the object's)."""
     focus = batch.get("focus")
-    return None if focus is None else torch.as_tensor(focus).to("cpu", torch.float64)
-
-
-def _check_carried(batch: dict, config: SampleConfig) -> None:
-    """A :class:`DatasetError` where a window with a focus (a carried object's, whose odometry is
-    the object's: :mod:`exdof.sim.carry`) would train without an RoI or in ``arm`` mode (which
-    reads the camera's poses in the world, not the odometry)."""
-    f = _focus(batch)
-    if f is None or not bool(torch.isfinite(f).all(-1).all(-1).any()):
-        return
+    if focus is None:
+        return None
+    f = torch.as_tensor(focus).to("cpu", torch.float64)
+    carried = torch.isfinite(f).all(-1).all(-1)
+    if not bool(carried.any()):
+        return None
     if config.roi is None or config.mode == "arm":
         raise DatasetError(
             "windows with a focus are a carried object's data (their odometry is the object's, "
             "exdof.sim.carry): they train ObjNet, with an RoI, in gs+ or gs- mode"
         )
+    return f, carried
 
 
-def _aimed(T: Tensor, batch: dict, config: SampleConfig, cam: DualFisheye, generator: torch.Generator) -> Tensor:
-    """``T`` ``(B, 3, 3)`` with the VCR rotation of every window that has a focus (a carried
-    object, :mod:`exdof.sim.carry`) replaced by one that shows its focus (the mean direction
-    over the window) at the RoI's centre, turned about that ray at random; the others as drawn
-    (and no draw at all when no window has a focus)."""
-    f = _focus(batch)
-    carried = None if f is None else torch.isfinite(f).all(-1).all(-1)
-    if carried is None or not bool(carried.any()):
-        return T
+def _aimed(T: Tensor, f: Tensor, carried: Tensor, roi: tuple, cam: DualFisheye, generator: torch.Generator) -> Tensor:
+    """``T`` ``(B, 3, 3)`` with the VCR rotation of every ``carried`` window replaced by one
+    that shows its focus ``f`` (the mean direction over the window) at the centre of ``roi``,
+    turned about that ray at random; the others as drawn."""
     ahead = (f / torch.linalg.vector_norm(f, dim=-1, keepdim=True)).mean(1)  # (B, 3)
-    r = roi_centre_ray(cam, config.roi).expand_as(ahead)
+    r = roi_centre_ray(cam, roi).expand_as(ahead)
     psi = torch.rand(ahead.shape[0], generator=generator, dtype=torch.float64) * (2 * torch.pi)
     aim = rotation_between(r, torch.where(carried[:, None], ahead, r)) @ axis_angle_to_matrix(r * psi[:, None])
     return torch.where(carried[:, None, None].to(T.device), aim.to(T.device, T.dtype), T)
@@ -401,10 +396,11 @@ def augment(
     frames = images.permute(0, 1, 4, 2, 3)  # (B, N+1, 3, H, 2H), a strided uint8 view
     body = torch.as_tensor(batch["mask"], device=device)  # (B, H, 2H)
     cam_pose = torch.as_tensor(batch["camera_pose"], dtype=torch.float64, device=device)
-    _check_carried(batch, config)
+    carried = _carried(batch, config)  # checked in every mode; aimed in gs+ (no draw without one)
     if config.mode == "gs+":
         T = random_rotation(B, generator=generator, max_angle=config.max_angle, dtype=torch.float64).to(device)
-        T = _aimed(T, batch, config, cam, generator)
+        if carried is not None:
+            T = _aimed(T, *carried, config.roi, cam, generator)
     else:
         T = torch.eye(3, dtype=torch.float64, device=device).expand(B, 3, 3).clone()
     # Actions.

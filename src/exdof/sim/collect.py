@@ -17,7 +17,7 @@ from exdof.data.store import DatasetWriter, camera_meta
 from exdof.errors import ConfigError, WorldError
 from exdof.geometry import DualFisheye
 from exdof.provenance import provenance
-from exdof.sim.carry import CarryConfig
+from exdof.sim.carry import CarryConfig, carried_track
 
 if TYPE_CHECKING:
     from exdof.sim.wheeled import ExplorerConfig
@@ -214,7 +214,6 @@ def _collect_carried(
     standing still); resumable per episode. ``explorer``: the robot's
     :class:`~exdof.sim.wheeled.ExplorerConfig` (its rate is the frames')."""
     from exdof.sim import make_world
-    from exdof.sim.carry import carried_track
     from exdof.sim.wheeled import explore
 
     segments = frames // carry.segment
