@@ -27,13 +27,26 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     for k, mount in enumerate(PRESETS["smoke"].gs_mounts):
         assert Dataset(out / "data" / f"gs_{k}").meta["T_c"] == camera_mount(*mount).tolist()
     assert Dataset(out / "data" / "arm").meta["robot"] == "arm"
+    # The carried-object sets: the object rides in their meta, the still share as the preset's.
+    for c in PRESETS["smoke"].carried:
+        meta = Dataset(out / "data" / c.name).meta
+        assert meta["carry"]["still"] == c.still and meta["T_c"] == camera_mount(*c.mount).tolist()
     made = doc["stages"]["train"]["made"]
     assert set(made) == {f"{m}_{c}" for m in ("vunet", "envnet", "il") for c in ("gsminus", "gsplus", "arm")} | {
-        "objnet_gsplus"
+        "objnet_gsplus",
+        "objnet_gsplus_still",
+        "objnet_gsplus_carry",
     }
     assert all((Path(run) / "latest.json").exists() for run in made.values())
+    # Each ObjNet stage starts from the one before and reads its own data and lr.
+    for before, stage in zip(("objnet_gsplus", "objnet_gsplus_still"), PRESETS["smoke"].objnet_stages, strict=True):
+        cfg = json.loads((out / "runs" / stage.name / "config.json").read_text())["config"]
+        assert Path(cfg["init"]).name == before and cfg["optim"]["lr"] == stage.lr
+        assert [Path(d).name for d in cfg["val_data"]] == [stage.val] and cfg["sample"]["vcr_curriculum"] == 0
+    assert [Path(d).name for d in cfg["data"]] == ["gs_0", "gs_1", "carry_still", "carry_move"]
     manifest = json.loads((out / "manifest.json").read_text())
     assert set(manifest["envnet"]) == {"gs-", "gs+", "arm"} and set(manifest["full"]) == {"gs+"}
+    assert Path(manifest["full"]["gs+"]["objnet"]).name == "objnet_gsplus_carry"
     ev = doc["stages"]["eval"]["made"]
     # pose: (envnet, il) x 3 cells + envnet+refine + envnet+single + oracle + still = 10 methods;
     # RO: 3; object: envnet, full, full+refine, oracle, still = 5; 2 worlds, 1 trial
@@ -51,7 +64,7 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     digest = doc["stages"]["data"]["made"]["arm"]["digest"]
     assert digest == Dataset(out / "data" / "arm").digest() and f"| {digest[:12]} | none |" in report
     rows = [line for line in report.splitlines() if line.startswith(("| vunet_", "| envnet_", "| objnet_", "| il_"))]
-    assert len(rows) == 10 and all(" | 4 | " in r for r in rows)
+    assert len(rows) == 12 and all(" | 4 | " in r for r in rows)
     assert (out / "report_figures" / "training_curves.png").stat().st_size > 10_000
     # Rerun the last stages: everything finished is skipped.
     doc = reproduce("smoke", out, ("eval", "report"))
@@ -158,7 +171,8 @@ def test_bad_input_is_refused(tmp_path):
         reproduce("smoke", tmp_path, ("train",), cells=("gs+",), models=("envnet",))
     with pytest.raises(ValueError, match="jobs"):
         reproduce("smoke", tmp_path, ("eval",), jobs=("table",))
-    with pytest.raises(ValueError, match="'object' needs envnet_gsplus, objnet_gsplus, vunet_gsplus, which are not"):
+    needs = "'object' needs envnet_gsplus, objnet_gsplus_carry, vunet_gsplus, which are not"
+    with pytest.raises(ValueError, match=needs):
         reproduce("smoke", tmp_path, ("eval",), jobs=("object",))
     with pytest.raises(ValueError, match="smoke"):
         reproduce("cpu", tmp_path, ())
@@ -170,6 +184,10 @@ def test_bad_input_is_refused(tmp_path):
 
     with pytest.raises(ConfigError, match="gs_mounts: one to 2 mounts"):
         replace(PRESETS["smoke"], gs_mounts=((0.9, 0.0),) * 3)
+    stage = replace(PRESETS["smoke"].objnet_stages[0], data=("carry_moon",))
+    with pytest.raises(ConfigError, match=r"objnet_gsplus_still.*\['carry_moon'\]"):
+        replace(PRESETS["smoke"], objnet_stages=(stage,))
+    assert replace(PRESETS["smoke"], objnet_stages=()).objnet == "objnet_gsplus"
 
 
 def test_periodic_bundle_write_while_a_job_runs(tmp_path):

@@ -8,14 +8,17 @@ Stages, each resumable (rerunning skips finished work) and recorded in ``DIR/rep
    Sim test worlds, as in the paper).
 2. ``train``: for each training-data cell ``gs-`` (GS data without VCR), ``gs+`` (GS data with
    VCR) and ``arm`` (arm data): VUNet-6DoF, EnvNet (through that VUNet) and IL; and ObjNet on
-   ``gs+``, fine-tuned from its EnvNet. One recipe for every cell, so only the data differs.
+   ``gs+``, fine-tuned from its EnvNet, then on GS data in which the wheeled robot carries an
+   object (:class:`ObjnetStage`, :class:`CarriedSet`). One recipe for every cell, so only the
+   data differs.
 3. ``eval``: random pose reaching with MPC (``envnet``), IL and RO on each cell, plus the
    ``oracle`` and ``still`` bounds; object reaching with EnvNet and Full on ``gs+``; in the Sim
    worlds ``arm/0..2`` and held-out worlds. The manifest of runs is ``DIR/manifest.json``.
 4. ``report``: ``DIR/report.md`` (Tables I and II beside the paper's numbers, with figures;
    the reproduction's own part, :mod:`exdof.reproduce.summary`).
 
-Layout of ``DIR``: ``data/{gs_0,gs_1,...,gs_val,arm}`` (one GS set per camera mount),
+Layout of ``DIR``: ``data/{gs_0,gs_1,...,gs_val,arm}`` (one GS set per camera mount) and the
+carried-object sets (``data/carry_*``),
 ``runs/<model>_<cell>``, ``eval/{pose,pose_ro,object}``, ``manifest.json``, ``report.md``,
 ``reproduce.json``.
 
@@ -50,7 +53,9 @@ from exdof.train.configs import MODELS, TRAIN_PRESETS
 __all__ = [
     "CELLS",
     "EVAL_JOBS",
+    "CarriedSet",
     "MODELS",
+    "ObjnetStage",
     "PACK_EVERY_S",
     "REFINED_VARIANTS",
     "REPRODUCE_PRESETS",
@@ -69,6 +74,54 @@ EVAL_JOBS = ("pose", "pose_ro", "object")
 #: rows are also bundled after each job, a run when it finishes), so a killed job loses at most
 #: this much of its rows, and a killed training run this much plus a checkpoint interval.
 PACK_EVERY_S = 600.0
+
+
+@dataclass(frozen=True)
+class CarriedSet:
+    """A GS set in which the wheeled robot carries an object (:mod:`exdof.sim.carry`;
+    docs/ablation.md, "A carried object"), made by the data stage as ``data/<name>``.
+
+    Attributes:
+        name: the set's folder under ``data/``.
+        worlds: wheeled worlds, one run of ``frames`` frames each, cut into episodes of
+            ``segment`` frames with one object each.
+        mount: the camera mount ``(height m, pitch rad)``.
+        seed: added to the reproduction's seed: other runs than the GS sets' in the same worlds.
+        segment, still, radius: :class:`~exdof.sim.carry.CarryConfig`'s.
+    """
+
+    name: str
+    worlds: tuple[str, ...]
+    frames: int
+    mount: tuple[float, float]
+    seed: int
+    segment: int = 60
+    still: float = 0.0
+    radius: float = 0.08
+
+
+@dataclass(frozen=True)
+class ObjnetStage:
+    """A fine-tune of ObjNet gs+ after its first run (the one before it: ObjNet gs+ or the stage
+    before), as ``runs/<name>``; the last stage's ObjNet is the evaluated and shipped one.
+
+    Attributes:
+        name: the run's folder under ``runs/``.
+        data: data sets under ``data/``; ``"gs"`` stands for the GS sets (one per mount).
+        val: the validation set under ``data/``.
+        steps: optimizer steps; the stage's lr anneals over its last ``lr_decay`` steps.
+        lr: its learning rate.
+        vcr_curriculum: steps over which VCR grows to uniform SO(3) (0: from the start; the
+            stage continues a network trained to the end of the curriculum).
+    """
+
+    name: str
+    data: tuple[str, ...]
+    val: str
+    steps: int
+    lr: float
+    lr_decay: int
+    vcr_curriculum: int = 0
 
 
 @dataclass(frozen=True)
@@ -91,6 +144,9 @@ class ReproducePreset:
         steps: optimizer steps per model.
         lr_decay: per model, the last steps over which its lr anneals to 0
             (:attr:`~exdof.train.OptimConfig.lr_decay`; absent: constant).
+        carried: the carried-object sets the data stage makes (:class:`CarriedSet`).
+        objnet_stages: ObjNet gs+'s fine-tunes after its first run, in order
+            (:class:`ObjnetStage`); the last one's ObjNet is the ``full`` controller's.
         policy: extra training settings of the policies (EnvNet, ObjNet, IL).
         controller: controller settings per evaluated controller (``envnet``, ``full``...),
             :class:`~exdof.control.ControllerConfig` fields, written to the manifest's
@@ -117,6 +173,8 @@ class ReproducePreset:
     gs_near_obstacles: float = 0.0
     steps: dict = field(default_factory=dict)
     lr_decay: dict = field(default_factory=dict)
+    carried: tuple[CarriedSet, ...] = ()
+    objnet_stages: tuple[ObjnetStage, ...] = ()
     policy: dict = field(default_factory=dict)
     controller: dict = field(default_factory=lambda: copy.deepcopy(REFINED_VARIANTS))
     eval_worlds: tuple[str, ...] = (*SIM_WORLDS, "heldout/0", "heldout/1", "heldout/2")
@@ -135,6 +193,16 @@ class ReproducePreset:
                 f"got {len(self.gs_mounts)}"
             )
         object.__setattr__(self, "size", TRAIN_PRESETS[self.train_preset]["size"])
+        sets = {"gs", "gs_val", "arm", *(c.name for c in self.carried)}
+        for stage in self.objnet_stages:
+            unknown = sorted({*stage.data, stage.val} - sets)
+            if unknown:
+                raise ConfigError(f"ObjNet stage {stage.name!r} reads {unknown}, which the data stage does not make")
+
+    @property
+    def objnet(self) -> str:
+        """The run name of the evaluated (and shipped) ObjNet: the last stage's."""
+        return self.objnet_stages[-1].name if self.objnet_stages else "objnet_gsplus"
 
 
 #: The policies' recipe (docs/ablation.md, chosen on Sim worlds only):
@@ -182,6 +250,25 @@ _CONTROLLERS = {
 #: pitched down as the arm's is over a desk, and two higher ones: the arm's camera heights
 #: span 0.6-1.3 m. (Under uniform SO(3) VCR a mount's pitch matters little; its height does.)
 _MOUNTS = ((0.9, 0.0), (0.6, 0.4), (1.1, 0.2), (1.3, 0.0))
+#: ObjNet's carried-object data and fine-tunes (docs/ablation.md, "A carried object": ObjNet
+#: `c5` then `c6`, Full 15.3% -> 38.0% of 150 Sim object trials). In static wheeled worlds the RoI
+#: and the rest of the view always ask for the same motion, so ObjNet trained on them reads the
+#: scene; with an object carried before the camera it learns the object's motion, but only where
+#: the robot stands still part of the time (``carry_still``), and it keeps the scene's alignment
+#: only when the wheeled data comes back (the second stage). Wheeled worlds only: 12 worlds x 900
+#: frames per set, one mount each; the validation set has other worlds and another mount.
+_W_EVEN, _W_ODD = tuple(f"wheeled/{i}" for i in range(0, 24, 2)), tuple(f"wheeled/{i}" for i in range(1, 24, 2))
+_CARRIED = (
+    CarriedSet("carry_still", _W_EVEN, 900, (0.9, 0.0), seed=1000, still=0.5, radius=0.12),
+    CarriedSet("carry_move", _W_EVEN, 900, (0.9, 0.0), seed=1000),
+    CarriedSet("carry_val", _W_ODD, 900, (0.6, 0.4), seed=2000, still=0.5, radius=0.12),
+)
+_OBJNET_STAGES = (
+    ObjnetStage("objnet_gsplus_still", ("carry_still",), "carry_val", steps=6000, lr=1e-3, lr_decay=2000),
+    ObjnetStage(
+        "objnet_gsplus_carry", ("gs", "carry_still", "carry_move"), "gs_val", steps=3000, lr=3e-4, lr_decay=1000
+    ),
+)
 
 #: The CPU reproduction (the shipped weights' preset); ``paper`` is it at the paper's sizes.
 _CPU = ReproducePreset(
@@ -201,6 +288,8 @@ _CPU = ReproducePreset(
     # -10.7 points).
     steps={"vunet": 6000, "envnet": 14000, "objnet": 14000, "il": 14000},
     lr_decay={"envnet": 2000, "objnet": 2000, "il": 2000},
+    carried=_CARRIED,
+    objnet_stages=_OBJNET_STAGES,
     policy=_POLICY,
     controller=copy.deepcopy(_CONTROLLERS),
 )
@@ -218,6 +307,8 @@ REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
         rate_hz=3.0,
         steps={"vunet": 4, "envnet": 4, "objnet": 4, "il": 4},
         lr_decay={"envnet": 2, "objnet": 2, "il": 2},
+        carried=tuple(replace(c, worlds=c.worlds[:1], frames=40, segment=20) for c in _CARRIED),
+        objnet_stages=tuple(replace(st, steps=4, lr_decay=2) for st in _OBJNET_STAGES),
         policy=_POLICY,
         controller=copy.deepcopy(_CONTROLLERS),
         eval_worlds=("arm/0", "heldout/0"),
@@ -238,6 +329,7 @@ REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
         arm_frames=70000,
         steps={"vunet": 100_000, "envnet": 100_000, "objnet": 50_000, "il": 50_000},
         lr_decay={"envnet": 14_000, "objnet": 7_000, "il": 7_000},  # the `cpu` share, 1/7
+        # (the carried-object sets and ObjNet's fine-tunes are the `cpu` preset's)
         pose_trials=250,
         ro_trials=50,
         object_trials=500,
@@ -294,27 +386,34 @@ def _jsonable(x):
 # ---------------------------------------------------------------------- stages
 def _data(p: ReproducePreset, out: Path, seed: int) -> dict:
     from exdof.data import Dataset
+    from exdof.sim.carry import CarryConfig
     from exdof.sim.collect import collect
     from exdof.sim.wheeled import camera_mount
 
     d = out / "data"
     made = {}
     near = p.gs_near_obstacles
+    # (name, robot, worlds, frames, camera mount, near_obstacles, seed, carry)
     sets = [
-        (f"gs_{k}", "wheeled", p.gs_worlds[k :: len(p.gs_mounts)], p.gs_frames, camera_mount(*mount), near)
+        (f"gs_{k}", "wheeled", p.gs_worlds[k :: len(p.gs_mounts)], p.gs_frames, camera_mount(*mount), near, seed, None)
         for k, mount in enumerate(p.gs_mounts)
     ]
     sets += [
-        ("gs_val", "wheeled", p.val_worlds, p.val_frames, None, 0.0),
-        ("arm", "arm", p.arm_worlds, p.arm_frames, None, 0.0),
+        ("gs_val", "wheeled", p.val_worlds, p.val_frames, None, 0.0, seed, None),
+        ("arm", "arm", p.arm_worlds, p.arm_frames, None, 0.0, seed, None),
     ]
+    sets += [
+        (c.name, "wheeled", c.worlds, c.frames, camera_mount(*c.mount), 0.0, seed + c.seed,
+         CarryConfig(segment=c.segment, still=c.still, radius=c.radius))
+        for c in p.carried
+    ]  # fmt: skip
     workers = max(1, p.workers if p.workers is not None else (os.cpu_count() or 1))
-    for name, robot, worlds, frames, T_c, near_obstacles in sets:
+    for name, robot, worlds, frames, T_c, near_obstacles, set_seed, carry in sets:
         # Each world is one episode with its own seed, and episodes are read in name order, so
         # the data does not depend on the number of workers.
         res = collect(
-            robot, list(worlds), frames, d / name, size=p.size, seed=seed, rate_hz=p.rate_hz, T_c=T_c,
-            workers=workers, near_obstacles=near_obstacles,
+            robot, list(worlds), frames, d / name, size=p.size, seed=set_seed, rate_hz=p.rate_hz, T_c=T_c,
+            workers=workers, near_obstacles=near_obstacles, carry=carry,
         )  # fmt: skip
         made[name] = {
             "path": str(d / name),
@@ -330,6 +429,11 @@ def _data(p: ReproducePreset, out: Path, seed: int) -> dict:
 
 def _gs_sets(p: ReproducePreset, out: Path) -> tuple[str, ...]:
     return tuple(str(out / "data" / f"gs_{k}") for k in range(len(p.gs_mounts)))
+
+
+def _sets(p: ReproducePreset, out: Path, names: tuple[str, ...]) -> tuple[str, ...]:
+    """The paths of data sets by name (``"gs"``: the GS sets, one per mount)."""
+    return tuple(path for n in names for path in (_gs_sets(p, out) if n == "gs" else (str(out / "data" / n),)))
 
 
 def _train(
@@ -348,11 +452,12 @@ def _train(
     d, r = out / "data", out / "runs"
     made = {}
 
-    def run(model: str, cell: str, data: str, mode: str, **extra) -> str:
-        name = f"{model}_{slug(cell)}"
+    def run(model: str, cell: str, data: str, mode: str, stage: ObjnetStage | None = None, **extra) -> str:
+        name = stage.name if stage else f"{model}_{slug(cell)}"
+        steps = stage.steps if stage else p.steps[model]
         step = finished_step(r / name)
-        if step is not None and step >= p.steps[model]:
-            print(f"exdof reproduce: {name} is trained ({p.steps[model]} steps), skipped", flush=True)
+        if step is not None and step >= steps:
+            print(f"exdof reproduce: {name} is trained ({steps} steps), skipped", flush=True)
             made[name] = str(r / name)
             return str(r / name)  # (restored from a bundle, or finished before: needs no data)
         if model not in models:
@@ -367,14 +472,20 @@ def _train(
         opts.update(extra)
         if p.lr_decay.get(model):
             opts["lr_decay"] = p.lr_decay[model]
+        if stage:
+            opts.update(lr=stage.lr, lr_decay=stage.lr_decay, vcr_curriculum=stage.vcr_curriculum)
+            data_paths, val_paths = _sets(p, out, stage.data), _sets(p, out, (stage.val,))
+        else:
+            data_paths = _gs_sets(p, out) if data == "gs" else (str(d / data),)
+            val_paths = (str(d / "gs_val"),) if data == "gs" else ()
         cfg = resolve(
             model,
             p.train_preset,
-            data=_gs_sets(p, out) if data == "gs" else (str(d / data),),
-            val_data=(str(d / "gs_val"),) if data == "gs" else (),
+            data=data_paths,
+            val_data=val_paths,
             out=str(r / name),
             mode=mode,
-            steps=p.steps[model],
+            steps=steps,
             seed=seed,
             **opts,
         )
@@ -391,7 +502,9 @@ def _train(
         vunet = run("vunet", cell, data, mode)
         envnet = run("envnet", cell, data, mode, vunet=vunet)
         if cell == "gs+":  # ObjNet starts from the cell's EnvNet (same network, RoI loss)
-            run("objnet", cell, data, mode, vunet=vunet, init=envnet)
+            objnet = run("objnet", cell, data, mode, vunet=vunet, init=envnet)
+            for stage in p.objnet_stages:  # then learns the object's motion (carried objects)
+                objnet = run("objnet", cell, data, mode, stage=stage, vunet=vunet, init=objnet)
         run("il", cell, data, mode)
     return made
 
@@ -410,7 +523,7 @@ def _manifest(out: Path, p: ReproducePreset) -> Path:
     doc["full"]["gs+"] = {
         "vunet": str(r / "vunet_gsplus"),  # for the refined variant
         "envnet": str(r / "envnet_gsplus"),
-        "objnet": str(r / "objnet_gsplus"),
+        "objnet": str(r / p.objnet),
     }
     doc["settings"] = _jsonable(p.controller)
     path = out / "manifest.json"
