@@ -38,12 +38,17 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
         "objnet_gsplus_carry",
     }
     assert all((Path(run) / "latest.json").exists() for run in made.values())
-    # Each ObjNet stage starts from the one before and reads its own data and lr.
-    for before, stage in zip(("objnet_gsplus", "objnet_gsplus_still"), PRESETS["smoke"].objnet_stages, strict=True):
+    # Each ObjNet stage starts from the one before and trains on its own data, steps, lr and decay.
+    stages = PRESETS["smoke"].objnet_stages
+    data = (["carry_still"], ["gs_0", "gs_1", "carry_still", "carry_move"])
+    for before, stage, names in zip(("objnet_gsplus", "objnet_gsplus_still"), stages, data, strict=True):
         cfg = json.loads((out / "runs" / stage.name / "config.json").read_text())["config"]
-        assert Path(cfg["init"]).name == before and cfg["optim"]["lr"] == stage.lr
+        assert Path(cfg["init"]).name == before and [Path(d).name for d in cfg["data"]] == names
+        assert (cfg["optim"]["steps"], cfg["optim"]["lr"], cfg["optim"]["lr_decay"]) == (
+            stage.steps, stage.lr, stage.lr_decay,
+        )  # fmt: skip
         assert [Path(d).name for d in cfg["val_data"]] == [stage.val] and cfg["sample"]["vcr_curriculum"] == 0
-    assert [Path(d).name for d in cfg["data"]] == ["gs_0", "gs_1", "carry_still", "carry_move"]
+    assert len({(st.steps, st.lr) for st in stages} | {(4, 1e-3)}) == 3  # none the base run's
     manifest = json.loads((out / "manifest.json").read_text())
     assert set(manifest["envnet"]) == {"gs-", "gs+", "arm"} and set(manifest["full"]) == {"gs+"}
     assert Path(manifest["full"]["gs+"]["objnet"]).name == "objnet_gsplus_carry"
@@ -64,7 +69,8 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     digest = doc["stages"]["data"]["made"]["arm"]["digest"]
     assert digest == Dataset(out / "data" / "arm").digest() and f"| {digest[:12]} | none |" in report
     rows = [line for line in report.splitlines() if line.startswith(("| vunet_", "| envnet_", "| objnet_", "| il_"))]
-    assert len(rows) == 12 and all(" | 4 | " in r for r in rows)
+    steps = {st.name: st.steps for st in PRESETS["smoke"].objnet_stages}
+    assert len(rows) == 12 and all(f" | {steps.get(r.split(' | ')[0][2:], 4)} | " in r for r in rows)
     assert (out / "report_figures" / "training_curves.png").stat().st_size > 10_000
     # Rerun the last stages: everything finished is skipped.
     doc = reproduce("smoke", out, ("eval", "report"))
@@ -79,6 +85,14 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     }
     _check_results_doc(out, report, tmp_path / "docs")
     _check_bundle(out, bundle, report, tmp_path / "elsewhere")
+    # A stage whose data is missing (an --out made before the set was in the preset) is refused
+    # before it trains, naming the data stage.
+    import shutil
+
+    shutil.rmtree(out / "data" / "carry_move")
+    shutil.rmtree(out / "runs" / "objnet_gsplus_carry")
+    with pytest.raises(ValueError, match=r"objnet_gsplus_carry trains on \['carry_move'\], which are not collected"):
+        reproduce("smoke", out, ("train",), cells=("gs+",), models=("objnet",))
 
 
 def _check_results_doc(out: Path, report: str, docs: Path) -> None:
@@ -188,6 +202,22 @@ def test_bad_input_is_refused(tmp_path):
     with pytest.raises(ConfigError, match=r"objnet_gsplus_still.*\['carry_moon'\]"):
         replace(PRESETS["smoke"], objnet_stages=(stage,))
     assert replace(PRESETS["smoke"], objnet_stages=()).objnet == "objnet_gsplus"
+    for bad in (("arm",), ("gs_moon",)):  # the stages train in gs+ mode: wheeled sets only
+        with pytest.raises(ConfigError, match="wheeled"):
+            replace(PRESETS["smoke"], objnet_stages=(replace(stage, data=bad),))
+    assert replace(PRESETS["smoke"], objnet_stages=(replace(stage, data=("gs_1",)),))
+    with pytest.raises(ConfigError, match="run names of their own"):
+        replace(PRESETS["smoke"], objnet_stages=(replace(stage, data=("gs",), name="objnet_gsplus"),))
+    with pytest.raises(ConfigError, match="names of their own"):
+        replace(PRESETS["smoke"], carried=(replace(PRESETS["smoke"].carried[0], name="gs_val"),))
+    from exdof.reproduce import CarriedSet, ObjnetStage
+
+    with pytest.raises(ConfigError, match="lr_decay"):
+        ObjnetStage("s", ("gs",), "gs_val", steps=10, lr=1e-3, lr_decay=20)
+    with pytest.raises(ConfigError, match="wheeled worlds only"):
+        CarriedSet("c", ("arm/0",), 60, (0.9, 0.0), seed=1)
+    with pytest.raises(ConfigError, match="reach the camera"):  # CarryConfig's own checks, up front
+        CarriedSet("c", ("wheeled/0",), 60, (0.9, 0.0), seed=1, radius=0.5)
 
 
 def test_periodic_bundle_write_while_a_job_runs(tmp_path):

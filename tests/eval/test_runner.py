@@ -158,6 +158,34 @@ def test_a_resumed_run_must_keep_the_seed(tmp_path):
         run_evaluation(cfg, tmp_path, workers=0, progress=False)
 
 
+def test_a_resumed_run_refuses_a_method_whose_weights_changed(tmp_path, tiny_runs):
+    """Rows are keyed by method and trial: resumed with other weights under the same method
+    (another run folder, or another checkpoint of the run), the evaluation refuses rather than
+    keeping the old weights' rows; the same run folders copied elsewhere resume."""
+    import shutil
+
+    other = tmp_path / "runs"
+    shutil.copytree(tiny_runs["envnet"], other / "envnet_b")
+    shutil.copytree(tiny_runs["envnet"], other / "envnet")  # the same name, other place
+
+    def cfg(envnet) -> EvalConfig:
+        spec = MethodSpec("envnet", "gs+", {"envnet": str(envnet), "vunet": tiny_runs["vunet"]})
+        return EvalConfig(methods=[spec], worlds=["arm/0"], trials=1, steps=1, threads=1)
+
+    out = tmp_path / "ev"
+    assert run_evaluation(cfg(tiny_runs["envnet"]), out, workers=0, progress=False)["ran"] == 1
+    doc = json.loads((out / "config.json").read_text())
+    assert doc["weights_by_method"] == {"envnet:gs+": {"envnet": "envnet", "vunet": "vunet"}}
+    with pytest.raises(ValueError, match=r"rows of \['envnet:gs\+'\] made with other weights"):
+        run_evaluation(cfg(other / "envnet_b"), out, workers=0, progress=False)
+    assert run_evaluation(cfg(other / "envnet"), out, workers=0, progress=False)["ran"] == 0
+    from exdof.eval.runner import _same_weights
+
+    assert _same_weights(None, {"envnet": "e/step_1"}) and not _same_weights({"envnet": "e"}, {"objnet": "e"})
+    assert not _same_weights({"envnet": "e/step_1"}, {"envnet": "e/step_2"})
+    assert _same_weights({"envnet": None}, {"envnet": "e/step_2"})
+
+
 def test_methods_from_a_manifest(tmp_path, tiny_runs):
     (tmp_path / "m.json").write_text(
         json.dumps(

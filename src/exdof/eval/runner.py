@@ -527,6 +527,38 @@ def _adopt_recorded_threads(out: Path, config: EvalConfig) -> None:
                 config.threads = int(recorded)
 
 
+def _weights_by_method(config: EvalConfig) -> dict[str, dict[str, str | None]]:
+    """Which weights each method's rows come from: per method label, per role, the run folder's
+    name and its checkpoint (``"envnet_gsplus/step_0014000"``; ``None``: not loadable now). A
+    resumed evaluation refuses a method whose weights changed, so that old rows never stand for
+    other weights; names, not paths, so that a bundle restored elsewhere keeps its rows."""
+    from exdof.errors import CheckpointError
+    from exdof.models.io import checkpoint_dir
+
+    ids: dict[str, dict[str, str | None]] = {}
+    for m in config.methods:
+        roles: dict[str, str | None] = {}
+        for role, run in sorted(m.runs.items()):
+            try:
+                ckpt = checkpoint_dir(run)
+            except CheckpointError:
+                roles[role] = None
+                continue
+            roles[role] = Path(run).name if ckpt == Path(run) else f"{Path(run).name}/{ckpt.name}"
+        ids[m.label] = roles
+    return ids
+
+
+def _same_weights(before: dict | None, now: dict) -> bool:
+    """Whether a method's recorded weights (``None``: none recorded, an older evaluation) are
+    ``now``'s; a role not loadable on either side is not compared."""
+    if before is None:
+        return True
+    if set(before) != set(now):
+        return False
+    return all(a is None or b is None or a == b for a, b in ((before[k], now[k]) for k in now))
+
+
 def _check_config(out: Path, config: EvalConfig) -> None:
     from exdof.provenance import provenance
 
@@ -545,11 +577,19 @@ def _check_config(out: Path, config: EvalConfig) -> None:
                 f"{out} holds an evaluation with other {diff} ({[old.get(k) for k in diff]} vs "
                 f"{[new.get(k) for k in diff]}); use a new --out folder"
             )
+        before, now = doc.get("weights_by_method", {}), _weights_by_method(config)
+        changed = [label for label, ids in now.items() if not _same_weights(before.get(label), ids)]
+        if changed:
+            raise EvalError(
+                f"{out} holds rows of {changed} made with other weights ({before[changed[0]]} vs "
+                f"{now[changed[0]]}); use a new --out folder, or name the new weights as another method"
+            )
         doc["config"] = new  # methods, worlds and trials may grow
         doc.setdefault("resumed", []).append(time.strftime("%Y-%m-%dT%H:%M:%S"))
     else:
         doc = {"config": new, "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "provenance": provenance()}
     doc["threads_by_method"] = _thread_plan(out, config)  # what the rows were (and will be) run with
+    doc["weights_by_method"] = {**doc.get("weights_by_method", {}), **_weights_by_method(config)}
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(doc, indent=1))
     tmp.replace(path)

@@ -15,6 +15,8 @@ from exdof.reproduce.pipeline import (
     PACK_EVERY_S,
     REPRODUCE_PRESETS,
     STAGES,
+    CarriedSet,
+    ObjnetStage,
     ReproducePreset,
     reproduce,
 )
@@ -26,6 +28,8 @@ __all__ = [
     "PACK_EVERY_S",
     "REPRODUCE_PRESETS",
     "STAGES",
+    "CarriedSet",
+    "ObjnetStage",
     "ReproducePreset",
     "reproduce",
 ]

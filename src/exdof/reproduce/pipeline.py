@@ -4,15 +4,17 @@ Stages, each resumable (rerunning skips finished work) and recorded in ``DIR/rep
 (what it made, its settings, seconds, the git revision):
 
 1. ``data``: the GS data (the wheeled robot in ``wheeled/`` worlds, never in a test world) with
-   a validation set from other wheeled worlds, and the Arm data (the UR3e in ``arm/0..2``, the
-   Sim test worlds, as in the paper).
+   a validation set from other wheeled worlds, the carried-object GS sets (the wheeled robot
+   with an object riding before its camera, for ObjNet), and the Arm data (the UR3e in
+   ``arm/0..2``, the Sim test worlds, as in the paper).
 2. ``train``: for each training-data cell ``gs-`` (GS data without VCR), ``gs+`` (GS data with
    VCR) and ``arm`` (arm data): VUNet-6DoF, EnvNet (through that VUNet) and IL; and ObjNet on
    ``gs+``, fine-tuned from its EnvNet, then on GS data in which the wheeled robot carries an
    object (:class:`ObjnetStage`, :class:`CarriedSet`). One recipe for every cell, so only the
    data differs.
 3. ``eval``: random pose reaching with MPC (``envnet``), IL and RO on each cell, plus the
-   ``oracle`` and ``still`` bounds; object reaching with EnvNet and Full on ``gs+``; in the Sim
+   ``oracle`` and ``still`` bounds; object reaching with EnvNet and Full on ``gs+`` (Full with
+   the last ObjNet stage's); in the Sim
    worlds ``arm/0..2`` and held-out worlds. The manifest of runs is ``DIR/manifest.json``.
 4. ``report``: ``DIR/report.md`` (Tables I and II beside the paper's numbers, with figures;
    the reproduction's own part, :mod:`exdof.reproduce.summary`).
@@ -99,6 +101,19 @@ class CarriedSet:
     still: float = 0.0
     radius: float = 0.08
 
+    def __post_init__(self) -> None:
+        if not self.worlds or not all(w.startswith("wheeled/") for w in self.worlds):
+            raise ConfigError(f"carried set {self.name!r}: wheeled worlds only, got {self.worlds}")
+        if self.frames < self.segment:
+            raise ConfigError(f"carried set {self.name!r}: frames ({self.frames}) below one segment ({self.segment})")
+        self.carry_config()  # its checks, before any stage runs
+
+    def carry_config(self):
+        """The :class:`~exdof.sim.carry.CarryConfig` the data stage collects with."""
+        from exdof.sim.carry import CarryConfig
+
+        return CarryConfig(segment=self.segment, still=self.still, radius=self.radius)
+
 
 @dataclass(frozen=True)
 class ObjnetStage:
@@ -122,6 +137,10 @@ class ObjnetStage:
     lr: float
     lr_decay: int
     vcr_curriculum: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.lr_decay <= self.steps or not self.lr > 0:
+            raise ConfigError(f"ObjNet stage {self.name!r}: lr > 0 and 0 <= lr_decay <= steps ({self.steps})")
 
 
 @dataclass(frozen=True)
@@ -193,11 +212,24 @@ class ReproducePreset:
                 f"got {len(self.gs_mounts)}"
             )
         object.__setattr__(self, "size", TRAIN_PRESETS[self.train_preset]["size"])
-        sets = {"gs", "gs_val", "arm", *(c.name for c in self.carried)}
+        made = {"gs_val", "arm", *(f"gs_{k}" for k in range(len(self.gs_mounts)))}
+        carried = [c.name for c in self.carried]
+        if len(set(carried)) < len(carried) or made & set(carried):
+            raise ConfigError(f"carried sets need names of their own (not {sorted(made)}), got {carried}")
+        sets = {"gs", *made, *carried} - {"arm"}  # the stages train in gs+ mode: wheeled sets only
         for stage in self.objnet_stages:
             unknown = sorted({*stage.data, stage.val} - sets)
             if unknown:
-                raise ConfigError(f"ObjNet stage {stage.name!r} reads {unknown}, which the data stage does not make")
+                raise ConfigError(
+                    f"ObjNet stage {stage.name!r} reads {unknown}, which the data stage does not make as wheeled "
+                    f"sets ({sorted(sets)})"
+                )
+        from exdof.eval.methods import slug
+
+        names = [st.name for st in self.objnet_stages]
+        taken = {f"{m}_{slug(c)}" for m in MODELS for c, _, _ in CELLS}
+        if len(set(names)) < len(names) or taken & set(names):
+            raise ConfigError(f"ObjNet stages need run names of their own (not the cells' runs), got {names}")
 
     @property
     def objnet(self) -> str:
@@ -283,7 +315,8 @@ _CPU = ReproducePreset(
     rate_hz=9.0,
     # EnvNet at 6,000 steps plateaus 5-12 cm from goals in closed loop (validation action
     # correlation ~0.5); the longer run is what reached 3-4 cm before (docs/control.md).
-    # IL and ObjNet train as long as EnvNet (the same budget, issue 23). The policies' last
+    # IL and ObjNet train as long as EnvNet (the same budget, issue 23; ObjNet then goes on in
+    # its carried-object stages, 9,000 steps more). The policies' last
     # 2,000 steps anneal the lr (docs/ablation.md: validation J_i 0.0380 -> 0.0352, Sim stuck
     # -10.7 points).
     steps={"vunet": 6000, "envnet": 14000, "objnet": 14000, "il": 14000},
@@ -308,7 +341,8 @@ REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
         steps={"vunet": 4, "envnet": 4, "objnet": 4, "il": 4},
         lr_decay={"envnet": 2, "objnet": 2, "il": 2},
         carried=tuple(replace(c, worlds=c.worlds[:1], frames=40, segment=20) for c in _CARRIED),
-        objnet_stages=tuple(replace(st, steps=4, lr_decay=2) for st in _OBJNET_STAGES),
+        # Steps, lr and decay of their own, so that the test sees each stage's settings applied.
+        objnet_stages=tuple(replace(st, steps=3 - k, lr_decay=1, lr=st.lr / 2) for k, st in enumerate(_OBJNET_STAGES)),
         policy=_POLICY,
         controller=copy.deepcopy(_CONTROLLERS),
         eval_worlds=("arm/0", "heldout/0"),
@@ -329,7 +363,9 @@ REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
         arm_frames=70000,
         steps={"vunet": 100_000, "envnet": 100_000, "objnet": 50_000, "il": 50_000},
         lr_decay={"envnet": 14_000, "objnet": 7_000, "il": 7_000},  # the `cpu` share, 1/7
-        # (the carried-object sets and ObjNet's fine-tunes are the `cpu` preset's)
+        # The carried-object sets and ObjNet's fine-tunes are the `cpu` preset's, untried at these
+        # sizes: beside 60 x 4,000 GS frames the carried windows' share in the second stage falls
+        # from about 32% to 7%, and the stages' steps stay those of a 14,000-step ObjNet.
         pose_trials=250,
         ro_trials=50,
         object_trials=500,
@@ -386,7 +422,6 @@ def _jsonable(x):
 # ---------------------------------------------------------------------- stages
 def _data(p: ReproducePreset, out: Path, seed: int) -> dict:
     from exdof.data import Dataset
-    from exdof.sim.carry import CarryConfig
     from exdof.sim.collect import collect
     from exdof.sim.wheeled import camera_mount
 
@@ -403,14 +438,13 @@ def _data(p: ReproducePreset, out: Path, seed: int) -> dict:
         ("arm", "arm", p.arm_worlds, p.arm_frames, None, 0.0, seed, None),
     ]
     sets += [
-        (c.name, "wheeled", c.worlds, c.frames, camera_mount(*c.mount), 0.0, seed + c.seed,
-         CarryConfig(segment=c.segment, still=c.still, radius=c.radius))
+        (c.name, "wheeled", c.worlds, c.frames, camera_mount(*c.mount), 0.0, seed + c.seed, c.carry_config())
         for c in p.carried
     ]  # fmt: skip
     workers = max(1, p.workers if p.workers is not None else (os.cpu_count() or 1))
     for name, robot, worlds, frames, T_c, near_obstacles, set_seed, carry in sets:
-        # Each world is one episode with its own seed, and episodes are read in name order, so
-        # the data does not depend on the number of workers.
+        # Each world is one run with its own seed (a carried set's cut into episodes), and episodes
+        # are read in name order, so the data does not depend on the number of workers.
         res = collect(
             robot, list(worlds), frames, d / name, size=p.size, seed=set_seed, rate_hz=p.rate_hz, T_c=T_c,
             workers=workers, near_obstacles=near_obstacles, carry=carry,
@@ -475,6 +509,9 @@ def _train(
         if stage:
             opts.update(lr=stage.lr, lr_decay=stage.lr_decay, vcr_curriculum=stage.vcr_curriculum)
             data_paths, val_paths = _sets(p, out, stage.data), _sets(p, out, (stage.val,))
+            missing = [Path(x).name for x in (*data_paths, *val_paths) if not (Path(x) / "dataset.json").is_file()]
+            if missing:
+                raise EvalError(f"{name} trains on {missing}, which are not collected: run --stage data first")
         else:
             data_paths = _gs_sets(p, out) if data == "gs" else (str(d / data),)
             val_paths = (str(d / "gs_val"),) if data == "gs" else ()
