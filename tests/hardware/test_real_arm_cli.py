@@ -33,7 +33,9 @@ def sim_episode():
     from exdof.models.pretrained import pretrained_runs
     from exdof.sim import make_world
 
-    ctrl = make_controller("envnet", runs={"envnet": pretrained_runs()["envnet"]}, seed=0)
+    # hide_links off: a real arm knows no link masks (Robot.self_mask is its static mask), so the
+    # CLI's controller on the fake hides none, where SimArm's rendered ones would be hidden.
+    ctrl = make_controller("envnet", runs={"envnet": pretrained_runs()["envnet"]}, seed=0, hide_links=False)
     sim = SimArm(make_world("arm/0"), camera=ctrl.camera, settle_tol=1e-7, settle_max=5.0)
     start = sample_start(sim, np.array(READY), seed=0)
     return run_episode(sim, ctrl, np.array(READY), start, steps=STEPS, seed=0), start

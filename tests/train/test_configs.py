@@ -12,6 +12,7 @@ import pytest
 import exdof
 from exdof.errors import ConfigError
 from exdof.models.io import read_model_json
+from exdof.models.masks import encode_mask, read_mask_file
 from exdof.train.configs import FLAT_NAMES, PARTS, OptimConfig, TrainConfig, flat_config, lr_at, resolve, run_config
 
 ROOT = Path(exdof.__file__).resolve().parents[2]
@@ -53,7 +54,15 @@ def test_the_shipped_model_configs_follow_from_the_train_configs():
     for prov in sorted((PACKAGE / "assets" / "pretrained").glob("*/provenance.json")):
         for role, rec in json.loads(prov.read_text())["roles"].items():
             model = read_model_json(prov.parent / role)["config"]
-            made = TrainConfig.from_dict(rec["config"]).model_config(model["camera"])
+            cfg = TrainConfig.from_dict(rec["config"])
+            # What the run resolved from its files and data: the self-view mask made again from
+            # its file; the per-step bound (from the data's motion) present exactly when asked for.
+            mask = None
+            if cfg.sample.self_mask_file and cfg.model != "vunet":
+                mask = encode_mask(read_mask_file(cfg.sample.self_mask_file, cfg.net.size))
+            bound = model.get("step_bound")
+            assert (bound is not None) == (cfg.model != "vunet" and cfg.net.step_bound is not None), role
+            made = cfg.model_config(model["camera"], step_bound=tuple(bound) if bound else None, self_mask=mask)
             # The shipped model.json read through its config class: a field added since reads as
             # its default (as loading the weights does).
             shipped = json.loads(json.dumps(type(made)(**model).to_dict()))
