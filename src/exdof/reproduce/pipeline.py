@@ -41,6 +41,7 @@ import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from exdof.control.controllers import REFINE_ITERS
 from exdof.control.episode import EPISODE_STEPS
@@ -51,6 +52,9 @@ from exdof.reproduce.summary import summary_lines
 
 # MODELS: the train stage trains each per cell (ObjNet on gs+ only).
 from exdof.train.configs import MODELS, TRAIN_PRESETS
+
+if TYPE_CHECKING:
+    from exdof.sim.carry import CarryConfig
 
 __all__ = [
     "CELLS",
@@ -108,7 +112,7 @@ class CarriedSet:
             raise ConfigError(f"carried set {self.name!r}: frames ({self.frames}) below one segment ({self.segment})")
         self.carry_config()  # its checks, before any stage runs
 
-    def carry_config(self):
+    def carry_config(self) -> CarryConfig:
         """The :class:`~exdof.sim.carry.CarryConfig` the data stage collects with."""
         from exdof.sim.carry import CarryConfig
 
