@@ -517,7 +517,7 @@ def _train(
             if missing:
                 raise EvalError(f"{name} trains on {missing}, which are not collected: run --stage data first")
         else:
-            data_paths = _gs_sets(p, out) if data == "gs" else (str(d / data),)
+            data_paths = _sets(p, out, (data,))
             val_paths = (str(d / "gs_val"),) if data == "gs" else ()
         cfg = resolve(
             model,
