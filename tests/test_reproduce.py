@@ -71,6 +71,7 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     rows = [line for line in report.splitlines() if line.startswith(("| vunet_", "| envnet_", "| objnet_", "| il_"))]
     steps = {st.name: st.steps for st in PRESETS["smoke"].objnet_stages}
     assert len(rows) == 12 and all(f" | {steps.get(r.split(' | ')[0][2:], 4)} | " in r for r in rows)
+    assert any(line.startswith("| all runs | ") for line in report.splitlines())  # the minutes' totals
     assert (out / "report_figures" / "training_curves.png").stat().st_size > 10_000
     # Rerun the last stages: everything finished is skipped.
     doc = reproduce("smoke", out, ("eval", "report"))

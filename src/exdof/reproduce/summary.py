@@ -1,6 +1,7 @@
 """The reproduction's part of ``DIR/report.md``, read from what the stages wrote: the preset and
 revision with the stages' wall times (``reproduce.json``), the data sets and their digests, the
-trained runs with their last validation metrics and minutes (``runs/*/metrics.csv``), and the
+trained runs with their last validation metrics and minutes, as logged and as on a quiet
+machine (``runs/*/metrics.csv``), and the
 training curves (``report_figures/training_curves.png``). The evaluation's part is written by
 :func:`exdof.eval.report.write_report`, which takes these lines as its preamble.
 """
@@ -15,14 +16,22 @@ from pathlib import Path
 __all__ = ["summary_lines", "train_log"]
 
 
+#: The throughput quantile taken as a run's speed on a quiet machine: on a shared machine
+#: (tests, evaluations or other training on the same cores) the logged samples/s fall for a
+#: while and come back, so the upper part of their distribution is the run's own speed.
+QUIET_QUANTILE = 0.9
+
+
 def train_log(run: Path) -> dict:
     """From a run's ``metrics.csv``: the validation curves ``{metric: (steps, values)}``, the
-    training minutes implied by the logged throughput, and the batch."""
+    training minutes implied by the logged throughput (``minutes``), the minutes its steps take
+    at the :data:`QUIET_QUANTILE` of that throughput (``quiet_minutes``: an estimate of the run
+    on a machine nothing else uses; ``None`` without a logged throughput), and the batch."""
     from exdof.train.configs import run_config
 
     cfg = run_config(run).flat()  # either layout of config.json
     curves: dict[str, tuple[list, list]] = {}
-    seconds, last = 0.0, 0
+    seconds, last, rates = 0.0, 0, []
     with open(run / "metrics.csv", newline="") as f:
         for row in csv.DictReader(f):
             step, value = int(row["step"]), float(row["value"])
@@ -33,7 +42,18 @@ def train_log(run: Path) -> dict:
             elif row["metric"] == "samples_per_s" and value > 0:
                 seconds += (step - last) * cfg["batch"] / value
                 last = step
-    return {"curves": curves, "minutes": seconds / 60, "steps": cfg["steps"], "batch": cfg["batch"]}
+                rates.append(value)
+    quiet = None
+    if rates:
+        rates.sort()
+        quiet = cfg["steps"] * cfg["batch"] / rates[min(len(rates) - 1, int(QUIET_QUANTILE * len(rates)))] / 60
+    return {
+        "curves": curves,
+        "minutes": seconds / 60,
+        "quiet_minutes": quiet,
+        "steps": cfg["steps"],
+        "batch": cfg["batch"],
+    }
 
 
 def summary_lines(out: Path, stages: Sequence[str]) -> list[str]:
@@ -113,14 +133,20 @@ def _training_lines(out: Path) -> list[str]:
         "",
         "Validation metrics at the last step (VUNet: J_v, the masked L1 of predicted views over the "
         "horizon; policies: J_i through the frozen VUNet and the correlation of predicted with true "
-        "actions, mean of the 6 axes). Minutes: the training time implied by the logged throughput.",
+        "actions, mean of the 6 axes). Minutes: the training time implied by the logged throughput; "
+        f"quiet: the run's steps at the {QUIET_QUANTILE:.0%} quantile of its logged throughput, an "
+        "estimate for a machine that nothing else shares (tests, evaluations or other training "
+        "slow the logged throughput for a while).",
         "",
-        "| run | steps | batch | minutes | J_v | J_i | action corr. |",
-        "|---|---|---|---|---|---|---|",
+        "| run | steps | batch | minutes | minutes, quiet | J_v | J_i | action corr. |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     logs = {r.name: train_log(r) for r in runs}
     for name, log in logs.items():
         lines.append(_run_row(name, log))
+    quiet = [log["quiet_minutes"] for log in logs.values() if log["quiet_minutes"] is not None]
+    total = sum(log["minutes"] for log in logs.values())
+    lines.append(f"| all runs | | | {total:.0f} | {sum(quiet):.0f} | | | |")
     figure = out / "report_figures" / "training_curves.png"
     training_curves_figure({k: log["curves"] for k, log in logs.items()}, figure)
     return [*lines, "", "![training curves](report_figures/training_curves.png)"]
@@ -135,7 +161,8 @@ def _run_row(name: str, log: dict) -> str:
 
     corr = [c[k][1][-1] for k in c if k.startswith("corr_")]
     corr_s = f"{sum(corr) / len(corr):.3f}" if corr else ""
+    quiet = "" if log["quiet_minutes"] is None else f"{log['quiet_minutes']:.0f}"
     return (
-        f"| {name} | {log['steps']} | {log['batch']} | {log['minutes']:.0f} | "
+        f"| {name} | {log['steps']} | {log['batch']} | {log['minutes']:.0f} | {quiet} | "
         f"{last('J_v')} | {last('J_i')} | {corr_s} |"
     )
