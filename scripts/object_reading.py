@@ -5,10 +5,13 @@ origin, the object is displaced, and the two policies read the view from two pla
 - ``handover``: the grasp pose itself, where the scene matches the goal and only the object has
   moved (as where the selector hands over to ObjNet): the truth is the object's displacement,
   seen in the camera frame; EnvNet, which follows the scene, should read about nothing;
-- ``start``: the trial's start pose, the truth its target (the grasp pose moved with the object).
+- ``start``: the trial's start pose, the truth its target (the grasp pose moved with the object);
+- ``along F`` (``--along F ...``): the grasp pose moved the fraction F of the way to the target
+  (translation only; the arm's joints by IK), the truth the rest of the way. Where a policy's
+  reading of what is left falls to about nothing before F = 1, the closed loop stops there.
 
     python scripts/object_reading.py --envnet RUN --objnet RUN [--vunet RUN] [--ensemble 3] \\
-        [--worlds arm/0 arm/1 arm/2] [--trials 20] [--gs-val DATA] [--out DIR]
+        [--worlds arm/0 arm/1 arm/2] [--trials 20] [--along 0.33 0.67] [--gs-val DATA] [--out DIR]
 
 Prints per place and reading (each policy's a(1) and a(N); with ``--vunet`` also ObjNet's
 a(1) refined through the VUNet over the whole view and over its RoI, as
@@ -32,6 +35,7 @@ import torch
 
 from exdof.control import SimArm, make_controller, select
 from exdof.control.controllers import REFINE_ITERS
+from exdof.control.planner import MotionPlanner
 from exdof.data.samples import DEFAULT_ROI, SampleConfig, Windows, goal_pairs, roi_mask, swap_scene
 from exdof.eval.protocols import ObjectReaching, shared_world
 from exdof.models import load
@@ -71,6 +75,16 @@ def _refined_first(ctrl, robot, seq: np.ndarray, roi: bool) -> np.ndarray:
         cost = ctrl.cost_fn(x, robot, mask)
         a = torch.as_tensor(seq, dtype=torch.float32, device=ctrl.device)
     return ctrl.refined(a, x, robot, cost)[0][0].double().cpu().numpy()
+
+
+def _along(robot: SimArm, planner: MotionPlanner, q_goal: np.ndarray, target: np.ndarray, f: float):
+    """Joints ``(6,)`` that put the camera at its grasp pose (at ``q_goal``) moved the fraction ``f``
+    of the way to ``target`` (world from camera, 4x4) in translation, or ``None`` where IK finds none."""
+    robot.reset(np.asarray(q_goal))
+    T = robot.camera_pose.copy()
+    T[:3, 3] += f * (target[:3, 3] - T[:3, 3])
+    goals, _ = planner.ik_goals(T, np.asarray(q_goal))
+    return goals[0] if goals else None
 
 
 def _row(place: str, name: str, s: dict) -> str:
@@ -118,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--worlds", nargs="+", default=["arm/0", "arm/1", "arm/2"])
     ap.add_argument("--trials", type=int, default=20, help="per world")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--along", type=float, nargs="*", default=[], metavar="F", help="also read at these fractions")
     ap.add_argument("--vunet", help="also ObjNet's first action refined through this VUNet, whole view and RoI")
     ap.add_argument("--out")
     ap.add_argument(
@@ -130,15 +145,20 @@ def main(argv: list[str] | None = None) -> int:
     ctrl = make_controller("full", runs, ensemble=args.ensemble, derotate=0, **refine)
     readings = READINGS + (REFINED if args.vunet else ())
     protocol = ObjectReaching()
-    rows: dict[str, dict[str, list]] = {p: {k: [] for k in (*readings, "truth", "handover")} for p in PLACES}
+    places = PLACES + tuple(f"along {f:g}" for f in args.along)
+    rows: dict[str, dict[str, list]] = {p: {k: [] for k in (*readings, "truth", "handover")} for p in places}
     for world in args.worlds:
         robot = SimArm(shared_world(world), camera=ctrl.camera)
+        planner = MotionPlanner(robot)
         for trial in protocol.trials(world, args.trials, seed=args.seed):
             protocol.setup(trial, robot.world)
             robot.reset(np.asarray(trial.goal_joints))
             ctrl.reset(robot.image(), robot.self_mask())
             protocol.displace(trial, robot.world)
-            for place, q in (("handover", trial.goal_joints), ("start", trial.start_joints)):
+            along = [(f"along {f:g}", _along(robot, planner, trial.goal_joints, trial.target, f)) for f in args.along]
+            for place, q in (("handover", trial.goal_joints), ("start", trial.start_joints), *along):
+                if q is None:
+                    continue  # out of the arm's reach
                 robot.reset(np.asarray(q))
                 reads = ctrl.readings(robot.image(), robot)
                 truth = np.linalg.inv(robot.camera_pose) @ trial.target
@@ -155,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {}
     print("| place | reading | " + " | ".join(f"corr {a} | slope {a}" for a in AXES) + " | cos | |a| cm | |truth| cm |")
     print("|---|---|" + "---:|" * 9)
-    for place in PLACES:
+    for place in places:
         r = rows[place]
         truth = np.asarray(r["truth"])
         result[place] = {"handover_rate": float(np.mean(r["handover"])), "n": len(truth)}

@@ -423,15 +423,22 @@ def test_objnet_refines_on_its_roi_with_objnet_roi(arm, tmp_path):
     turned = arm.world.render(arm.camera_pose @ Rz, arm.camera)
     roi = roi_mask(DualFisheye(view.shape[0]), DEFAULT_ROI).numpy()
     goal = np.where(roi[..., None], turned, view)
-    turns = {}
-    for name, extra in (("whole", {}), ("roi", {"objnet_roi": DEFAULT_ROI})):
+    turns, costs = {}, {}
+    cases = (("whole", {}), ("roi", {"objnet_roi": DEFAULT_ROI}), ("off", {"refine_objnet": False}))
+    for name, extra in cases:
         ctrl = make_controller("full", runs=runs, refine_iters=60, refine_lr=0.01, **extra)
         ctrl.reset(goal)
         d = ctrl.act(view, arm)
         assert d.policy == "objnet"
-        turns[name] = d.actions[0, 5]
+        turns[name], costs[name] = d.actions[0, 5], d.costs
     assert 0.5 * yaw < turns["roi"] < 1.5 * yaw, turns  # (0.078 measured: the RoI's edges pull back)
     assert abs(turns["whole"]) < 0.25 * turns["roi"], turns
+    # refine_objnet=False: ObjNet's sequence as read (zero), no refinement's costs
+    assert turns["off"] == 0.0 and costs["off"] == [] and len(costs["roi"]) == 2, (turns, costs)
+    with pytest.raises(ControllerError, match="refine_objnet"):
+        ControllerConfig(objnet_roi=DEFAULT_ROI, refine_objnet=False)
+    with pytest.raises(ControllerError, match="refine_objnet"):
+        make_controller("full", runs=runs, refine_objnet=False)  # no refinement to leave it out of
     with pytest.raises(ControllerError, match="objnet_roi"):
         ControllerConfig(objnet_roi=(0.5, 0.0, 0.2, 0.5))
     for name, extra in (("full", {}), ("envnet", {"refine_iters": 10})):  # it would do nothing there

@@ -134,6 +134,10 @@ class ControllerConfig:
             right, y down; :data:`~exdof.data.samples.DEFAULT_ROI` is ObjNet's training RoI),
             as ObjNet's loss does, so that it aligns the object rather than the scene; ``None``:
             the whole view, as EnvNet's refinement.
+        refine_objnet: ``full`` only: whether the refinement also refines ObjNet's proposal
+            (True, the default). False: ObjNet's sequence is planned as it reads, and the
+            refinement serves EnvNet's part alone (the scene's alignment): over the whole view it
+            pulls the camera back to where the object was (docs/ablation.md).
         other_before_stuck: ``full`` only: when no step of the selected policy's sequence plans,
             try the other policy's sequence (EnvNet's as refined, ObjNet's as proposed) before
             the system is stuck (False: the paper's system, stuck after the selected N steps).
@@ -155,6 +159,7 @@ class ControllerConfig:
     refine_lr: float = REFINE_LR
     refine_radius: tuple[float, float] = REFINE_RADIUS
     objnet_roi: tuple[float, float, float, float] | None = None
+    refine_objnet: bool = True
     other_before_stuck: bool = False
     hide_links: bool = True
     derotate: int | None = None
@@ -206,6 +211,10 @@ class ControllerConfig:
                 object.__setattr__(self, "objnet_roi", check_roi(self.objnet_roi, "objnet_roi"))
             except ConfigError as e:
                 raise ControllerError(str(e)) from None
+        if not isinstance(self.refine_objnet, bool):
+            raise ControllerError(f"refine_objnet must be a bool, got {self.refine_objnet!r}")
+        if self.objnet_roi is not None and not self.refine_objnet:
+            raise ControllerError("objnet_roi is the RoI of ObjNet's refinement, which refine_objnet=False turns off")
         if self.rotation_from_looks is not None and not isinstance(self.rotation_from_looks, bool):
             raise ControllerError(f"rotation_from_looks must be None or a bool, got {self.rotation_from_looks!r}")
         if self.refine_iters < 0 or self.refine_lr <= 0:
@@ -658,6 +667,8 @@ class FullController(NetworkController):
         env, costs = self.refined(env, image, robot, cost)  # the selector sees the refined first action
         who = select(env.double().cpu().numpy(), proposals["objnet"], self.config.eta_p, self.config.eta_r)
         if who == "objnet":
+            if not self.config.refine_objnet:
+                return Proposal(who, obj, proposals, [], other=("envnet", env))  # ObjNet's, unrefined
             if cost is not None and self.config.objnet_roi is not None:
                 cost = self.cost_fn(image, robot, self.roi_loss_mask(robot))  # ObjNet's own J_i
             obj, costs = self.refined(obj, image, robot, cost)
@@ -730,6 +741,11 @@ def make_controller(
     if config.objnet_roi is not None and (name != "full" or not config.refine_iters):
         raise ControllerError(
             f"objnet_roi is the RoI of the refinement of ObjNet's proposal: it needs controller 'full' with "
+            f"refine_iters > 0, got {name!r} with refine_iters={config.refine_iters}"
+        )
+    if not config.refine_objnet and (name != "full" or not config.refine_iters):
+        raise ControllerError(
+            f"refine_objnet=False leaves ObjNet's proposal out of the refinement: it needs controller 'full' with "
             f"refine_iters > 0, got {name!r} with refine_iters={config.refine_iters}"
         )
     if missing:
