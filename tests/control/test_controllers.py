@@ -407,7 +407,8 @@ def test_objnet_refines_on_its_roi_with_objnet_roi(arm, tmp_path):
     """The goal is the current view except inside ObjNet's RoI, which shows the view after a
     0.12 rad yaw (a displaced object, as far as the RoI tells). EnvNet and ObjNet propose not
     to move, so the selector hands over; ObjNet's refinement with ``objnet_roi`` turns toward
-    the RoI's yaw, and over the whole view (the default) it stays near still."""
+    the RoI's yaw, and over the whole view (the default) it stays near still; with
+    ``refine_objnet=False`` ObjNet's sequence is planned as it reads."""
     from exdof.data.samples import DEFAULT_ROI, roi_mask
 
     torch.manual_seed(0)
