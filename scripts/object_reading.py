@@ -80,8 +80,7 @@ def _refined_first(ctrl, robot, seq: np.ndarray, roi: bool) -> np.ndarray:
 def _along(robot: SimArm, planner: MotionPlanner, q_goal: np.ndarray, target: np.ndarray, f: float):
     """Joints ``(6,)`` that put the camera at its grasp pose (at ``q_goal``) moved the fraction ``f``
     of the way to ``target`` (world from camera, 4x4) in translation, or ``None`` where IK finds none."""
-    robot.reset(np.asarray(q_goal))
-    T = robot.camera_pose.copy()
+    T = robot.camera_pose_at(np.asarray(q_goal))
     T[:3, 3] += f * (target[:3, 3] - T[:3, 3])
     goals, _ = planner.ik_goals(T, np.asarray(q_goal))
     return goals[0] if goals else None

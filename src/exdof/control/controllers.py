@@ -738,16 +738,16 @@ def make_controller(
     runs = {k: v for k, v in (runs or {}).items() if v is not None}
     have = dict(models or {})
     missing = [r for r in NEEDS[name] if r not in runs and r not in have]
-    if config.objnet_roi is not None and (name != "full" or not config.refine_iters):
-        raise ControllerError(
-            f"objnet_roi is the RoI of the refinement of ObjNet's proposal: it needs controller 'full' with "
-            f"refine_iters > 0, got {name!r} with refine_iters={config.refine_iters}"
-        )
-    if not config.refine_objnet and (name != "full" or not config.refine_iters):
-        raise ControllerError(
-            f"refine_objnet=False leaves ObjNet's proposal out of the refinement: it needs controller 'full' with "
-            f"refine_iters > 0, got {name!r} with refine_iters={config.refine_iters}"
-        )
+    objnet_refinement = {  # the settings of the refinement of ObjNet's proposal, when not their defaults
+        "objnet_roi is the RoI of": config.objnet_roi is not None,
+        "refine_objnet=False turns off": not config.refine_objnet,
+    }
+    for what, set_ in objnet_refinement.items():
+        if set_ and (name != "full" or not config.refine_iters):
+            raise ControllerError(
+                f"{what} the refinement of ObjNet's proposal: it needs controller 'full' with "
+                f"refine_iters > 0, got {name!r} with refine_iters={config.refine_iters}"
+            )
     if missing:
         raise ControllerError(f"controller {name!r} needs runs for {missing} (given: {sorted({*runs, *have})})")
     unused = set(runs) - set(NEEDS[name]) - set(OPTIONAL[name])
