@@ -200,3 +200,68 @@ def test_a_carried_dataset_previews_with_its_object_in_the_roi(carried, tmp_path
 
     out, _ = carried
     assert preview_figure(out, tmp_path / "preview.png", horizon=4).stat().st_size > 0
+
+
+def test_the_object_disk_holds_the_rendered_object(carried):
+    """``object_disk`` about a frame's focus holds the pixels where the rendered object differs
+    from the same frame rendered without it, and little else."""
+    from exdof.data.samples import object_disk
+
+    out, _ = carried
+    ds = Dataset(out)
+    T_c = np.asarray(ds.meta["T_c"])
+    world = make_world("wheeled/0")
+    cam = Windows(out, horizon=2).camera
+    base = explore(world.layout, 2 * SEGMENT + 3, seed=0, config=ExplorerConfig(rate_hz=RATE), T_c=T_c).base
+    for k in range(2):
+        ep = ds.episode(k)
+        i = SEGMENT // 2
+        T = world.set_wheeled_pose(*base[k * SEGMENT + i], T_c)  # the objects are parked
+        empty = world.render(T, cam).astype(int)
+        changed = np.abs(ep["images"][i].astype(int) - empty).sum(-1) > 30
+        focus = torch.as_tensor(ep["focus"][i], dtype=torch.float64)[None, None]
+        disk = object_disk(cam, focus, torch.eye(3, dtype=torch.float64)[None], 0.08)[0, 0].numpy()
+        assert changed.sum() >= 4 and (changed & disk).sum() >= 0.9 * changed.sum()
+        assert disk.sum() <= 4 * changed.sum()
+        small = object_disk(cam, focus, torch.eye(3, dtype=torch.float64)[None], 0.04)[0, 0].numpy()
+        assert 0 < small.sum() < disk.sum() and not (small & ~disk).any()
+
+
+def test_roi_object_puts_the_carried_windows_loss_on_their_object(carried, tmp_path):
+    """With ``roi_object`` a carried window's loss region in each frame is its object's disk in
+    the virtual camera (it holds the projection of the rotated focus; the static masks still
+    apply); a plain window keeps the RoI, and nothing else of the sample changes."""
+    from exdof.data.samples import object_disk
+
+    out, _ = carried
+    plain = tmp_path / "plain"
+    assert main(["sim", "collect", "--robot", "wheeled", "--worlds", "wheeled/2", "--frames", "8", "--size", "32",
+                 "--camera-pitch", "0.3", "--out", str(plain)]) == 0  # fmt: skip
+    a, b = Windows(out, horizon=4, stride=1), Windows(plain, horizon=4, stride=1)
+    batch = torch.utils.data.default_collate([a[0], b[0], a[3], b[2]])
+    cfg = SampleConfig(horizon=4, mode="gs+", roi=DEFAULT_ROI)
+    base = augment(batch, cfg, None, torch.Generator().manual_seed(5), camera=a.camera)
+    cfg_o = SampleConfig(horizon=4, mode="gs+", roi=DEFAULT_ROI, roi_object=0.1)
+    got = augment(batch, cfg_o, None, torch.Generator().manual_seed(5), camera=a.camera)
+    for key in ("images", "actions", "mask", "rotation"):
+        torch.testing.assert_close(got[key], base[key], rtol=0, atol=0)
+    assert torch.equal(got["roi"][[1, 3]], base["roi"][[1, 3]])
+    f = batch["focus"].double()
+    for row in (0, 2):
+        R = got["rotation"][row].double()
+        assert torch.equal(got["roi"][row], got["mask"][row] & object_disk(a.camera, f[row][None], R[None], 0.1)[0])
+        assert not torch.equal(got["roi"][row], base["roi"][row])
+        for t in range(f.shape[1]):
+            _, pix, ok = a.camera.project((R.T @ f[row, t]).float()[None])
+            px, py = (int(c) for c in pix[0])
+            assert bool(ok[0]) and bool(object_disk(a.camera, f[row, t][None, None], R[None], 0.1)[0, 0, py, px])
+    with pytest.raises(ConfigError, match="roi_object"):
+        SampleConfig(roi=DEFAULT_ROI, roi_object=-0.1)
+    with pytest.raises(ConfigError, match="needs an RoI"):
+        SampleConfig(roi_object=0.1)
+    from exdof.train import resolve
+
+    kw = {"data": ("d",), "out": "o", "vunet": "v"}
+    assert resolve("objnet", "tiny", roi_object=0.1, **kw).sample.roi_object == 0.1
+    with pytest.raises(ConfigError, match="a setting of objnet"):
+        resolve("envnet", "tiny", roi_object=0.1, roi=DEFAULT_ROI, **kw)

@@ -90,6 +90,15 @@ def _sample_arguments() -> list[tuple[str, dict]]:
             },
         ),
         (
+            "--roi-object",
+            {
+                "type": float,
+                "metavar": "M",
+                "help": "objnet: in a carried object's windows J_i compares the object's disk (a sphere of "
+                "M metres about its centre) in place of the RoI (default 0: off)",
+            },
+        ),
+        (
             "--self-mask-file",
             {
                 "help": "policies: the target robot's self-view mask (PNG/.npy, or 'ur3e': the shipped one of "

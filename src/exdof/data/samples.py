@@ -61,6 +61,7 @@ __all__ = [
     "goal_pairs",
     "rotate_goals",
     "swap_scene",
+    "object_disk",
     "roi_mask",
     "roi_centre_ray",
     "uniform_rotvecs",
@@ -114,6 +115,12 @@ class SampleConfig:
             the RoI has moved (:func:`swap_scene`); the label and ``J_i`` stay the goal's. In
             static scenes the RoI and the rest of the view ask for the same motion, so without
             it an ObjNet that sees the whole goal can follow the scene; 0: off.
+        roi_object: ObjNet: in a carried object's windows (:mod:`exdof.sim.carry`), ``J_i``
+            compares the object's disk in place of the fixed RoI: every pixel whose ray lies
+            within the angle that a sphere of this radius (m) about the object's centre (its
+            ``focus``) subtends, in each frame's rotated camera (:func:`object_disk`). There the
+            RoI's background moves with the robot and the label with the object, so over the
+            whole RoI ``J_i`` pulls toward the scene's motion; 0: off (the RoI).
         self_mask_file: policies: the target robot's self-view (a PNG or ``.npy`` ``(h, 2h)``
             mask, or a shipped mask's name such as ``"ur3e"``: :mod:`exdof.models.masks`;
             ``exdof sim self-mask`` makes the UR3e's), hidden
@@ -135,6 +142,7 @@ class SampleConfig:
     goal_rotation: float = 0.0
     goal_rotation_start: int = 0
     roi_swap: float = 0.0
+    roi_object: float = 0.0
     self_mask_file: str | None = None
 
     def __post_init__(self) -> None:
@@ -167,6 +175,10 @@ class SampleConfig:
             raise ConfigError(f"roi_swap is a probability in [0, 1], got {self.roi_swap}")
         if self.roi_swap and self.roi is None:
             raise ConfigError("roi_swap needs an RoI (roi)")
+        if self.roi_object < 0:
+            raise ConfigError(f"roi_object is a radius in metres, >= 0, got {self.roi_object}")
+        if self.roi_object and self.roi is None:
+            raise ConfigError("roi_object replaces the RoI in a carried object's windows: it needs an RoI (roi)")
         if self.vcr_curriculum and not 0 < self.vcr_start_angle <= (self.max_angle or math.pi):
             raise ConfigError(
                 f"vcr_start_angle must be in (0, max_angle = {self.max_angle or math.pi:.3f}] radians, "
@@ -435,8 +447,27 @@ def augment(
         "rotation": T.float(),
     }
     if config.roi is not None:
-        out["roi"] = keep & roi_mask(cam, config.roi, device)
+        roi = keep & roi_mask(cam, config.roi, device)
+        if config.roi_object and carried is not None:
+            focus, has = carried
+            disk = object_disk(cam, focus.to(device), T, config.roi_object)
+            roi = torch.where(has.to(device)[:, None, None, None], keep & disk, roi)
+        out["roi"] = roi
     return out
+
+
+def object_disk(cam: DualFisheye, focus: Tensor, T: Tensor, radius: float) -> Tensor:
+    """``(B, S, H, 2H)`` bool: the pixels of a sphere of ``radius`` (m) about ``focus``
+    ``(B, S, 3)`` (a point per frame in the camera body frame, m) as the camera rotated by ``T``
+    ``(B, 3, 3)`` (the virtual body frame in the original one, as :func:`augment` draws it) sees
+    it: every pixel whose ray is within ``asin(radius / |focus|)`` of the point's direction (the
+    whole view where the camera is inside the sphere; nowhere where ``focus`` is NaN)."""
+    rays = cam.pixel_rays(torch.float64, focus.device, copy=False)[0]  # (H, 2H, 3)
+    f = torch.einsum("bji,bsj->bsi", T.to(focus.device, torch.float64), focus.to(torch.float64))
+    dist = torch.linalg.vector_norm(f, dim=-1)  # (B, S)
+    cos_edge = torch.cos(torch.asin(torch.clamp(radius / dist, max=1.0)))
+    cosine = torch.einsum("hwc,bsc->bshw", rays, f / dist[..., None])
+    return cosine >= cos_edge[..., None, None]
 
 
 class GoalPairs(NamedTuple):

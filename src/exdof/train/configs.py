@@ -250,8 +250,9 @@ class TrainConfig:
             raise ConfigError("objnet needs an RoI (roi)")
         if self.net.goal_roi and self.model != "objnet":
             raise ConfigError(f"goal_roi shows the goal only in ObjNet's RoI: a setting of objnet, not {self.model}")
-        if self.sample.roi_swap and self.model != "objnet":
-            raise ConfigError(f"roi_swap trains ObjNet to follow its RoI: a setting of objnet, not {self.model}")
+        for name in ("roi_swap", "roi_object"):
+            if getattr(self.sample, name) and self.model != "objnet":
+                raise ConfigError(f"{name} shapes ObjNet's loss in its RoI: a setting of objnet, not {self.model}")
         if self.sample.goal_rotation and self.model not in ("envnet", "il"):
             raise ConfigError(
                 f"goal_rotation rotates EnvNet's and IL's goals (not ObjNet's RoI): not a setting of {self.model}"
