@@ -11,7 +11,7 @@ from exdof.cli.main import main
 from exdof.data import Dataset, check_dataset
 from exdof.data.samples import DEFAULT_ROI, SampleConfig, Windows, augment, roi_centre_ray, roi_mask
 from exdof.errors import ConfigError
-from exdof.geometry import action_to_pose, planar_to_pose
+from exdof.geometry import action_to_pose, planar_to_pose, pose_to_planar
 from exdof.sim import make_world
 from exdof.sim.carry import CarryConfig, carried_track
 from exdof.sim.objects import CENTRE_HEIGHT
@@ -265,3 +265,41 @@ def test_roi_object_puts_the_carried_windows_loss_on_their_object(carried, tmp_p
     assert resolve("objnet", "tiny", roi_object=0.1, **kw).sample.roi_object == 0.1
     with pytest.raises(ConfigError, match="a setting of objnet"):
         resolve("envnet", "tiny", roi_object=0.1, roi=DEFAULT_ROI, **kw)
+
+
+def test_paced_scales_the_motion_from_the_first_pose():
+    """``paced``: the relative planar pose of every frame to the first is ``pace`` times the
+    explored one (translation in the first base frame, heading), 1 leaves the path, and the
+    collection's creeping episodes keep the object's draw."""
+    from exdof.sim.carry import paced
+
+    rng = np.random.default_rng(0)
+    base = np.cumsum(rng.normal(0, [0.05, 0.05, 0.2], (20, 3)), 0) + [1.0, -2.0, 3.0]
+    np.testing.assert_allclose(paced(base, 1.0)[:, :2], base[:, :2], atol=1e-12)
+    rel = lambda b: pose_to_planar(
+        torch.linalg.inv(planar_to_pose(torch.as_tensor(b[:1]))) @ planar_to_pose(torch.as_tensor(b))
+    ).numpy()  # noqa: E731
+    full, half = rel(base), rel(paced(base, 0.5))
+    np.testing.assert_allclose(half[:, :2], 0.5 * full[:, :2], atol=1e-12)
+    np.testing.assert_allclose(half[:, 2], 0.5 * np.angle(np.exp(1j * full[:, 2])), atol=1e-12)
+    with pytest.raises(ConfigError, match="pace"):
+        CarryConfig(pace=0.0)
+
+
+def test_a_creeping_segment_moves_the_robot_at_its_pace(tmp_path):
+    out, slow = tmp_path / "move", tmp_path / "slow"
+    args = ["sim", "collect", "--robot", "wheeled", "--worlds", "wheeled/1", "--frames", "12", "--size", "16"]
+    assert main([*args, "--rate", str(RATE), "--carry", "6", "--out", str(out)]) == 0
+    assert main([*args, "--rate", str(RATE), "--carry", "6", "--carry-pace", "0.25", "--out", str(slow)]) == 0
+    a, b = Dataset(out), Dataset(slow)
+    assert b.meta["carry"]["pace"] == 0.25
+    for k in range(2):
+        assert a.episode(k).attrs["object"] == b.episode(k).attrs["object"]
+        # The base's motion from the segment's first frame (camera poses T_world_from_camera T_c^-1).
+        moved = []
+        for ds in (a, b):
+            C = torch.as_tensor(ds.episode(k)["camera_pose"][...])
+            base = C @ torch.linalg.inv(torch.as_tensor(ds.meta["T_c"], dtype=C.dtype))
+            moved.append(pose_to_planar(torch.linalg.inv(base[:1]) @ base).numpy())
+        assert np.abs(moved[0]).max() > 1e-3
+        np.testing.assert_allclose(moved[1], 0.25 * moved[0], atol=1e-6)

@@ -61,6 +61,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="with --carry: the share of episodes in which the robot stands still while the object wanders",
     )
     co.add_argument(
+        "--carry-pace",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="with --carry: in the other episodes the robot's motion scaled to S of the explored one (default 1)",
+    )
+    co.add_argument(
         "--carry-radius", type=float, default=0.08, help="with --carry: how far the object wanders, m (default 0.08)"
     )
     co.set_defaults(func=run_collect)
@@ -100,7 +107,9 @@ def run_collect(args: argparse.Namespace) -> int:
             args.near_obstacles,
             carry=None
             if args.carry is None
-            else CarryConfig(segment=args.carry, still=args.carry_still, radius=args.carry_radius),
+            else CarryConfig(
+                segment=args.carry, still=args.carry_still, radius=args.carry_radius, pace=args.carry_pace
+            ),
         )
     except ValueError as exc:  # the ValueError-kind ExdofErrors (ConfigError, WorldError, ...); others reach main
         raise SystemExit(f"exdof sim collect: error: {exc}") from None

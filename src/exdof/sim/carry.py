@@ -33,7 +33,7 @@ from exdof.errors import ConfigError
 from exdof.geometry import invert_pose, planar_to_pose, pose_to_planar
 from exdof.sim.objects import CENTRE_HEIGHT, OBJECTS
 
-__all__ = ["CarriedTrack", "CarryConfig", "carried_track"]
+__all__ = ["CarriedTrack", "CarryConfig", "carried_track", "paced"]
 
 
 @dataclass(frozen=True)
@@ -56,6 +56,9 @@ class CarryConfig:
         still: the share of segments in which the robot stands still (at the segment's first
             pose) while the object wanders: the scene then matches from frame to frame and
             only the object moves, as where object reaching hands over to ObjNet.
+        pace: in the other segments, the robot's motion scaled to this share of the explored
+            one (:func:`paced`): the scene then moves a little while the object wanders, as on
+            the way from the handover to a displaced object; 1: as explored.
     """
 
     segment: int = 60
@@ -68,6 +71,7 @@ class CarryConfig:
     yaw_rate: float = 0.3
     tau: float = 1.0
     still: float = 0.0
+    pace: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("distance", "elevation", "azimuth"):
@@ -80,8 +84,24 @@ class CarryConfig:
             raise ConfigError(f"the object would reach the camera: distance {self.distance}, radius {self.radius}")
         if not 0.0 <= self.still <= 1.0:
             raise ConfigError(f"carry still is a share in [0, 1], got {self.still}")
+        if not 0.0 < self.pace <= 1.0:
+            raise ConfigError(f"carry pace is a share of the explored motion in (0, 1], got {self.pace}")
         if min(self.radius, self.yaw, self.speed, self.yaw_rate) < 0 or self.tau <= 0:
             raise ConfigError("carry radius, yaw, speed and yaw_rate must be >= 0 and tau > 0")
+
+
+def paced(base: np.ndarray, pace: float) -> np.ndarray:
+    """``(T, 3)`` planar poses (x, y, yaw; m, rad) whose motion from the first is ``pace`` times
+    that of ``base`` ``(T, 3)``: each frame's translation and heading change in the first
+    frame's base frame are scaled by ``pace`` and composed onto the first pose. With a small
+    ``pace`` the robot stays within ``pace`` times its path's reach of where it started."""
+    x0, y0, yaw0 = base[0]
+    c, s = math.cos(yaw0), math.sin(yaw0)
+    dx, dy = base[:, 0] - x0, base[:, 1] - y0
+    fx, fy = c * dx + s * dy, -s * dx + c * dy  # in the first base frame
+    dyaw = np.angle(np.exp(1j * (base[:, 2] - yaw0)))
+    fx, fy, dyaw = pace * fx, pace * fy, pace * dyaw
+    return np.stack([x0 + c * fx - s * fy, y0 + s * fx + c * fy, yaw0 + dyaw], -1)
 
 
 @dataclass

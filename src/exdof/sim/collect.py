@@ -17,7 +17,7 @@ from exdof.data.store import DatasetWriter, camera_meta
 from exdof.errors import ConfigError, WorldError
 from exdof.geometry import DualFisheye
 from exdof.provenance import provenance
-from exdof.sim.carry import CarryConfig, carried_track
+from exdof.sim.carry import CarryConfig, carried_track, paced
 
 if TYPE_CHECKING:
     from exdof.sim.wheeled import ExplorerConfig
@@ -230,6 +230,8 @@ def _collect_carried(
         base, commands = traj.base[part], traj.commands[part]
         if np.random.default_rng([seed, k, 1]).random() < carry.still:  # the robot waits where it is
             base, commands = np.repeat(base[:1], len(base), 0), np.zeros_like(commands)
+        elif carry.pace != 1.0:  # the robot creeps along its path's shape
+            base, commands = paced(base, carry.pace), commands * carry.pace
         # Each segment draws from its own seed: a resumed collection makes the same episodes.
         track = carried_track(base, traj.T_c, rate_hz, np.random.default_rng([seed, k]), carry)
         if writer.has_episode(ep_name):
