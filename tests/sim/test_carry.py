@@ -269,16 +269,17 @@ def test_roi_object_puts_the_carried_windows_loss_on_their_object(carried, tmp_p
 
 def test_paced_scales_the_motion_from_the_first_pose():
     """``paced``: the relative planar pose of every frame to the first is ``pace`` times the
-    explored one (translation in the first base frame, heading), 1 leaves the path, and the
-    collection's creeping episodes keep the object's draw."""
+    explored one (translation in the first base frame, heading), and 1 leaves the path."""
     from exdof.sim.carry import paced
 
     rng = np.random.default_rng(0)
-    base = np.cumsum(rng.normal(0, [0.05, 0.05, 0.2], (20, 3)), 0) + [1.0, -2.0, 3.0]
+    base = np.cumsum(rng.normal(0, [0.05, 0.05, 0.2], (20, 3)), 0) + np.array([1.0, -2.0, 3.0])
     np.testing.assert_allclose(paced(base, 1.0)[:, :2], base[:, :2], atol=1e-12)
-    rel = lambda b: pose_to_planar(
-        torch.linalg.inv(planar_to_pose(torch.as_tensor(b[:1]))) @ planar_to_pose(torch.as_tensor(b))
-    ).numpy()  # noqa: E731
+
+    def rel(b: np.ndarray) -> np.ndarray:
+        T = planar_to_pose(torch.as_tensor(b))
+        return pose_to_planar(torch.linalg.inv(T[:1]) @ T).numpy()
+
     full, half = rel(base), rel(paced(base, 0.5))
     np.testing.assert_allclose(half[:, :2], 0.5 * full[:, :2], atol=1e-12)
     np.testing.assert_allclose(half[:, 2], 0.5 * np.angle(np.exp(1j * full[:, 2])), atol=1e-12)
