@@ -304,3 +304,33 @@ def test_a_creeping_segment_moves_the_robot_at_its_pace(tmp_path):
             moved.append(pose_to_planar(torch.linalg.inv(base[:1]) @ base).numpy())
         assert np.abs(moved[0]).max() > 1e-3
         np.testing.assert_allclose(moved[1], 0.25 * moved[0], atol=1e-6)
+
+
+def test_the_tray_lies_under_a_still_object_and_changes_nothing_else(tmp_path):
+    """``--carry-tray``: a still episode's object stands on the tray (its frames show it where
+    the same collection without it shows the world behind), its labels, focus and object are
+    those of the collection without it, and a parked tray leaves the world's render as it was."""
+    args = ["sim", "collect", "--robot", "wheeled", "--worlds", "wheeled/1", "--frames", "12", "--size", "32"]
+    args += ["--rate", str(RATE), "--carry", "6", "--carry-still", "1"]
+    plain, tray = tmp_path / "plain", tmp_path / "tray"
+    assert main([*args, "--out", str(plain)]) == 0
+    assert main([*args, "--carry-tray", "--out", str(tray)]) == 0
+    a, b = Dataset(plain), Dataset(tray)
+    assert b.meta["carry"]["tray"] is True
+    for k in range(2):
+        ea, eb = a.episode(k), b.episode(k)
+        for key in ("base_pose", "focus", "camera_pose"):
+            np.testing.assert_array_equal(ea[key][...], eb[key][...])
+        changed = np.abs(ea["images"][...].astype(int) - eb["images"][...].astype(int)).sum(-1) > 30
+        assert changed[0].sum() >= 10  # the tray shows
+        # The tray is fixed in the world and the robot still: it shows in the same pixels in every frame
+        # but where the object passes over it.
+        assert (changed.all(0) | ~changed.any(0)).mean() > 0.95
+    world = make_world("wheeled/1")
+    T = world.set_wheeled_pose(0.0, 0.0, 0.0, np.asarray(a.meta["T_c"]))
+    cam = Windows(plain, horizon=2).camera
+    before = world.render(T, cam)
+    world.place_tray(0.3, 0.0, 0.7)
+    assert not np.array_equal(world.render(T, cam), before)
+    world.park_tray()
+    np.testing.assert_array_equal(world.render(T, cam), before)

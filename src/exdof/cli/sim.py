@@ -61,6 +61,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="with --carry: the share of episodes in which the robot stands still while the object wanders",
     )
     co.add_argument(
+        "--carry-tray",
+        action="store_true",
+        help="with --carry: where the robot stands still or creeps, the object stands on a tray fixed in the world",
+    )
+    co.add_argument(
         "--carry-pace",
         type=float,
         default=1.0,
@@ -108,7 +113,11 @@ def run_collect(args: argparse.Namespace) -> int:
             carry=None
             if args.carry is None
             else CarryConfig(
-                segment=args.carry, still=args.carry_still, radius=args.carry_radius, pace=args.carry_pace
+                segment=args.carry,
+                still=args.carry_still,
+                radius=args.carry_radius,
+                pace=args.carry_pace,
+                tray=args.carry_tray,
             ),
         )
     except ValueError as exc:  # the ValueError-kind ExdofErrors (ConfigError, WorldError, ...); others reach main

@@ -56,6 +56,11 @@ class CarryConfig:
         still: the share of segments in which the robot stands still (at the segment's first
             pose) while the object wanders: the scene then matches from frame to frame and
             only the object moves, as where object reaching hands over to ObjNet.
+        tray: in the segments where the robot stands still (``still``) or creeps (``pace`` < 1),
+            the object stands on a wooden tray laid under its place and fixed in the world
+            (:func:`exdof.sim.objects.add_tray`, 5 cm beyond the object along the robot's
+            heading): a near surface that moves with the scene while the object wanders on it,
+            as the desk does under an object before the arm's gripper.
         pace: in the other segments, the robot's motion scaled to this share of the explored
             one (:func:`paced`): the scene then moves a little while the object wanders, as on
             the way from the handover to a displaced object; 1: as explored.
@@ -71,6 +76,7 @@ class CarryConfig:
     yaw_rate: float = 0.3
     tau: float = 1.0
     still: float = 0.0
+    tray: bool = False
     pace: float = 1.0
 
     def __post_init__(self) -> None:

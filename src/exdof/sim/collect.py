@@ -228,7 +228,8 @@ def _collect_carried(
     for k, ep_name in enumerate(names):
         part = slice(k * carry.segment, (k + 1) * carry.segment)
         base, commands = traj.base[part], traj.commands[part]
-        if np.random.default_rng([seed, k, 1]).random() < carry.still:  # the robot waits where it is
+        still = np.random.default_rng([seed, k, 1]).random() < carry.still
+        if still:  # the robot waits where it is
             base, commands = np.repeat(base[:1], len(base), 0), np.zeros_like(commands)
         elif carry.pace != 1.0:  # the robot creeps along its path's shape
             base, commands = paced(base, carry.pace), commands * carry.pace
@@ -239,6 +240,10 @@ def _collect_carried(
             continue
         arrays = ("images", "t", "camera_pose", "commands", "base_pose", "focus")
         ep = writer.episode(ep_name, arrays, world=world_name, seed=seed, object=track.object)
+        if carry.tray and (still or carry.pace != 1.0):
+            heading = base[0, 2]
+            x, y = track.world[0, :2] + 0.05 * np.array([np.cos(heading), np.sin(heading)])
+            world.place_tray(x, y, track.z, heading)
         for i, f in enumerate(range(part.start, part.stop)):
             x, y, yaw = base[i]
             T = world.set_wheeled_pose(x, y, yaw, traj.T_c)
@@ -256,5 +261,6 @@ def _collect_carried(
             bar.update()
         ep.commit(mask=mask)
         world.park_object(track.object)
+        world.park_tray()
     bar.close()
     return "written"

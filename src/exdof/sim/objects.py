@@ -11,13 +11,16 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-__all__ = ["CENTRE_HEIGHT", "OBJECTS", "PARK", "add_objects"]
+__all__ = ["CENTRE_HEIGHT", "OBJECTS", "PARK", "TRAY", "TRAY_HALF", "add_objects", "add_tray"]
 
 OBJECTS = ("box", "can", "cup", "bottle", "toy")
 #: The height of each object's middle above its base (m): half its height.
 CENTRE_HEIGHT = {"box": 0.06, "can": 0.061, "cup": 0.05, "bottle": 0.127, "toy": 0.095}
 #: Where objects wait when not in use: far below the floor, out of every view.
 PARK = (0.0, 0.0, -20.0)
+#: The tray's body name, and its half extents (m): along its heading, across it, thickness.
+TRAY = "tray"
+TRAY_HALF = (0.15, 0.3, 0.01)
 
 
 def add_objects(builder, rng: np.random.Generator, prefix: str = "obj_") -> list[str]:
@@ -59,3 +62,14 @@ def add_objects(builder, rng: np.random.Generator, prefix: str = "obj_") -> list
             builder.box(body, (0, 0, 0.145), (0.028, 0.028, 0.025), rgba=yellow)
             builder.geom(body, cyl, (0, 0, 0.18), (0.004, 0.012), rgba=(0.2, 0.2, 0.2, 1))
     return names
+
+
+def add_tray(builder) -> str:
+    """Add the tray (parked) to the spec of ``builder``: a wooden board of
+    :data:`TRAY_HALF` (a mocap body whose origin is the middle of its top face), on which a
+    carried object can stand, so that a near surface under it moves with the scene as a desk
+    does (:mod:`exdof.sim.carry`); returns its body name."""
+    body = builder.spec.worldbody.add_body(name=TRAY, pos=list(PARK), mocap=True)
+    top = builder.material("wood", repeat=(1.0, 1.0))
+    builder.box(body, (0, 0, -TRAY_HALF[2]), TRAY_HALF, top)
+    return body.name

@@ -19,7 +19,7 @@ from exdof.geometry import DualFisheye, planar_to_pose
 from exdof.sim import _gl
 from exdof.sim.camera import FACES, MARGIN, CubemapLookup
 from exdof.sim.layout import Layout
-from exdof.sim.objects import OBJECTS, PARK
+from exdof.sim.objects import OBJECTS, PARK, TRAY
 from exdof.sim.ur3e import JOINT_NAMES
 from exdof.sim.wheeled import default_T_c, mast_geometry
 from exdof.sim.worlds import WHEELED_BODY, build_layout, build_spec
@@ -282,6 +282,15 @@ class World:
     def park_object(self, name: str) -> None:
         """Put object ``name`` away (out of every view)."""
         self._set_mocap(f"obj_{name}", PARK, 0.0)
+
+    def place_tray(self, x: float, y: float, z: float, yaw: float = 0.0) -> None:
+        """Lay the tray (:func:`exdof.sim.objects.add_tray`) with the middle of its top face at
+        (x, y, z) (m), its long side across heading ``yaw`` (rad)."""
+        self._set_mocap(TRAY, (x, y, z), yaw)
+
+    def park_tray(self) -> None:
+        """Put the tray away (out of every view)."""
+        self._set_mocap(TRAY, PARK, 0.0)
 
     def _set_mocap(self, body: str, pos, yaw: float) -> None:
         self.model.geom_group[self._mocap_geoms[body]] = HIDDEN_GROUP if tuple(pos) == PARK else 0

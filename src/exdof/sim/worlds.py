@@ -29,7 +29,7 @@ import numpy as np
 from exdof.errors import WorldError
 from exdof.sim import textures as tex
 from exdof.sim.layout import Layout, Rect
-from exdof.sim.objects import add_objects
+from exdof.sim.objects import add_objects, add_tray
 from exdof.sim.ur3e import HOME, add_ur3e
 from exdof.sim.wheeled import BASE_RADIUS, CAMERA_HEIGHT, default_T_c, mast_geometry
 
@@ -274,6 +274,7 @@ def build_spec(layout: Layout, *, shadows: bool = False, antialias: bool = False
     # arm's desk objects, and in wheeled worlds the objects a collection may carry in front of
     # the robot (:mod:`exdof.sim.carry`). Their draws come last, so nothing else changes.
     add_objects(b, rng)
+    add_tray(b)  # after the objects' draws too
     if layout.arm_base is not None:
         x, y, z, yaw = layout.arm_base
         add_ur3e(spec, world, (x, y, z), yaw)
