@@ -71,15 +71,22 @@ def carried(tmp_path_factory):
     return out, args
 
 
-def test_collection_writes_one_episode_per_segment_with_the_object_at_its_focus(carried, capsys):
-    out, args = carried
+def _replay(out):
+    """The carried fixture's dataset, mount ``T_c``, world, camera and the explorer's base poses
+    (the run it recorded, drawn again)."""
     ds = Dataset(out)
-    assert len(ds) == 2 and ds.meta["carry"]["segment"] == SEGMENT  # the 3 frames left over are dropped
-    assert check_dataset(out) == ([], [])
     T_c = np.asarray(ds.meta["T_c"])
     world = make_world("wheeled/0")
     cam = Windows(out, horizon=2).camera
     base = explore(world.layout, 2 * SEGMENT + 3, seed=0, config=ExplorerConfig(rate_hz=RATE), T_c=T_c).base
+    return ds, T_c, world, cam, base
+
+
+def test_collection_writes_one_episode_per_segment_with_the_object_at_its_focus(carried, capsys):
+    out, args = carried
+    ds, T_c, world, cam, base = _replay(out)
+    assert len(ds) == 2 and ds.meta["carry"]["segment"] == SEGMENT  # the 3 frames left over are dropped
+    assert check_dataset(out) == ([], [])
     for k in range(2):
         ep = ds.episode(k)
         track = carried_track(base[k * SEGMENT : (k + 1) * SEGMENT], T_c, RATE, np.random.default_rng([0, k]))
@@ -208,11 +215,7 @@ def test_the_object_disk_holds_the_rendered_object(carried):
     from exdof.data.samples import object_disk
 
     out, _ = carried
-    ds = Dataset(out)
-    T_c = np.asarray(ds.meta["T_c"])
-    world = make_world("wheeled/0")
-    cam = Windows(out, horizon=2).camera
-    base = explore(world.layout, 2 * SEGMENT + 3, seed=0, config=ExplorerConfig(rate_hz=RATE), T_c=T_c).base
+    ds, T_c, world, cam, base = _replay(out)
     for k in range(2):
         ep = ds.episode(k)
         i = SEGMENT // 2
