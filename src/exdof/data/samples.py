@@ -460,8 +460,8 @@ def object_disk(cam: DualFisheye, focus: Tensor, T: Tensor, radius: float) -> Te
     """``(B, S, H, 2H)`` bool: the pixels of a sphere of ``radius`` (m) about ``focus``
     ``(B, S, 3)`` (a point per frame in the camera body frame, m) as the camera rotated by ``T``
     ``(B, 3, 3)`` (the virtual body frame in the original one, as :func:`augment` draws it) sees
-    it: every pixel whose ray is within ``asin(radius / |focus|)`` of the point's direction (the
-    whole view where the camera is inside the sphere; nowhere where ``focus`` is NaN)."""
+    it: every pixel whose ray is within ``asin(radius / |focus|)`` of the point's direction (a
+    hemisphere of rays where the camera is inside the sphere; nowhere where ``focus`` is NaN)."""
     rays = cam.pixel_rays(torch.float64, focus.device, copy=False)[0]  # (H, 2H, 3)
     f = torch.einsum("bji,bsj->bsi", T.to(focus.device, torch.float64), focus.to(torch.float64))
     dist = torch.linalg.vector_norm(f, dim=-1)  # (B, S)
