@@ -101,13 +101,9 @@ def paced(base: np.ndarray, pace: float) -> np.ndarray:
     that of ``base`` ``(T, 3)``: each frame's translation and heading change in the first
     frame's base frame are scaled by ``pace`` and composed onto the first pose. With a small
     ``pace`` the robot stays within ``pace`` times its path's reach of where it started."""
-    x0, y0, yaw0 = base[0]
-    c, s = math.cos(yaw0), math.sin(yaw0)
-    dx, dy = base[:, 0] - x0, base[:, 1] - y0
-    fx, fy = c * dx + s * dy, -s * dx + c * dy  # in the first base frame
-    dyaw = np.angle(np.exp(1j * (base[:, 2] - yaw0)))
-    fx, fy, dyaw = pace * fx, pace * fy, pace * dyaw
-    return np.stack([x0 + c * fx - s * fy, y0 + s * fx + c * fy, yaw0 + dyaw], -1)
+    B = planar_to_pose(torch.as_tensor(np.asarray(base, dtype=np.float64)))  # (T, 4, 4)
+    motion = pose_to_planar(invert_pose(B[:1]) @ B)  # in the first base frame, heading wrapped
+    return pose_to_planar(B[:1] @ planar_to_pose(pace * motion)).numpy()
 
 
 @dataclass

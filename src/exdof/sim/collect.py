@@ -229,9 +229,10 @@ def _collect_carried(
         part = slice(k * carry.segment, (k + 1) * carry.segment)
         base, commands = traj.base[part], traj.commands[part]
         still = np.random.default_rng([seed, k, 1]).random() < carry.still
+        creeps = not still and carry.pace != 1.0
         if still:  # the robot waits where it is
             base, commands = np.repeat(base[:1], len(base), 0), np.zeros_like(commands)
-        elif carry.pace != 1.0:  # the robot creeps along its path's shape
+        elif creeps:  # the robot creeps along its path's shape
             base, commands = paced(base, carry.pace), commands * carry.pace
         # Each segment draws from its own seed: a resumed collection makes the same episodes.
         track = carried_track(base, traj.T_c, rate_hz, np.random.default_rng([seed, k]), carry)
@@ -240,7 +241,7 @@ def _collect_carried(
             continue
         arrays = ("images", "t", "camera_pose", "commands", "base_pose", "focus")
         ep = writer.episode(ep_name, arrays, world=world_name, seed=seed, object=track.object)
-        if carry.tray and (still or carry.pace != 1.0):
+        if carry.tray and (still or creeps):
             heading = base[0, 2]
             x, y = track.world[0, :2] + 0.05 * np.array([np.cos(heading), np.sin(heading)])
             world.place_tray(x, y, track.z, heading)
