@@ -13,7 +13,7 @@ from exdof.data.samples import DEFAULT_ROI, SampleConfig, Windows, augment, roi_
 from exdof.errors import ConfigError
 from exdof.geometry import action_to_pose, planar_to_pose, pose_to_planar
 from exdof.sim import make_world
-from exdof.sim.carry import CarryConfig, carried_track
+from exdof.sim.carry import CarryConfig, carried_track, paced, seen_from
 from exdof.sim.objects import CENTRE_HEIGHT
 from exdof.sim.wheeled import ExplorerConfig, camera_mount, explore
 
@@ -273,8 +273,6 @@ def test_roi_object_puts_the_carried_windows_loss_on_their_object(carried, tmp_p
 def test_paced_scales_the_motion_from_the_first_pose():
     """``paced``: the relative planar pose of every frame to the first is ``pace`` times the
     explored one (translation in the first base frame, heading), and 1 leaves the path."""
-    from exdof.sim.carry import paced
-
     rng = np.random.default_rng(0)
     base = np.cumsum(rng.normal(0, [0.05, 0.05, 0.2], (20, 3)), 0) + np.array([1.0, -2.0, 3.0])
     np.testing.assert_allclose(paced(base, 1.0)[:, :2], base[:, :2], atol=1e-12)
@@ -288,6 +286,9 @@ def test_paced_scales_the_motion_from_the_first_pose():
     np.testing.assert_allclose(half[:, 2], 0.5 * np.angle(np.exp(1j * full[:, 2])), atol=1e-12)
     with pytest.raises(ConfigError, match="pace"):
         CarryConfig(pace=0.0)
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ConfigError, match="still_pace"):
+            CarryConfig(still_pace=bad)
 
 
 def test_a_creeping_segment_moves_the_robot_at_its_pace(tmp_path):
@@ -337,3 +338,58 @@ def test_the_tray_lies_under_a_still_object_and_changes_nothing_else(tmp_path):
     assert not np.array_equal(world.render(T, cam), before)
     world.park_tray()
     np.testing.assert_array_equal(world.render(T, cam), before)
+
+
+def test_seen_from_another_path_keeps_the_object_in_the_world():
+    """``seen_from``: the odometry and focus of a still robot's object, seen from a creeping
+    path, against the camera in the object's frame from both world poses (as the first test),
+    and the path the track was made on gives the track back."""
+    world = make_world("wheeled/0")
+    T_c = camera_mount(0.9, 0.0)
+    base = explore(world.layout, 40, seed=5, config=ExplorerConfig(rate_hz=RATE), T_c=T_c).base
+    still = np.repeat(base[:1], len(base), 0)
+    track = carried_track(still, T_c, RATE, np.random.default_rng(2), CarryConfig(segment=40, radius=0.12))
+    same = seen_from(track, still, T_c)
+    np.testing.assert_allclose(same.base_in_object, track.base_in_object, atol=1e-12)
+    np.testing.assert_allclose(same.focus, track.focus, atol=1e-12)
+    creep = paced(base, 0.1)
+    seen = seen_from(track, creep, T_c)
+    np.testing.assert_array_equal(seen.world, track.world)
+    camera = _poses(creep) @ T_c
+    obj = _poses(track.world, track.z)
+    in_object = np.linalg.inv(obj) @ camera
+    odo = _poses(seen.base_in_object)
+    action = np.linalg.inv(T_c) @ (np.linalg.inv(odo[:1]) @ odo) @ T_c
+    np.testing.assert_allclose(action, np.linalg.inv(in_object[:1]) @ in_object, atol=1e-10)
+    centre = obj @ np.array([0.0, 0.0, CENTRE_HEIGHT[track.object], 1.0])
+    np.testing.assert_allclose(seen.focus, (np.linalg.inv(camera) @ centre[..., None])[:, :3, 0], atol=1e-10)
+    assert np.abs(seen.focus - track.focus).max() > 0.005  # the robot moved: the object shifts in the view
+
+
+def test_a_still_segment_with_a_pace_creeps_past_the_object_where_it_stands(tmp_path):
+    """``--carry-still-pace``: in still episodes the robot creeps at the pace of its explored
+    motion, and the object is where the same episode without the pace has it in the world."""
+    args = ["sim", "collect", "--robot", "wheeled", "--worlds", "wheeled/1", "--frames", "12", "--size", "16"]
+    args += ["--rate", str(RATE), "--carry", "6"]
+    move, still, creep = tmp_path / "move", tmp_path / "still", tmp_path / "creep"
+    assert main([*args, "--out", str(move)]) == 0
+    assert main([*args, "--carry-still", "1", "--out", str(still)]) == 0
+    assert main([*args, "--carry-still", "1", "--carry-still-pace", "0.25", "--out", str(creep)]) == 0
+    m, a, b = Dataset(move), Dataset(still), Dataset(creep)
+    assert b.meta["carry"]["still_pace"] == 0.25
+    T_c = torch.as_tensor(b.meta["T_c"], dtype=torch.float64)
+
+    def base_and_object(ds, k):
+        ep = ds.episode(k)
+        B = torch.as_tensor(ep["camera_pose"][...]) @ torch.linalg.inv(T_c)  # base in the world (T, 4, 4)
+        return B, B @ torch.linalg.inv(planar_to_pose(torch.as_tensor(ep["base_pose"][...])))
+
+    for k in range(2):
+        assert a.episode(k).attrs["object"] == b.episode(k).attrs["object"]
+        (Bm, _), (_, Oa), (Bb, Ob) = base_and_object(m, k), base_and_object(a, k), base_and_object(b, k)
+        np.testing.assert_allclose(Ob.numpy(), Oa.numpy(), atol=1e-9)  # the object, where it stands
+        explored = pose_to_planar(torch.linalg.inv(Bm[:1]) @ Bm).numpy()
+        crept = pose_to_planar(torch.linalg.inv(Bb[:1]) @ Bb).numpy()
+        assert np.abs(explored).max() > 1e-3
+        np.testing.assert_allclose(crept, 0.25 * explored, atol=1e-6)
+        np.testing.assert_allclose(b.episode(k)["commands"][...], 0.25 * m.episode(k)["commands"][...])

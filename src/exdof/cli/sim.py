@@ -73,6 +73,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="with --carry: in the other episodes the robot's motion scaled to S of the explored one (default 1)",
     )
     co.add_argument(
+        "--carry-still-pace",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="with --carry-still: in those episodes the robot creeps at S of its explored motion while the object "
+        "stays where it was placed in the world (default 0: the robot stands still)",
+    )
+    co.add_argument(
         "--carry-radius", type=float, default=0.08, help="with --carry: how far the object wanders, m (default 0.08)"
     )
     co.set_defaults(func=run_collect)
@@ -118,6 +126,7 @@ def run_collect(args: argparse.Namespace) -> int:
                 radius=args.carry_radius,
                 pace=args.carry_pace,
                 tray=args.carry_tray,
+                still_pace=args.carry_still_pace,
             ),
         )
     except ValueError as exc:  # the ValueError-kind ExdofErrors (ConfigError, WorldError, ...); others reach main

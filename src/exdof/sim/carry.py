@@ -33,7 +33,7 @@ from exdof.errors import ConfigError
 from exdof.geometry import invert_pose, planar_to_pose, pose_to_planar
 from exdof.sim.objects import CENTRE_HEIGHT, OBJECTS
 
-__all__ = ["CarriedTrack", "CarryConfig", "carried_track", "paced"]
+__all__ = ["CarriedTrack", "CarryConfig", "carried_track", "paced", "seen_from"]
 
 
 @dataclass(frozen=True)
@@ -64,6 +64,12 @@ class CarryConfig:
         pace: in the other segments, the robot's motion scaled to this share of the explored
             one (:func:`paced`): the scene then moves a little while the object wanders, as on
             the way from the handover to a displaced object; 1: as explored.
+        still_pace: in the ``still`` segments, the robot creeps at this share of the explored
+            motion instead of standing still, while the object stays where it was placed in the
+            world (its wander is in the world, not carried; :func:`seen_from`): the scene then
+            shifts a little and the object moves against it on its own, as part of the way to a
+            displaced object, where the desk has moved a third of the way and the object two
+            thirds; 0: the robot stands still.
     """
 
     segment: int = 60
@@ -78,6 +84,7 @@ class CarryConfig:
     still: float = 0.0
     tray: bool = False
     pace: float = 1.0
+    still_pace: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("distance", "elevation", "azimuth"):
@@ -92,6 +99,8 @@ class CarryConfig:
             raise ConfigError(f"carry still is a share in [0, 1], got {self.still}")
         if not 0.0 < self.pace <= 1.0:
             raise ConfigError(f"carry pace is a share of the explored motion in (0, 1], got {self.pace}")
+        if not 0.0 <= self.still_pace < 1.0:
+            raise ConfigError(f"carry still_pace is a share of the explored motion in [0, 1), got {self.still_pace}")
         if min(self.radius, self.yaw, self.speed, self.yaw_rate) < 0 or self.tau <= 0:
             raise ConfigError("carry radius, yaw, speed and yaw_rate must be >= 0 and tau > 0")
 
@@ -170,4 +179,21 @@ def carried_track(
         z=z,
         base_in_object=pose_to_planar(invert_pose(P)).numpy(),
         focus=focus,
+    )
+
+
+def seen_from(track: CarriedTrack, base: np.ndarray, T_c: np.ndarray) -> CarriedTrack:
+    """``track``'s object where it is in the world (its ``world`` poses and ``z``), seen by the
+    robot along other planar base poses ``base`` ``(T, 3)`` (world) with the camera mounted at
+    ``T_c``: the odometry (``base_in_object``) and the ``focus`` for that path."""
+    B, W = (planar_to_pose(torch.as_tensor(np.asarray(p, dtype=np.float64))) for p in (base, track.world))
+    centre = W[:, :, 3].clone()  # the object's centre in the world, homogeneous (T, 4)
+    centre[:, 2] = track.z + CENTRE_HEIGHT[track.object]
+    in_camera = torch.linalg.inv(torch.as_tensor(np.asarray(T_c, dtype=np.float64))) @ invert_pose(B)
+    return CarriedTrack(
+        object=track.object,
+        world=track.world,
+        z=track.z,
+        base_in_object=pose_to_planar(invert_pose(W) @ B).numpy(),
+        focus=(in_camera @ centre[..., None])[:, :3, 0].numpy(),
     )

@@ -17,7 +17,7 @@ from exdof.data.store import DatasetWriter, camera_meta
 from exdof.errors import ConfigError, WorldError
 from exdof.geometry import DualFisheye
 from exdof.provenance import provenance
-from exdof.sim.carry import CarryConfig, carried_track, paced
+from exdof.sim.carry import CarryConfig, carried_track, paced, seen_from
 
 if TYPE_CHECKING:
     from exdof.sim.wheeled import ExplorerConfig
@@ -211,8 +211,8 @@ def _collect_carried(
     """The wheeled run of ``frames`` frames with an object carried before its camera, written
     as episodes ``<name>-c<k>`` of ``carry.segment`` frames (a last shorter part is dropped),
     each with its own object, place and walk (a share ``carry.still`` of them with the robot
-    standing still); resumable per episode. ``explorer``: the robot's
-    :class:`~exdof.sim.wheeled.ExplorerConfig` (its rate is the frames')."""
+    standing still, or creeping past the object at ``carry.still_pace``); resumable per episode.
+    ``explorer``: the robot's :class:`~exdof.sim.wheeled.ExplorerConfig` (its rate is the frames')."""
     from exdof.sim import make_world
     from exdof.sim.wheeled import explore
 
@@ -230,12 +230,16 @@ def _collect_carried(
         base, commands = traj.base[part], traj.commands[part]
         still = np.random.default_rng([seed, k, 1]).random() < carry.still
         creeps = not still and carry.pace != 1.0
+        explored = base, commands
         if still:  # the robot waits where it is
             base, commands = np.repeat(base[:1], len(base), 0), np.zeros_like(commands)
         elif creeps:  # the robot creeps along its path's shape
             base, commands = paced(base, carry.pace), commands * carry.pace
         # Each segment draws from its own seed: a resumed collection makes the same episodes.
         track = carried_track(base, traj.T_c, rate_hz, np.random.default_rng([seed, k]), carry)
+        if still and carry.still_pace:  # the object stays in the world; the robot creeps past it
+            base, commands = paced(explored[0], carry.still_pace), explored[1] * carry.still_pace
+            track = seen_from(track, base, traj.T_c)
         if writer.has_episode(ep_name):
             bar.update(carry.segment)
             continue
