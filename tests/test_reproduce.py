@@ -31,6 +31,8 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     for c in PRESETS["smoke"].carried:
         meta = Dataset(out / "data" / c.name).meta
         assert meta["carry"]["still"] == c.still and meta["T_c"] == camera_mount(*c.mount).tolist()
+        assert (meta["carry"]["tray"], meta["carry"]["pace"]) == (c.tray, c.pace)
+    assert [c.name for c in PRESETS["smoke"].carried if c.tray] == ["carry_still_tray"]
     made = doc["stages"]["train"]["made"]
     assert set(made) == {f"{m}_{c}" for m in ("vunet", "envnet", "il") for c in ("gsminus", "gsplus", "arm")} | {
         "objnet_gsplus",
@@ -40,7 +42,7 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     assert all((Path(run) / "latest.json").exists() for run in made.values())
     # Each ObjNet stage starts from the one before and trains on its own data, steps, lr and decay.
     stages = PRESETS["smoke"].objnet_stages
-    data = (["carry_still"], ["gs_0", "gs_1", "carry_still", "carry_move"])
+    data = (["carry_still"], ["gs_0", "gs_1", "carry_still_tray", "carry_move"])
     for before, stage, names in zip(("objnet_gsplus", "objnet_gsplus_still"), stages, data, strict=True):
         cfg = json.loads((out / "runs" / stage.name / "config.json").read_text())["config"]
         assert Path(cfg["init"]).name == before and [Path(d).name for d in cfg["data"]] == names

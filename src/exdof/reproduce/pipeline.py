@@ -93,7 +93,7 @@ class CarriedSet:
             ``segment`` frames with one object each.
         mount: the camera mount ``(height m, pitch rad)``.
         seed: added to the reproduction's seed: other runs than the GS sets' in the same worlds.
-        segment, still, radius: :class:`~exdof.sim.carry.CarryConfig`'s.
+        segment, still, radius, tray, pace: :class:`~exdof.sim.carry.CarryConfig`'s.
     """
 
     name: str
@@ -104,6 +104,8 @@ class CarriedSet:
     segment: int = 60
     still: float = 0.0
     radius: float = 0.08
+    tray: bool = False
+    pace: float = 1.0
 
     def __post_init__(self) -> None:
         if not self.worlds or not all(w.startswith("wheeled/") for w in self.worlds):
@@ -116,7 +118,7 @@ class CarriedSet:
         """The :class:`~exdof.sim.carry.CarryConfig` the data stage collects with."""
         from exdof.sim.carry import CarryConfig
 
-        return CarryConfig(segment=self.segment, still=self.still, radius=self.radius)
+        return CarryConfig(segment=self.segment, still=self.still, radius=self.radius, tray=self.tray, pace=self.pace)
 
 
 @dataclass(frozen=True)
@@ -291,18 +293,22 @@ _MOUNTS = ((0.9, 0.0), (0.6, 0.4), (1.1, 0.2), (1.3, 0.0))
 #: and the rest of the view always ask for the same motion, so ObjNet trained on them reads the
 #: scene; with an object carried before the camera it learns the object's motion, but only where
 #: the robot stands still part of the time (``carry_still``), and it keeps the scene's alignment
-#: only when the wheeled data comes back (the second stage). Wheeled worlds only: 12 worlds x 900
+#: only when the wheeled data comes back (the second stage). In the second stage the still
+#: episodes' object stands on a tray fixed in the world (``carry_still_tray``: the same episodes
+#: as ``carry_still`` with the tray; ObjNet `c6t`, Full 38.0% -> 42.0%, +4.0 [+0.7, +8.0]): a near
+#: surface under the object, as the desk is under the arm's. Wheeled worlds only: 12 worlds x 900
 #: frames per set, one mount each; the validation set has other worlds and another mount.
 _W_EVEN, _W_ODD = tuple(f"wheeled/{i}" for i in range(0, 24, 2)), tuple(f"wheeled/{i}" for i in range(1, 24, 2))
 _CARRIED = (
     CarriedSet("carry_still", _W_EVEN, 900, (0.9, 0.0), seed=1000, still=0.5, radius=0.12),
     CarriedSet("carry_move", _W_EVEN, 900, (0.9, 0.0), seed=1000),
+    CarriedSet("carry_still_tray", _W_EVEN, 900, (0.9, 0.0), seed=1000, still=0.5, radius=0.12, tray=True),
     CarriedSet("carry_val", _W_ODD, 900, (0.6, 0.4), seed=2000, still=0.5, radius=0.12),
 )
 _OBJNET_STAGES = (
     ObjnetStage("objnet_gsplus_still", ("carry_still",), "carry_val", steps=6000, lr=1e-3, lr_decay=2000),
     ObjnetStage(
-        "objnet_gsplus_carry", ("gs", "carry_still", "carry_move"), "gs_val", steps=3000, lr=3e-4, lr_decay=1000
+        "objnet_gsplus_carry", ("gs", "carry_still_tray", "carry_move"), "gs_val", steps=3000, lr=3e-4, lr_decay=1000
     ),
 )
 
