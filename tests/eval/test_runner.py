@@ -175,15 +175,35 @@ def test_a_resumed_run_refuses_a_method_whose_weights_changed(tmp_path, tiny_run
     out = tmp_path / "ev"
     assert run_evaluation(cfg(tiny_runs["envnet"]), out, workers=0, progress=False)["ran"] == 1
     doc = json.loads((out / "config.json").read_text())
-    assert doc["weights_by_method"] == {"envnet:gs+": {"envnet": "envnet", "vunet": "vunet"}}
+    assert doc["weights_by_method"] == {"envnet:gs+": {"envnet": "envnet", "vunet": "vunet"}}  # no config.json
     with pytest.raises(ValueError, match=r"rows of \['envnet:gs\+'\] made with other weights"):
         run_evaluation(cfg(other / "envnet_b"), out, workers=0, progress=False)
+    # The same run elsewhere, now with its training config: its id gains the settings'
+    # fingerprint, and the rows recorded without one stand.
+    path = other / "envnet" / "config.json"
+    train = {"config": {"data": ["/a/b/data/gs_0"], "seed": 0, "out": "/a/b/runs/envnet", "workers": 2}}
+    path.write_text(json.dumps({**train, "resolved": {"step_bound": [0.07, 0.14]}}))
     assert run_evaluation(cfg(other / "envnet"), out, workers=0, progress=False)["ran"] == 0
+    ids = json.loads((out / "config.json").read_text())["weights_by_method"]["envnet:gs+"]
+    assert ids["envnet"].split("@")[0] == "envnet" and len(ids["envnet"].split("@")[1]) == 12
+    # Its paths elsewhere, and bookkeeping changed: the same weights.
+    train["config"].update(data=["/elsewhere/data/gs_0"], out="/elsewhere/runs/envnet", workers=8)
+    path.write_text(json.dumps({**train, "resolved": {"step_bound": [0.07, 0.14]}}))
+    assert run_evaluation(cfg(other / "envnet"), out, workers=0, progress=False)["ran"] == 0
+    # Trained again under the same name to the same step with other settings (another data set,
+    # another seed): refused, though name and checkpoint are the same.
+    for change in ({"data": ["/elsewhere/data/gs_1"]}, {"seed": 1}):
+        path.write_text(json.dumps({"config": {**train["config"], **change}, "resolved": {"step_bound": [0.07, 0.14]}}))
+        with pytest.raises(ValueError, match=r"made with other weights"):
+            run_evaluation(cfg(other / "envnet"), out, workers=0, progress=False)
     from exdof.eval.runner import _same_weights
 
     assert _same_weights(None, {"envnet": "e/step_1"}) and not _same_weights({"envnet": "e"}, {"objnet": "e"})
     assert not _same_weights({"envnet": "e/step_1"}, {"envnet": "e/step_2"})
     assert _same_weights({"envnet": None}, {"envnet": "e/step_2"})
+    # Rows recorded before fingerprints: the same folder and checkpoint are enough.
+    assert _same_weights({"envnet": "e/step_1"}, {"envnet": "e/step_1@0123456789ab"})
+    assert not _same_weights({"envnet": "e/step_1@0123456789ab"}, {"envnet": "e/step_1@ba9876543210"})
 
 
 def test_methods_from_a_manifest(tmp_path, tiny_runs):

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import hashlib
 import json
 import os
 import sys
@@ -527,11 +528,44 @@ def _adopt_recorded_threads(out: Path, config: EvalConfig) -> None:
                 config.threads = int(recorded)
 
 
+#: Training-config fields that do not change a run's weights (bookkeeping, validation, where it
+#: wrote), left out of :func:`_config_fingerprint`.
+_NOT_WEIGHTS = ("out", "val_data", "workers", "log_every", "val_every", "val_batches", "checkpoint_every", "keep")
+
+
+def _names_only(x):
+    """``x`` (a JSON value) with every path-like string (one holding a ``/``) cut to its last part."""
+    if isinstance(x, dict):
+        return {k: _names_only(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_names_only(v) for v in x]
+    return Path(x).name if isinstance(x, str) and "/" in x else x
+
+
+def _config_fingerprint(run: str | Path) -> str | None:
+    """12 hex digits of the training settings in ``run/config.json`` that make its weights (the
+    config without bookkeeping, the resolved values; paths by their last part, so that the run
+    restored elsewhere has the same), or ``None`` where the folder has no readable config."""
+    path = Path(run) / "config.json"
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    if not isinstance(doc, dict) or not isinstance(doc.get("config"), dict):
+        return None
+    config = {k: v for k, v in doc["config"].items() if k not in _NOT_WEIGHTS}
+    made = {"config": config, "resolved": doc.get("resolved"), "vunet": doc.get("vunet_checkpoint")}
+    text = json.dumps(_names_only(made), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
 def _weights_by_method(config: EvalConfig) -> dict[str, dict[str, str | None]]:
     """Which weights each method's rows come from: per method label, per role, the run folder's
-    name and its checkpoint (``"envnet_gsplus/step_0014000"``; ``None``: not loadable now). A
-    resumed evaluation refuses a method whose weights changed, so that old rows never stand for
-    other weights; names, not paths, so that a bundle restored elsewhere keeps its rows."""
+    name and its checkpoint, and the fingerprint of its training settings
+    (``"envnet_gsplus/step_0014000@1a2b3c4d5e6f"``; ``None``: not loadable now). A resumed
+    evaluation refuses a method whose weights changed, so that old rows never stand for other
+    weights, also a run trained again under the same name to the same step with other settings
+    (data, steps, init); names, not paths, so that a bundle restored elsewhere keeps its rows."""
     from exdof.errors import CheckpointError
     from exdof.models.io import checkpoint_dir
 
@@ -544,9 +578,19 @@ def _weights_by_method(config: EvalConfig) -> dict[str, dict[str, str | None]]:
             except CheckpointError:
                 roles[role] = None
                 continue
-            roles[role] = Path(run).name if ckpt == Path(run) else f"{Path(run).name}/{ckpt.name}"
+            ident = Path(run).name if ckpt == Path(run) else f"{Path(run).name}/{ckpt.name}"
+            fingerprint = _config_fingerprint(run)
+            roles[role] = ident if fingerprint is None else f"{ident}@{fingerprint}"
         ids[m.label] = roles
     return ids
+
+
+def _same_run(a: str, b: str) -> bool:
+    """Two weights ids of one run: equal, or, where one has no fingerprint (recorded before
+    fingerprints were), the same run folder and checkpoint."""
+    if "@" in a and "@" in b:
+        return a == b
+    return a.split("@")[0] == b.split("@")[0]
 
 
 def _same_weights(before: dict | None, now: dict) -> bool:
@@ -556,7 +600,7 @@ def _same_weights(before: dict | None, now: dict) -> bool:
         return True
     if set(before) != set(now):
         return False
-    return all(a is None or b is None or a == b for a, b in ((before[k], now[k]) for k in now))
+    return all(a is None or b is None or _same_run(a, b) for a, b in ((before[k], now[k]) for k in now))
 
 
 def _check_config(out: Path, config: EvalConfig) -> None:
