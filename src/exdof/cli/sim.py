@@ -46,6 +46,22 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=0.0,
         help="wheeled: the share of the explorer's goals next to walls and furniture (default 0)",
     )
+    _add_carry_options(co)
+    co.set_defaults(func=run_collect)
+    sm = ssub.add_parser(
+        "self-mask",
+        help="the simulated UR3e's self-view mask (for training policies: --self-mask-file)",
+        description="Render the pixels where the simulated UR3e's flange, gripper and camera holder show in its "
+        "own camera (rigid with it: one mask for every configuration) into a PNG (255: the robot) or .npy.",
+    )
+    sm.add_argument("--size", type=int, default=128, help="pixels per lens (default 128; resized to a run's)")
+    sm.add_argument("--world", default="arm/0", help="an arm world (default arm/0; the mask is the same in all)")
+    sm.add_argument("-o", "--out", type=Path, required=True, help="output file (.png or .npy)")
+    sm.set_defaults(func=run_self_mask)
+
+
+def _add_carry_options(co: argparse.ArgumentParser) -> None:
+    """``exdof sim collect``'s options of a carried object (:class:`~exdof.sim.carry.CarryConfig`)."""
     co.add_argument(
         "--carry",
         type=int,
@@ -83,17 +99,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     co.add_argument(
         "--carry-radius", type=float, default=0.08, help="with --carry: how far the object wanders, m (default 0.08)"
     )
-    co.set_defaults(func=run_collect)
-    sm = ssub.add_parser(
-        "self-mask",
-        help="the simulated UR3e's self-view mask (for training policies: --self-mask-file)",
-        description="Render the pixels where the simulated UR3e's flange, gripper and camera holder show in its "
-        "own camera (rigid with it: one mask for every configuration) into a PNG (255: the robot) or .npy.",
-    )
-    sm.add_argument("--size", type=int, default=128, help="pixels per lens (default 128; resized to a run's)")
-    sm.add_argument("--world", default="arm/0", help="an arm world (default arm/0; the mask is the same in all)")
-    sm.add_argument("-o", "--out", type=Path, required=True, help="output file (.png or .npy)")
-    sm.set_defaults(func=run_self_mask)
 
 
 def run_collect(args: argparse.Namespace) -> int:
