@@ -304,5 +304,10 @@ def test_pixel_loops_vectorise_on_this_cpu(name):
     f(*args)
     ir = f.inspect_llvm(f.signatures[0])
     assert "vector.body" in ir
-    if name == "_rotate_kernel":  # its own loops (the module also holds the linked _grid_kernel's)
+    import llvmlite.binding as llvm
+
+    # Its own loops (the module also holds the linked _grid_kernel's) gather their texels where
+    # the CPU has AVX-512; LLVM's cost model keeps scalar loads elsewhere (Zen 3's AVX2 gathers
+    # are slow), and the loop body is still vectorised.
+    if name == "_rotate_kernel" and llvm.get_host_cpu_features().get("avx512f", False):
         assert "masked.gather" in ir
