@@ -295,9 +295,10 @@ _MOUNTS = ((0.9, 0.0), (0.6, 0.4), (1.1, 0.2), (1.3, 0.0))
 #: the robot stands still part of the time (``carry_still``), and it keeps the scene's alignment
 #: only when the wheeled data comes back (the second stage). In the second stage the still
 #: episodes' object stands on a tray fixed in the world (``carry_still_tray``: the same episodes
-#: as ``carry_still`` with the tray; ObjNet `c6t`, Full 38.0% -> 42.0%, +4.0 [+0.7, +8.0]): a near
-#: surface under the object, as the desk is under the arm's. Wheeled worlds only: 12 worlds x 900
-#: frames per set, one mount each; the validation set has other worlds and another mount.
+#: as ``carry_still`` with the tray; ObjNet `c6t`: Full 38.0% -> 42.0% in its first run, 39.3% in
+#: the reproduction's on this data): a near surface under the object, as the desk is under the
+#: arm's. Wheeled worlds only: 12 worlds x 900 frames per set, one mount each; the validation set
+#: has other worlds and another mount.
 _W_EVEN, _W_ODD = tuple(f"wheeled/{i}" for i in range(0, 24, 2)), tuple(f"wheeled/{i}" for i in range(1, 24, 2))
 _CARRIED = (
     CarriedSet("carry_still", _W_EVEN, 900, (0.9, 0.0), seed=1000, still=0.5, radius=0.12),
