@@ -189,7 +189,7 @@ def seen_from(track: CarriedTrack, base: np.ndarray, T_c: np.ndarray) -> Carried
     B, W = (planar_to_pose(torch.as_tensor(np.asarray(p, dtype=np.float64))) for p in (base, track.world))
     centre = W[:, :, 3].clone()  # the object's centre in the world, homogeneous (T, 4)
     centre[:, 2] = track.z + CENTRE_HEIGHT[track.object]
-    in_camera = torch.linalg.inv(torch.as_tensor(np.asarray(T_c, dtype=np.float64))) @ invert_pose(B)
+    in_camera = invert_pose(torch.as_tensor(np.asarray(T_c, dtype=np.float64))) @ invert_pose(B)
     return CarriedTrack(
         object=track.object,
         world=track.world,
