@@ -13,7 +13,7 @@ from exdof.reproduce import REPRODUCE_PRESETS as PRESETS  # the tests read it as
 from exdof.reproduce import reproduce
 
 
-def test_smoke_reproduction_end_to_end(tmp_path, capsys):
+def test_smoke_reproduction_end_to_end(tmp_path, capsys, monkeypatch):
     out = tmp_path / "rep"
     bundle = tmp_path / "bundle"
     assert main(["reproduce", "--preset", "smoke", "--out", str(out), "--bundle", str(bundle)]) == 0
@@ -88,6 +88,17 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys):
     }
     _check_results_doc(out, report, tmp_path / "docs")
     _check_bundle(out, bundle, report, tmp_path / "elsewhere")
+    # A recipe changed under a finished run's name is refused, not skipped with the old weights.
+    from dataclasses import replace
+
+    *before, last = PRESETS["smoke"].objnet_stages
+    for change, said in ((dict(data=last.data[:-1]), "data"), (dict(lr=last.lr * 2), "lr")):
+        with monkeypatch.context() as m:
+            m.setitem(PRESETS, "smoke", replace(PRESETS["smoke"], objnet_stages=(*before, replace(last, **change))))
+            with pytest.raises(
+                ValueError, match=f"runs/{last.name} is trained, but not as the preset trains it: {said} "
+            ):
+                reproduce("smoke", out, ("train",), cells=("gs+",), models=("objnet",))
     # A stage whose data is missing (an --out made before the set was in the preset) is refused
     # before it trains, naming the data stage.
     import shutil

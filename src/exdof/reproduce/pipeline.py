@@ -297,8 +297,10 @@ _MOUNTS = ((0.9, 0.0), (0.6, 0.4), (1.1, 0.2), (1.3, 0.0))
 #: episodes' object stands on a tray fixed in the world (``carry_still_tray``: the same episodes
 #: as ``carry_still`` with the tray; ObjNet `c6t`: Full 38.0% -> 42.0% in its first run, 39.3% in
 #: the reproduction's on this data): a near surface under the object, as the desk is under the
-#: arm's. Wheeled worlds only: 12 worlds x 900 frames per set, one mount each; the validation set
-#: has other worlds and another mount.
+#: arm's. The order matters: one 14,000-step run on the GS and carried sets together, from
+#: EnvNet, reaches 7.3% (docs/ablation.md, "One ObjNet run on the mixed data"). Wheeled worlds
+#: only: 12 worlds x 900 frames per set, one mount each; the validation set has other worlds and
+#: another mount.
 _W_EVEN, _W_ODD = tuple(f"wheeled/{i}" for i in range(0, 24, 2)), tuple(f"wheeled/{i}" for i in range(1, 24, 2))
 _CARRIED = (
     CarriedSet("carry_still", _W_EVEN, 900, (0.9, 0.0), seed=1000, still=0.5, radius=0.12),
@@ -481,6 +483,47 @@ def _sets(p: ReproducePreset, out: Path, names: tuple[str, ...]) -> tuple[str, .
     return tuple(path for n in names for path in (_gs_sets(p, out) if n == "gs" else (str(out / "data" / n),)))
 
 
+def _run_settings(
+    p: ReproducePreset, out: Path, model: str, data: str, stage: ObjnetStage | None, extra: dict
+) -> tuple[dict, tuple[str, ...], tuple[str, ...]]:
+    """A run's training options beside the preset's (``extra``: its VUNet, init), its data sets
+    and its validation sets."""
+    opts = dict(p.policy) if model != "vunet" else {}
+    if model == "il":
+        opts.pop("k_a", None)  # IL's loss is its own (MSE to the recorded motion)
+    opts.update(extra)
+    if p.lr_decay.get(model):
+        opts["lr_decay"] = p.lr_decay[model]
+    if stage:
+        opts.update(lr=stage.lr, lr_decay=stage.lr_decay, vcr_curriculum=stage.vcr_curriculum)
+        return opts, _sets(p, out, stage.data), _sets(p, out, (stage.val,))
+    return opts, _sets(p, out, (data,)), (str(out / "data" / "gs_val"),) if data == "gs" else ()
+
+
+def _check_trained_as(run: Path, data: tuple[str, ...], opts: dict) -> None:
+    """Refuse a finished ``run`` that the preset would train otherwise: on other data sets, from
+    another run or through another VUNet (by folder name, so that a run restored from a bundle
+    made elsewhere passes), or with another lr or decay where the preset sets them. The train
+    stage skips a finished run, so without this a changed recipe would keep the old weights."""
+    from exdof.train.configs import run_config
+
+    cfg = run_config(run)
+    said = {
+        "data": ([Path(x).name for x in cfg.data], [Path(x).name for x in data]),
+        "init": (cfg.init and Path(cfg.init).name, opts.get("init") and Path(opts["init"]).name),
+        "vunet": (cfg.vunet and Path(cfg.vunet).name, opts.get("vunet") and Path(opts["vunet"]).name),
+    }
+    for key in ("lr", "lr_decay"):
+        if key in opts:
+            said[key] = (getattr(cfg.optim, key), opts[key])
+    differ = [f"{k} {was} (the preset: {now})" for k, (was, now) in said.items() if was != now]
+    if differ:
+        raise EvalError(
+            f"runs/{run.name} is trained, but not as the preset trains it: {'; '.join(differ)}. Remove runs/{run.name} "
+            "(and its copy in the bundle) to train it again, or give the new recipe's run a name of its own"
+        )
+
+
 def _train(
     p: ReproducePreset,
     out: Path,
@@ -494,14 +537,16 @@ def _train(
     from exdof.train.configs import resolve
     from exdof.train.run import train
 
-    d, r = out / "data", out / "runs"
+    r = out / "runs"
     made = {}
 
     def run(model: str, cell: str, data: str, mode: str, stage: ObjnetStage | None = None, **extra) -> str:
         name = stage.name if stage else f"{model}_{slug(cell)}"
         steps = stage.steps if stage else p.steps[model]
+        opts, data_paths, val_paths = _run_settings(p, out, model, data, stage, extra)
         step = finished_step(r / name)
         if step is not None and step >= steps:
+            _check_trained_as(r / name, data_paths, opts)
             print(f"exdof reproduce: {name} is trained ({steps} steps), skipped", flush=True)
             made[name] = str(r / name)
             return str(r / name)  # (restored from a bundle, or finished before: needs no data)
@@ -511,21 +556,9 @@ def _train(
             if dep is not None and finished_step(dep) is None:
                 raise EvalError(f"{name} trains from {Path(dep).name}, which is not trained: train it first")
         made[name] = str(r / name)
-        opts = dict(p.policy) if model != "vunet" else {}
-        if model == "il":
-            opts.pop("k_a", None)  # IL's loss is its own (MSE to the recorded motion)
-        opts.update(extra)
-        if p.lr_decay.get(model):
-            opts["lr_decay"] = p.lr_decay[model]
-        if stage:
-            opts.update(lr=stage.lr, lr_decay=stage.lr_decay, vcr_curriculum=stage.vcr_curriculum)
-            data_paths, val_paths = _sets(p, out, stage.data), _sets(p, out, (stage.val,))
-            missing = [Path(x).name for x in (*data_paths, *val_paths) if not (Path(x) / "dataset.json").is_file()]
-            if missing:
-                raise EvalError(f"{name} trains on {missing}, which are not collected: run --stage data first")
-        else:
-            data_paths = _sets(p, out, (data,))
-            val_paths = (str(d / "gs_val"),) if data == "gs" else ()
+        missing = [Path(x).name for x in (*data_paths, *val_paths) if not (Path(x) / "dataset.json").is_file()]
+        if stage and missing:
+            raise EvalError(f"{name} trains on {missing}, which are not collected: run --stage data first")
         cfg = resolve(
             model,
             p.train_preset,
