@@ -556,9 +556,10 @@ def _train(
             if dep is not None and finished_step(dep) is None:
                 raise EvalError(f"{name} trains from {Path(dep).name}, which is not trained: train it first")
         made[name] = str(r / name)
-        missing = [Path(x).name for x in (*data_paths, *val_paths) if not (Path(x) / "dataset.json").is_file()]
-        if stage and missing:
-            raise EvalError(f"{name} trains on {missing}, which are not collected: run --stage data first")
+        if stage:
+            missing = [Path(x).name for x in (*data_paths, *val_paths) if not (Path(x) / "dataset.json").is_file()]
+            if missing:
+                raise EvalError(f"{name} trains on {missing}, which are not collected: run --stage data first")
         cfg = resolve(
             model,
             p.train_preset,
