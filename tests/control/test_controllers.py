@@ -216,7 +216,21 @@ def test_goal_cost_equals_the_training_cost():
     G, M = g[:, None].expand_as(pred), m.expand(5, 8, SIZE, 2 * SIZE)
     scales = (2, 4, 8, 16)
     ref = (masked_l1(pred, G, M) + pooled_l1(pred, G, M, scales)).mean(1)
-    torch.testing.assert_close(GoalCost(g, m, scales)(pred), ref, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(GoalCost(g, m, scales)(pred), ref, atol=1e-5, rtol=1e-5)  # compiled kernels
+    ref64 = (masked_l1(pred.double(), G.double(), M) + pooled_l1(pred.double(), G.double(), M, scales)).mean(1)
+    torch.testing.assert_close(GoalCost(g.double(), m, scales)(pred.double()), ref64)  # the torch form
+
+
+def test_goal_cost_gradients_match_in_both_forms():
+    cam = DualFisheye(SIZE)
+    g, m = torch.rand(1, 3, SIZE, 2 * SIZE), cam.circle_mask()
+    pred = (torch.rand(3, 8, 3, SIZE, 2 * SIZE) * m).requires_grad_(True)
+    GoalCost(g, m, (2, 4))(pred).sum().backward()  # float32 on a CPU: the compiled kernels
+    fast = pred.grad.clone()
+    p64 = pred.detach().double().requires_grad_(True)
+    GoalCost(g.double(), m, (2, 4))(p64).sum().backward()  # float64: the torch form
+    torch.testing.assert_close(fast, p64.grad.float(), atol=1e-7, rtol=1e-4)
+    assert fast.abs().sum() > 0
 
 
 def test_cem_minimises_a_known_quadratic():

@@ -54,6 +54,7 @@ from exdof.control.robot import Robot
 from exdof.data.samples import check_roi, roi_mask
 from exdof.errors import ConfigError, ControllerError
 from exdof.geometry import DualFisheye, action_to_pose
+from exdof.models import kernels
 from exdof.models.losses import policy_pool_scales
 from exdof.models.masks import resize_mask
 from exdof.models.policy import Policy, with_run_settings
@@ -338,8 +339,11 @@ class GoalCost:
     """``J_i`` of many predictions against one goal: the training cost (masked L1 plus the
     pooled L1 terms of :func:`exdof.models.losses.image_loss`), per sequence.
 
-    The goal's masked pyramid is built once; the predictions' pooled levels come from repeated
-    2x2 averages (equal to pooling at each scale directly, five times cheaper).
+    On a CPU (float32 predictions) the compiled kernels of training compute it
+    (:func:`exdof.models.kernels.image_terms`, about 9x faster than the torch form on 2 threads for
+    CEM's 20 x 8 predictions); elsewhere the torch form: the goal's masked pyramid built once, the
+    predictions' pooled levels from repeated 2x2 averages (equal to pooling at each scale
+    directly, five times cheaper). Both are differentiable in the predictions.
 
     Args:
         goal: ``(1, 3, H, 2H)`` in [0, 1]; mask: ``(H, 2H)`` bool; scales: powers of two.
@@ -361,10 +365,15 @@ class GoalCost:
                 break
             g, mm, k = F.avg_pool2d(g, 2), F.avg_pool2d(mm, 2), 2 * k
         self.m = m
+        self.goal, self.mask = goal[:, None], mask.bool()[None, None]  # (1, 1, 3, H, 2H), (1, 1, H, 2H)
 
     def __call__(self, pred: Tensor) -> Tensor:
         """``pred`` ``(M, N, 3, H, 2H)`` -> ``(M,)``: the mean over the N steps."""
         M, N = pred.shape[:2]
+        goal, mask = self.goal.expand(M, -1, -1, -1, -1), self.mask.expand(M, -1, -1, -1)
+        if kernels.serves(pred, goal, mask, self.scales) and all(pred.shape[-2] % k == 0 for k in self.scales):
+            plain, pooled = kernels.image_terms(pred, goal, mask, self.scales)
+            return (plain + pooled).mean(1)
         p = pred.reshape(M * N, *pred.shape[2:]) * self.m
         total, k = 0.0, 1
         for scale, g, keep, den in self.levels:
