@@ -95,6 +95,31 @@ def test_goal_pairs_and_workers(wheeled):
         SampleConfig(mode="gs")
 
 
+@pytest.mark.parametrize("mode", ["gs+", "gs-"])
+def test_lazy_frames_give_the_eager_pairs_bit_for_bit(wheeled, mode):
+    """``augment(lazy=True)`` warps only the pair's frames when goal_pairs asks: the same pairs,
+    masks, labels and later draws as the eager batch (gs- has no warp and stays eager)."""
+    w = Windows(wheeled, horizon=8)
+    T_c = Dataset(wheeled).meta["T_c"]
+    batch = _batch(w, 12, seed=3)
+    out = []
+    for lazy in (False, True):
+        gen = torch.Generator().manual_seed(7)
+        s = augment(batch, SampleConfig(mode=mode, roi=(-0.45, -0.05, 0.45, 0.75)), T_c, gen, lazy=lazy)
+        out.append((s, goal_pairs(s, gen, reverse=0.5, min_index=0), torch.rand(3, generator=gen)))
+    (eager, pe, after_e), (lazy, pl, after_l) = out
+    assert ("images" in lazy) == (mode != "gs+") and ("lazy_images" in lazy) == (mode == "gs+")
+    for a, b in zip(pe, pl, strict=True):
+        assert (a is None and b is None) or (torch.equal(a, b) and a.is_contiguous() == b.is_contiguous())
+    for k in ("actions", "mask", "rotation", "roi"):
+        assert torch.equal(eager[k], lazy[k]), k
+    assert torch.equal(after_e, after_l)  # the same draws, so training after it is the same
+    if mode == "gs+":
+        index = torch.tensor([[8, 0, 3]] * 12)
+        assert torch.equal(lazy["lazy_images"].take(index), eager["images"][torch.arange(12)[:, None], index])
+        assert not torch.equal(pl.current, pl.goal)
+
+
 def test_reversed_goal_pairs_are_the_recording_played_backwards(wheeled):
     """Reversed pairs: current I(i), goal I(0); the true relative pose is the inverse of a(i),
     and the imitation targets are the poses of frames i-1, ..., 0 (then 0) in frame i, all checked

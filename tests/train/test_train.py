@@ -370,6 +370,34 @@ def test_the_recorded_motion_term_adds_to_j_i(gs, vunet_run, tmp_path):
     assert motion_only[0] == pytest.approx(both[0] - plain[1]["J_i"], rel=1e-5)
 
 
+@pytest.mark.parametrize("kind", ["envnet", "objnet", "il"])
+def test_a_policy_step_on_lazy_frames_is_the_eager_step(gs, vunet_run, tmp_path, kind):
+    """The training step of a policy warps only its pairs' frames (augment(lazy=True)): the same
+    loss and the same gradients, bit for bit, as on the eagerly warped batch."""
+    from exdof.data.samples import Windows, augment
+    from exdof.models.io import load as load_model
+    from exdof.train.run import build_model, step_loss
+    from exdof.train.validation import step_generator
+
+    w = Windows(gs)
+    batch = torch.utils.data.default_collate([w[i] for i in range(6)])
+    cfg = resolve(kind, "tiny", data=(str(gs),), out=str(tmp_path / "r"), vunet=str(vunet_run), mode="gs+")
+    vunet = None if kind == "il" else load_model(vunet_run)
+    out = []
+    for lazy in (False, True):
+        torch.manual_seed(0)
+        policy = build_model(cfg, w.camera)
+        gen = step_generator(0, 3)
+        sample = augment(batch, cfg.sample, None, gen, camera=w.camera, lazy=lazy)
+        assert ("lazy_images" in sample) == lazy
+        loss, logged = step_loss(cfg, policy, vunet, sample, gen, 3, w.camera)
+        loss.backward()
+        out.append((loss.detach(), logged, [p.grad.clone() for p in policy.parameters() if p.grad is not None]))
+    (l0, g0, d0), (l1, g1, d1) = out
+    assert torch.equal(l0, l1) and g0 == g1 and len(d0) == len(d1) > 0
+    assert all(torch.equal(a, b) for a, b in zip(d0, d1, strict=True))
+
+
 def test_an_lr_decay_resumes_from_a_constant_run_and_refuses_another_schedule(gs, tmp_path):
     """A checkpoint taken before the decay resumes into it to the weights of a run trained so from
     the start; a run that has begun to anneal is not continued on another schedule."""

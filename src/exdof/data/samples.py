@@ -38,6 +38,7 @@ from exdof.data.store import ChunkReader, Dataset, DatasetError, camera_from_met
 from exdof.errors import ConfigError
 from exdof.geometry import (
     DualFisheye,
+    Warp,
     action_to_pose,
     axis_angle_to_matrix,
     expand_action,
@@ -54,6 +55,7 @@ __all__ = [
     "MODES",
     "VAL_FRACTION",
     "GoalPairs",
+    "LazyFrames",
     "SampleConfig",
     "Windows",
     "augment",
@@ -388,6 +390,7 @@ def augment(
     generator: torch.Generator,
     device=None,
     camera: DualFisheye | None = None,
+    lazy: bool = False,
 ) -> dict:
     """VCR, DoF expansion and masks for a collated batch of :class:`Windows` items.
 
@@ -399,6 +402,12 @@ def augment(
     (x, y, z, roll, pitch, yaw of step i in step 0's camera frame), ``mask`` ``(B, N + 1, H, 2H)``
     bool, ``rotation`` ``(B, 3, 3)`` (the T of each sample; identity without VCR) and, with an
     RoI, ``roi`` ``(B, N + 1, H, 2H)``.
+
+    With ``lazy`` (gs+ only; the other modes copy their frames, which costs little) there is no
+    ``images``: ``lazy_images`` (:class:`LazyFrames`) warps the frames that a step asks for, when
+    it asks (:func:`goal_pairs`: two of the N + 1, about a quarter of the warp's time). The draws
+    and every value are those of the eager form: a frame warps to the same bits alone or in the
+    stack.
     """
     images = torch.as_tensor(batch["images"], device=device)  # (B, N+1, H, 2H, 3) uint8
     B, S, H = images.shape[:3]
@@ -432,16 +441,21 @@ def augment(
     actions = pose_to_action(rel).float()
     # One warp per sample, for all its images and its masks.
     inside = cam.circle_mask(device)
+    lazy_images = None
     if config.mode == "gs+":
         warp = cam.rotation_warp(T.float(), device=device)
-        x, valid = cam.warp_frames(frames, warp, scale=1 / 255)  # one sampling pass, all N + 1 images
+        if lazy:
+            lazy_images = LazyFrames(frames, warp, cam)
+            x, valid = None, warp.valid.expand(B, *warp.valid.shape[1:])
+        else:
+            x, valid = cam.warp_frames(frames, warp, scale=1 / 255)  # one sampling pass, all N + 1 images
         body_rot = cam.warp(body[:, None].float(), warp, mode="nearest")[:, 0] > 0.5
         keep = (valid & ~body_rot)[:, None].expand(B, S, H, 2 * H)
     else:
         x = torch.empty(frames.shape, device=images.device).copy_(frames).div_(255.0)
         keep = (inside & ~body)[:, None].expand(B, S, H, 2 * H)
     out = {
-        "images": x,
+        **({"images": x} if lazy_images is None else {"lazy_images": lazy_images}),
         "actions": actions,
         "mask": keep,
         "rotation": T.float(),
@@ -454,6 +468,27 @@ def augment(
             roi = torch.where(has.to(device)[:, None, None, None], keep & disk, roi)
         out["roi"] = roi
     return out
+
+
+@dataclass(frozen=True)
+class LazyFrames:
+    """A gs+ batch's frames, warped when asked for (:func:`augment` with ``lazy``).
+
+    Attributes:
+        frames: ``(B, N + 1, 3, H, 2H)`` uint8, the stored frames (a strided view).
+        warp: the batch's VCR, one rotation per sample (:meth:`DualFisheye.rotation_warp`).
+        camera: the data's camera model.
+    """
+
+    frames: Tensor
+    warp: Warp
+    camera: DualFisheye
+
+    def take(self, index: Tensor) -> Tensor:
+        """The warped images of window positions ``index`` ``(B, K)`` int: ``(B, K, 3, H, 2H)``
+        float32 in [0, 1], equal to the eager batch's ``images[b, index[b]]``."""
+        ar = torch.arange(self.frames.shape[0], device=self.frames.device)[:, None]
+        return self.camera.warp_frames(self.frames[ar, index.to(self.frames.device)], self.warp, scale=1 / 255)[0]
 
 
 def object_disk(cam: DualFisheye, focus: Tensor, T: Tensor, radius: float) -> Tensor:
@@ -554,20 +589,25 @@ def goal_pairs(
     goal, whose answer is not to move: without it a policy never sees a goal nearer than one
     recorded step and keeps moving at the goal.
     """
-    images = sample["images"]
-    B, S = images.shape[:2]
+    B, S = sample["mask"].shape[:2]
+    device = sample["mask"].device
     if min_index not in (0, 1):
         raise ConfigError(f"min_index must be 0 or 1, got {min_index}")
     top = S if max_index is None else max(2, min(S, max_index + 1))
-    i = torch.randint(min_index, top, (B,), generator=generator).to(images.device)
+    i = torch.randint(min_index, top, (B,), generator=generator).to(device)
     if reverse > 0:
-        rev = (torch.rand(B, generator=generator) < reverse).to(images.device)
+        rev = (torch.rand(B, generator=generator) < reverse).to(device)
     else:
-        rev = torch.zeros(B, dtype=torch.bool, device=images.device)
-    ar = torch.arange(B, device=images.device)
+        rev = torch.zeros(B, dtype=torch.bool, device=device)
+    ar = torch.arange(B, device=device)
     cur = torch.where(rev, i, torch.zeros_like(i))
     goal = torch.where(rev, torch.zeros_like(i), i)
-    return GoalPairs(images[ar, cur], images[ar, goal], i, sample["mask"][ar, goal], rev, goal)
+    if "images" in sample:
+        current, goal_image = sample["images"][ar, cur], sample["images"][ar, goal]
+    else:  # augment(lazy=True): warp only the pair's two frames
+        both = sample["lazy_images"].take(torch.stack([cur, goal], 1))
+        current, goal_image = both[:, 0].contiguous(), both[:, 1].contiguous()  # as the eager indexing lays them out
+    return GoalPairs(current, goal_image, i, sample["mask"][ar, goal], rev, goal)
 
 
 def swap_scene(pairs: GoalPairs, roi: Tensor, share: float, generator: torch.Generator) -> GoalPairs:

@@ -555,7 +555,8 @@ def _step(s: _Session, batch: dict, step: int, metrics: _Metrics) -> dict[str, f
     """One optimizer step on the batch of ``step``; returns the logged terms. Stops the run (on
     every rank together, rather than one waiting in an all-reduce) when the loss is not finite."""
     gen = step_generator(s.config.seed, step, s.rank)
-    sample = augment(batch, s.config.sample.at_step(step), None, gen, device=s.device, camera=s.camera)
+    lazy = s.config.model != "vunet"  # a policy's step warps only its pair's two frames (goal_pairs)
+    sample = augment(batch, s.config.sample.at_step(step), None, gen, device=s.device, camera=s.camera, lazy=lazy)
     with precision_context(s.config, s.device):
         loss, logged = step_loss(s.config, s.net, s.vunet, sample, gen, step, s.camera)
     finite = math.isfinite(logged["loss"])
