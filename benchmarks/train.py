@@ -4,12 +4,14 @@ beside a baseline revision measured in the same run.
     python benchmarks/train.py [--presets cpu paper] [--devices cpu cuda] [--steps 10]
                                [--baseline REV] [--rounds 2] [--cases "vunet (depth)" envnet]
 
-Each row times the full step on an augmented batch already in memory (forward, loss, backward,
-Adam), the way ``exdof train`` runs it (its precision, memory format and optimiser): VUNet-6DoF
+Each row times the full step from a collated batch in memory (its augmentation, forward, loss,
+backward, Adam), the way ``exdof train`` runs it (its precision, memory format and optimiser,
+and a policy's augmentation warping only its pairs' frames where the revision does): VUNet-6DoF
 with both architectures, EnvNet through a frozen depth VUNet (the policy and the predictor's
-backward to the actions), and the IL policy. Beside it, in the same run, the sample pipeline's
-augmentation of the same batch (VCR + DoF expansion), so the table shows whether data
-preparation can keep the model fed. Medians over ``--steps`` after two warm-up steps.
+backward to the actions), and the IL policy. Beside it, in the same run, the eager augmentation
+of the same batch alone (VCR of all N + 1 frames + DoF expansion), so the table shows whether
+data preparation can keep the model fed. Medians over ``--steps`` after two warm-up steps. The
+loader's decoding (worker processes) is not in it: ``benchmarks/pipeline.py``.
 
 With ``--baseline REV`` (a git revision of this repository) the same measurement also runs on
 that revision's code: a temporary ``git worktree`` of REV, this script run there in a
@@ -82,8 +84,19 @@ def _as_trained(cfg, model: torch.nn.Module, device: torch.device):
     return model, make_optimizer(cfg, model), lambda: precision_context(cfg, device)
 
 
+def _augment(batch: dict, scfg: SampleConfig, gen: torch.Generator, device, cam, lazy: bool) -> dict:
+    """``augment`` as a training step calls it: lazily where asked and the revision has it."""
+    if lazy:
+        try:
+            return augment(batch, scfg, None, gen, device=device, camera=cam, lazy=True)
+        except TypeError:  # a revision before lazy frames: its steps warped every frame
+            pass
+    return augment(batch, scfg, None, gen, device=device, camera=cam)
+
+
 def bench(model_kind: str, preset: str, device: torch.device, steps: int, arch: str = "depth") -> tuple[float, float]:
-    """Training and augmentation samples/s of one model at one preset on one device."""
+    """Training-step (augmentation included) and eager augmentation samples/s of one model at
+    one preset on one device."""
     cfg = resolve(model_kind, preset, data=("-",), out="-", arch=arch, vunet="-" if model_kind == "envnet" else None)
     from exdof import DualFisheye
 
@@ -101,11 +114,11 @@ def bench(model_kind: str, preset: str, device: torch.device, steps: int, arch: 
             p.requires_grad_(False)
     batch = _batch(cfg.net.size, cfg.optim.batch)
     scfg = SampleConfig(mode="gs+")
-    sample = augment(batch, scfg, None, step_generator(0, 0), device=device, camera=cam)
     times, aug = [], []
     for s in range(steps + 2):
         _sync(device)
         t0 = time.perf_counter()
+        sample = _augment(batch, scfg, step_generator(0, 0), device, cam, lazy=model_kind != "vunet")
         with context():
             loss, _ = step_loss(cfg, model, vunet, sample, step_generator(0, s))
         opt.zero_grad()
@@ -219,7 +232,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"Baseline: {base.rev} ({base.commit}); speed-up = current / baseline, medians of {args.rounds} rounds.")
         print()
         print(
-            "| model | preset | device | baseline samples/s | current samples/s | speed-up | augmentation samples/s |"
+            "| model | preset | device | baseline samples/s | current samples/s | speed-up "
+            "| eager augmentation samples/s |"
         )
         print("|---|---|---|---|---|---|---|")
         for name, preset, dev, sps, aug, old in rows:
@@ -229,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
                 verdict = "PASS" if sps / old >= TARGET_SPEEDUP else "FAIL"
                 print(f"{verdict}: {name} at the cpu preset >= {TARGET_SPEEDUP}x the baseline: {sps / old:.2f}x")
     else:
-        print("| model | preset | device | training samples/s (median) | augmentation samples/s (same run) |")
+        print("| model | preset | device | training samples/s (median) | eager augmentation samples/s (same run) |")
         print("|---|---|---|---|---|")
         for name, preset, dev, sps, aug, _ in rows:
             print(f"| {name} | {preset} | {dev} | {sps:.1f} | {aug:.0f} |")
