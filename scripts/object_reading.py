@@ -21,7 +21,8 @@ often the paper's selector would hand over to ObjNet; ``--out`` writes ``object_
 ``--gs-val DATA`` also reads wheeled goal pairs with ObjNet, as they are and with every goal's
 scene swapped for the current view outside the RoI (``--roi-swap``'s pairs at P = 1);
 ``--carry DATA`` reads pairs of a carried object (``exdof sim collect --carry``) against the
-object's motion.
+object's motion. ``--changed TAU`` (with ``--vunet``) also refines ObjNet's a(1) over the RoI's
+pixels that differ from the goal (``ControllerConfig.objnet_changed``).
 """
 
 from __future__ import annotations
@@ -66,11 +67,15 @@ def _summary(pred: np.ndarray, truth: np.ndarray) -> dict:
     return out
 
 
-def _refined_first(ctrl, robot, seq: np.ndarray, roi: bool) -> np.ndarray:
+def _refined_first(ctrl, robot, seq: np.ndarray, roi: bool | float) -> np.ndarray:
     """ObjNet's first action ``(6,)`` refined through the VUNet (the view of ``robot`` now),
-    with J_i over the whole view or over ObjNet's RoI."""
+    with J_i over the whole view, over ObjNet's RoI (``True``), or over the RoI's pixels that
+    differ from the goal by more than ``roi`` (a float: ``ControllerConfig.objnet_changed``)."""
     x = ctrl.preprocess(robot.image())
-    mask = ctrl.roi_loss_mask(robot) if roi else None
+    if isinstance(roi, bool):
+        mask = ctrl.roi_loss_mask(robot) if roi else None
+    else:
+        mask = ctrl.changed_mask(x, robot, roi)
     with torch.no_grad():
         cost = ctrl.cost_fn(x, robot, mask)
         a = torch.as_tensor(seq, dtype=torch.float32, device=ctrl.device)
@@ -138,11 +143,15 @@ def main(argv: list[str] | None = None) -> int:
         "--gs-val", metavar="DATA", help="also ObjNet's reading of these wheeled pairs, goals swapped or not"
     )
     ap.add_argument("--carry", metavar="DATA", help="also ObjNet's reading of these carried-object pairs (--carry)")
+    ap.add_argument(
+        "--changed", type=float, metavar="TAU", help="with --vunet: also refined on the RoI's changed pixels"
+    )
     args = ap.parse_args(argv)
     runs = {"envnet": args.envnet, "objnet": args.objnet, "vunet": args.vunet}
     refine = {"refine_iters": REFINE_ITERS, "objnet_roi": DEFAULT_ROI} if args.vunet else {}
     ctrl = make_controller("full", runs, ensemble=args.ensemble, derotate=0, **refine)
-    readings = READINGS + (REFINED if args.vunet else ())
+    refined = REFINED + (("objnet a(1) refined on RoI changes",) if args.changed else ())
+    readings = READINGS + (refined if args.vunet else ())
     protocol = ObjectReaching()
     places = PLACES + tuple(f"along {f:g}" for f in args.along)
     rows: dict[str, dict[str, list]] = {p: {k: [] for k in (*readings, "truth", "handover")} for p in places}
@@ -167,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
                     r[f"{role} a(N)"].append(reads[role][-1, :3])
                     r[f"{role} a(1)"].append(reads[role][0, :3])
                 if args.vunet:
-                    for name, roi in zip(REFINED, (False, True), strict=True):
+                    for name, roi in zip(refined, (False, True, args.changed), strict=False):
                         r[name].append(_refined_first(ctrl, robot, reads["objnet"], roi)[:3])
                 r["handover"].append(select(reads["envnet"], reads["objnet"]) == "objnet")
             robot.world.park_object(trial.object)

@@ -439,7 +439,12 @@ def test_objnet_refines_on_its_roi_with_objnet_roi(arm, tmp_path):
     roi = roi_mask(DualFisheye(view.shape[0]), DEFAULT_ROI).numpy()
     goal = np.where(roi[..., None], turned, view)
     turns, costs = {}, {}
-    cases = (("whole", {}), ("roi", {"objnet_roi": DEFAULT_ROI}), ("off", {"refine_objnet": False}))
+    cases = (
+        ("whole", {}),
+        ("roi", {"objnet_roi": DEFAULT_ROI}),
+        ("changed", {"objnet_roi": DEFAULT_ROI, "objnet_changed": 0.05}),
+        ("off", {"refine_objnet": False}),
+    )
     for name, extra in cases:
         ctrl = make_controller("full", runs=runs, refine_iters=60, refine_lr=0.01, **extra)
         ctrl.reset(goal)
@@ -448,6 +453,7 @@ def test_objnet_refines_on_its_roi_with_objnet_roi(arm, tmp_path):
         turns[name], costs[name] = d.actions[0, 5], d.costs
     assert 0.5 * yaw < turns["roi"] < 1.5 * yaw, turns  # (0.078 measured: the RoI's edges pull back)
     assert abs(turns["whole"]) < 0.25 * turns["roi"], turns
+    assert 0.5 * yaw < turns["changed"] < 1.5 * yaw, turns  # the RoI's pixels that the turn changed
     # refine_objnet=False: ObjNet's sequence as read (zero), no refinement's costs
     assert turns["off"] == 0.0 and costs["off"] == [] and len(costs["roi"]) == 2, (turns, costs)
     with pytest.raises(ControllerError, match="refine_objnet"):
@@ -456,10 +462,43 @@ def test_objnet_refines_on_its_roi_with_objnet_roi(arm, tmp_path):
         make_controller("full", runs=runs, refine_objnet=False)  # no refinement to leave it out of
     with pytest.raises(ControllerError, match="objnet_roi"):
         ControllerConfig(objnet_roi=(0.5, 0.0, 0.2, 0.5))
+    for bad in (0.0, 1.0, -0.1):
+        with pytest.raises(ControllerError, match="objnet_changed"):
+            ControllerConfig(objnet_changed=bad)
+    with pytest.raises(ControllerError, match="refine_objnet"):
+        ControllerConfig(objnet_changed=0.1, refine_objnet=False)
+    with pytest.raises(ControllerError, match="objnet_changed"):
+        make_controller("full", runs=runs, objnet_changed=0.1)  # without the refinement it would do nothing
     for name, extra in (("full", {}), ("envnet", {"refine_iters": 10})):  # it would do nothing there
         with pytest.raises(ControllerError, match="objnet_roi"):
             make_controller(name, runs=runs if name == "full" else {"envnet": runs["envnet"], "vunet": runs["vunet"]},
                             objnet_roi=DEFAULT_ROI, **extra)  # fmt: skip
+
+
+def test_the_changed_mask_is_the_rois_pixels_that_differ_from_the_goal_grown(arm, tmp_path):
+    from exdof.data.samples import DEFAULT_ROI, roi_mask
+
+    for role in ("envnet", "objnet"):
+        save_checkpoint(tmp_path / role, constant_policy(role, np.zeros((8, 6))))
+    ctrl = make_controller("full", runs={k: tmp_path / k for k in ("envnet", "objnet")}, objnet_roi=None)
+    arm.reset(READY)
+    view = arm.image()
+    ctrl.reset(view)
+    x = ctrl.preprocess(view)
+    roi = roi_mask(ctrl.camera, DEFAULT_ROI) & ctrl.loss_mask(arm)
+    assert not ctrl.changed_mask(x, arm, 0.1).any()  # the goal itself: nothing changed
+    ys, xs = torch.nonzero(roi, as_tuple=True)
+    r, c = int(ys.float().median()), int(xs.float().median())  # a pixel well inside the RoI
+    changed = x.clone()
+    changed[0, :, r, c] = 1.0 - changed[0, :, r, c]  # a strong change of one pixel
+    ctrl.config = dataclasses.replace(ctrl.config, objnet_roi=DEFAULT_ROI)  # its RoI (no refinement here)
+    m = ctrl.changed_mask(changed, arm, 0.1)
+    want = torch.zeros_like(roi)
+    want[r - 2 : r + 3, c - 2 : c + 3] = True  # grown by 2 px, within the RoI
+    assert torch.equal(m, want & roi) and m.sum() == 25
+    far = x.clone()
+    far[0, :, 2, 2] = 1.0 - far[0, :, 2, 2]  # a change outside the RoI is not ObjNet's
+    assert not ctrl.changed_mask(far, arm, 0.1).any()
 
 
 def test_readings_are_each_policys_sequence_without_planning(arm, tmp_path):

@@ -135,6 +135,11 @@ class ControllerConfig:
             right, y down; :data:`~exdof.data.samples.DEFAULT_ROI` is ObjNet's training RoI),
             as ObjNet's loss does, so that it aligns the object rather than the scene; ``None``:
             the whole view, as EnvNet's refinement.
+        objnet_changed: ``full`` only: the refinement of ObjNet's proposal compares only the
+            pixels (of its RoI, with ``objnet_roi``) where the view differs from the goal by more
+            than this (mean over channels, images in [0, 1]), grown by 2 px: where the object is
+            and where it should be, not the desk around them, which moves with the scene and
+            pulls the camera back to where the object was (docs/ablation.md); ``None``: all.
         refine_objnet: ``full`` only: whether the refinement also refines ObjNet's proposal
             (True, the default). False: ObjNet's sequence is planned as it reads, and the
             refinement serves EnvNet's part alone (the scene's alignment): over the whole view it
@@ -160,6 +165,7 @@ class ControllerConfig:
     refine_lr: float = REFINE_LR
     refine_radius: tuple[float, float] = REFINE_RADIUS
     objnet_roi: tuple[float, float, float, float] | None = None
+    objnet_changed: float | None = None
     refine_objnet: bool = True
     other_before_stuck: bool = False
     hide_links: bool = True
@@ -214,8 +220,13 @@ class ControllerConfig:
                 raise ControllerError(str(e)) from None
         if not isinstance(self.refine_objnet, bool):
             raise ControllerError(f"refine_objnet must be a bool, got {self.refine_objnet!r}")
-        if self.objnet_roi is not None and not self.refine_objnet:
-            raise ControllerError("objnet_roi is the RoI of ObjNet's refinement, which refine_objnet=False turns off")
+        if self.objnet_changed is not None and not 0 < self.objnet_changed < 1:
+            raise ControllerError(f"objnet_changed must be None or in (0, 1), got {self.objnet_changed!r}")
+        for what in ("objnet_roi", "objnet_changed"):
+            if getattr(self, what) is not None and not self.refine_objnet:
+                raise ControllerError(
+                    f"{what} is a setting of ObjNet's refinement, which refine_objnet=False turns off"
+                )
         if self.rotation_from_looks is not None and not isinstance(self.rotation_from_looks, bool):
             raise ControllerError(f"rotation_from_looks must be None or a bool, got {self.rotation_from_looks!r}")
         if self.refine_iters < 0 or self.refine_lr <= 0:
@@ -569,6 +580,22 @@ class NetworkController(Controller):
         roi = self.config.objnet_roi
         return self.loss_mask(robot) if roi is None else self.loss_mask(robot) & roi_mask(self.camera, roi, self.device)
 
+    def changed_mask(self, image: Tensor, robot: Robot, tau: float, grow: int = 2) -> Tensor:
+        """``(S, 2S)`` bool: :meth:`roi_loss_mask` where the preprocessed view ``image`` ``(1, 3,
+        S, 2S)`` differs from the goal by more than ``tau`` (mean over channels, images in [0,
+        1]), grown by ``grow`` pixels (``ControllerConfig.objnet_changed``)."""
+        diff = (image - self._goal).abs().mean(1, keepdim=True) > tau  # (1, 1, S, 2S)
+        grown = F.max_pool2d(diff.float(), 2 * grow + 1, 1, grow)[0, 0] > 0
+        return self.roi_loss_mask(robot) & grown
+
+    def objnet_loss_mask(self, image: Tensor, robot: Robot) -> Tensor | None:
+        """The pixels the refinement of ObjNet's proposal compares (``objnet_roi``,
+        ``objnet_changed``); ``None``: the whole view's, as EnvNet's refinement."""
+        c = self.config
+        if c.objnet_changed is not None:
+            return self.changed_mask(image, robot, c.objnet_changed)
+        return None if c.objnet_roi is None else self.roi_loss_mask(robot)
+
     def cost_fn(self, image: Tensor, robot: Robot, mask: Tensor | None = None):
         """``actions (M, N, 6) -> J_i (M,)`` through the VUNet for the current image against the
         goal (the masked L1 plus the pooled terms of training), over ``mask`` ``(S, 2S)`` bool
@@ -678,8 +705,8 @@ class FullController(NetworkController):
         if who == "objnet":
             if not self.config.refine_objnet:
                 return Proposal(who, obj, proposals, [], other=("envnet", env))  # ObjNet's, unrefined
-            if cost is not None and self.config.objnet_roi is not None:
-                cost = self.cost_fn(image, robot, self.roi_loss_mask(robot))  # ObjNet's own J_i
+            if cost is not None and (mask := self.objnet_loss_mask(image, robot)) is not None:
+                cost = self.cost_fn(image, robot, mask)  # ObjNet's own J_i
             obj, costs = self.refined(obj, image, robot, cost)
             return Proposal(who, obj, proposals, costs, other=("envnet", env))
         return Proposal(who, env, proposals, costs, other=("objnet", obj))
@@ -749,6 +776,7 @@ def make_controller(
     missing = [r for r in NEEDS[name] if r not in runs and r not in have]
     objnet_refinement = {  # the settings of the refinement of ObjNet's proposal, when not their defaults
         "objnet_roi is the RoI of": config.objnet_roi is not None,
+        "objnet_changed selects the pixels of": config.objnet_changed is not None,
         "refine_objnet=False turns off": not config.refine_objnet,
     }
     for what, set_ in objnet_refinement.items():
