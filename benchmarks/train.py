@@ -241,7 +241,8 @@ def main(argv: list[str] | None = None) -> int:
         for name, preset, dev, sps, _, old in rows:
             if preset == "cpu" and dev == "cpu" and name in ("vunet (depth)", "envnet"):
                 verdict = "PASS" if sps / old >= TARGET_SPEEDUP else "FAIL"
-                print(f"{verdict}: {name} at the cpu preset >= {TARGET_SPEEDUP}x the baseline: {sps / old:.2f}x")
+                target = f"{TARGET_SPEEDUP}x the baseline (issue 22's target, set against 22e64b3)"
+                print(f"{verdict}: {name} at the cpu preset >= {target}: {sps / old:.2f}x")
     else:
         print("| model | preset | device | training samples/s (median) | eager augmentation samples/s (same run) |")
         print("|---|---|---|---|---|")

@@ -351,10 +351,11 @@ class GoalCost:
     pooled L1 terms of :func:`exdof.models.losses.image_loss`), per sequence.
 
     On a CPU (float32 predictions) the compiled kernels of training compute it
-    (:func:`exdof.models.kernels.image_terms`, about 9x faster than the torch form on 2 threads for
-    CEM's 20 x 8 predictions); elsewhere the torch form: the goal's masked pyramid built once, the
-    predictions' pooled levels from repeated 2x2 averages (equal to pooling at each scale
-    directly, five times cheaper). Both are differentiable in the predictions.
+    (:func:`exdof.models.kernels.image_terms`; for CEM's 20 x 8 predictions at 64 px on a Zen 3
+    core 12 ms against the torch form's 34, on two threads 6 against 34); elsewhere the torch
+    form: the goal's masked pyramid built once, the predictions' pooled levels from repeated 2x2
+    averages (equal to pooling at each scale directly, five times cheaper). Both are
+    differentiable in the predictions.
 
     Args:
         goal: ``(1, 3, H, 2H)`` in [0, 1]; mask: ``(H, 2H)`` bool; scales: powers of two.
