@@ -410,7 +410,7 @@ def augment(
     stack.
     """
     images = torch.as_tensor(batch["images"], device=device)  # (B, N+1, H, 2H, 3) uint8
-    B, S, H = images.shape[:3]
+    B, H = images.shape[0], images.shape[2]
     cam = camera if camera is not None else _camera(H)
     if cam.size != H:
         raise DatasetError(f"images of {H} px per lens, camera model of {cam.size} px")
@@ -439,23 +439,9 @@ def augment(
             Tc = Tc[:, None]  # per sample
         rel = expand_action(T_ad, T[:, None], Tc)
     actions = pose_to_action(rel).float()
-    # One warp per sample, for all its images and its masks.
-    inside = cam.circle_mask(device)
-    lazy_images = None
-    if config.mode == "gs+":
-        warp = cam.rotation_warp(T.float(), device=device)
-        if lazy:
-            lazy_images = LazyFrames(frames, warp, cam)
-            x, valid = None, warp.valid.expand(B, *warp.valid.shape[1:])
-        else:
-            x, valid = cam.warp_frames(frames, warp, scale=1 / 255)  # one sampling pass, all N + 1 images
-        body_rot = cam.warp(body[:, None].float(), warp, mode="nearest")[:, 0] > 0.5
-        keep = (valid & ~body_rot)[:, None].expand(B, S, H, 2 * H)
-    else:
-        x = torch.empty(frames.shape, device=images.device).copy_(frames).div_(255.0)
-        keep = (inside & ~body)[:, None].expand(B, S, H, 2 * H)
+    x, keep = _images_and_mask(frames, body, T, cam, config.mode == "gs+", lazy)
     out = {
-        **({"images": x} if lazy_images is None else {"lazy_images": lazy_images}),
+        **({"lazy_images": x} if isinstance(x, LazyFrames) else {"images": x}),
         "actions": actions,
         "mask": keep,
         "rotation": T.float(),
@@ -468,6 +454,27 @@ def augment(
             roi = torch.where(has.to(device)[:, None, None, None], keep & disk, roi)
         out["roi"] = roi
     return out
+
+
+def _images_and_mask(
+    frames: Tensor, body: Tensor, T: Tensor, cam: DualFisheye, rotate: bool, lazy: bool
+) -> tuple[Tensor | LazyFrames, Tensor]:
+    """:func:`augment`'s images and loss mask: ``frames`` ``(B, S, 3, H, 2H)`` uint8 (a view),
+    ``body`` ``(B, H, 2H)`` bool (the recording robot's own pixels) and, with ``rotate`` (gs+),
+    the VCR ``T`` ``(B, 3, 3)``: one warp per sample for all its images and its masks. Returns
+    float images in [0, 1] (or, with ``rotate`` and ``lazy``, :class:`LazyFrames`) and the
+    ``(B, S, H, 2H)`` bool mask."""
+    B, S, _, H = frames.shape[:4]
+    if not rotate:
+        x = torch.empty(frames.shape, device=frames.device).copy_(frames).div_(255.0)
+        return x, (cam.circle_mask(frames.device) & ~body)[:, None].expand(B, S, H, 2 * H)
+    warp = cam.rotation_warp(T.float(), device=frames.device)
+    if lazy:
+        x, valid = LazyFrames(frames, warp, cam), warp.valid.expand(B, *warp.valid.shape[1:])
+    else:
+        x, valid = cam.warp_frames(frames, warp, scale=1 / 255)  # one sampling pass, all N + 1 images
+    body_rot = cam.warp(body[:, None].float(), warp, mode="nearest")[:, 0] > 0.5
+    return x, (valid & ~body_rot)[:, None].expand(B, S, H, 2 * H)
 
 
 @dataclass(frozen=True)
