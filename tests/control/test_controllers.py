@@ -462,7 +462,7 @@ def test_objnet_refines_on_its_roi_with_objnet_roi(arm, tmp_path):
         make_controller("full", runs=runs, refine_objnet=False)  # no refinement to leave it out of
     with pytest.raises(ControllerError, match="objnet_roi"):
         ControllerConfig(objnet_roi=(0.5, 0.0, 0.2, 0.5))
-    for bad in (0.0, 1.0, -0.1):
+    for bad in (0.0, 1.0, -0.1, "0.1", True):
         with pytest.raises(ControllerError, match="objnet_changed"):
             ControllerConfig(objnet_changed=bad)
     with pytest.raises(ControllerError, match="refine_objnet"):

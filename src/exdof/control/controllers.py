@@ -220,8 +220,11 @@ class ControllerConfig:
                 raise ControllerError(str(e)) from None
         if not isinstance(self.refine_objnet, bool):
             raise ControllerError(f"refine_objnet must be a bool, got {self.refine_objnet!r}")
-        if self.objnet_changed is not None and not 0 < self.objnet_changed < 1:
-            raise ControllerError(f"objnet_changed must be None or in (0, 1), got {self.objnet_changed!r}")
+        changed = self.objnet_changed
+        if changed is not None and (
+            isinstance(changed, bool) or not isinstance(changed, int | float) or not 0 < changed < 1
+        ):
+            raise ControllerError(f"objnet_changed must be None or a number in (0, 1), got {changed!r}")
         for what in ("objnet_roi", "objnet_changed"):
             if getattr(self, what) is not None and not self.refine_objnet:
                 raise ControllerError(
