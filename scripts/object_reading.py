@@ -22,7 +22,11 @@ often the paper's selector would hand over to ObjNet; ``--out`` writes ``object_
 scene swapped for the current view outside the RoI (``--roi-swap``'s pairs at P = 1);
 ``--carry DATA`` reads pairs of a carried object (``exdof sim collect --carry``) against the
 object's motion. ``--changed TAU`` (with ``--vunet``) also refines ObjNet's a(1) over the RoI's
-pixels that differ from the goal (``ControllerConfig.objnet_changed``).
+pixels that differ from the goal (``ControllerConfig.objnet_changed``). ``--costs`` (with
+``--vunet``) asks what ObjNet is trained through: at the handover, the controllers' cost J_i
+through the VUNet over the whole view, over ObjNet's RoI and over its changed pixels, for not
+moving and for the true way to the object (and that way's opposite), and how often the true way
+costs less than not moving.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from exdof.control.controllers import REFINE_ITERS
 from exdof.control.planner import MotionPlanner
 from exdof.data.samples import DEFAULT_ROI, SampleConfig, Windows, goal_pairs, roi_mask, swap_scene
 from exdof.eval.protocols import ObjectReaching, shared_world
+from exdof.geometry import pose_to_action
 from exdof.models import load
 from exdof.train.configs import run_config
 from exdof.train.validation import fixed_batches
@@ -80,6 +85,39 @@ def _refined_first(ctrl, robot, seq: np.ndarray, roi: bool | float) -> np.ndarra
         cost = ctrl.cost_fn(x, robot, mask)
         a = torch.as_tensor(seq, dtype=torch.float32, device=ctrl.device)
     return ctrl.refined(a, x, robot, cost)[0][0].double().cpu().numpy()
+
+
+#: The masks of ``--costs``: J_i over the whole view, ObjNet's RoI, and the RoI's changed pixels.
+COST_MASKS = ("view", "RoI", "RoI changes")
+
+
+def _handover_costs(ctrl, robot, truth: np.ndarray, tau: float) -> np.ndarray:
+    """``(3, 3)``: J_i per mask of :data:`COST_MASKS` for not moving, the true way ``truth``
+    (4x4, the target in the camera frame) and its opposite (translation only negated)."""
+    x = ctrl.preprocess(robot.image())
+    a = pose_to_action(torch.as_tensor(truth)).float()
+    back = a.clone()
+    back[:3] = -back[:3]
+    acts = torch.stack([torch.zeros(6), a, back])[:, None].to(ctrl.device)  # (3, 1, 6)
+    masks = (None, ctrl.roi_loss_mask(robot), ctrl.changed_mask(x, robot, tau))
+    with torch.no_grad():
+        return np.stack([ctrl.cost_fn(x, robot, m)(acts).cpu().numpy() for m in masks])
+
+
+def _print_costs(costs: np.ndarray, far: np.ndarray) -> dict:
+    """The ``--costs`` table from ``(n, 3, 3)`` costs and the ``(n,)`` far-displaced flags."""
+    print("| J_i over | J(not moving) | J(the true way) | J(its opposite) | true way < not moving | the same, far |")
+    print("|---|---:|---:|---:|---:|---:|")
+    out = {}
+    for k, name in enumerate(COST_MASKS):
+        J = costs[:, k]
+        win = J[:, 1] < J[:, 0]
+        out[name] = {"median": np.median(J, 0).tolist(), "true_way_wins": float(win.mean())}
+        print(
+            f"| {name} | {np.median(J[:, 0]):.4f} | {np.median(J[:, 1]):.4f} | {np.median(J[:, 2]):.4f} | "
+            f"{100 * win.mean():.0f}% | {100 * win[far].mean():.0f}% |"
+        )
+    return out
 
 
 def _along(robot: SimArm, planner: MotionPlanner, q_goal: np.ndarray, target: np.ndarray, f: float):
@@ -146,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--changed", type=float, metavar="TAU", help="with --vunet: also refined on the RoI's changed pixels"
     )
+    ap.add_argument("--costs", action="store_true", help="with --vunet: J_i of the true way at the handover")
     args = ap.parse_args(argv)
     runs = {"envnet": args.envnet, "objnet": args.objnet, "vunet": args.vunet}
     refine = {"refine_iters": REFINE_ITERS, "objnet_roi": DEFAULT_ROI} if args.vunet else {}
@@ -155,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     protocol = ObjectReaching()
     places = PLACES + tuple(f"along {f:g}" for f in args.along)
     rows: dict[str, dict[str, list]] = {p: {k: [] for k in (*readings, "truth", "handover")} for p in places}
+    costs = []
     for world in args.worlds:
         robot = SimArm(shared_world(world), camera=ctrl.camera)
         planner = MotionPlanner(robot)
@@ -179,6 +219,8 @@ def main(argv: list[str] | None = None) -> int:
                     for name, roi in zip(refined, (False, True, args.changed), strict=False):
                         r[name].append(_refined_first(ctrl, robot, reads["objnet"], roi)[:3])
                 r["handover"].append(select(reads["envnet"], reads["objnet"]) == "objnet")
+                if args.costs and args.vunet and place == "handover":
+                    costs.append(_handover_costs(ctrl, robot, truth, args.changed or 0.1))
             robot.world.park_object(trial.object)
     result = {}
     print("| place | reading | " + " | ".join(f"corr {a} | slope {a}" for a in AXES) + " | cos | |a| cm | |truth| cm |")
@@ -192,6 +234,9 @@ def main(argv: list[str] | None = None) -> int:
             result[place][name] = s
             print(_row(place, name, s))
         print(f"<!-- {place}: the selector hands over to ObjNet in {100 * result[place]['handover_rate']:.0f}% -->")
+    if costs:
+        far = np.linalg.norm(np.asarray(rows["handover"]["truth"]), axis=1) >= 0.06
+        result["handover_costs"] = _print_costs(np.asarray(costs), far)
     if args.gs_val:
         result["gs_val"] = swapped_reading(args.objnet, args.gs_val, seed=args.seed)
         for name, s in result["gs_val"].items():
