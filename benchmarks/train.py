@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import inspect
 import json
 import os
 import statistics
@@ -85,12 +86,10 @@ def _as_trained(cfg, model: torch.nn.Module, device: torch.device):
 
 
 def _augment(batch: dict, scfg: SampleConfig, gen: torch.Generator, device, cam, lazy: bool) -> dict:
-    """``augment`` as a training step calls it: lazily where asked and the revision has it."""
-    if lazy:
-        try:
-            return augment(batch, scfg, None, gen, device=device, camera=cam, lazy=True)
-        except TypeError:  # a revision before lazy frames: its steps warped every frame
-            pass
+    """``augment`` as a training step calls it: lazily where asked and the revision has it (a
+    revision before lazy frames warped every frame in its steps)."""
+    if lazy and "lazy" in inspect.signature(augment).parameters:
+        return augment(batch, scfg, None, gen, device=device, camera=cam, lazy=True)
     return augment(batch, scfg, None, gen, device=device, camera=cam)
 
 

@@ -101,7 +101,8 @@ def _handover_costs(ctrl, robot, truth: np.ndarray, tau: float) -> np.ndarray:
     acts = torch.stack([torch.zeros(6), a, back])[:, None].to(ctrl.device)  # (3, 1, 6)
     masks = (None, ctrl.roi_loss_mask(robot), ctrl.changed_mask(x, robot, tau))
     with torch.no_grad():
-        return np.stack([ctrl.cost_fn(x, robot, m)(acts).cpu().numpy() for m in masks])
+        predict = ctrl.predictor(x)  # one inverse depth for the three costs
+        return np.stack([ctrl.cost_fn(x, robot, m, predict)(acts).cpu().numpy() for m in masks])
 
 
 def _print_costs(costs: np.ndarray, far: np.ndarray) -> dict:

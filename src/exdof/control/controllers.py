@@ -600,22 +600,23 @@ class NetworkController(Controller):
             return self.changed_mask(image, robot, c.objnet_changed)
         return None if c.objnet_roi is None else self.roi_loss_mask(robot)
 
-    def cost_fn(self, image: Tensor, robot: Robot, mask: Tensor | None = None):
+    def predictor(self, image: Tensor):
+        """``actions (M, N, 6) -> (M, N, 3, S, 2S)``: the VUNet's views after ``actions`` from the
+        preprocessed ``image`` ``(1, 3, S, 2S)`` (a depth VUNet's inverse depth of it computed
+        here, once, for every call)."""
+        if self._depth:
+            rho = self.vunet.inverse_depth(image)
+            return lambda actions: self.vunet.render(image, rho, actions.to(self.device))
+        return lambda actions: self.vunet(image.expand(actions.shape[0], -1, -1, -1), actions.to(self.device))
+
+    def cost_fn(self, image: Tensor, robot: Robot, mask: Tensor | None = None, predict=None):
         """``actions (M, N, 6) -> J_i (M,)`` through the VUNet for the current image against the
         goal (the masked L1 plus the pooled terms of training), over ``mask`` ``(S, 2S)`` bool
-        (default :meth:`loss_mask`)."""
+        (default :meth:`loss_mask`); ``predict``: this step's :meth:`predictor`, where one view's
+        predictions serve several costs."""
         j_i = GoalCost(self._goal, self.loss_mask(robot) if mask is None else mask, self.scales)
-        if self._depth:
-            rho = self.vunet.inverse_depth(image)  # once per control step
-
-            def cost(actions: Tensor) -> Tensor:
-                return j_i(self.vunet.render(image, rho, actions.to(self.device)))
-        else:
-
-            def cost(actions: Tensor) -> Tensor:
-                return j_i(self.vunet(image.expand(actions.shape[0], -1, -1, -1), actions.to(self.device)))
-
-        return cost
+        predict = predict if predict is not None else self.predictor(image)
+        return lambda actions: j_i(predict(actions))
 
     def refined(self, actions: Tensor, image: Tensor, robot: Robot, cost=None) -> tuple[Tensor, list[float]]:
         """``actions`` ``(N, 6)`` with the first refined through the VUNet (``refine_iters``),
@@ -702,15 +703,16 @@ class FullController(NetworkController):
         env = self.policy_act("envnet", image)
         obj = self.policy_act("objnet", image)
         proposals = {"envnet": env.double().cpu().numpy(), "objnet": obj.double().cpu().numpy()}
-        # One cost (one inverse depth of the view) serves both refinements (ObjNet's its own with objnet_roi).
-        cost = self.cost_fn(image, robot) if self.config.refine_iters else None
+        # One inverse depth of the view serves both refinements (ObjNet's with its own pixels, if set).
+        predict = self.predictor(image) if self.config.refine_iters else None
+        cost = self.cost_fn(image, robot, predict=predict) if predict is not None else None
         env, costs = self.refined(env, image, robot, cost)  # the selector sees the refined first action
         who = select(env.double().cpu().numpy(), proposals["objnet"], self.config.eta_p, self.config.eta_r)
         if who == "objnet":
             if not self.config.refine_objnet:
                 return Proposal(who, obj, proposals, [], other=("envnet", env))  # ObjNet's, unrefined
             if cost is not None and (mask := self.objnet_loss_mask(image, robot)) is not None:
-                cost = self.cost_fn(image, robot, mask)  # ObjNet's own J_i
+                cost = self.cost_fn(image, robot, mask, predict)  # ObjNet's own J_i
             obj, costs = self.refined(obj, image, robot, cost)
             return Proposal(who, obj, proposals, costs, other=("envnet", env))
         return Proposal(who, env, proposals, costs, other=("objnet", obj))
