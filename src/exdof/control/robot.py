@@ -311,15 +311,14 @@ class SimArm(Robot):
         n_settle = int(np.ceil(self.settle_max / dt))
         err, contact, steps = 0.0, False, 0
         goal = trajectory.q[-1]
-        t_ref, v_ref = trajectory.t, trajectory.velocity()
+        # The setpoints of the tracking phase at once: the reference and its velocity lead.
+        s = (np.arange(n_track) + 1) * dt
+        refs = trajectory.at(s)
+        v_ref = trajectory.velocity()
+        setpoints = refs + np.stack([np.interp(s, trajectory.t, v_ref[:, j]) for j in range(6)], -1) * self._lead
         for k in range(n_track + n_settle):
-            s = (k + 1) * dt
-            ref = trajectory.at(s) if k < n_track else goal
-            if k < n_track:
-                lead = np.array([np.interp(s, t_ref, v_ref[:, j]) for j in range(6)]) * self._lead
-                d.ctrl[self._act] = ref + lead
-            else:
-                d.ctrl[self._act] = goal
+            ref = refs[k] if k < n_track else goal
+            d.ctrl[self._act] = setpoints[k] if k < n_track else goal
             mujoco.mj_step(m, d)
             steps += 1
             q, qd = d.qpos[self._qadr], d.qvel[self._dadr]
