@@ -17,7 +17,8 @@ Prints per place and reading (each policy's a(1) and a(N); with ``--vunet`` also
 a(1) refined through the VUNet over the whole view and over its RoI, as
 ``ControllerConfig.objnet_roi``) the per-axis (camera body frame) correlation and slope of the
 translation with the truth, the median cosine between the two, their median lengths, and how
-often the paper's selector would hand over to ObjNet; ``--out`` writes ``object_reading.json``.
+often the paper's selector would hand over to ObjNet; ``--out`` writes ``object_reading.json``
+and every reading's translations (``readings.npz``, ``PLACE/READING`` -> ``(n, 3)`` m).
 ``--gs-val DATA`` also reads wheeled goal pairs with ObjNet, as they are and with every goal's
 scene swapped for the current view outside the RoI (``--roi-swap``'s pairs at P = 1);
 ``--carry DATA`` reads pairs of a carried object (``exdof sim collect --carry``) against the
@@ -72,17 +73,17 @@ def _summary(pred: np.ndarray, truth: np.ndarray) -> dict:
     return out
 
 
-def _refined_first(ctrl, robot, seq: np.ndarray, roi: bool | float) -> np.ndarray:
-    """ObjNet's first action ``(6,)`` refined through the VUNet (the view of ``robot`` now),
-    with J_i over the whole view, over ObjNet's RoI (``True``), or over the RoI's pixels that
-    differ from the goal by more than ``roi`` (a float: ``ControllerConfig.objnet_changed``)."""
-    x = ctrl.preprocess(robot.image())
+def _refined_first(ctrl, robot, x, predict, seq: np.ndarray, roi: bool | float) -> np.ndarray:
+    """ObjNet's first action ``(6,)`` refined through the VUNet from ``x``, the preprocessed view
+    of ``robot`` now (``predict``: its ``ctrl.predictor``), with J_i over the whole view, over
+    ObjNet's RoI (``True``), or over the RoI's pixels that differ from the goal by more than
+    ``roi`` (a float: ``ControllerConfig.objnet_changed``)."""
     if isinstance(roi, bool):
         mask = ctrl.roi_loss_mask(robot) if roi else None
     else:
         mask = ctrl.changed_mask(x, robot, roi)
     with torch.no_grad():
-        cost = ctrl.cost_fn(x, robot, mask)
+        cost = ctrl.cost_fn(x, robot, mask, predict)
         a = torch.as_tensor(seq, dtype=torch.float32, device=ctrl.device)
     return ctrl.refined(a, x, robot, cost)[0][0].double().cpu().numpy()
 
@@ -91,17 +92,16 @@ def _refined_first(ctrl, robot, seq: np.ndarray, roi: bool | float) -> np.ndarra
 COST_MASKS = ("view", "RoI", "RoI changes")
 
 
-def _handover_costs(ctrl, robot, truth: np.ndarray, tau: float) -> np.ndarray:
+def _handover_costs(ctrl, robot, x, predict, truth: np.ndarray, tau: float) -> np.ndarray:
     """``(3, 3)``: J_i per mask of :data:`COST_MASKS` for not moving, the true way ``truth``
-    (4x4, the target in the camera frame) and its opposite (translation only negated)."""
-    x = ctrl.preprocess(robot.image())
+    (4x4, the target in the camera frame) and its opposite (translation only negated), from
+    ``x``, the preprocessed view of ``robot`` now (``predict``: its ``ctrl.predictor``)."""
     a = pose_to_action(torch.as_tensor(truth)).float()
     back = a.clone()
     back[:3] = -back[:3]
     acts = torch.stack([torch.zeros(6), a, back])[:, None].to(ctrl.device)  # (3, 1, 6)
     masks = (None, ctrl.roi_loss_mask(robot), ctrl.changed_mask(x, robot, tau))
     with torch.no_grad():
-        predict = ctrl.predictor(x)  # one inverse depth for the three costs
         return np.stack([ctrl.cost_fn(x, robot, m, predict)(acts).cpu().numpy() for m in masks])
 
 
@@ -209,7 +209,8 @@ def main(argv: list[str] | None = None) -> int:
                 if q is None:
                     continue  # out of the arm's reach
                 robot.reset(np.asarray(q))
-                reads = ctrl.readings(robot.image(), robot)
+                image = robot.image()
+                reads = ctrl.readings(image, robot)
                 truth = np.linalg.inv(robot.camera_pose) @ trial.target
                 r = rows[place]
                 r["truth"].append(truth[:3, 3])
@@ -217,11 +218,14 @@ def main(argv: list[str] | None = None) -> int:
                     r[f"{role} a(N)"].append(reads[role][-1, :3])
                     r[f"{role} a(1)"].append(reads[role][0, :3])
                 if args.vunet:
+                    x = ctrl.preprocess(image)
+                    with torch.no_grad():
+                        predict = ctrl.predictor(x)  # one inverse depth for the refinements and the costs
                     for name, roi in zip(refined, (False, True, args.changed), strict=False):
-                        r[name].append(_refined_first(ctrl, robot, reads["objnet"], roi)[:3])
+                        r[name].append(_refined_first(ctrl, robot, x, predict, reads["objnet"], roi)[:3])
                 r["handover"].append(select(reads["envnet"], reads["objnet"]) == "objnet")
                 if args.costs and args.vunet and place == "handover":
-                    costs.append(_handover_costs(ctrl, robot, truth, args.changed or 0.1))
+                    costs.append(_handover_costs(ctrl, robot, x, predict, truth, args.changed or 0.1))
             robot.world.park_object(trial.object)
     result = {}
     print("| place | reading | " + " | ".join(f"corr {a} | slope {a}" for a in AXES) + " | cos | |a| cm | |truth| cm |")
@@ -248,6 +252,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.out:
         Path(args.out).mkdir(parents=True, exist_ok=True)
         (Path(args.out) / "object_reading.json").write_text(json.dumps({"args": vars(args), **result}, indent=1))
+        raw = {f"{p}/{k}": np.asarray(v) for p, r in rows.items() for k, v in r.items() if len(v)}
+        np.savez(Path(args.out) / "readings.npz", **raw)  # every reading's translation, (n, 3) m
     return 0
 
 
