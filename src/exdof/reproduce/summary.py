@@ -136,7 +136,9 @@ def _training_lines(out: Path) -> list[str]:
         "actions, mean of the 6 axes). Minutes: the training time implied by the logged throughput; "
         f"quiet: the run's steps at the {QUIET_QUANTILE:.0%} quantile of its logged throughput, an "
         "estimate for a machine that nothing else shares (tests, evaluations or other training "
-        "slow the logged throughput for a while).",
+        "slow the logged throughput for a while), and a low one: it leaves out validation, "
+        "checkpoints and the spread of a quiet machine's own steps (on a quiet 2-core machine "
+        "two runs took 1.19x and 1.23x of it; docs/benchmarks.md).",
         "",
         "| run | steps | batch | minutes | minutes, quiet | J_v | J_i | action corr. |",
         "|---|---|---|---|---|---|---|---|",
