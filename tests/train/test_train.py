@@ -441,3 +441,50 @@ def test_an_envnet_trains_with_rotated_goals_and_resumes_into_them(gs, vunet_run
     assert not all(torch.equal(a[k], _weights(plain)[k]) for k in a)  # the rotated goals changed steps 2, 3
     with pytest.raises(TrainError, match="goal_rotation"):
         train(cfg(straight, 6, goal_rotation=0.5, goal_rotation_start=3), progress=False)
+
+
+def test_the_gradient_clip_scales_to_the_norm_and_leaves_smaller_ones():
+    """``_clip_gradient`` returns the global L2 norm (against a float64 sum), leaves the
+    gradients bit for bit when off or under the limit, and scales them onto it when over."""
+    from exdof.train.run import _clip_gradient
+
+    gen = torch.Generator().manual_seed(0)
+    params = [torch.nn.Parameter(torch.zeros(s)) for s in ((3, 4), (5,), (2, 2, 2))]
+    opt = torch.optim.Adam(params)
+    grads = [torch.randn(p.shape, generator=gen) for p in params]
+    norm = math.sqrt(sum(float((g.double() ** 2).sum()) for g in grads))
+    for max_norm in (0.0, 2 * norm):
+        for p, g in zip(params, grads, strict=True):
+            p.grad = g.clone()
+        assert _clip_gradient(opt, max_norm) == pytest.approx(norm, rel=1e-6)
+        assert all(torch.equal(p.grad, g) for p, g in zip(params, grads, strict=True))
+    for p, g in zip(params, grads, strict=True):
+        p.grad = g.clone()
+    assert _clip_gradient(opt, norm / 4) == pytest.approx(norm, rel=1e-6)  # the norm before clipping
+    clipped = math.sqrt(sum(float((p.grad.double() ** 2).sum()) for p in params))
+    assert clipped == pytest.approx(norm / 4, rel=1e-5)
+    assert all(torch.allclose(p.grad, g / 4, rtol=1e-5) for p, g in zip(params, grads, strict=True))
+    for bad in (-1.0, math.inf, math.nan):
+        with pytest.raises(ValueError, match="grad_clip"):
+            resolve("vunet", "tiny", data=("x",), out="y", grad_clip=bad)
+
+
+def test_a_run_clips_its_gradient_and_logs_the_norm(gs, tmp_path):
+    """``--grad-clip`` is recorded and applied in the loop: a limit far above every norm trains
+    the weights of an unclipped run, a tiny one others; every run logs the norms."""
+
+    def run(name: str, *clip: str) -> Path:
+        out = tmp_path / name
+        argv = ["train", "vunet", "--preset", "tiny", "--data", str(gs), "--out", str(out), "--steps", "4", *clip]
+        assert main(argv) == 0
+        return out
+
+    free, loose, tight = run("free"), run("loose", "--grad-clip", "1e9"), run("tight", "--grad-clip", "1e-6")
+    assert json.loads((tight / "config.json").read_text())["config"]["optim"]["grad_clip"] == 1e-6
+    a, b, c = _weights(free), _weights(loose), _weights(tight)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(a[k], c[k]) for k in a if a[k].is_floating_point())
+    rows = [r.split(",") for r in (tight / "metrics.csv").read_text().splitlines()[1:]]
+    logged = {(int(r[0]), r[2]): float(r[3]) for r in rows if r[1] == "train"}
+    steps = sorted({s for s, m in logged if m == "grad_norm"})
+    assert steps and all(logged[s, "grad_norm_max"] >= logged[s, "grad_norm"] > 1e-6 for s in steps)

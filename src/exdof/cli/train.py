@@ -156,6 +156,14 @@ def _model_arguments() -> list[tuple[str, dict]]:
             "--k-a",
             {"type": float, "help": "envnet/objnet: weight of J_a, the L1 to the recorded motion (default 0: off)"},
         ),
+        (
+            "--grad-clip",
+            {
+                "type": float,
+                "metavar": "NORM",
+                "help": "scale each step's gradient down to this global L2 norm when larger (default 0: off)",
+            },
+        ),
         ("--seed", {"type": int}),
         ("--size", {"type": int, "help": "pixels per lens (the data's)"}),
         ("--widths", {"type": int, "nargs": "+", "help": "network widths (first conv, then each block)"}),

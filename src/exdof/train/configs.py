@@ -142,6 +142,10 @@ class OptimConfig:
             (:func:`autocast_dtype`; the run's config.json records what it used).
         channels_last: the networks' 4-D weights and activations in channels-last memory
             format (the same arithmetic, faster convolutions on CPUs).
+        grad_clip: the largest global L2 norm of the gradient an optimizer step takes (larger
+            ones are scaled down to it, ``torch.nn.utils.clip_grad_norm_``); 0: off. Every run
+            logs the norm before clipping (``grad_norm``, and ``grad_norm_max`` over the log
+            window).
     """
 
     batch: int = 16
@@ -154,6 +158,7 @@ class OptimConfig:
     pool_scales: tuple[int, ...] = (2, 4, 8)
     precision: str = "auto"
     channels_last: bool = True
+    grad_clip: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "pool_scales", tuple(self.pool_scales))
@@ -172,6 +177,8 @@ class OptimConfig:
             raise ConfigError("k_i = 0 needs k_a > 0: the loss would be the regulariser alone")
         if self.k_a < 0:
             raise ConfigError(f"k_a must be >= 0, got {self.k_a}")
+        if not (math.isfinite(self.grad_clip) and self.grad_clip >= 0):
+            raise ConfigError(f"grad_clip must be a finite number >= 0 (0: off), got {self.grad_clip}")
 
 
 def lr_at(optim: OptimConfig, step: int) -> float:

@@ -572,9 +572,20 @@ def _step(s: _Session, batch: dict, step: int, metrics: _Metrics) -> dict[str, f
         group["lr"] = lr
     s.opt.zero_grad(set_to_none=True)
     loss.backward()
+    logged["grad_norm"] = _clip_gradient(s.opt, s.config.optim.grad_clip)
     s.opt.step()
     logged["lr"] = lr
     return logged
+
+
+def _clip_gradient(opt: torch.optim.Optimizer, max_norm: float) -> float:
+    """The global L2 norm of the gradients of ``opt``'s parameters (after DDP's all-reduce: the
+    same on every rank), scaled down in place to ``max_norm`` when larger (0: left as they are)."""
+    params = [p for group in opt.param_groups for p in group["params"] if p.grad is not None]
+    norm = torch.nn.utils.get_total_norm([p.grad for p in params])
+    if max_norm > 0:
+        torch.nn.utils.clip_grads_with_norm_(params, max_norm, norm)  # takes the parameters
+    return float(norm)
 
 
 def _loop(s: _Session, metrics: _Metrics, progress: bool) -> None:
@@ -588,16 +599,19 @@ def _loop(s: _Session, metrics: _Metrics, progress: bool) -> None:
     step = s.start
     t_last, n_last = time.perf_counter(), 0
     last_val: dict[str, Any] = {}
+    grad_max = 0.0  # the largest gradient norm since the last log
     s.model.train()
     for batch in loader:
         logged = _step(s, batch, step, metrics)
         step += 1
         n_last += config.optim.batch
+        grad_max = max(grad_max, logged["grad_norm"])
         bar.update(1)
         if step % config.log_every == 0 or step == config.optim.steps:
             now = time.perf_counter()
             logged["samples_per_s"] = n_last / max(now - t_last, 1e-9)
-            t_last, n_last = now, 0
+            logged["grad_norm_max"] = grad_max
+            t_last, n_last, grad_max = now, 0, 0.0
             metrics.log(step, "train", logged)
             bar.set_postfix({k: f"{v:.4f}" for k, v in logged.items() if k != "samples_per_s"})
         if s.lead and (step % config.val_every == 0 or step == config.optim.steps):
