@@ -349,3 +349,46 @@ def test_sigterm_ends_a_reproduction_through_its_cleanup():
     with _terminated_as_exit():
         assert signal.getsignal(signal.SIGTERM) is not before
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_the_recipe_config_is_what_the_shipped_runs_were_trained_with(tmp_path):
+    """``recipe_config`` gives every shipped run (results/cpu_v2, recorded by the train stage
+    that trained it, at earlier revisions) its config field for field, in the folder it was
+    trained in; a seed, a run folder and a changed lever go on top; bad names are refused."""
+    import dataclasses
+
+    from exdof.errors import ConfigError
+    from exdof.reproduce.pipeline import recipe_config
+
+    shipped = Path(__file__).resolve().parents[1] / "results" / "cpu_v2" / "runs"
+    cells = {"gsplus": "gs+", "gsminus": "gs-", "arm": "arm"}
+
+    def fields(recorded: dict, made: dict, path: str = "") -> list[str]:  # recorded's fields that differ
+        if not isinstance(recorded, dict):
+            return [] if recorded == made else [f"{path}: {recorded} vs {made}"]
+        return [d for k, v in recorded.items() for d in fields(v, made.get(k), f"{path}.{k}")]
+
+    runs = sorted(shipped.iterdir())
+    assert len(runs) == 12
+    for run in runs:
+        recorded = json.loads((run / "config.json").read_text())["config"]
+        model, cell, *stage = run.name.split("_")
+        cfg = recipe_config("cpu", Path(recorded["out"]).parents[1], model, cells[cell],
+                            stage=run.name if stage else None, seed=recorded["seed"])  # fmt: skip
+        made = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+        assert fields(recorded, made) == [], run.name
+    cfg = recipe_config("cpu", tmp_path, "envnet", run=tmp_path / "s3", seed=3, grad_clip=1.5)
+    assert (cfg.out, cfg.seed, cfg.optim.grad_clip, cfg.optim.steps) == (str(tmp_path / "s3"), 3, 1.5, 14000)
+    assert cfg.vunet == str(tmp_path / "runs" / "vunet_gsplus")
+    assert [Path(d).name for d in cfg.data] == ["gs_0", "gs_1", "gs_2", "gs_3"]
+    first = recipe_config("cpu", tmp_path, "objnet", stage=PRESETS["cpu"].objnet_stages[0].name)
+    assert Path(first.init).name == "objnet_gsplus" and Path(first.out).name == PRESETS["cpu"].objnet_stages[0].name
+    for bad, said in (
+        (dict(model="envnet", cell="gs"), "cell must be one of"),
+        (dict(model="objnet", cell="arm"), "gs\\+ cell only"),
+        (dict(model="envnet", stage="objnet_gsplus_still"), "stage must be one of"),
+        (dict(model="objnet", stage="objnet_gsplus_other"), "stage must be one of"),
+        (dict(model="policy"), "model must be one of"),
+    ):
+        with pytest.raises(ConfigError, match=said):
+            recipe_config("cpu", tmp_path, **bad)

@@ -488,3 +488,32 @@ def test_a_run_clips_its_gradient_and_logs_the_norm(gs, tmp_path):
     logged = {(int(r[0]), r[2]): float(r[3]) for r in rows if r[1] == "train"}
     steps = sorted({s for s, m in logged if m == "grad_norm"})
     assert steps and all(logged[s, "grad_norm_max"] >= logged[s, "grad_norm"] > 1e-6 for s in steps)
+
+
+def test_a_run_stopped_at_a_step_goes_on_as_one_run(gs, tmp_path, capsys):
+    """``--stop-at``: the run stops after that step (off the checkpoint grid: checkpointed and
+    validated there) on the whole run's schedule; a second stop there trains nothing, and
+    rerunning without it reaches the weights of the run trained in one go, lr decay included."""
+
+    def argv(out: Path, *extra: str) -> list[str]:
+        return [*_cli_train(gs, out, 9)[3:], "--lr-decay", "3", "--val-every", "4", *extra]
+
+    straight, stopped = tmp_path / "straight", tmp_path / "stopped"
+    assert main(argv(straight)) == 0
+    assert main(argv(stopped, "--stop-at", "5")) == 0
+    assert "trained to step 5 of 9" in capsys.readouterr().out
+    latest = json.loads((stopped / "latest.json").read_text())
+    assert latest["step"] == 5 and (stopped / latest["checkpoint"]).is_dir()
+    rows = [r.split(",") for r in (stopped / "metrics.csv").read_text().splitlines()[1:]]
+    assert {int(r[0]) for r in rows if r[1] == "val"} == {4, 5} and max(int(r[0]) for r in rows) == 5
+    before = (stopped / "metrics.csv").read_text()
+    assert main(argv(stopped, "--stop-at", "5")) == 0  # already there: nothing trained
+    assert (stopped / "metrics.csv").read_text() == before
+    assert main(argv(stopped)) == 0
+    a, b = _weights(straight), _weights(stopped)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    capsys.readouterr()
+    for bad in ("0", "10"):
+        assert main(argv(tmp_path / "bad", "--stop-at", bad)) == 2
+        assert f"stop_at must be in 1..steps (9), got {bad}" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()  # refused before the run folder is made

@@ -32,6 +32,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="run folder")
     for flag, options in _config_arguments():
         p.add_argument(flag, default=None, **options)
+    p.add_argument(
+        "--stop-at",
+        type=int,
+        default=None,
+        metavar="STEP",
+        help="stop after this step, on the schedule of --steps: rerunning without it goes on as one run",
+    )
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda when present)")
     p.set_defaults(func=run_train)
 
@@ -217,9 +224,10 @@ def run_train(args: argparse.Namespace) -> int:
     from exdof.train import train
 
     config = config_from_args(args)
-    run = train(config, device=args.device)
+    run = train(config, device=args.device, stop_at=args.stop_at)
     if int(os.environ.get("RANK", "0")) == 0:
-        print(f"{run}: trained to step {config.optim.steps} (metrics.csv, metrics.json, val/, checkpoints/)")
+        step = args.stop_at or config.optim.steps
+        print(f"{run}: trained to step {step} of {config.optim.steps} (metrics.csv, metrics.json, val/, checkpoints/)")
     return 0
 
 

@@ -55,6 +55,7 @@ from exdof.train.configs import MODELS, TRAIN_PRESETS
 
 if TYPE_CHECKING:
     from exdof.sim.carry import CarryConfig
+    from exdof.train.configs import TrainConfig
 
 __all__ = [
     "CELLS",
@@ -67,6 +68,7 @@ __all__ = [
     "REPRODUCE_PRESETS",
     "ReproducePreset",
     "STAGES",
+    "recipe_config",
     "reproduce",
 ]
 
@@ -500,6 +502,61 @@ def _run_settings(
     return opts, _sets(p, out, (data,)), (str(out / "data" / "gs_val"),) if data == "gs" else ()
 
 
+def recipe_config(
+    preset: str | ReproducePreset,
+    out: str | Path,
+    model: str,
+    cell: str = "gs+",
+    *,
+    stage: str | None = None,
+    run: str | Path | None = None,
+    seed: int = 0,
+    **overrides,
+) -> TrainConfig:
+    """The :class:`~exdof.train.TrainConfig` the train stage of the reproduction in ``out``
+    gives ``model`` of ``cell`` (an ObjNet ``stage`` by name), with ``overrides`` (flat
+    :func:`~exdof.train.configs.resolve` names, e.g. ``grad_clip=1.0``) on top.
+
+    Its data, validation sets, VUNet and init are those of ``out`` (``out/data/...``,
+    ``out/runs/...``); it is written to ``run`` (default the stage's own ``out/runs/<name>``).
+    So the recipe trains again beside the reproduction's runs, with another ``seed`` or one
+    lever changed: ``train(recipe_config("cpu", DIR, "envnet", run="e_s1", seed=1))``.
+    """
+    from exdof.eval.methods import slug
+    from exdof.train.configs import resolve
+
+    p = REPRODUCE_PRESETS[preset] if isinstance(preset, str) else preset
+    kinds = {c: (data, mode) for c, data, mode in CELLS}
+    if cell not in kinds:
+        raise ConfigError(f"cell must be one of {sorted(kinds)}, got {cell!r}")
+    if model not in MODELS:
+        raise ConfigError(f"model must be one of {list(MODELS)}, got {model!r}")
+    if model == "objnet" and cell != "gs+":
+        raise ConfigError(f"ObjNet trains on the gs+ cell only, got {cell!r}")
+    stages = {st.name: st for st in p.objnet_stages}
+    if stage is not None and (model != "objnet" or stage not in stages):
+        raise ConfigError(f"stage must be one of ObjNet's {sorted(stages)} (model objnet), got {stage!r} ({model})")
+    data, mode = kinds[cell]
+    r, base = Path(out) / "runs", slug(cell)
+    extra = {"vunet": str(r / f"vunet_{base}")} if model in ("envnet", "objnet") else {}
+    if model == "objnet":  # from the cell's EnvNet, then each stage from the one before
+        chain = [f"envnet_{base}", f"objnet_{base}", *stages]
+        extra["init"] = str(r / chain[chain.index(stage or f"objnet_{base}") - 1])
+    st = stages.get(stage) if stage else None
+    opts, data_paths, val_paths = _run_settings(p, Path(out), model, data, st, extra)
+    return resolve(
+        model,
+        p.train_preset,
+        data=data_paths,
+        val_data=val_paths,
+        out=str(run if run is not None else r / (stage or f"{model}_{base}")),
+        mode=mode,
+        steps=st.steps if st else p.steps[model],
+        seed=seed,
+        **{**opts, **overrides},
+    )
+
+
 def _check_trained_as(run: Path, data: tuple[str, ...], opts: dict) -> None:
     """Refuse a finished ``run`` that the preset would train otherwise: on other data sets, from
     another run or through another VUNet (by folder name, so that a run restored from a bundle
@@ -534,7 +591,6 @@ def _train(
     saved: Callable[[], object],
 ) -> dict:
     from exdof.eval.methods import slug
-    from exdof.train.configs import resolve
     from exdof.train.run import train
 
     r = out / "runs"
@@ -560,17 +616,11 @@ def _train(
             missing = [Path(x).name for x in (*data_paths, *val_paths) if not (Path(x) / "dataset.json").is_file()]
             if missing:
                 raise EvalError(f"{name} trains on {missing}, which are not collected: run --stage data first")
-        cfg = resolve(
-            model,
-            p.train_preset,
-            data=data_paths,
-            val_data=val_paths,
-            out=str(r / name),
-            mode=mode,
-            steps=steps,
-            seed=seed,
-            **opts,
-        )
+        cfg = recipe_config(p, out, model, cell, stage=stage and stage.name, seed=seed)
+        if (cfg.vunet, cfg.init) != (extra.get("vunet"), extra.get("init")):
+            raise EvalError(
+                f"{name}: the recipe's VUNet and init ({cfg.vunet}, {cfg.init}) are not the stage's: {extra}"
+            )
         train(cfg, device=device, progress=True)
         saved()
         return str(r / name)

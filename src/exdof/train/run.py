@@ -42,7 +42,7 @@ from tqdm import tqdm
 
 from exdof.data.samples import Windows, augment, goal_pairs, roi_mask, rotate_goals, swap_scene
 from exdof.data.store import camera_meta
-from exdof.errors import ExdofError, TrainError
+from exdof.errors import ConfigError, ExdofError, TrainError
 from exdof.models import Policy, make_vunet
 from exdof.models.io import checkpoint_dir, load, load_optimizer, load_weights, read_model_json, save_checkpoint
 from exdof.models.losses import action_regulariser, image_loss
@@ -588,8 +588,8 @@ def _clip_gradient(opt: torch.optim.Optimizer, max_norm: float) -> float:
     return float(norm)
 
 
-def _loop(s: _Session, metrics: _Metrics, progress: bool) -> None:
-    """Steps ``s.start .. steps``: log every ``log_every``, validate every ``val_every`` and
+def _loop(s: _Session, metrics: _Metrics, progress: bool, stop_at: int) -> None:
+    """Steps ``s.start .. stop_at``: log every ``log_every``, validate every ``val_every`` and
     checkpoint every ``checkpoint_every`` steps, and at the last step (rank 0 writes)."""
     config = s.config
     loader = _loader(s)
@@ -614,24 +614,36 @@ def _loop(s: _Session, metrics: _Metrics, progress: bool) -> None:
             t_last, n_last, grad_max = now, 0, 0.0
             metrics.log(step, "train", logged)
             bar.set_postfix({k: f"{v:.4f}" for k, v in logged.items() if k != "samples_per_s"})
-        if s.lead and (step % config.val_every == 0 or step == config.optim.steps):
+        if s.lead and (step % config.val_every == 0 or step in (config.optim.steps, stop_at)):
             last_val = validate(config, s.model, s.vunet, s.val_ds, s.camera, s.device, s.run, step)
             metrics.log(step, "val", {k: v for k, v in last_val.items() if isinstance(v, float)})
             s.model.train()
-        if s.lead and (step % config.checkpoint_every == 0 or step == config.optim.steps):
+        if s.lead and (step % config.checkpoint_every == 0 or step in (config.optim.steps, stop_at)):
             _checkpoint(s.run, s.model, s.opt, step, config.keep, last_val)
+        if step >= stop_at:
+            break
     bar.close()
 
 
-def train(config: TrainConfig, device: str | torch.device | None = None, progress: bool = True) -> Path:
+def train(
+    config: TrainConfig, device: str | torch.device | None = None, progress: bool = True, stop_at: int | None = None
+) -> Path:
     """Train (or resume) the run ``config.out``; returns the run folder. See the module docstring.
-    ``config`` validated itself when it was made (a frozen :class:`TrainConfig`)."""
+    ``config`` validated itself when it was made (a frozen :class:`TrainConfig`).
+
+    ``stop_at``: stop after this step (validated and checkpointed there) as if stopped by hand,
+    on the schedule of ``config.optim.steps`` (the lr, the curricula): rerunning goes on from
+    it, exactly as the whole run would have (several seeds of a recipe compared early, each
+    then carried on). Nothing is trained where the run is already at or past it."""
+    if stop_at is not None and not 1 <= stop_at <= config.optim.steps:
+        raise ConfigError(f"stop_at must be in 1..steps ({config.optim.steps}), got {stop_at}")
     rank, world = _dist()
     if config.model == "vunet" and config.optim.batch // world < 2:
         raise TrainError(f"BatchNorm needs >= 2 samples per rank: batch {config.optim.batch} over {world} ranks")
     s = _setup(config, _device(device, world > 1), rank, world)
     metrics = _Metrics(s.run, s.start, s.lead)
-    _loop(s, metrics, progress)
+    if s.start < (stop_at or config.optim.steps):
+        _loop(s, metrics, progress, stop_at or config.optim.steps)
     if s.distributed:
         _check_in_sync(s.model, s.run if s.lead else None)
         torch.distributed.barrier()

@@ -1,0 +1,96 @@
+"""Train a reproduction's recipe again with other seeds (or one lever changed) and compare them.
+
+``python scripts/recipe_seeds.py DIR OUT --seeds 1 2 3 --stop-at 4000 [--set grad_clip=1.0]``
+
+Each seed trains ``--model`` of ``--cell`` exactly as ``exdof reproduce``'s train stage does in
+``DIR`` (its data, VUNet, schedule: :func:`exdof.reproduce.pipeline.recipe_config`) into
+``OUT/seed<S>``, up to ``--stop-at`` (the full run's schedule, so rerunning without it goes on
+to the end as one run would). Seeds run one after the other; each is resumable. Then the
+validation correlation per axis at each validation step is printed for every seed, beside
+``DIR``'s own run where it has one, and written to ``OUT/curves.csv``: whether the recipe
+learns a rotation by a step, seed by seed, before anything is evaluated in closed loop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+AXES = ("x", "y", "z", "roll", "pitch", "yaw")
+
+
+def _value(text: str):
+    """``--set`` values: JSON where they parse (numbers, lists, true), else the string."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def curves(run: Path) -> dict[int, dict[str, float]]:
+    """``{step: {axis: validation corr}}`` of a run's ``metrics.csv``."""
+    out: dict[int, dict[str, float]] = {}
+    with open(run / "metrics.csv", newline="") as f:
+        for row in csv.DictReader(f):
+            if row["split"] == "val" and row["metric"].startswith("corr_"):
+                out.setdefault(int(row["step"]), {})[row["metric"][5:]] = float(row["value"])
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dir", type=Path, help="an `exdof reproduce` folder with its data (and the VUNet's run)")
+    ap.add_argument("out", type=Path, help="the seeds' runs go to OUT/seed<S>")
+    ap.add_argument("--seeds", type=int, nargs="+", required=True)
+    ap.add_argument("--preset", default="cpu", help="the reproduction's preset (default cpu)")
+    ap.add_argument("--model", default="envnet", help="envnet, objnet, il or vunet (default envnet)")
+    ap.add_argument("--cell", default="gs+", help="gs-, gs+ or arm (default gs+)")
+    ap.add_argument("--stage", default=None, help="an ObjNet stage by name")
+    ap.add_argument("--stop-at", type=int, default=None, help="stop each seed after this step (default: the end)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE", help="one lever changed, e.g. grad_clip=1.0")
+    ap.add_argument("--device", default=None)
+    ap.add_argument("--every", type=int, default=500, help="print every this many steps (default 500)")
+    args = ap.parse_args()
+
+    from exdof.eval.methods import slug
+    from exdof.reproduce.pipeline import recipe_config
+    from exdof.train.run import train
+
+    bad = [kv for kv in args.set if "=" not in kv]
+    if bad:
+        raise SystemExit(f"--set takes NAME=VALUE, got {bad}")
+    overrides = {k: _value(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    runs = {}
+    for seed in args.seeds:
+        run = args.out / f"seed{seed}"
+        cfg = recipe_config(
+            args.preset, args.dir, args.model, args.cell, stage=args.stage, run=run, seed=seed, **overrides
+        )
+        print(f"recipe_seeds: seed {seed} -> {run}", flush=True)
+        train(cfg, device=args.device, progress=True, stop_at=args.stop_at)
+        runs[f"seed {seed}"] = run
+    name = args.stage or f"{args.model}_{slug(args.cell)}"
+    if (args.dir / "runs" / name / "metrics.csv").exists():
+        runs = {f"{name} (DIR)": args.dir / "runs" / name, **runs}
+    table = {label: curves(run) for label, run in runs.items()}
+    rows = [
+        (label, step, *(c[step].get(a, float("nan")) for a in AXES))
+        for label, c in table.items()
+        for step in sorted(c)
+        if args.stop_at is None or step <= args.stop_at
+    ]
+    with open(args.out / "curves.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(("run", "step", *AXES))
+        w.writerows(rows)
+    print("| run | step | " + " | ".join(AXES) + " |\n|---|---:|" + "---:|" * len(AXES))
+    for label, step, *corr in rows:
+        if step % args.every == 0:
+            print(f"| {label} | {step} | " + " | ".join(f"{c:+.2f}" for c in corr) + " |")
+    print(f"recipe_seeds: {args.out / 'curves.csv'}")
+
+
+if __name__ == "__main__":
+    main()
