@@ -100,3 +100,45 @@ def test_collect_wheeled_with_a_lower_pitched_camera(tmp_path):
     args = ["sim", "collect", "--robot", "arm", "--worlds", "arm/0", "--frames", "2", "--camera-height", "0.6"]
     with pytest.raises(SystemExit, match="wheeled robot"):
         main([*args, "--out", str(tmp_path / "arm")])
+
+
+_STOPPED_COLLECT = """
+import signal, sys
+def stop(signum, frame):
+    raise SystemExit(143)
+signal.signal(signal.SIGTERM, stop)  # as `exdof reproduce` turns a SIGTERM into an exit
+from exdof.sim.collect import collect
+collect("wheeled", [f"wheeled/{i}" for i in range(6)], 3000, sys.argv[1], size=16, workers=2)
+"""
+
+
+def test_a_stopped_parallel_collection_ends_its_workers_at_once(tmp_path):
+    """Leaving :func:`collect` early (here a SIGTERM raised as SystemExit while both workers write
+    their first worlds) ends the workers at once: the process is gone within seconds, its workers
+    with it, nothing of the queued worlds is collected, and no episode is left half-committed."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "gs"
+    proc = subprocess.Popen([sys.executable, "-c", _STOPPED_COLLECT, str(out)], stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while len(list((out / "episodes").glob(".*.partial"))) < 2 and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.1)
+    workers = [
+        int(p) for p in subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    ]
+    assert proc.poll() is None and len(workers) >= 2, "the workers did not start writing: the test proves nothing"
+    t0 = time.time()
+    proc.send_signal(15)
+    assert proc.wait(timeout=60) == 143
+    assert time.time() - t0 < 10, "the stop waited for the workers' worlds"
+    time.sleep(0.5)
+    alive = [
+        pid
+        for pid in workers
+        if os.path.exists(f"/proc/{pid}") and "Z" not in open(f"/proc/{pid}/stat").read().split()[2]
+    ]
+    assert alive == [], f"workers {alive} outlived the stop"
+    assert not list((out / "episodes").glob("*.zarr"))  # 3,000 frames a world: none was finished

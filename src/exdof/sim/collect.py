@@ -4,7 +4,6 @@ whose episode is committed are skipped), in parallel over worlds with worker pro
 from __future__ import annotations
 
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
 from multiprocessing import get_context
 from pathlib import Path
@@ -172,28 +171,26 @@ def collect(
                 carry=carry,
             )  # fmt: skip
         return results
-    # Spawned, not forked: every worker makes its own OpenGL context.
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futures = {
-            pool.submit(
-                collect_world,
-                robot,
-                w,
-                frames,
-                str(out),
-                size,
-                seed + i,
-                i % workers,
-                rate_hz,
-                T_c,
-                near_obstacles,
-                carry,
-            ): w
-            for i, w in enumerate(worlds)
-        }
-        for f in tqdm(as_completed(futures), total=len(futures), desc="worlds", unit="world"):
-            results[futures[f]] = f.result()
+    jobs = [
+        (robot, w, frames, str(out), size, seed + i, i % workers, rate_hz, T_c, near_obstacles, carry)
+        for i, w in enumerate(worlds)
+    ]
+    # Spawned, not forked: every worker makes its own OpenGL context. A pool, not an executor:
+    # leaving the block early (an error, Ctrl-C, `exdof reproduce`'s SIGTERM raised as SystemExit)
+    # terminates the workers at once, where an executor's shutdown would first collect every
+    # world still queued. A world cut off loses only the episode it was writing (``.partial``,
+    # cleared by the next run, which goes on from the committed ones).
+    with get_context("spawn").Pool(workers) as pool:
+        for world, status in tqdm(
+            pool.imap_unordered(_collect_job, jobs), total=len(jobs), desc="worlds", unit="world"
+        ):
+            results[world] = status
     return results
+
+
+def _collect_job(job: tuple) -> tuple[str, str]:
+    """A worker's :func:`collect_world` call (its positional arguments): ``(world, status)``."""
+    return job[1], collect_world(*job)
 
 
 def _collect_carried(
