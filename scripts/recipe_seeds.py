@@ -52,6 +52,8 @@ def main() -> None:
     ap.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE", help="one lever changed, e.g. grad_clip=1.0")
     ap.add_argument("--device", default=None)
     ap.add_argument("--every", type=int, default=500, help="print every this many steps (default 500)")
+    ap.add_argument("--figure", type=Path, default=None, help="also draw the curves, one panel per axis (.png)")
+    ap.add_argument("--report-only", action="store_true", help="train nothing: print (and draw) the runs in OUT")
     args = ap.parse_args()
 
     from exdof.eval.methods import slug
@@ -65,6 +67,9 @@ def main() -> None:
     runs = {}
     for seed in args.seeds:
         run = args.out / f"seed{seed}"
+        if args.report_only:
+            runs[f"seed {seed}"] = run
+            continue
         cfg = recipe_config(
             args.preset, args.dir, args.model, args.cell, stage=args.stage, run=run, seed=seed, **overrides
         )
@@ -73,7 +78,7 @@ def main() -> None:
         runs[f"seed {seed}"] = run
     name = args.stage or f"{args.model}_{slug(args.cell)}"
     if (args.dir / "runs" / name / "metrics.csv").exists():
-        runs = {f"{name} (DIR)": args.dir / "runs" / name, **runs}
+        runs = {f"the reproduction's {name}": args.dir / "runs" / name, **runs}
     table = {label: curves(run) for label, run in runs.items()}
     rows = [
         (label, step, *(c[step].get(a, float("nan")) for a in AXES))
@@ -90,6 +95,29 @@ def main() -> None:
         if step % args.every == 0:
             print(f"| {label} | {step} | " + " | ".join(f"{c:+.2f}" for c in corr) + " |")
     print(f"recipe_seeds: {args.out / 'curves.csv'}")
+    if args.figure:
+        print(f"recipe_seeds: {figure(table, args.figure, args.stop_at)}")
+
+
+def figure(table: dict[str, dict[int, dict[str, float]]], path: Path, last: int | None) -> Path:
+    """Validation corr against the step, one panel per axis, one line per run."""
+    from exdof.viz import plt, save_figure
+
+    fig, axes = plt.subplots(2, 3, figsize=(12, 6), sharex=True, sharey=True)
+    for ax, axis in zip(axes.flat, AXES, strict=True):
+        for label, c in table.items():
+            steps = [s for s in sorted(c) if last is None or s <= last]
+            ax.plot(steps, [c[s].get(axis, float("nan")) for s in steps], label=label, lw=1.2)
+        ax.set(title=axis, ylim=(-0.4, 1.0))
+        ax.axhline(0, color="k", lw=0.5)
+        ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("step")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("validation corr")
+    axes.flat[0].legend(fontsize=7)
+    fig.tight_layout()
+    return save_figure(fig, path, dpi=110)
 
 
 if __name__ == "__main__":

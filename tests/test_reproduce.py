@@ -87,6 +87,7 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys, monkeypatch):
         "object",
     }
     _check_results_doc(out, report, tmp_path / "docs")
+    _check_recipe_seeds(out, tmp_path / "seeds")
     _check_bundle(out, bundle, report, tmp_path / "elsewhere")
     # A recipe changed under a finished run's name is refused, not skipped with the old weights.
     from dataclasses import replace
@@ -126,6 +127,38 @@ def _check_results_doc(out: Path, report: str, docs: Path) -> None:
     assert links and all((docs / link).is_file() for link in links)
     assert str(out.resolve()) not in text and "Table I" in text
     assert (docs / "runs" / "results" / "trials.parquet").stat().st_size > 0
+
+
+def _check_recipe_seeds(out: Path, seeds: Path) -> None:
+    """``scripts/recipe_seeds.py`` trains the reproduction's EnvNet again with another seed, to
+    ``--stop-at``, with the run's own config but for its seed and folder, and tabulates and draws
+    its validation curve beside the reproduction's."""
+    import csv
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "recipe_seeds.py"
+    argv = [sys.executable, str(script), str(out), str(seeds), "--preset", "smoke", "--seeds", "7", "--stop-at", "2"]
+    subprocess.run([*argv, "--figure", str(seeds / "curves.png")], check=True, capture_output=True)
+    assert json.loads((seeds / "seed7" / "latest.json").read_text())["step"] == 2
+    mine = json.loads((seeds / "seed7" / "config.json").read_text())["config"]
+    theirs = json.loads((out / "runs" / "envnet_gsplus" / "config.json").read_text())["config"]
+    assert (mine.pop("seed"), mine.pop("out"), theirs.pop("seed")) == (7, str(seeds / "seed7"), 0)
+    assert mine == {k: v for k, v in theirs.items() if k != "out"}
+    assert (seeds / "curves.png").stat().st_size > 10_000
+    subprocess.run([*argv[:-2], "--report-only"], check=True, capture_output=True)  # all steps, trains nothing
+    assert json.loads((seeds / "seed7" / "latest.json").read_text())["step"] == 2
+    with open(seeds / "curves.csv", newline="") as f:
+        rows = [(r["run"], int(r["step"])) for r in csv.DictReader(f)]
+    val_steps = sorted({s for s, m in _val_rows(out / "runs" / "envnet_gsplus")})
+    assert rows == [*(("the reproduction's envnet_gsplus", s) for s in val_steps), ("seed 7", 2)]
+
+
+def _val_rows(run: Path) -> set[tuple[int, str]]:
+    """``(step, metric)`` of a run's validation correlations in its ``metrics.csv``."""
+    lines = (run / "metrics.csv").read_text().splitlines()[1:]
+    rows = [line.split(",") for line in lines]
+    return {(int(r[0]), r[2]) for r in rows if r[1] == "val" and r[2].startswith("corr_")}
 
 
 def _check_bundle(out: Path, bundle: Path, report: str, fresh: Path) -> None:
