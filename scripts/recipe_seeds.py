@@ -56,7 +56,6 @@ def main() -> None:
     ap.add_argument("--report-only", action="store_true", help="train nothing: print (and draw) the runs in OUT")
     args = ap.parse_args()
 
-    from exdof.eval.methods import slug
     from exdof.reproduce.pipeline import recipe_config
     from exdof.train.run import train
 
@@ -76,7 +75,7 @@ def main() -> None:
         print(f"recipe_seeds: seed {seed} -> {run}", flush=True)
         train(cfg, device=args.device, progress=True, stop_at=args.stop_at)
         runs[f"seed {seed}"] = run
-    name = args.stage or f"{args.model}_{slug(args.cell)}"
+    name = Path(recipe_config(args.preset, args.dir, args.model, args.cell, stage=args.stage).out).name
     if (args.dir / "runs" / name / "metrics.csv").exists():
         runs = {f"the reproduction's {name}": args.dir / "runs" / name, **runs}
     table = {label: curves(run) for label, run in runs.items()}

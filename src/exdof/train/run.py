@@ -589,8 +589,9 @@ def _clip_gradient(opt: torch.optim.Optimizer, max_norm: float) -> float:
 
 
 def _loop(s: _Session, metrics: _Metrics, progress: bool, stop_at: int) -> None:
-    """Steps ``s.start .. stop_at``: log every ``log_every``, validate every ``val_every`` and
-    checkpoint every ``checkpoint_every`` steps, and at the last step (rank 0 writes)."""
+    """Steps ``s.start .. stop_at`` (<= steps): log every ``log_every``, validate every
+    ``val_every`` and checkpoint every ``checkpoint_every`` steps, and at ``stop_at`` (rank 0
+    writes)."""
     config = s.config
     loader = _loader(s)
     bar = tqdm(
@@ -614,11 +615,11 @@ def _loop(s: _Session, metrics: _Metrics, progress: bool, stop_at: int) -> None:
             t_last, n_last, grad_max = now, 0, 0.0
             metrics.log(step, "train", logged)
             bar.set_postfix({k: f"{v:.4f}" for k, v in logged.items() if k != "samples_per_s"})
-        if s.lead and (step % config.val_every == 0 or step in (config.optim.steps, stop_at)):
+        if s.lead and (step % config.val_every == 0 or step == stop_at):
             last_val = validate(config, s.model, s.vunet, s.val_ds, s.camera, s.device, s.run, step)
             metrics.log(step, "val", {k: v for k, v in last_val.items() if isinstance(v, float)})
             s.model.train()
-        if s.lead and (step % config.checkpoint_every == 0 or step in (config.optim.steps, stop_at)):
+        if s.lead and (step % config.checkpoint_every == 0 or step == stop_at):
             _checkpoint(s.run, s.model, s.opt, step, config.keep, last_val)
         if step >= stop_at:
             break
@@ -642,8 +643,9 @@ def train(
         raise TrainError(f"BatchNorm needs >= 2 samples per rank: batch {config.optim.batch} over {world} ranks")
     s = _setup(config, _device(device, world > 1), rank, world)
     metrics = _Metrics(s.run, s.start, s.lead)
-    if s.start < (stop_at or config.optim.steps):
-        _loop(s, metrics, progress, stop_at or config.optim.steps)
+    last = stop_at or config.optim.steps
+    if s.start < last:
+        _loop(s, metrics, progress, last)
     if s.distributed:
         _check_in_sync(s.model, s.run if s.lead else None)
         torch.distributed.barrier()
