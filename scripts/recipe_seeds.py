@@ -9,6 +9,12 @@ to the end as one run would). Seeds run one after the other; each is resumable. 
 validation correlation per axis at each validation step is printed for every seed, beside
 ``DIR``'s own run where it has one, and written to ``OUT/curves.csv``: whether the recipe
 learns a rotation by a step, seed by seed, before anything is evaluated in closed loop.
+
+``--check DATA`` (the target robot's own recordings, e.g. ``exdof sim collect --robot arm``)
+also feeds every run goal pairs from DATA (:func:`exdof.eval.offline.open_loop`) and prints
+the correlation and slope per axis on them, written to ``OUT/checks.csv``. A seed that reads the
+wheeled validation well can still read the arm's views at half the slope, and reach far fewer
+goals (docs/ablation.md, "EnvNet GS⁺ over seeds"): keep the seed with the steepest yaw here.
 """
 
 from __future__ import annotations
@@ -54,6 +60,9 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=500, help="print every this many steps (default 500)")
     ap.add_argument("--figure", type=Path, default=None, help="also draw the curves, one panel per axis (.png)")
     ap.add_argument("--report-only", action="store_true", help="train nothing: print (and draw) the runs in OUT")
+    ap.add_argument("--check", type=Path, default=None, metavar="DATA", help="also score each run on DATA's pairs")
+    ap.add_argument("--check-max-angle", type=float, default=0.8, help="--check's pairs: |rotations| below (rad)")
+    ap.add_argument("--check-max-distance", type=float, default=0.4, help="--check's pairs: translation below (m)")
     args = ap.parse_args()
 
     from exdof.reproduce.pipeline import recipe_config
@@ -67,6 +76,8 @@ def main() -> None:
     for seed in args.seeds:
         run = args.out / f"seed{seed}"
         if args.report_only:
+            if not (run / "metrics.csv").is_file():
+                raise SystemExit(f"--report-only: {run} is not a training run (no metrics.csv)")
             runs[f"seed {seed}"] = run
             continue
         cfg = recipe_config(
@@ -96,6 +107,30 @@ def main() -> None:
     print(f"recipe_seeds: {args.out / 'curves.csv'}")
     if args.figure:
         print(f"recipe_seeds: {figure(table, args.figure, args.stop_at)}")
+    if args.check:
+        check(runs, args.check, args.out / "checks.csv", args.check_max_angle, args.check_max_distance)
+
+
+def check(runs: dict[str, Path], data: Path, path: Path, max_angle: float, max_distance: float) -> None:
+    """Score each run's first action on ``data``'s goal pairs (rotations below ``max_angle``
+    rad, translations below ``max_distance`` m; the same pairs for every run): print corr and
+    slope per axis and write them to ``path`` (``run, metric, x..yaw``)."""
+    from exdof.eval.offline import open_loop
+
+    rows = []
+    for label, run in runs.items():
+        res = open_loop(run, data, max_angle=max_angle, max_distance=max_distance)
+        for metric in ("corr", "slope"):
+            rows.append((label, metric, *(res.metrics[a][metric] for a in AXES)))
+        print(f"recipe_seeds: {label}: {len(res.truth)} of {res.drawn} pairs of {data}", flush=True)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(("run", "metric", *AXES))
+        w.writerows(rows)
+    print(f"\non {data.name}'s pairs (corr / slope):\n| run | " + " | ".join(AXES) + " |\n|---|" + "---:|" * len(AXES))
+    for (label, _, *corr), (_, _, *slope) in zip(rows[::2], rows[1::2], strict=True):
+        print(f"| {label} | " + " | ".join(f"{c:+.2f} / {s:+.2f}" for c, s in zip(corr, slope, strict=True)) + " |")
+    print(f"recipe_seeds: {path}")
 
 
 def figure(table: dict[str, dict[int, dict[str, float]]], path: Path, last: int | None) -> Path:

@@ -132,7 +132,8 @@ def _check_results_doc(out: Path, report: str, docs: Path) -> None:
 def _check_recipe_seeds(out: Path, seeds: Path) -> None:
     """``scripts/recipe_seeds.py`` trains the reproduction's EnvNet again with another seed, to
     ``--stop-at``, with the run's own config but for its seed and folder, and tabulates and draws
-    its validation curve beside the reproduction's."""
+    its validation curve beside the reproduction's; ``--check`` scores each run on the arm's
+    recordings as :func:`~exdof.eval.offline.open_loop` does."""
     import csv
     import subprocess
     import sys
@@ -146,8 +147,18 @@ def _check_recipe_seeds(out: Path, seeds: Path) -> None:
     assert (mine.pop("seed"), mine.pop("out"), theirs.pop("seed")) == (7, str(seeds / "seed7"), 0)
     assert mine == {k: v for k, v in theirs.items() if k != "out"}
     assert (seeds / "curves.png").stat().st_size > 10_000
-    subprocess.run([*argv[:-2], "--report-only"], check=True, capture_output=True)  # all steps, trains nothing
+    # All steps, training nothing; and each run scored on the arm's recordings (open loop).
+    subprocess.run([*argv[:-2], "--report-only", "--check", str(out / "data" / "arm")], check=True, capture_output=True)
     assert json.loads((seeds / "seed7" / "latest.json").read_text())["step"] == 2
+    from exdof.eval.offline import DOF, open_loop
+
+    with open(seeds / "checks.csv", newline="") as f:
+        scored = {(r["run"], r["metric"]): [float(r[a]) for a in DOF] for r in csv.DictReader(f)}
+    labels = ("the reproduction's envnet_gsplus", "seed 7")
+    assert list(scored) == [(label, m) for label in labels for m in ("corr", "slope")]
+    ref = open_loop(seeds / "seed7", out / "data" / "arm", max_angle=0.8, max_distance=0.4).metrics
+    assert scored["seed 7", "slope"] == pytest.approx([ref[a]["slope"] for a in DOF], nan_ok=True)
+    assert scored["seed 7", "corr"] == pytest.approx([ref[a]["corr"] for a in DOF], nan_ok=True)
     with open(seeds / "curves.csv", newline="") as f:
         rows = [(r["run"], int(r["step"])) for r in csv.DictReader(f)]
     val_steps = sorted({s for s, m in _val_rows(out / "runs" / "envnet_gsplus")})

@@ -557,22 +557,26 @@ def recipe_config(
     )
 
 
-def _check_trained_as(run: Path, data: tuple[str, ...], opts: dict) -> None:
-    """Refuse a finished ``run`` that the preset would train otherwise: on other data sets, from
-    another run or through another VUNet (by folder name, so that a run restored from a bundle
-    made elsewhere passes), or with another lr or decay where the preset sets them. The train
-    stage skips a finished run, so without this a changed recipe would keep the old weights."""
+def _check_trained_as(run: Path, cfg: TrainConfig) -> None:
+    """Refuse a finished ``run`` that the preset would train otherwise (``cfg``, its
+    :func:`recipe_config`): on other data sets, from another run or through another VUNet (by
+    folder name, so that a run restored from a bundle made elsewhere passes), or with another lr
+    or decay. The train stage skips a finished run, so without this a changed recipe would keep
+    the old weights."""
     from exdof.train.configs import run_config
 
-    cfg = run_config(run)
+    was = run_config(run)
+
+    def name(path: str | None) -> str | None:
+        return path and Path(path).name
+
     said = {
-        "data": ([Path(x).name for x in cfg.data], [Path(x).name for x in data]),
-        "init": (cfg.init and Path(cfg.init).name, opts.get("init") and Path(opts["init"]).name),
-        "vunet": (cfg.vunet and Path(cfg.vunet).name, opts.get("vunet") and Path(opts["vunet"]).name),
+        "data": ([name(x) for x in was.data], [name(x) for x in cfg.data]),
+        "init": (name(was.init), name(cfg.init)),
+        "vunet": (name(was.vunet), name(cfg.vunet)),
+        "lr": (was.optim.lr, cfg.optim.lr),
+        "lr_decay": (was.optim.lr_decay, cfg.optim.lr_decay),
     }
-    for key in ("lr", "lr_decay"):
-        if key in opts:
-            said[key] = (getattr(cfg.optim, key), opts[key])
     differ = [f"{k} {was} (the preset: {now})" for k, (was, now) in said.items() if was != now]
     if differ:
         raise EvalError(
@@ -590,54 +594,45 @@ def _train(
     models: tuple[str, ...],
     saved: Callable[[], object],
 ) -> dict:
-    from exdof.eval.methods import slug
     from exdof.train.run import train
 
-    r = out / "runs"
     made = {}
 
-    def run(model: str, cell: str, data: str, mode: str, stage: ObjnetStage | None = None, **extra) -> str:
-        name = stage.name if stage else f"{model}_{slug(cell)}"
-        steps = stage.steps if stage else p.steps[model]
-        opts, data_paths, val_paths = _run_settings(p, out, model, data, stage, extra)
-        step = finished_step(r / name)
-        if step is not None and step >= steps:
-            _check_trained_as(r / name, data_paths, opts)
-            print(f"exdof reproduce: {name} is trained ({steps} steps), skipped", flush=True)
-            made[name] = str(r / name)
-            return str(r / name)  # (restored from a bundle, or finished before: needs no data)
-        if model not in models:
-            return str(r / name)
-        for dep in (extra.get("vunet"), extra.get("init")):
-            if dep is not None and finished_step(dep) is None:
-                raise EvalError(f"{name} trains from {Path(dep).name}, which is not trained: train it first")
-        made[name] = str(r / name)
-        if stage:
-            missing = [Path(x).name for x in (*data_paths, *val_paths) if not (Path(x) / "dataset.json").is_file()]
-            if missing:
-                raise EvalError(f"{name} trains on {missing}, which are not collected: run --stage data first")
+    def run(model: str, cell: str, stage: ObjnetStage | None = None) -> None:
         cfg = recipe_config(p, out, model, cell, stage=stage and stage.name, seed=seed)
-        if (cfg.vunet, cfg.init) != (extra.get("vunet"), extra.get("init")):
-            raise EvalError(
-                f"{name}: the recipe's VUNet and init ({cfg.vunet}, {cfg.init}) are not the stage's: {extra}"
-            )
+        path = Path(cfg.out)
+        step = finished_step(path)
+        if step is not None and step >= cfg.optim.steps:
+            _check_trained_as(path, cfg)
+            print(f"exdof reproduce: {path.name} is trained ({cfg.optim.steps} steps), skipped", flush=True)
+            made[path.name] = str(path)
+            return  # (restored from a bundle, or finished before: needs no data)
+        if model not in models:
+            return
+        for dep in (cfg.vunet, cfg.init):
+            if dep is not None and finished_step(dep) is None:
+                raise EvalError(f"{path.name} trains from {Path(dep).name}, which is not trained: train it first")
+        made[path.name] = str(path)
+        if stage:
+            missing = [Path(x).name for x in (*cfg.data, *cfg.val_data) if not (Path(x) / "dataset.json").is_file()]
+            if missing:
+                raise EvalError(f"{path.name} trains on {missing}, which are not collected: run --stage data first")
         train(cfg, device=device, progress=True)
         saved()
-        return str(r / name)
 
     # gs+ first: its VUNet, EnvNet and ObjNet are the ones `exdof demo` ships; then arm, the
     # in-domain reference that tells a transfer gap (GS -> arm) from a model that cannot do the task.
     order = {"gs+": 0, "arm": 1}
-    for cell, data, mode in sorted(CELLS, key=lambda c: order.get(c[0], 2)):
+    for cell, _, _ in sorted(CELLS, key=lambda c: order.get(c[0], 2)):
         if cell not in cells:
             continue
-        vunet = run("vunet", cell, data, mode)
-        envnet = run("envnet", cell, data, mode, vunet=vunet)
+        run("vunet", cell)
+        run("envnet", cell)  # through the cell's VUNet
         if cell == "gs+":  # ObjNet starts from the cell's EnvNet (same network, RoI loss)
-            objnet = run("objnet", cell, data, mode, vunet=vunet, init=envnet)
+            run("objnet", cell)
             for stage in p.objnet_stages:  # then learns the object's motion (carried objects)
-                objnet = run("objnet", cell, data, mode, stage=stage, vunet=vunet, init=objnet)
-        run("il", cell, data, mode)
+                run("objnet", cell, stage)  # each stage from the one before
+        run("il", cell)
     return made
 
 
