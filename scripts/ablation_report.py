@@ -4,7 +4,8 @@
         [--labels "as shipped" "+ mask" ...] [--figure docs/figures/ablation.png]
 
 Every method of ``--chain`` ran the same trials (the same evaluation seed and worlds), so each
-lever's effect is the paired difference to the method before it
+lever's effect is the paired difference to the method before it (``--vs-first``: to the first,
+e.g. seeds of a recipe against its shipped run; an entry not run in a family says so)
 (:func:`exdof.eval.report.paired_difference`: the 95% bootstrap interval over the matched
 trials). Prints a Markdown table per family (Sim, Held-out) with SR, stuck rate and the
 failure reasons (:func:`exdof.eval.report.failure_summary`), and draws SR and stuck rate with
@@ -27,6 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--chain", nargs="+", required=True, metavar="METHOD:DATA")
     ap.add_argument("--labels", nargs="+", help="a label per chain entry")
     ap.add_argument("--figure", type=Path)
+    ap.add_argument("--vs-first", action="store_true", help="pair every entry with the first (seeds of a recipe)")
     args = ap.parse_args(argv)
     cols = load_trials_of(args.dirs)
     chain = [tuple(m.partition(":")[::2]) for m in args.chain]
@@ -37,19 +39,25 @@ def main(argv: list[str] | None = None) -> int:
     rates = {}
     for family in families:
         print(f"\n{family}\n")
-        print("| step | n | SR % [95% CI] | vs previous, paired [95% CI] | stuck % | vs previous | "
+        vs = "the first" if args.vs_first else "previous"
+        print(f"| step | n | SR % [95% CI] | vs {vs}, paired [95% CI] | stuck % | vs {vs} | "
               "unreachable / collision / other % of failed attempts | ran a(2..N) % |")  # fmt: skip
         print("|---|---:|---:|---:|---:|---:|---:|---:|")
         for k, (m, label) in enumerate(zip(chain, labels, strict=True)):
             sel = (cols["method"] == m[0]) & (cols["data"] == m[1]) & (cols["family"] == family)
             idx = np.flatnonzero(sel)
+            if len(idx) == 0:  # e.g. a lever run on the Sim worlds only
+                rates[(family, k)] = (np.nan,) * 4
+                print(f"| {label} | 0 | not run | | | | | |")
+                continue
             s = cols["success"][idx].astype(bool)
             lo, hi = bootstrap_ci(s)
             f = failure_summary(cols, idx)
             rates[(family, k)] = (s.mean(), lo, hi, f["stuck"])
-            if k:
-                d = paired_difference(cols, chain[k - 1], m, "success", family=family)
-                t = paired_difference(cols, chain[k - 1], m, "stuck", family=family)
+            ref = 0 if args.vs_first else k - 1
+            if k and not np.isnan(rates[(family, ref)][0]):
+                d = paired_difference(cols, chain[ref], m, "success", family=family)
+                t = paired_difference(cols, chain[ref], m, "stuck", family=family)
                 diff = f"{100 * d['diff']:+.1f} [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}]"
                 tdiff = f"{100 * t['diff']:+.1f} [{100 * t['lo']:+.1f}, {100 * t['hi']:+.1f}]"
             else:

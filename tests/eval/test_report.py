@@ -80,10 +80,10 @@ def _group(
     }
 
 
-_STRINGS = ("protocol", "method", "data", "world", "family", "object", "recording")
+_STRINGS = ("protocol", "method", "data", "world", "family", "object", "recording", "stuck_reason")
 _INTS = ("trial", "seed", "best_step", "steps")
 _BOOLS = ("success", "stuck")
-_LISTS = ("start_joints", "goal_joints", "start_pose", "target_pose")
+_LISTS = ("start_joints", "goal_joints", "start_pose", "target_pose", "chosen")
 
 
 def _type(name: str) -> pa.DataType:
@@ -413,3 +413,60 @@ def test_paired_difference_matches_trials_and_bounds_the_effect():
     assert paired_difference(cols, ("envnet", "a"), ("envnet", "b"), family="heldout")["n"] == 0
     with pytest.raises(Exception, match="no column"):
         paired_difference(cols, ("envnet", "a"), ("envnet", "b"), metric="stuck")
+
+
+def _ablation_rows(argv: list[str], capsys) -> dict[str, dict[str, list[str]]]:
+    """``scripts/ablation_report.py``'s table rows, ``{family: {label: cells}}``."""
+    import importlib.util
+
+    script = Path(__file__).resolve().parents[2] / "scripts" / "ablation_report.py"
+    spec = importlib.util.spec_from_file_location("ablation_report", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.main(argv)
+    out: dict[str, dict[str, list[str]]] = {}
+    family = None
+    for line in capsys.readouterr().out.splitlines():
+        if line in ("sim", "heldout"):
+            family = out.setdefault(line, {})
+        elif line.startswith("| envnet:"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            family[cells[0]] = cells[1:]
+    return out
+
+
+def test_ablation_report_pairs_each_lever_and_says_what_was_not_run(tmp_path, capsys):
+    """The ablation table's SR and paired effects are :func:`paired_difference`'s on the same
+    trials, against the entry before (or with ``--vs-first`` the first); its failure shares are
+    the rows' attempts; an entry without trials in a family is "not run", with no effect."""
+    from exdof.eval.report import paired_difference
+
+    n, rng = 40, np.random.default_rng(1)
+    why = {
+        "attempts_unreachable": [2.0] * n,
+        "attempts_collision": [1.0] * n,
+        "attempts_limits": [0.0] * n,
+        "attempts_other": [0.0] * n,
+        "chosen": [[1.0, 2.0]] * n,
+        "stuck_reason": [""] * n,
+    }
+    success = {d: rng.random(n) < p for d, p in (("a", 0.3), ("b", 0.7), ("c", 0.5))}
+    groups = [_group("pose-reaching", "envnet", d, "sim", [0.1] * n, success=s) | why for d, s in success.items()]
+    groups.append(_group("pose-reaching", "envnet", "a", "heldout", [0.1] * n, success=success["a"]) | why)
+    run = _write(tmp_path / "ev", *groups)
+    cols = load_trials(run)
+
+    def effect(a: str, b: str) -> str:
+        d = paired_difference(cols, ("envnet", a), ("envnet", b), family="sim")
+        return f"{100 * d['diff']:+.1f} [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}]"
+
+    chain = ["--chain", "envnet:a", "envnet:b", "envnet:c"]
+    rows = _ablation_rows([str(run), *chain], capsys)
+    sim = rows["sim"]
+    assert [sim[f"envnet:{d}"][0] for d in "abc"] == [str(n)] * 3
+    assert sim["envnet:b"][1].startswith(f"{100 * success['b'].mean():.1f} [")
+    assert (sim["envnet:b"][2], sim["envnet:c"][2]) == (effect("a", "b"), effect("b", "c"))
+    assert sim["envnet:a"][5:] == ["67 / 33 / 0", "50"]  # 2 unreachable, 1 collision; a(2) half the steps
+    assert rows["heldout"]["envnet:a"][2] == "-" and rows["heldout"]["envnet:b"] == ["0", "not run", "", "", "", "", ""]
+    first = _ablation_rows([str(run), *chain, "--vs-first"], capsys)["sim"]
+    assert (first["envnet:b"][2], first["envnet:c"][2]) == (effect("a", "b"), effect("a", "c"))
