@@ -577,7 +577,7 @@ def _check_trained_as(run: Path, cfg: TrainConfig) -> None:
         "lr": (was.optim.lr, cfg.optim.lr),
         "lr_decay": (was.optim.lr_decay, cfg.optim.lr_decay),
     }
-    differ = [f"{k} {was} (the preset: {now})" for k, (was, now) in said.items() if was != now]
+    differ = [f"{k} {then} (the preset: {now})" for k, (then, now) in said.items() if then != now]
     if differ:
         raise EvalError(
             f"runs/{run.name} is trained, but not as the preset trains it: {'; '.join(differ)}. Remove runs/{run.name} "
