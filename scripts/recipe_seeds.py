@@ -24,7 +24,7 @@ import csv
 import json
 from pathlib import Path
 
-AXES = ("x", "y", "z", "roll", "pitch", "yaw")
+from exdof.train.validation import DOF as AXES  # the validation's corr_<axis> and open_loop's metrics keys
 
 
 def _value(text: str):
