@@ -16,7 +16,9 @@ from exdof.reproduce import reproduce
 def test_smoke_reproduction_end_to_end(tmp_path, capsys, monkeypatch):
     out = tmp_path / "rep"
     bundle = tmp_path / "bundle"
-    assert main(["reproduce", "--preset", "smoke", "--out", str(out), "--bundle", str(bundle)]) == 0
+    # Two runs at once (the `cpu` preset's way; the smoke preset's own is one after the other).
+    argv = ["reproduce", "--preset", "smoke", "--out", str(out), "--bundle", str(bundle), "--parallel", "2"]
+    assert main(argv) == 0
     doc = json.loads((out / "reproduce.json").read_text())
     assert list(doc["stages"]) == ["data", "train", "eval", "report"]
     assert doc["provenance"]["git"] and doc["settings"]["size"] == 16
@@ -40,6 +42,7 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys, monkeypatch):
         "objnet_gsplus_carry",
     }
     assert all((Path(run) / "latest.json").exists() for run in made.values())
+    _check_side_by_side(out, made, capsys.readouterr().out)
     # Each ObjNet stage starts from the one before and trains on its own data, steps, lr and decay.
     stages = PRESETS["smoke"].objnet_stages
     data = (["carry_still"], ["gs_0", "gs_1", "carry_still_tray", "carry_move"])
@@ -108,6 +111,25 @@ def test_smoke_reproduction_end_to_end(tmp_path, capsys, monkeypatch):
     shutil.rmtree(out / "runs" / "objnet_gsplus_carry")
     with pytest.raises(ValueError, match=r"objnet_gsplus_carry trains on \['carry_move'\], which are not collected"):
         reproduce("smoke", out, ("train",), cells=("gs+",), models=("objnet",))
+
+
+def _check_side_by_side(out: Path, made: dict, printed: str) -> None:
+    """Each run trained in a process of its own (its log), after the runs it trains from had
+    finished (its config, written as it starts, is newer than their last checkpoint), and two
+    at a time at most."""
+    spans = {}
+    for name in made:
+        log = (out / "logs" / f"train_{name}.log").read_text()
+        assert f"{name} with 1 thread(s)" in log or f"{name} with 2 thread(s)" in log, log
+        assert log.rstrip().endswith(f"exdof reproduce: {name} finished"), log
+        run = out / "runs" / name
+        spans[name] = ((run / "config.json").stat().st_mtime, (run / "latest.json").stat().st_mtime)
+        cfg = json.loads((run / "config.json").read_text())["config"]
+        for dep in (cfg.get("vunet"), cfg.get("init")):
+            if dep:
+                assert spans.get(Path(dep).name, (0, 0))[1] <= spans[name][0], (name, dep)
+        assert f"exdof reproduce: {name} trained" in printed
+    assert max(sum(a <= t < b for a, b in spans.values()) for t, _ in spans.values()) <= 2
 
 
 def _check_results_doc(out: Path, report: str, docs: Path) -> None:

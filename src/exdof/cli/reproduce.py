@@ -35,13 +35,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", help="training device (default: cuda if available)")
+    p.add_argument(
+        "--parallel",
+        type=int,
+        help="training runs at once, each in its own process with its share of the cores (default: the preset's; "
+        "logs in DIR/logs)",
+    )
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from exdof.reproduce import STAGES, reproduce
 
-    options = {k: getattr(args, k) for k in ("seed", "device", "cells", "models", "jobs", "bundle")}
+    options = {k: getattr(args, k) for k in ("seed", "device", "cells", "models", "jobs", "bundle", "parallel")}
     doc = reproduce(args.preset, args.out, tuple(args.stage or STAGES), **options)
     for name, st in doc["stages"].items():
         print(f"{name}: {st['seconds']:.0f} s")

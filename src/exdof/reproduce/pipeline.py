@@ -68,6 +68,7 @@ __all__ = [
     "REPRODUCE_PRESETS",
     "ReproducePreset",
     "STAGES",
+    "planned_runs",
     "recipe_config",
     "reproduce",
 ]
@@ -185,6 +186,9 @@ class ReproducePreset:
         pose_trials, ro_trials, object_trials: trials per world.
         trial_steps: control steps per trial.
         workers: evaluation worker processes (``None``: one per core).
+        train_parallel: training runs at once in the train stage, each in a process of its own
+            with its share of the cores (:mod:`exdof.reproduce.schedule`); 1: one after the
+            other in this process.
     """
 
     size: int = field(init=False)
@@ -210,6 +214,7 @@ class ReproducePreset:
     object_trials: int = 50
     trial_steps: int = EPISODE_STEPS
     workers: int | None = None
+    train_parallel: int = 1
 
     def __post_init__(self) -> None:
         if self.train_preset not in TRAIN_PRESETS:
@@ -220,6 +225,8 @@ class ReproducePreset:
                 f"got {len(self.gs_mounts)}"
             )
         object.__setattr__(self, "size", TRAIN_PRESETS[self.train_preset]["size"])
+        if self.train_parallel < 1:
+            raise ConfigError(f"train_parallel must be >= 1, got {self.train_parallel}")
         made = {"gs_val", "arm", *(f"gs_{k}" for k in range(len(self.gs_mounts)))}
         carried = [c.name for c in self.carried]
         if len(set(carried)) < len(carried) or made & set(carried):
@@ -340,6 +347,9 @@ _CPU = ReproducePreset(
     objnet_stages=_OBJNET_STAGES,
     policy=_POLICY,
     controller=copy.deepcopy(_CONTROLLERS),
+    # Two runs at once on 2 cores, a thread each: about 1.7x the samples a second of one run with
+    # both threads (docs/benchmarks.md, "The train stage's runs side by side").
+    train_parallel=2,
 )
 
 REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
@@ -384,6 +394,7 @@ REPRODUCE_PRESETS: dict[str, ReproducePreset] = {
         pose_trials=250,
         ro_trials=50,
         object_trials=500,
+        train_parallel=1,  # one run at a time on the GPU (or under torchrun for several)
     ),
 }
 
@@ -585,6 +596,25 @@ def _check_trained_as(run: Path, cfg: TrainConfig) -> None:
         )
 
 
+def planned_runs(p: ReproducePreset, cells: tuple[str, ...]) -> list[tuple[str, str, ObjnetStage | None]]:
+    """The train stage's runs ``(model, cell, ObjNet stage)``, in the order they train one
+    after the other (and are started in side by side: the longest chain first)."""
+    # gs+ first: its VUNet, EnvNet and ObjNet are the ones `exdof demo` ships (and the longest
+    # chain of runs); then arm, the in-domain reference that tells a transfer gap (GS -> arm)
+    # from a model that cannot do the task.
+    order = {"gs+": 0, "arm": 1}
+    runs: list[tuple[str, str, ObjnetStage | None]] = []
+    for cell, _, _ in sorted(CELLS, key=lambda c: order.get(c[0], 2)):
+        if cell not in cells:
+            continue
+        runs += [("vunet", cell, None), ("envnet", cell, None)]  # EnvNet through the cell's VUNet
+        if cell == "gs+":  # ObjNet starts from the cell's EnvNet (same network, RoI loss), then
+            # learns the object's motion (carried objects), each stage from the one before
+            runs += [("objnet", cell, None), *(("objnet", cell, st) for st in p.objnet_stages)]
+        runs.append(("il", cell, None))
+    return runs
+
+
 def _train(
     p: ReproducePreset,
     out: Path,
@@ -593,47 +623,85 @@ def _train(
     cells: tuple[str, ...],
     models: tuple[str, ...],
     saved: Callable[[], object],
+    parallel: int = 1,
 ) -> dict:
-    from exdof.train.run import train
-
-    made = {}
-
-    def run(model: str, cell: str, stage: ObjnetStage | None = None) -> None:
+    """The train stage: every run of ``cells`` and ``models`` that is not trained yet, one after
+    the other in this process (``parallel`` 1), or up to ``parallel`` at once in processes of
+    their own (:mod:`exdof.reproduce.schedule`; logs in ``DIR/logs/train_<run>.log``)."""
+    made: dict[str, str] = {}
+    todo: list[TrainConfig] = []
+    for model, cell, stage in planned_runs(p, cells):
         cfg = recipe_config(p, out, model, cell, stage=stage and stage.name, seed=seed)
         path = Path(cfg.out)
         step = finished_step(path)
         if step is not None and step >= cfg.optim.steps:
             _check_trained_as(path, cfg)
             print(f"exdof reproduce: {path.name} is trained ({cfg.optim.steps} steps), skipped", flush=True)
-            made[path.name] = str(path)
-            return  # (restored from a bundle, or finished before: needs no data)
-        if model not in models:
-            return
+            made[path.name] = str(path)  # (restored from a bundle, or finished before: needs no data)
+        elif model in models:
+            todo.append(cfg)
+    names = {Path(c.out).name for c in todo}
+    for cfg in todo:  # before anything trains: what each run needs is trained or trains here
+        name = Path(cfg.out).name
         for dep in (cfg.vunet, cfg.init):
-            if dep is not None and finished_step(dep) is None:
-                raise EvalError(f"{path.name} trains from {Path(dep).name}, which is not trained: train it first")
-        made[path.name] = str(path)
-        if stage:
-            missing = [Path(x).name for x in (*cfg.data, *cfg.val_data) if not (Path(x) / "dataset.json").is_file()]
-            if missing:
-                raise EvalError(f"{path.name} trains on {missing}, which are not collected: run --stage data first")
-        train(cfg, device=device, progress=True)
+            if dep is not None and finished_step(dep) is None and Path(dep).name not in names:
+                raise EvalError(f"{name} trains from {Path(dep).name}, which is not trained: train it first")
+        missing = [Path(x).name for x in (*cfg.data, *cfg.val_data) if not (Path(x) / "dataset.json").is_file()]
+        if missing:
+            raise EvalError(f"{name} trains on {missing}, which are not collected: run --stage data first")
+        made[name] = cfg.out
+    if parallel <= 1:
+        from exdof.train.run import train
+
+        for cfg in todo:
+            train(cfg, device=device, progress=True)
+            saved()
+    else:
+        _train_side_by_side(todo, out, device, parallel, saved)
+    return made
+
+
+def _train_side_by_side(
+    todo: list[TrainConfig], out: Path, device: str | None, parallel: int, saved: Callable[[], object]
+) -> None:
+    """:func:`_train`'s runs in up to ``parallel`` processes (spawned: a fresh interpreter each,
+    so no thread pool or open file is shared), each with its share of the cores."""
+    import multiprocessing
+
+    from exdof.reproduce.schedule import Job, run_graph, train_in_process
+
+    by = {Path(c.out).name: c for c in todo}
+    jobs = [Job(n, tuple(Path(d).name for d in (c.vunet, c.init) if d is not None)) for n, c in by.items()]
+    ctx = multiprocessing.get_context("spawn")
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+    def start(job: Job, threads: int):
+        log = out / "logs" / f"train_{job.name}.log"
+        args = (by[job.name].to_dict(), device, threads, str(log), os.getpid())
+        proc = ctx.Process(target=train_in_process, args=args, name=f"exdof-train-{job.name}", daemon=True)
+        proc.start()
+        print(f"exdof reproduce: training {job.name} ({threads} thread(s)), log {log}", flush=True)
+        return proc
+
+    def finished(job: Job) -> None:
+        print(f"exdof reproduce: {job.name} trained", flush=True)
         saved()
 
-    # gs+ first: its VUNet, EnvNet and ObjNet are the ones `exdof demo` ships; then arm, the
-    # in-domain reference that tells a transfer gap (GS -> arm) from a model that cannot do the task.
-    order = {"gs+": 0, "arm": 1}
-    for cell, _, _ in sorted(CELLS, key=lambda c: order.get(c[0], 2)):
-        if cell not in cells:
-            continue
-        run("vunet", cell)
-        run("envnet", cell)  # through the cell's VUNet
-        if cell == "gs+":  # ObjNet starts from the cell's EnvNet (same network, RoI loss)
-            run("objnet", cell)
-            for stage in p.objnet_stages:  # then learns the object's motion (carried objects)
-                run("objnet", cell, stage)  # each stage from the one before
-        run("il", cell)
-    return made
+    def status(running: list[str]) -> None:
+        print(f"exdof reproduce: training {', '.join(f'{n} at {_logged_step(by[n])}' for n in running)}", flush=True)
+
+    run_graph(jobs, start, slots=parallel, cores=cores, finished=finished, status=status)
+
+
+def _logged_step(cfg: TrainConfig) -> str:
+    """``"step S/N"`` of a run from the last row of its ``metrics.csv`` (``"start"`` before one)."""
+    try:
+        with open(Path(cfg.out) / "metrics.csv", "rb") as f:
+            f.seek(max(0, f.seek(0, 2) - 200))
+            last = f.read().decode(errors="replace").strip().splitlines()[-1]
+        return f"step {int(last.split(',')[0]):,}/{cfg.optim.steps:,}"
+    except (OSError, ValueError, IndexError):
+        return "start"
 
 
 def _manifest(out: Path, p: ReproducePreset) -> Path:
@@ -772,6 +840,14 @@ def _every(seconds: float | None, fn: Callable[[], object]):
         t.join()
 
 
+def _some(what: str, given: tuple[str, ...] | None, allowed: tuple[str, ...]) -> tuple[str, ...]:
+    """``given`` (default: all ``allowed``), refused where empty or naming one not allowed."""
+    got = allowed if given is None else tuple(given)
+    if not got or set(got) - set(allowed):
+        raise ConfigError(f"{what} must be some of {allowed}, got {got}")
+    return got
+
+
 def reproduce(
     preset: str = "smoke",
     out: str | Path = "reproduce",
@@ -782,6 +858,7 @@ def reproduce(
     bundle: str | Path | None = None,
     models: tuple[str, ...] | None = None,
     jobs: tuple[str, ...] | None = None,
+    parallel: int | None = None,
 ) -> dict:
     """Run the ``stages`` of a reproduction into ``out``; returns ``reproduce.json``'s content.
 
@@ -791,6 +868,8 @@ def reproduce(
     ObjNet its EnvNet) trained before.
     ``jobs``: run only these of the eval stage's :data:`EVAL_JOBS` (default: all), e.g. the jobs
     whose runs are trained while another cell still trains; each job needs all of its runs.
+    ``parallel``: training runs at once (default: the preset's ``train_parallel``); a run then
+    trains in a process of its own, its output in ``DIR/logs/train_<run>.log``.
     ``bundle``: a folder that carries the finished work across machines (:mod:`exdof.reproduce.bundle`):
     restored into ``out`` first (also the runs a session stopped mid-way, which then resume),
     written after each run and evaluation job, every :data:`PACK_EVERY_S` while the train or
@@ -800,17 +879,13 @@ def reproduce(
     bad = [s for s in stages if s not in STAGES]
     if bad:
         raise ConfigError(f"unknown stages {bad}; stages: {STAGES}")
-    names = tuple(c for c, _, _ in CELLS)
-    cells = names if cells is None else tuple(cells)
-    if not cells or set(cells) - set(names):
-        raise ConfigError(f"cells must be some of {names}, got {cells}")
-    models = MODELS if models is None else tuple(models)
-    if not models or set(models) - set(MODELS):
-        raise ConfigError(f"models must be some of {MODELS}, got {models}")
-    jobs = EVAL_JOBS if jobs is None else tuple(jobs)
-    if not jobs or set(jobs) - set(EVAL_JOBS):
-        raise ConfigError(f"jobs must be some of {EVAL_JOBS}, got {jobs}")
+    cells = _some("cells", cells, tuple(c for c, _, _ in CELLS))
+    models = _some("models", models, MODELS)
+    jobs = _some("jobs", jobs, EVAL_JOBS)
     p, out = REPRODUCE_PRESETS[preset], Path(out)
+    parallel = p.train_parallel if parallel is None else parallel
+    if parallel < 1:
+        raise ConfigError(f"parallel must be >= 1, got {parallel}")
     out.mkdir(parents=True, exist_ok=True)
     if bundle is not None:
         got = restore(bundle, out)
@@ -838,7 +913,7 @@ def reproduce(
                     rec.stage("data", lambda: _data(p, out, seed))
                 elif stage == "train":
                     with _every(PACK_EVERY_S if bundle is not None else None, saved):
-                        rec.stage("train", lambda: _train(p, out, seed, device, cells, models, saved))
+                        rec.stage("train", lambda: _train(p, out, seed, device, cells, models, saved, parallel))
                 elif stage == "eval":
                     before = rec.doc["stages"].get("eval", {}).get("made", {})  # the jobs another run made
                     with _every(PACK_EVERY_S if bundle is not None else None, saved):

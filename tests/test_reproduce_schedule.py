@@ -1,0 +1,181 @@
+"""The train stage's dependency graph over processes (:mod:`exdof.reproduce.schedule`), with
+jobs that are threads standing in for processes: the order, the slots, the threads, failures and
+a stop. The real processes run in the smoke reproduction (tests/test_reproduce.py)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from exdof.errors import TrainError
+from exdof.reproduce.schedule import Job, run_graph, runnable, threads_for
+
+# The reproduction's graph: gs+ chain first, then arm, then gs-.
+GRAPH = [
+    Job("vunet_gsplus"),
+    Job("envnet_gsplus", ("vunet_gsplus",)),
+    Job("objnet_gsplus", ("vunet_gsplus", "envnet_gsplus")),
+    Job("objnet_gsplus_still", ("vunet_gsplus", "objnet_gsplus")),
+    Job("il_gsplus"),
+    Job("vunet_arm"),
+    Job("envnet_arm", ("vunet_arm",)),
+    Job("il_arm"),
+]
+
+
+class FakeProcess:
+    """A job as a thread that sleeps ``seconds`` and exits with ``code``; it logs its start and end."""
+
+    def __init__(self, name: str, seconds: float, code: int, log: list, lock: threading.Lock) -> None:
+        self.name, self.exitcode, self.terminated = name, None, False
+        self._code, self._log, self._lock = code, log, lock
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, args=(seconds,), daemon=True)
+        self._t.start()
+
+    def _run(self, seconds: float) -> None:
+        with self._lock:
+            self._log.append(("start", self.name))
+        stopped = self._stop.wait(seconds)
+        with self._lock:
+            self._log.append(("end", self.name))
+        self.exitcode = -15 if stopped else self._code
+
+    def is_alive(self) -> bool:
+        return self._t.is_alive()
+
+    def terminate(self) -> None:
+        self.terminated = True
+        self._stop.set()
+
+    def join(self, timeout: float | None = None) -> None:
+        self._t.join(timeout)
+
+
+def run_fakes(jobs, slots=2, cores=2, seconds=None, codes=None, **kw):
+    log, lock, started, threads = [], threading.Lock(), {}, {}
+
+    def start(job, n):
+        threads[job.name] = n
+        started[job.name] = FakeProcess(
+            job.name, (seconds or {}).get(job.name, 0.05), (codes or {}).get(job.name, 0), log, lock
+        )
+        return started[job.name]
+
+    run_graph(jobs, start, slots=slots, cores=cores, poll_s=0.01, **kw)
+    return log, started, threads
+
+
+def test_runnable_follows_the_graph_and_its_order():
+    assert [j.name for j in runnable(GRAPH, set(), set())] == ["vunet_gsplus", "il_gsplus", "vunet_arm", "il_arm"]
+    got = runnable(GRAPH, {"vunet_gsplus", "vunet_arm"}, {"il_gsplus"})
+    assert [j.name for j in got] == ["envnet_gsplus", "envnet_arm", "il_arm"]
+    # A job outside the graph counts as finished (a run trained before, restored from a bundle).
+    assert [j.name for j in runnable([Job("b", ("a",))], set(), set())] == ["b"]
+
+
+def test_a_job_gets_every_core_only_where_nothing_can_run_beside_it():
+    chain = [Job("a"), Job("b", ("a",)), Job("c", ("b",))]
+    assert threads_for(chain[0], chain, set(), set(), cores=4, slots=2) == 4  # b and c wait for it
+    assert threads_for(GRAPH[0], GRAPH, set(), set(), cores=4, slots=2) == 2  # il_gsplus could run beside it
+    assert threads_for(GRAPH[0], GRAPH, set(), set(), cores=2, slots=4) == 1
+    assert threads_for(chain[1], chain, {"a"}, {"x"}, cores=4, slots=2) == 2  # another job still running
+
+
+def test_the_graph_runs_in_order_within_its_slots():
+    seconds = {"vunet_gsplus": 0.15, "envnet_gsplus": 0.15}
+    done = []
+    log, started, threads = run_fakes(GRAPH, slots=2, seconds=seconds, finished=lambda j: done.append(j.name))
+    assert sorted(done) == sorted(j.name for j in GRAPH) and not any(p.terminated for p in started.values())
+    running, order = set(), {}
+    for k, (what, name) in enumerate(log):
+        if what == "start":
+            running.add(name)
+            assert len(running) <= 2
+            order[name] = k
+        else:
+            running.discard(name)
+    ends = {name: k for k, (what, name) in enumerate(log) if what == "end"}
+    for job in GRAPH:  # nothing starts before what it needs has ended
+        assert all(ends[d] < order[job.name] for d in job.after)
+    # The first free slot went to the graph's order: il_gsplus beside the first VUNet.
+    assert [n for w, n in log if w == "start"][:2] == ["vunet_gsplus", "il_gsplus"]
+    assert threads["vunet_gsplus"] == 1 and threads["objnet_gsplus_still"] in (1, 2)
+
+
+def test_a_failed_job_starts_nothing_more_and_is_named():
+    with pytest.raises(TrainError, match=r"vunet_gsplus \(exit code 3\)"):
+        run_fakes(GRAPH, slots=2, codes={"vunet_gsplus": 3})
+    # a fails while b runs: b is let finish, c (after a) and d (a free slot) never start.
+    log, started, lock = [], {}, threading.Lock()
+
+    def start(job, n):
+        started[job.name] = FakeProcess(
+            job.name, 0.2 if job.name == "b" else 0.01, 3 if job.name == "a" else 0, log, lock
+        )
+        return started[job.name]
+
+    with pytest.raises(TrainError):
+        run_graph([Job("a"), Job("b"), Job("c", ("a",)), Job("d")], start, slots=2, cores=2, poll_s=0.01)
+    assert set(started) == {"a", "b"} and not started["b"].terminated and started["b"].exitcode == 0
+
+
+def test_a_stop_terminates_the_running_jobs():
+    started = {}
+    lock, log = threading.Lock(), []
+
+    def start(job, n):
+        started[job.name] = FakeProcess(job.name, 5.0, 0, log, lock)
+        return started[job.name]
+
+    def status(running):
+        raise KeyboardInterrupt
+
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        run_graph([Job("a"), Job("b")], start, slots=2, cores=2, poll_s=0.01, status=status, status_every_s=0.05)
+    assert time.monotonic() - t0 < 3 and all(p.terminated and not p.is_alive() for p in started.values())
+
+
+def test_bad_graphs_are_refused():
+    with pytest.raises(TrainError, match="cycle"):
+        run_graph([Job("a", ("b",)), Job("b", ("a",))], lambda j, n: None, slots=2, cores=2)
+    with pytest.raises(TrainError, match="unique"):
+        run_graph([Job("a"), Job("a")], lambda j, n: None, slots=2, cores=2)
+    with pytest.raises(TrainError, match="slots"):
+        run_graph([Job("a")], lambda j, n: None, slots=0, cores=2)
+
+
+def test_a_training_process_ends_when_its_parent_is_killed():
+    """A parent killed without the chance to terminate its children (SIGKILL, the OOM killer):
+    the child's watchdog ends it, so no training outlives its reproduction."""
+    import os
+    import subprocess
+    import sys
+
+    child = (
+        "import os, time\n"
+        "from exdof.reproduce.schedule import _end_with_parent\n"
+        "_end_with_parent(os.getppid(), every_s=0.1)\n"
+        "time.sleep(60)\n"
+    )
+    parent = (
+        "import os, subprocess, sys, time\n"
+        f"p = subprocess.Popen([sys.executable, '-c', {child!r}])\n"
+        "print(p.pid, flush=True)\n"
+        "time.sleep(3)\n"  # the child has imported exdof and watches
+        "os.kill(os.getpid(), 9)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", parent], capture_output=True, text=True, timeout=60)
+    pid = int(res.stdout.split()[0])
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.1)
+    os.kill(pid, 9)
+    raise AssertionError("the child outlived its killed parent")
