@@ -156,21 +156,21 @@ def test_a_training_process_ends_when_its_parent_is_killed():
     import sys
 
     child = (
-        "import os, time\n"
+        "import sys, time\n"
         "from exdof.reproduce.schedule import _end_with_parent\n"
-        "_end_with_parent(os.getppid(), every_s=0.1)\n"
+        "_end_with_parent(int(sys.argv[1]), every_s=0.1)\n"  # the parent's pid, as train_in_process gets it
         "time.sleep(60)\n"
     )
     parent = (
         "import os, subprocess, sys, time\n"
-        f"p = subprocess.Popen([sys.executable, '-c', {child!r}])\n"
+        f"p = subprocess.Popen([sys.executable, '-c', {child!r}, str(os.getpid())])\n"
         "print(p.pid, flush=True)\n"
-        "time.sleep(3)\n"  # the child has imported exdof and watches
+        "time.sleep(1)\n"  # killed before or after the child watches: it ends either way
         "os.kill(os.getpid(), 9)\n"
     )
     res = subprocess.run([sys.executable, "-c", parent], capture_output=True, text=True, timeout=60)
     pid = int(res.stdout.split()[0])
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 30  # the child's imports on a loaded machine
     while time.monotonic() < deadline:
         try:
             os.kill(pid, 0)
@@ -179,3 +179,40 @@ def test_a_training_process_ends_when_its_parent_is_killed():
         time.sleep(0.1)
     os.kill(pid, 9)
     raise AssertionError("the child outlived its killed parent")
+
+
+def test_a_run_side_by_side_trains_with_loader_workers(tmp_path):
+    """The train stage's processes start their loader's worker processes (the `cpu` preset has
+    two; a daemonic process could not), train the run to its end with the threads they were
+    given, and write the log; the weights are those of the same run trained here."""
+    import json
+
+    import torch
+    from safetensors.torch import load_file
+
+    from exdof.reproduce.pipeline import _train_side_by_side
+    from exdof.sim.collect import collect
+    from exdof.train import resolve, train
+
+    gs = tmp_path / "gs"
+    collect("wheeled", ["wheeled/0"], 40, gs, size=16)
+
+    def config(out):
+        return resolve("vunet", "tiny", data=(str(gs),), out=str(out), steps=3, workers=1, seed=3)
+
+    written = []
+    _train_side_by_side([config(tmp_path / "runs" / "vunet_a")], tmp_path, None, 2, lambda: written.append(1))
+    log = (tmp_path / "logs" / "train_vunet_a.log").read_text()
+    assert "vunet_a with " in log and log.rstrip().endswith("vunet_a finished") and written == [1]
+    here, before = tmp_path / "here", torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        train(config(here), progress=False)
+    finally:
+        torch.set_num_threads(before)
+
+    def weights(run):
+        return load_file(str(run / json.loads((run / "latest.json").read_text())["checkpoint"] / "model.safetensors"))
+
+    a, b = weights(tmp_path / "runs" / "vunet_a"), weights(here)
+    assert a.keys() == b.keys() and all(torch.allclose(a[k].float(), b[k].float(), atol=1e-5) for k in a)

@@ -347,8 +347,9 @@ _CPU = ReproducePreset(
     objnet_stages=_OBJNET_STAGES,
     policy=_POLICY,
     controller=copy.deepcopy(_CONTROLLERS),
-    # Two runs at once on 2 cores, a thread each: about 1.7x the samples a second of one run with
-    # both threads (docs/benchmarks.md, "The train stage's runs side by side").
+    # Two runs at once on 2 cores, a thread each: a pair trains 1.2-1.6x the samples a second of
+    # one run with both threads, the stage about 1.25x faster (docs/benchmarks.md, "The train
+    # stage's runs side by side").
     train_parallel=2,
 )
 
@@ -678,7 +679,9 @@ def _train_side_by_side(
     def start(job: Job, threads: int):
         log = out / "logs" / f"train_{job.name}.log"
         args = (by[job.name].to_dict(), device, threads, str(log), os.getpid())
-        proc = ctx.Process(target=train_in_process, args=args, name=f"exdof-train-{job.name}", daemon=True)
+        # Not a daemon: a daemonic process may not start the loader's workers. run_graph
+        # terminates it on a stop, and it ends by itself when this process is killed.
+        proc = ctx.Process(target=train_in_process, args=args, name=f"exdof-train-{job.name}")
         proc.start()
         print(f"exdof reproduce: training {job.name} ({threads} thread(s)), log {log}", flush=True)
         return proc
