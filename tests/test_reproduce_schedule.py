@@ -216,3 +216,45 @@ def test_a_run_side_by_side_trains_with_loader_workers(tmp_path):
 
     a, b = weights(tmp_path / "runs" / "vunet_a"), weights(here)
     assert a.keys() == b.keys() and all(torch.allclose(a[k].float(), b[k].float(), atol=1e-5) for k in a)
+
+
+def test_a_stopped_stage_stops_its_runs_and_they_say_so(tmp_path):
+    """SIGTERM to a train stage with a run side by side: the stage exits 143, its run is
+    stopped through SystemExit (its log says so; its loader's workers shut down with it), no
+    training process is left, and the run has checkpoints to resume from."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from exdof.sim.collect import collect
+
+    gs = tmp_path / "gs"
+    collect("wheeled", ["wheeled/0"], 40, gs, size=16)
+    code = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "from exdof.reproduce.pipeline import _terminated_as_exit, _train_side_by_side\n"
+        "from exdof.train import resolve\n"
+        "cfg = resolve('vunet', 'tiny', data=(sys.argv[1],), out=sys.argv[2] + '/runs/vunet_a', steps=100000, "
+        "workers=1, checkpoint_every=5)\n"
+        "with _terminated_as_exit():\n"
+        "    _train_side_by_side([cfg], Path(sys.argv[2]), None, 2, lambda: None)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code, str(gs), str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    log, run = tmp_path / "logs" / "train_vunet_a.log", tmp_path / "runs" / "vunet_a"
+    deadline = time.monotonic() + 120
+    while not (run / "latest.json").exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    assert (run / "latest.json").exists(), proc.communicate(timeout=5)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 143
+    text = log.read_text()
+    pid = int(text.split("pid ")[1].split()[0])
+    assert "vunet_a stopped (exit code 143); it resumes from its last checkpoint" in text, text[-2000:]
+    assert "Traceback" not in text, text[-2000:]
+    try:
+        os.kill(pid, 0)
+        raise AssertionError(f"the training process {pid} outlived its stage")
+    except ProcessLookupError:
+        pass

@@ -17,6 +17,7 @@ with its thread count, its output to a log file, and an end of its own when its 
 from __future__ import annotations
 
 import os
+import signal
 import sys
 import threading
 import time
@@ -173,7 +174,10 @@ def _end_with_parent(parent: int, every_s: float = 2.0) -> None:
 
 def train_in_process(config: dict, device: str | None, threads: int, log: str, parent: int) -> None:
     """A :func:`run_graph` process: train the run of ``config`` (:meth:`TrainConfig.to_dict`)
-    with ``threads`` torch threads, its output appended to ``log``."""
+    with ``threads`` torch threads, its output appended to ``log``. SIGTERM (:func:`run_graph`
+    stopping it) ends it as ``SystemExit(143)``, so that its loader's workers are shut down with
+    it rather than left to notice their parent is gone."""
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     _end_with_parent(parent)
     Path(log).parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a", buffering=1) as f:
@@ -188,5 +192,13 @@ def train_in_process(config: dict, device: str | None, threads: int, log: str, p
         torch.set_num_threads(threads)
         cfg = TrainConfig.from_dict(config)
         print(f"exdof reproduce: {Path(cfg.out).name} with {threads} thread(s), pid {os.getpid()}", flush=True)
-        train(cfg, device=device, progress=False)
+        try:
+            train(cfg, device=device, progress=False)
+        except SystemExit as stop:
+            print(
+                f"exdof reproduce: {Path(cfg.out).name} stopped (exit code {stop.code}); it resumes from its last "
+                "checkpoint",
+                flush=True,
+            )
+            raise
         print(f"exdof reproduce: {Path(cfg.out).name} finished", flush=True)
