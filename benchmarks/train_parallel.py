@@ -94,7 +94,9 @@ def _train(configs: list[str], threads: int, steps: int, scratch: Path) -> list[
 
 
 def measure(dir_: Path, pairs: list[tuple[str, str]], steps: int, rounds: int, precision: str) -> list[dict]:
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    from exdof.reproduce.schedule import usable_cores
+
+    cores = usable_cores()
     rows = []
     with tempfile.TemporaryDirectory(prefix="exdof-par-") as tmp:
         scratch = Path(tmp)
@@ -188,7 +190,7 @@ def simulate(
 def _stage_estimate(of: Path, paces: dict[tuple[str, str], float]) -> tuple[float, float]:
     """The train stage's quiet minutes of the reproduction ``of``: one run after the other, and
     two at once (:func:`simulate`)."""
-    from exdof.reproduce.pipeline import CELLS, REPRODUCE_PRESETS, planned_runs, recipe_config
+    from exdof.reproduce.pipeline import CELLS, REPRODUCE_PRESETS, planned_runs, recipe_config, run_inputs
     from exdof.reproduce.summary import train_log
 
     minutes, after = {}, {}
@@ -197,7 +199,7 @@ def _stage_estimate(of: Path, paces: dict[tuple[str, str], float]) -> tuple[floa
         cfg = recipe_config(preset, of, model, cell, stage=stage and stage.name)
         name = Path(cfg.out).name
         minutes[name] = train_log(of / "runs" / name)["quiet_minutes"]
-        after[name] = tuple(Path(d).name for d in (cfg.vunet, cfg.init) if d)
+        after[name] = tuple(Path(d).name for d in run_inputs(cfg))
     return sum(minutes.values()), simulate(minutes, after, paces)
 
 

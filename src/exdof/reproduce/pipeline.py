@@ -70,6 +70,7 @@ __all__ = [
     "STAGES",
     "planned_runs",
     "recipe_config",
+    "run_inputs",
     "reproduce",
 ]
 
@@ -616,6 +617,11 @@ def planned_runs(p: ReproducePreset, cells: tuple[str, ...]) -> list[tuple[str, 
     return runs
 
 
+def run_inputs(cfg: TrainConfig) -> tuple[str, ...]:
+    """The runs a run trains from (paths): its VUNet and the run it starts from, where it has them."""
+    return tuple(d for d in (cfg.vunet, cfg.init) if d is not None)
+
+
 def _train(
     p: ReproducePreset,
     out: Path,
@@ -644,8 +650,8 @@ def _train(
     names = {Path(c.out).name for c in todo}
     for cfg in todo:  # before anything trains: what each run needs is trained or trains here
         name = Path(cfg.out).name
-        for dep in (cfg.vunet, cfg.init):
-            if dep is not None and finished_step(dep) is None and Path(dep).name not in names:
+        for dep in run_inputs(cfg):
+            if finished_step(dep) is None and Path(dep).name not in names:
                 raise EvalError(f"{name} trains from {Path(dep).name}, which is not trained: train it first")
         missing = [Path(x).name for x in (*cfg.data, *cfg.val_data) if not (Path(x) / "dataset.json").is_file()]
         if missing:
@@ -669,12 +675,11 @@ def _train_side_by_side(
     so no thread pool or open file is shared), each with its share of the cores."""
     import multiprocessing
 
-    from exdof.reproduce.schedule import Job, run_graph, train_in_process
+    from exdof.reproduce.schedule import Job, run_graph, train_in_process, usable_cores
 
     by = {Path(c.out).name: c for c in todo}
-    jobs = [Job(n, tuple(Path(d).name for d in (c.vunet, c.init) if d is not None)) for n, c in by.items()]
+    jobs = [Job(n, tuple(Path(d).name for d in run_inputs(c))) for n, c in by.items()]
     ctx = multiprocessing.get_context("spawn")
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
     def start(job: Job, threads: int):
         log = out / "logs" / f"train_{job.name}.log"
@@ -693,7 +698,7 @@ def _train_side_by_side(
     def status(running: list[str]) -> None:
         print(f"exdof reproduce: training {', '.join(f'{n} at {_logged_step(by[n])}' for n in running)}", flush=True)
 
-    run_graph(jobs, start, slots=parallel, cores=cores, finished=finished, status=status)
+    run_graph(jobs, start, slots=parallel, cores=usable_cores(), finished=finished, status=status)
 
 
 def _logged_step(cfg: TrainConfig) -> str:

@@ -1,9 +1,9 @@
 """The train stage's runs side by side: a dependency graph run over a few processes.
 
-On a machine of few cores one training run does not use them all well: on 2 cores an EnvNet
-step with 2 threads is about 1.25x faster than with 1, so two runs with a thread each train
-about 1.6x as many samples a second as the two one after the other (docs/benchmarks.md, "The
-train stage's runs side by side"). The reproduction's runs form a graph (a policy trains
+On a machine of few cores one training run does not use them all well: on 2 cores a step
+with 2 threads is 1.4-1.6x one with 1, so two runs with a thread each train 1.2-1.6x as many
+samples a second as one run with both (docs/benchmarks.md, "The train stage's runs side by
+side"). The reproduction's runs form a graph (a policy trains
 through its cell's VUNet, ObjNet from EnvNet and each ObjNet stage from the one before), so
 :func:`run_graph` starts each run as soon as the runs it needs have finished, up to ``slots``
 at once, in the order given (the reproduction gives its longest chain first). A run that can
@@ -28,7 +28,7 @@ from typing import Protocol
 
 from exdof.errors import TrainError
 
-__all__ = ["Job", "run_graph", "runnable", "threads_for", "train_in_process"]
+__all__ = ["Job", "run_graph", "runnable", "threads_for", "train_in_process", "usable_cores"]
 
 
 @dataclass(frozen=True)
@@ -55,6 +55,11 @@ class Handle(Protocol):
     def terminate(self) -> None: ...
 
     def join(self, timeout: float | None = None) -> None: ...
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the OS tells it)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def _needs(jobs: Sequence[Job]) -> dict[str, set[str]]:
